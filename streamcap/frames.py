@@ -1,0 +1,63 @@
+"""In-memory value types that flow between pipeline stages.
+
+Units and conventions are those of docs/CONVENTIONS.md: pixels for 2D keypoints, metres for 3D,
+int64 nanoseconds for timestamps, keypoints in the canonical `wholebody135` layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+
+
+@dataclass(frozen=True)
+class Detection2D:
+    """One person detected in one view (no identity).
+
+    keypoints: (135, 3) float64 `(x_px, y_px, confidence)` in `wholebody135` order; confidence 0
+    means missing. bbox: optional (4,) `(x0, y0, x1, y1)` pixels. descriptor: optional appearance
+    descriptor (D,) float32. source_index: the detection's position in its source (file order).
+    """
+
+    keypoints: np.ndarray
+    bbox: np.ndarray | None = None
+    descriptor: np.ndarray | None = None
+    source_index: int = -1
+
+    def __post_init__(self) -> None:
+        kp = np.asarray(self.keypoints, dtype=np.float64)
+        if kp.shape != (NUM_KEYPOINTS, 3):
+            raise ValueError(f"Detection2D.keypoints: expected shape ({NUM_KEYPOINTS}, 3), got {kp.shape}")
+        object.__setattr__(self, "keypoints", kp)
+
+    def bounding_box(self, min_confidence: float = 0.05) -> np.ndarray | None:
+        """(4,) box around confident keypoints, or the stored bbox; None if nothing is confident."""
+        if self.bbox is not None:
+            return np.asarray(self.bbox, dtype=np.float64)
+        ok = self.keypoints[:, 2] > min_confidence
+        if not ok.any():
+            return None
+        xy = self.keypoints[ok, :2]
+        return np.concatenate([xy.min(axis=0), xy.max(axis=0)])
+
+
+@dataclass
+class MultiViewFrame:
+    """All 2D detections of one capture instant, keyed by camera name (rig order).
+
+    images: optional per-camera BGR uint8 images (H, W, 3) for appearance descriptors.
+    rejected: human-readable reasons for detections or views dropped while reading this frame.
+    """
+
+    index: int
+    timestamp_ns: int
+    views: dict[str, list[Detection2D]]
+    images: dict[str, np.ndarray] | None = None
+    rejected: list[str] = field(default_factory=list)
+
+    @property
+    def num_detections(self) -> int:
+        return sum(len(d) for d in self.views.values())
