@@ -1,0 +1,35 @@
+"""Shared test fixtures: the public evaluation data beside the project (never inside it)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("STREAMCAP_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+
+def shared_path(*parts: str) -> Path:
+    """Path inside ../shared/data, or skip the test with the reason when it is absent."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"evaluation data not found at {p} (../shared/data is beside the repo in CI only)")
+    return p
+
+
+@pytest.fixture
+def shelf_dir() -> Path:
+    return shared_path("shelf-4dassoc")
+
+
+@pytest.fixture
+def pose2sim_dir() -> Path:
+    return shared_path("pose2sim-demo")
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
