@@ -15,4 +15,4 @@ def test_cli_version_matches_package():
 def test_wholebody135_parts_are_where_design_says():
     assert len(NAMES) == 135
     assert index("left_hand_wrist") == 25 and index("right_hand_wrist") == 46
-    assert index("face_face00") == 67 and index("face_left_pupil") == 134
+    assert index("face_00") == 67 and index("face_67") == 134

@@ -1,7 +1,9 @@
-"""The canonical `wholebody135` layout: OpenPose BODY_25 | left hand 21 | right hand 21 | face 70.
+"""The canonical `wholebody135` layout: OpenPose BODY_25 | left hand 21 | right hand 21 | face 68.
 
 Left and right are always the subject's own. Face points are the 68 iBUG/OpenPose face points
-followed by the two OpenPose pupils (68 = right pupil, 69 = left pupil).
+(0-16 contour, 17-67 the 51 inner points). OpenPose's two extra pupil points (68, 69) have no
+body-model counterpart and are dropped by the readers: 25 + 21 + 21 + 68 = 135 (see
+docs/CONVENTIONS.md for why this departs from DESIGN.md's "70").
 """
 
 BODY_25_NAMES = (
@@ -21,13 +23,13 @@ HAND_21_NAMES = (
     "pinky1", "pinky2", "pinky3", "pinky4",
 )
 
-FACE_70_NAMES = tuple(f"face{i:02d}" for i in range(68)) + ("right_pupil", "left_pupil")
+FACE_68_NAMES = tuple(f"{i:02d}" for i in range(68))
 
 NAMES: tuple[str, ...] = (
     BODY_25_NAMES
     + tuple(f"left_hand_{n}" for n in HAND_21_NAMES)
     + tuple(f"right_hand_{n}" for n in HAND_21_NAMES)
-    + tuple(f"face_{n}" for n in FACE_70_NAMES)
+    + tuple(f"face_{n}" for n in FACE_68_NAMES)
 )
 NUM_KEYPOINTS = len(NAMES)
 assert NUM_KEYPOINTS == 135
