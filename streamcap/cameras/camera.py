@@ -60,18 +60,73 @@ class Camera:
         xd = distort_normalized(xn, self.dist)
         return xd @ self.K[:2, :2].T + self.K[:2, 2]
 
+    def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) distorted pixels -> (..., 2) undistorted normalized coordinates (x/z, y/z)."""
+        uv = np.asarray(uv, dtype=np.float64)
+        xd = (uv - self.K[:2, 2]) @ np.linalg.inv(self.K[:2, :2]).T
+        return undistort_normalized(xd, self.dist)
+
+    def undistort_points(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) distorted pixels -> (..., 2) undistorted pixels (same K; cv2.undistortPoints with P=K)."""
+        if not self.has_distortion:
+            return np.array(uv, dtype=np.float64)
+        xn = self.pixels_to_normalized(uv)
+        return xn @ self.K[:2, :2].T + self.K[:2, 2]
+
+    def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(..., 2) distorted pixels -> world (origins (..., 3), unit directions (..., 3))."""
+        xn = self.pixels_to_normalized(uv)
+        d = np.concatenate([xn, np.ones_like(xn[..., :1])], axis=-1) @ self.R  # R.T @ d, row-wise
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        return np.broadcast_to(self.center, d.shape).copy(), d
+
 
 def distort_normalized(xn: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """(..., 2) normalized image points -> distorted normalized points (OpenCV 5-term model)."""
-    k1, k2, p1, p2, k3 = dist
+    """(..., 2) normalized image points -> distorted normalized points (OpenCV 5-term model).
+
+    dist (..., 5) broadcasts against xn[..., 0] (one row per view for a whole rig).
+    """
+    dist = np.asarray(dist, dtype=np.float64)
     if not np.any(dist):
         return xn
+    k1, k2, p1, p2, k3 = np.moveaxis(dist, -1, 0)
     x, y = xn[..., 0], xn[..., 1]
     r2 = x * x + y * y
-    radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
     return np.stack([xd, yd], axis=-1)
+
+
+def undistort_normalized(xd: np.ndarray, dist: np.ndarray, iterations: int = 20, tol: float = 1e-13) -> np.ndarray:
+    """(..., 2) distorted normalized points -> (..., 2) undistorted ones, inverting distort_normalized.
+
+    dist (..., 5) broadcasts against xd[..., 0] (one row per view for a whole rig). Newton's method
+    from xn = xd: a few steps reach 1e-13 (~1e-10 px) on real lenses, where OpenCV's default
+    5-step fixed-point iteration can stay ~1e-3 px off. NaN inputs stay NaN.
+    """
+    xd = np.asarray(xd, dtype=np.float64)
+    dist = np.asarray(dist, dtype=np.float64)
+    if not np.any(dist):
+        return xd
+    k1, k2, p1, p2, k3 = np.moveaxis(dist, -1, 0)
+    x0, y0 = xd[..., 0], xd[..., 1]
+    x, y = x0.copy(), y0.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xy = x * y
+        ex = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * x * x) - x0
+        ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * xy - y0
+        if not ((np.abs(ex) > tol).any() or (np.abs(ey) > tol).any()):
+            break
+        dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
+        j00 = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+        j01 = 2 * xy * dradial + 2 * p1 * x + 2 * p2 * y  # the Jacobian is symmetric
+        j11 = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+        det = j00 * j11 - j01 * j01
+        x, y = x - (j11 * ex - j01 * ey) / det, y - (j00 * ey - j01 * ex) / det
+    return np.stack([x, y], axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,7 +164,52 @@ class Rig:
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """(..., 3) world points -> (V, ..., 2) pixels in every view."""
-        return np.stack([c.project(X) for c in self.cameras])
+        X = np.asarray(X, dtype=np.float64)
+        R = np.stack([c.R for c in self.cameras])
+        t = np.stack([c.t for c in self.cameras])
+        flat = X.reshape(-1, 3)
+        Xc = np.matmul(flat, R.transpose(0, 2, 1)) + t[:, None]  # (V, M, 3)
+        z = Xc[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = Xc[..., 0] / z, Xc[..., 1] / z
+        behind = z <= 1e-9
+        x[behind] = np.nan
+        y[behind] = np.nan
+        fx, fy, s, cx, cy, dist = self._intrinsics(2)
+        xd = distort_normalized(np.stack([x, y], axis=-1), dist)
+        uv = np.stack([fx * xd[..., 0] + s * xd[..., 1] + cx, fy * xd[..., 1] + cy], axis=-1)
+        return uv.reshape((len(self),) + X.shape[:-1] + (2,))
+
+    def _intrinsics(self, ndim: int) -> tuple[np.ndarray, ...]:
+        """fx, fy, skew, cx, cy (V, 1, ...) and dist (V, 1, ..., 5), shaped to broadcast over (V, ...) points."""
+        shape = (len(self),) + (1,) * (ndim - 1)
+        K = np.stack([c.K for c in self.cameras])
+        parts = (K[:, 0, 0], K[:, 1, 1], K[:, 0, 1], K[:, 0, 2], K[:, 1, 2])
+        dist = np.stack([c.dist for c in self.cameras]).reshape(shape + (5,))
+        return tuple(p.reshape(shape) for p in parts) + (dist,)
+
+    def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
+        """(V, ..., 2) distorted pixels, row v in camera v -> (V, ..., 2) undistorted normalized coordinates."""
+        uv = np.asarray(uv, dtype=np.float64)
+        fx, fy, s, cx, cy, dist = self._intrinsics(uv.ndim - 1)
+        y = (uv[..., 1] - cy) / fy
+        x = (uv[..., 0] - cx - s * y) / fx
+        return undistort_normalized(np.stack([x, y], axis=-1), dist)
+
+    def undistort_points(self, uv: np.ndarray) -> np.ndarray:
+        """(V, ..., 2) distorted pixels, row v in camera v -> (V, ..., 2) undistorted pixels."""
+        xn = self.pixels_to_normalized(uv)
+        fx, fy, s, cx, cy, _ = self._intrinsics(xn.ndim - 1)
+        return np.stack([fx * xn[..., 0] + s * xn[..., 1] + cx, fy * xn[..., 1] + cy], axis=-1)
+
+    def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(V, ..., 2) distorted pixels -> world (origins (V, ..., 3), unit directions (V, ..., 3))."""
+        xn = self.pixels_to_normalized(uv)
+        Rt = np.stack([c.R for c in self.cameras]).reshape((len(self),) + (1,) * (xn.ndim - 2) + (3, 3))
+        d = xn[..., 0, None] * Rt[..., 0, :] + xn[..., 1, None] * Rt[..., 1, :] + Rt[..., 2, :]  # R^T [x, y, 1]
+        d /= np.sqrt(np.sum(d * d, axis=-1, keepdims=True))
+        centers = np.stack([c.center for c in self.cameras]).reshape(Rt.shape[:-2] + (3,))
+        return np.broadcast_to(centers, d.shape).copy(), d
 
     @property
     def projection_matrices(self) -> np.ndarray:
