@@ -1,0 +1,1 @@
+"""Input/output: the wire schema, conversions, the recording format, readers, sources and sinks."""
