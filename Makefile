@@ -2,6 +2,10 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+# A second, non-Python MCAP reader (TypeScript @mcap/core) for the recording cross-check test;
+# optional: without node/npm the test skips with its reason.
+NODE_DIR := .cache/node
+NODE_STAMP := $(NODE_DIR)/.installed-stamp
 
 .PHONY: demo test bench clean
 
@@ -14,8 +18,15 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/streamcap demo
 
-test: $(STAMP)
-	$(PY) -m pytest -q
+$(NODE_STAMP):
+	@mkdir -p $(NODE_DIR)
+	@if command -v npm >/dev/null 2>&1; then \
+	  npm install --silent --no-audit --no-fund --prefix $(NODE_DIR) @mcap/core@2 @mcap/support@1 >/dev/null 2>&1 \
+	    && touch $(NODE_STAMP) || echo "note: npm install of @mcap/core failed; its test will skip"; \
+	else echo "note: npm not found; the @mcap/core cross-reader test will skip"; fi
+
+test: $(STAMP) $(NODE_STAMP)
+	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q
 
 clean:
 	rm -rf $(VENV) build *.egg-info
