@@ -9,6 +9,11 @@ Keypoints (`wholebody135`) are linear in the posed vertices and joints:
 Both matrices are (135, V) / (135, J) and sparse in practice (a keypoint is a joint, a vertex, or a
 barycentric blend of a few vertices). Keypoints with no counterpart (e.g. the pupils for SMPL-X)
 have all-zero rows and `keypoint_valid = False`.
+
+When `dynamic_lmk_faces_idx` is set (SMPL-X), the model fills the 17 face-contour keypoints
+(wholebody135 face 0..16, indices 67..83) from it, choosing the bin from the neck's yaw as SMPL-X
+does; their rows in the two matrices are then zero. Optional `extra` keys: `hands_components_left`
+/ `_right` (n, 45) and `hands_mean_left` / `_right` (45,) for models with PCA hands.
 """
 
 from __future__ import annotations
