@@ -1,0 +1,11 @@
+"""Per-person tracking across frames: lifecycle, Kalman state, re-identification (paper Sec. 3.2)."""
+
+from streamcap.tracking.kalman import JointFilter, RootFilter
+from streamcap.tracking.tracker import (
+    CONFIRMED, LOST, SHAPE_BONES, TENTATIVE, FrameResult, TrackedPerson, Tracker, TrackerConfig, bone_lengths, root_position,
+)
+
+__all__ = [
+    "CONFIRMED", "LOST", "SHAPE_BONES", "TENTATIVE", "FrameResult", "JointFilter", "RootFilter", "TrackedPerson", "Tracker",
+    "TrackerConfig", "bone_lengths", "root_position",
+]

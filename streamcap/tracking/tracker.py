@@ -1,0 +1,449 @@
+"""Online multi-person tracker: association, robust triangulation and per-person state per frame.
+
+`Tracker(rig, config).step(frame) -> FrameResult`. Lifecycle (thresholds in TrackerConfig, see
+docs/TRACKING.md):
+
+- tentative: born from a cross-view group of >= `min_views` views whose triangulated skeleton has
+  >= `min_valid_joints` body joints and lies inside the capture volume (its root projects into at
+  least min(`capture_volume_views`, V) images). Deleted at its first miss.
+- confirmed: after `confirm_hits` consecutive observed frames.
+- lost: a confirmed track not observed this frame. For `coast_s` it keeps being predicted and
+  offered to association; afterwards only re-identification (appearance, bone lengths, position
+  reachable at `reid_max_speed`) against new groups can revive it, with its old id.
+- deleted: lost for longer than `delete_lost_s`.
+
+"Observed" means owning detections in >= `min_views` views that triangulate to >= `min_valid_joints`
+body joints. A track owning a detection in one view only is not triangulated (that frame is a miss).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from streamcap.association.affinity import detection_scale
+from streamcap.association.appearance import DescriptorExtractor, PartColorHistogram
+from streamcap.association.associator import AssociationConfig, Associator, TrackPrediction
+from streamcap.cameras.camera import Rig
+from streamcap.cameras.triangulation import triangulate
+from streamcap.frames import MultiViewFrame
+from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+from streamcap.tracking.kalman import JointFilter, RootFilter
+
+TENTATIVE, CONFIRMED, LOST = "tentative", "confirmed", "lost"
+BODY_JOINTS = slice(0, 25)
+# BODY_25 bones used as the person's shape signature: arms, legs, shoulder and hip width, trunk.
+SHAPE_BONES = np.array([(2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (13, 14), (2, 5), (9, 12), (1, 8)])
+_ROOT_JOINTS = np.array([8, 9, 12, 1, 2, 5])  # mid hip, hips, neck, shoulders
+
+
+@dataclass
+class TrackerConfig:
+    """Tracker thresholds. Times are seconds; distances metres; reprojection pixels.
+
+    min_views: views needed to triangulate a person (and to start a new one).
+    min_confidence: 2D keypoints at or below it are not triangulated (0.2 chosen on Shelf: +0.5 PCP over 0.1).
+    outlier_px, outlier_ratio: a view whose joint reprojects further than max(outlier_px,
+      outlier_ratio x the people's median box diagonal) is dropped for that joint (triangulate()),
+      so the gate follows image resolution and distance (OpenPose joint noise scales with person size).
+    min_valid_joints: triangulated body joints for a frame to count as an observation.
+    min_view_inlier_fraction: a view keeping fewer of its joints as inliers is removed from the person.
+    capture_volume_views: a new person must project into this many images (capped at V).
+    confirm_hits, coast_s, delete_lost_s: lifecycle (see module docstring).
+    reid_base_distance, reid_max_speed: a lost track is re-identified only within
+      base + speed * time lost (m) of its last root position.
+    reid_max_bone_error: mean relative bone-length difference allowed for re-identification.
+    reid_min_appearance: appearance similarity needed when both sides have descriptors.
+    appearance_momentum, bone_momentum: exponential moving average factors of the person's models.
+    fill_missing_s, fill_confidence: an observed person's joint that was triangulated within the last
+      fill_missing_s keeps its Kalman prediction when it is missing this frame, with confidence
+      scaled by fill_confidence (so consumers can tell; 0 disables).
+    default_dt: frame interval used when timestamps do not advance.
+    """
+
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    min_views: int = 2
+    min_confidence: float = 0.2
+    outlier_px: float = 15.0
+    outlier_ratio: float = 0.06
+    min_valid_joints: int = 6
+    min_view_inlier_fraction: float = 0.5
+    capture_volume_views: int = 3
+    confirm_hits: int = 3
+    coast_s: float = 0.5
+    delete_lost_s: float = 10.0
+    reid_base_distance: float = 0.5
+    reid_max_speed: float = 2.0
+    reid_max_bone_error: float = 0.15
+    reid_min_appearance: float = 0.5
+    appearance_momentum: float = 0.9
+    bone_momentum: float = 0.9
+    fill_missing_s: float = 0.25
+    fill_confidence: float = 0.5
+    default_dt: float = 1.0 / 30.0
+
+
+@dataclass
+class TrackedPerson:
+    """One live track at one frame (a snapshot; arrays are copies).
+
+    keypoints3d (135, 4) [x, y, z, conf] m this frame, NaN xyz / conf 0 where not triangulated (all
+    of it when not observed); predicted_keypoints3d (135, 4) the prediction association used;
+    detections {camera name: index into frame.views[camera]}; num_views: views triangulated from.
+    Warm-start state: last_keypoints3d (135, 4) last observed skeleton; bone_lengths (len(SHAPE_BONES),)
+    m, NaN unknown; appearance (D,) or None; root_position, root_velocity (3,) and root_covariance
+    (6, 6) of the root Kalman filter; age_s since birth, lost_s since last observation.
+    """
+
+    track_id: int
+    status: str
+    detections: dict[str, int]
+    keypoints3d: np.ndarray
+    predicted_keypoints3d: np.ndarray
+    num_views: int
+    last_keypoints3d: np.ndarray
+    bone_lengths: np.ndarray
+    appearance: np.ndarray | None
+    root_position: np.ndarray
+    root_velocity: np.ndarray
+    root_covariance: np.ndarray
+    age_s: float
+    lost_s: float
+
+    @property
+    def observed(self) -> bool:
+        return self.status in (TENTATIVE, CONFIRMED)
+
+
+@dataclass
+class FrameResult:
+    """Tracker output for one frame: every live track (iterating the result iterates them), and the
+    detections nobody owns as (camera name, index into frame.views[camera])."""
+
+    index: int
+    timestamp_ns: int
+    people: list[TrackedPerson]
+    unassigned: list[tuple[str, int]]
+
+    def __iter__(self):
+        return iter(self.people)
+
+    def __len__(self) -> int:
+        return len(self.people)
+
+    @property
+    def observed(self) -> list[TrackedPerson]:
+        """People triangulated this frame (tentative or confirmed)."""
+        return [p for p in self.people if p.observed]
+
+    @property
+    def confirmed(self) -> list[TrackedPerson]:
+        return [p for p in self.people if p.status == CONFIRMED]
+
+
+def bone_lengths(points: np.ndarray) -> np.ndarray:
+    """points (..., 135 or 25, 3) m, NaN missing -> (..., len(SHAPE_BONES)) lengths, NaN where an end is missing."""
+    return np.linalg.norm(points[..., SHAPE_BONES[:, 0], :] - points[..., SHAPE_BONES[:, 1], :], axis=-1)
+
+
+def root_position(points: np.ndarray) -> np.ndarray | None:
+    """points (135, 3) m, NaN missing -> (3,) root: mean of the valid hip/torso joints, else of all valid body joints."""
+    for idx in (_ROOT_JOINTS, np.arange(25)):
+        p = points[idx]
+        ok = np.isfinite(p).all(-1)
+        if ok.any():
+            return p[ok].mean(0)
+    return None
+
+
+class _Track:
+    """Mutable per-person state owned by the Tracker."""
+
+    def __init__(self, track_id: int, keypoints3d: np.ndarray, appearance: np.ndarray | None, t: float):
+        self.id = track_id
+        self.status = TENTATIVE
+        self.hits = 1
+        self.born = t
+        self.last_seen = t
+        self.joints = JointFilter(NUM_KEYPOINTS)
+        self.joints.update(keypoints3d[:, :3], keypoints3d[:, 3])
+        self.root = RootFilter(root_position(keypoints3d[:, :3]))
+        self.bones = bone_lengths(keypoints3d[:, :3])
+        self.appearance = appearance
+        self.last = keypoints3d.copy()
+        self.predicted = keypoints3d.copy()
+        self.joint_seen = np.where(keypoints3d[:, 3] > 0, t, -np.inf)
+        self.last_root = root_position(keypoints3d[:, :3])
+
+    def predict(self, dt: float) -> None:
+        self.joints.predict(dt)
+        self.root.predict(dt)
+        conf = np.where(self.joints.valid, np.maximum(self.last[:, 3], 0.05), 0.0)
+        self.predicted = np.concatenate([self.joints.position, conf[:, None]], axis=1)
+
+    def update(self, keypoints3d: np.ndarray, appearance: np.ndarray | None, t: float, config: TrackerConfig) -> None:
+        self.joints.update(keypoints3d[:, :3], keypoints3d[:, 3])
+        root = root_position(keypoints3d[:, :3])
+        if root is not None:
+            self.root.update(root)
+            self.last_root = root
+        b = bone_lengths(keypoints3d[:, :3])
+        known = np.isfinite(self.bones)
+        self.bones = np.where(
+            known & np.isfinite(b), config.bone_momentum * self.bones + (1 - config.bone_momentum) * b, np.where(known, self.bones, b)
+        )
+        if appearance is not None:
+            if self.appearance is None:
+                self.appearance = appearance
+            else:
+                self.appearance = _blend_descriptors(self.appearance, appearance, config.appearance_momentum)
+        # joints missed this frame but seen moments ago keep their prediction, at reduced confidence
+        seen = np.isfinite(keypoints3d[:, 0]) & (keypoints3d[:, 3] > 0)
+        self.joint_seen[seen] = t
+        fill = ~seen & self.joints.valid & (t - self.joint_seen <= config.fill_missing_s + 1e-9)
+        self.last = keypoints3d.copy()
+        self.last[fill, :3] = self.predicted[fill, :3]
+        self.last[fill, 3] = self.predicted[fill, 3] * config.fill_confidence
+        self.last_seen = t
+        self.hits += 1
+        if self.status == LOST or self.hits >= config.confirm_hits:
+            self.status = CONFIRMED
+
+
+def _blend_descriptors(model: np.ndarray, new: np.ndarray, momentum: float) -> np.ndarray:
+    """EMA of descriptors where both are present; a side missing (NaN or zero) keeps the other."""
+    m = np.nan_to_num(model)
+    n = np.nan_to_num(new)
+    return np.where((m != 0) & (n != 0), momentum * m + (1 - momentum) * n, np.where(m != 0, m, n)).astype(np.float32)
+
+
+class Tracker:
+    """Tracker(rig, config, extractor).step(frame) -> FrameResult; see the module docstring."""
+
+    def __init__(self, rig: Rig, config: TrackerConfig | None = None, extractor: DescriptorExtractor | None = PartColorHistogram()):
+        self.rig = rig
+        self.config = config or TrackerConfig()
+        self.associator = Associator(rig, self.config.association, extractor)
+        self.tracks: list[_Track] = []
+        self._next_id = 0
+        self._time: float | None = None
+
+    def reset(self) -> None:
+        self.tracks = []
+        self._next_id = 0
+        self._time = None
+
+    def step(self, frame: MultiViewFrame) -> FrameResult:
+        c = self.config
+        t = frame.timestamp_ns * 1e-9
+        dt = c.default_dt if self._time is None or t <= self._time else t - self._time
+        if self._time is not None and t <= self._time:
+            t = self._time + dt
+        self._time = t
+        for tr in self.tracks:
+            tr.predict(dt)
+
+        active = [tr for tr in self.tracks if tr.status != LOST or t - tr.last_seen <= c.coast_s + 1e-9]
+        assoc = self.associator.associate(frame, [TrackPrediction(tr.predicted, tr.appearance) for tr in active])
+
+        # triangulate every multi-view track and group in one batch
+        owners = [dict(d) for d in assoc.tracks] + [dict(g) for g in assoc.groups]
+        points, removed = self._triangulate(frame, owners)
+        unassigned = list(assoc.unassigned) + removed
+        observed: set[int] = set()
+        track_views: dict[int, dict[int, int]] = {}
+        for k, tr in enumerate(active):
+            track_views[tr.id] = owners[k]
+            if points[k] is not None:
+                tr.update(points[k], self._mean_descriptor(owners[k], assoc.descriptors), t, c)
+                observed.add(tr.id)
+        # new groups: re-identify lost tracks first, else start tentative tracks
+        births = []
+        for g in range(len(assoc.groups)):
+            k = len(active) + g
+            if points[k] is None:
+                unassigned += list(owners[k].items())
+            elif not self._in_capture_volume(points[k]):
+                unassigned += list(owners[k].items())
+            else:
+                births.append(k)
+        # tracks missed this frame are candidates too: their association may have failed (fast motion)
+        candidates = [tr for tr in self.tracks if tr.status != TENTATIVE and tr.id not in observed]
+        birth_desc = [self._mean_descriptor(owners[k], assoc.descriptors) for k in births]
+        revived = self._reidentify(candidates, [points[k] for k in births], birth_desc, t)
+        for j, (k, desc) in enumerate(zip(births, birth_desc)):
+            if j in revived:
+                tr = revived[j]
+                # a detection the revived track owned alone this frame (one view) goes back to the pool
+                unassigned += [vi for vi in track_views.get(tr.id, {}).items() if vi not in owners[k].items()]
+                if t - tr.last_seen > c.coast_s:  # the old motion state is stale after a long absence
+                    tr.joints = JointFilter(NUM_KEYPOINTS)
+                    tr.root = RootFilter(root_position(points[k][:, :3]))
+                tr.update(points[k], desc, t, c)
+            else:
+                tr = _Track(self._next_id, points[k], desc, t)
+                self._next_id += 1
+                self.tracks.append(tr)
+            observed.add(tr.id)
+            track_views[tr.id] = owners[k]
+
+        # lifecycle
+        kept = []
+        for tr in self.tracks:
+            if tr.id not in observed:
+                if tr.status == TENTATIVE:
+                    continue
+                tr.status = LOST
+                if t - tr.last_seen > c.delete_lost_s:
+                    continue
+            kept.append(tr)
+        self.tracks = kept
+
+        names = self.rig.names
+        people = []
+        for tr in self.tracks:
+            views = track_views.get(tr.id, {})
+            seen = tr.id in observed
+            kp = tr.last.copy() if seen else _missing()
+            people.append(
+                TrackedPerson(
+                    track_id=tr.id,
+                    status=tr.status,
+                    detections={names[v]: i for v, i in sorted(views.items())},
+                    keypoints3d=kp,
+                    predicted_keypoints3d=tr.predicted.copy(),
+                    num_views=len(views) if seen else 0,
+                    last_keypoints3d=tr.last.copy(),
+                    bone_lengths=tr.bones.copy(),
+                    appearance=None if tr.appearance is None else tr.appearance.copy(),
+                    root_position=tr.root.position,
+                    root_velocity=tr.root.velocity,
+                    root_covariance=tr.root.kf.P.copy(),
+                    age_s=t - tr.born,
+                    lost_s=t - tr.last_seen,
+                )
+            )
+        # a detection owned by a track that could not be triangulated stays reported by that track
+        owned = {(v, i) for p in people for v, i in ((self.rig.index(n), j) for n, j in p.detections.items())}
+        unassigned = sorted({u for u in unassigned if u not in owned})
+        return FrameResult(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
+
+    def _triangulate(self, frame: MultiViewFrame, owners: list[dict[int, int]]) -> tuple[list[np.ndarray | None], list[tuple[int, int]]]:
+        """Triangulate each owner's views (edited in place when a view is rejected) in one batch.
+
+        -> per owner keypoints3d (135, 4) or None (too few views / joints), and the rejected detections.
+        """
+        c = self.config
+        V, P = len(self.rig), len(owners)
+        names = self.rig.names
+        out: list[np.ndarray | None] = [None] * P
+        removed: list[tuple[int, int]] = []
+        todo = [p for p in range(P) if len(owners[p]) >= c.min_views]
+        for _ in range(V):  # each pass may remove one view per person
+            if not todo:
+                break
+            kp = np.zeros((V, len(todo), NUM_KEYPOINTS, 3))
+            for n, p in enumerate(todo):
+                for v, i in owners[p].items():
+                    kp[v, n] = frame.views[names[v]][i].keypoints
+            kp = np.nan_to_num(kp).reshape(V, -1, 3)
+            # only joints seen by enough views are worth solving (hands and face are often absent)
+            cols = np.flatnonzero((kp[..., 2] > c.min_confidence).sum(0) >= c.min_views)
+            gate = max(c.outlier_px, c.outlier_ratio * self._median_scale(kp.reshape(V, len(todo), NUM_KEYPOINTS, 3)))
+            tri = triangulate(self.rig, kp[:, cols], c.min_views, gate, c.min_confidence)
+            # with min_views views no view can be dropped, so inconsistent joints are removed here
+            bad = ~(tri.reprojection_px <= gate)
+            pts = np.full((kp.shape[1], 3), np.nan)
+            pts[cols] = np.where(bad[:, None], np.nan, tri.points)
+            pts = pts.reshape(len(todo), NUM_KEYPOINTS, 3)
+            conf = np.zeros(kp.shape[1])
+            conf[cols] = np.where(bad, 0.0, tri.confidence)
+            conf = conf.reshape(len(todo), NUM_KEYPOINTS)
+            inliers = np.zeros((V, kp.shape[1]), dtype=bool)
+            inliers[:, cols] = tri.inliers
+            inl = inliers.reshape(V, len(todo), NUM_KEYPOINTS)[:, :, BODY_JOINTS]
+            kp = kp.reshape(V, len(todo), NUM_KEYPOINTS, 3)
+            seen = (kp[:, :, BODY_JOINTS, 2] > c.min_confidence) & np.isfinite(pts[None, :, BODY_JOINTS, 0])
+            retry = []
+            n_seen = seen.sum(-1)  # (V, P)
+            frac = np.where(n_seen > 0, (inl & seen).sum(-1) / np.maximum(n_seen, 1), 0.0)
+            n_valid = np.isfinite(pts[:, BODY_JOINTS, 0]).sum(-1)
+            for n, p in enumerate(todo):
+                views = list(owners[p])
+                worst = views[int(np.argmin(frac[views, n]))]
+                if frac[worst, n] < c.min_view_inlier_fraction:
+                    if len(views) > c.min_views:
+                        removed.append((worst, owners[p].pop(worst)))
+                        retry.append(p)
+                    continue
+                if n_valid[n] >= c.min_valid_joints:
+                    out[p] = np.concatenate([pts[n], conf[n, :, None]], axis=1)
+            todo = retry
+        return out, removed
+
+    def _median_scale(self, kp: np.ndarray) -> float:
+        """kp (V, P, 135, 3) -> median box diagonal (px) of the body detections present."""
+        body = kp[:, :, BODY_JOINTS].reshape(-1, 25, 3)
+        present = (body[..., 2] > self.config.min_confidence).sum(-1) >= 2
+        if not present.any():
+            return 0.0
+        return float(np.median(detection_scale(body[present], self.config.min_confidence)))
+
+    def _in_capture_volume(self, keypoints3d: np.ndarray) -> bool:
+        root = root_position(keypoints3d[:, :3])
+        need = min(self.config.capture_volume_views, len(self.rig))
+        count = 0
+        for cam in self.rig.cameras:
+            uv = cam.project(root)
+            w, h = cam.size
+            if np.isfinite(uv).all() and 0 <= uv[0] < w and 0 <= uv[1] < h:
+                count += 1
+        return count >= need
+
+    def _mean_descriptor(self, views: dict[int, int], descriptors: dict[tuple[int, int], np.ndarray]) -> np.ndarray | None:
+        ds = [descriptors[(v, i)] for v, i in views.items() if (v, i) in descriptors]
+        if not ds:
+            return None
+        stack = np.stack(ds).astype(np.float64)
+        present = np.nan_to_num(stack) != 0
+        total = np.where(present, np.nan_to_num(stack), 0.0).sum(0)
+        return (total / np.maximum(present.sum(0), 1)).astype(np.float32)
+
+    def _reidentify(self, lost: list[_Track], points: list[np.ndarray], descriptors: list[np.ndarray | None], t: float) -> dict[int, _Track]:
+        """Match new people to lost tracks by position reachability, bone lengths and appearance -> {new index: track}."""
+        c = self.config
+        if not lost or not points:
+            return {}
+        score = np.zeros((len(points), len(lost)))
+        for j, (pts, desc) in enumerate(zip(points, descriptors)):
+            root = root_position(pts[:, :3])
+            bones = bone_lengths(pts[:, :3])
+            for k, tr in enumerate(lost):
+                gate = c.reid_base_distance + c.reid_max_speed * (t - tr.last_seen)
+                dist = float(np.linalg.norm(root - tr.last_root))  # the filter's coasting drifts off
+                if dist > gate:
+                    continue
+                terms = [1.0 - dist / gate]
+                both = np.isfinite(bones) & np.isfinite(tr.bones)
+                if both.sum() >= 4:
+                    err = float(np.mean(np.abs(bones[both] - tr.bones[both]) / tr.bones[both]))
+                    if err > c.reid_max_bone_error:
+                        continue
+                    terms.append(1.0 - err / c.reid_max_bone_error)
+                if desc is not None and tr.appearance is not None:
+                    sim = float(self.associator.appearance_affinity(desc[None], tr.appearance[None])[0, 0])
+                    if np.isfinite(sim):
+                        if sim < c.reid_min_appearance:
+                            continue
+                        terms.append(sim)
+                score[j, k] = 1e-3 + float(np.mean(terms))
+        rows, cols = linear_sum_assignment(-score)
+        return {int(r): lost[int(k)] for r, k in zip(rows, cols) if score[r, k] > 0}
+
+
+def _missing() -> np.ndarray:
+    kp = np.zeros((NUM_KEYPOINTS, 4))
+    kp[:, :3] = np.nan
+    return kp
