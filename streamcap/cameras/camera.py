@@ -7,6 +7,8 @@ Convention (OpenCV): x_cam = R @ X_world + t; pixel = K @ distort(x_cam / z); di
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 
@@ -23,14 +25,17 @@ class Camera:
     size: tuple[int, int]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "K", np.asarray(self.K, dtype=np.float64).reshape(3, 3))
+        # own copies, read-only below, so that values cached from them cannot go stale
+        object.__setattr__(self, "K", np.array(self.K, dtype=np.float64).reshape(3, 3))
         d = np.zeros(5)
         dist = np.asarray(self.dist, dtype=np.float64).ravel()
         d[: min(5, dist.size)] = dist[:5]
         object.__setattr__(self, "dist", d)
-        object.__setattr__(self, "R", np.asarray(self.R, dtype=np.float64).reshape(3, 3))
-        object.__setattr__(self, "t", np.asarray(self.t, dtype=np.float64).reshape(3))
+        object.__setattr__(self, "R", np.array(self.R, dtype=np.float64).reshape(3, 3))
+        object.__setattr__(self, "t", np.array(self.t, dtype=np.float64).reshape(3))
         object.__setattr__(self, "size", (int(self.size[0]), int(self.size[1])))
+        for name in ("K", "dist", "R", "t"):
+            getattr(self, name).flags.writeable = False
 
     @property
     def center(self) -> np.ndarray:
@@ -63,8 +68,13 @@ class Camera:
     def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
         """(..., 2) distorted pixels -> (..., 2) undistorted normalized coordinates (x/z, y/z)."""
         uv = np.asarray(uv, dtype=np.float64)
-        xd = (uv - self.K[:2, 2]) @ np.linalg.inv(self.K[:2, :2]).T
+        xd = (uv - self.K[:2, 2]) @ self._K2_inv_T
         return undistort_normalized(xd, self.dist)
+
+    @cached_property
+    def _K2_inv_T(self) -> np.ndarray:
+        # cached_property writes the instance __dict__ directly, so it works on this frozen dataclass
+        return np.linalg.inv(self.K[:2, :2]).T
 
     def undistort_points(self, uv: np.ndarray) -> np.ndarray:
         """(..., 2) distorted pixels -> (..., 2) undistorted pixels (same K; cv2.undistortPoints with P=K)."""
@@ -110,23 +120,42 @@ def undistort_normalized(xd: np.ndarray, dist: np.ndarray, iterations: int = 20,
     if not np.any(dist):
         return xd
     k1, k2, p1, p2, k3 = np.moveaxis(dist, -1, 0)
+    p1x2, p2x2, p1x6, p2x6, k2x2, k3x3 = 2 * p1, 2 * p2, 6 * p1, 6 * p2, 2 * k2, 3 * k3  # small: per view
     x0, y0 = xd[..., 0], xd[..., 1]
     x, y = x0.copy(), y0.copy()
     for _ in range(iterations):
-        r2 = x * x + y * y
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xy = x * y
-        ex = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * x * x) - x0
-        ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * xy - y0
-        if not ((np.abs(ex) > tol).any() or (np.abs(ey) > tol).any()):
+        ex = x * radial + p1x2 * xy + p2 * (r2 + 2 * xx) - x0
+        ey = y * radial + p1 * (r2 + 2 * yy) + p2x2 * xy - y0
+        if not ((np.abs(ex) > tol).any() or (np.abs(ey) > tol).any()):  # NaN never counts as unconverged
             break
-        dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
-        j00 = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
-        j01 = 2 * xy * dradial + 2 * p1 * x + 2 * p2 * y  # the Jacobian is symmetric
-        j11 = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+        dradial2 = 2 * (k1 + r2 * (k2x2 + k3x3 * r2))  # 2 d radial / d r2
+        j00 = radial + xx * dradial2 + p1x2 * y + p2x6 * x
+        j01 = xy * dradial2 + p1x2 * x + p2x2 * y  # the Jacobian is symmetric
+        j11 = radial + yy * dradial2 + p1x6 * y + p2x2 * x
         det = j00 * j11 - j01 * j01
         x, y = x - (j11 * ex - j01 * ey) / det, y - (j00 * ey - j01 * ex) / det
     return np.stack([x, y], axis=-1)
+
+
+class _RigArrays(NamedTuple):
+    """Per-view constants of a rig stacked once (read-only): K, R (V, 3, 3), t, centers (V, 3), P (V, 3, 4),
+    dist (V, 5), fx, fy, skew, cx, cy (V,), distorted (V,) bool."""
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    centers: np.ndarray
+    P: np.ndarray
+    dist: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    skew: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
+    distorted: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,10 +194,9 @@ class Rig:
     def project(self, X: np.ndarray) -> np.ndarray:
         """(..., 3) world points -> (V, ..., 2) pixels in every view."""
         X = np.asarray(X, dtype=np.float64)
-        R = np.stack([c.R for c in self.cameras])
-        t = np.stack([c.t for c in self.cameras])
+        a = self._stacked
         flat = X.reshape(-1, 3)
-        Xc = np.matmul(flat, R.transpose(0, 2, 1)) + t[:, None]  # (V, M, 3)
+        Xc = np.matmul(flat, a.R.transpose(0, 2, 1)) + a.t[:, None]  # (V, M, 3)
         z = Xc[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = Xc[..., 0] / z, Xc[..., 1] / z
@@ -180,13 +208,27 @@ class Rig:
         uv = np.stack([fx * xd[..., 0] + s * xd[..., 1] + cx, fy * xd[..., 1] + cy], axis=-1)
         return uv.reshape((len(self),) + X.shape[:-1] + (2,))
 
+    @cached_property
+    def _stacked(self) -> _RigArrays:
+        # cached_property writes the instance __dict__ directly, so it works on this frozen dataclass
+        K = np.stack([c.K for c in self.cameras])
+        R = np.stack([c.R for c in self.cameras])
+        t = np.stack([c.t for c in self.cameras])
+        arrays = _RigArrays(
+            K=K, R=R, t=t, centers=np.stack([c.center for c in self.cameras]), P=np.stack([c.P for c in self.cameras]),
+            dist=np.stack([c.dist for c in self.cameras]), fx=K[:, 0, 0], fy=K[:, 1, 1], skew=K[:, 0, 1],
+            cx=K[:, 0, 2], cy=K[:, 1, 2], distorted=np.array([c.has_distortion for c in self.cameras], dtype=bool),
+        )
+        for a in arrays:
+            a.flags.writeable = False
+        return arrays
+
     def _intrinsics(self, ndim: int) -> tuple[np.ndarray, ...]:
         """fx, fy, skew, cx, cy (V, 1, ...) and dist (V, 1, ..., 5), shaped to broadcast over (V, ...) points."""
         shape = (len(self),) + (1,) * (ndim - 1)
-        K = np.stack([c.K for c in self.cameras])
-        parts = (K[:, 0, 0], K[:, 1, 1], K[:, 0, 1], K[:, 0, 2], K[:, 1, 2])
-        dist = np.stack([c.dist for c in self.cameras]).reshape(shape + (5,))
-        return tuple(p.reshape(shape) for p in parts) + (dist,)
+        a = self._stacked
+        parts = (a.fx, a.fy, a.skew, a.cx, a.cy)
+        return tuple(p.reshape(shape) for p in parts) + (a.dist.reshape(shape + (5,)),)
 
     def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
         """(V, ..., 2) distorted pixels, row v in camera v -> (V, ..., 2) undistorted normalized coordinates."""
@@ -198,6 +240,8 @@ class Rig:
 
     def undistort_points(self, uv: np.ndarray) -> np.ndarray:
         """(V, ..., 2) distorted pixels, row v in camera v -> (V, ..., 2) undistorted pixels."""
+        if not self._stacked.distorted.any():
+            return np.array(uv, dtype=np.float64)
         xn = self.pixels_to_normalized(uv)
         fx, fy, s, cx, cy, _ = self._intrinsics(xn.ndim - 1)
         return np.stack([fx * xn[..., 0] + s * xn[..., 1] + cx, fy * xn[..., 1] + cy], axis=-1)
@@ -205,13 +249,16 @@ class Rig:
     def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(V, ..., 2) distorted pixels -> world (origins (V, ..., 3), unit directions (V, ..., 3))."""
         xn = self.pixels_to_normalized(uv)
-        Rt = np.stack([c.R for c in self.cameras]).reshape((len(self),) + (1,) * (xn.ndim - 2) + (3, 3))
-        d = xn[..., 0, None] * Rt[..., 0, :] + xn[..., 1, None] * Rt[..., 1, :] + Rt[..., 2, :]  # R^T [x, y, 1]
-        d /= np.sqrt(np.sum(d * d, axis=-1, keepdims=True))
-        centers = np.stack([c.center for c in self.cameras]).reshape(Rt.shape[:-2] + (3,))
-        return np.broadcast_to(centers, d.shape).copy(), d
+        a = self._stacked
+        shape = (len(self),) + (1,) * (xn.ndim - 2)
+        x, y = xn[..., 0], xn[..., 1]
+        # R^T [x, y, 1] one component at a time: long inner loops instead of a trailing axis of 3
+        d = [x * a.R[:, 0, i].reshape(shape) + y * a.R[:, 1, i].reshape(shape) + a.R[:, 2, i].reshape(shape) for i in range(3)]
+        inv_norm = 1.0 / np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        d = np.stack([c * inv_norm for c in d], axis=-1)
+        return np.broadcast_to(a.centers.reshape(shape + (3,)), d.shape).copy(), d
 
     @property
     def projection_matrices(self) -> np.ndarray:
         """(V, 3, 4) K [R | t] per view (undistorted)."""
-        return np.stack([c.P for c in self.cameras])
+        return self._stacked.P.copy()

@@ -32,16 +32,15 @@ def epipolar_distance_undistorted(F: np.ndarray, uv_a: np.ndarray, uv_b: np.ndar
     F's leading dims broadcast with the points' (e.g. F (pairs, 1, 1, 1, 3, 3) against
     uv (pairs, people_a, people_b, joints, 2) scores all view pairs in one call).
     """
-    F = np.asarray(F, dtype=np.float64)
-    uv_a = np.asarray(uv_a, dtype=np.float64)
-    uv_b = np.asarray(uv_b, dtype=np.float64)
-    # line coefficients written out, so broadcasting never materialises homogeneous copies
-    la = uv_a[..., 0, None] * F[..., :, 0] + uv_a[..., 1, None] * F[..., :, 1] + F[..., :, 2]  # in b: F x_a
-    lb = uv_b[..., 0, None] * F[..., 0, :] + uv_b[..., 1, None] * F[..., 1, :] + F[..., 2, :]  # in a: F^T x_b
-    algebraic = uv_b[..., 0] * la[..., 0] + uv_b[..., 1] * la[..., 1] + la[..., 2]
-    inv_na = 1.0 / np.hypot(la[..., 0], la[..., 1])
-    inv_nb = 1.0 / np.hypot(lb[..., 0], lb[..., 1])
-    return 0.5 * np.abs(algebraic) * (inv_na + inv_nb)
+    # every coefficient written out on its own (..., joints) array: numpy broadcasts those at full
+    # speed, while a trailing axis of 3 makes its inner loops 3 long
+    f = np.moveaxis(np.asarray(F, dtype=np.float64).reshape(np.shape(F)[:-2] + (9,)), -1, 0)
+    ua, va = np.moveaxis(np.asarray(uv_a, dtype=np.float64), -1, 0)
+    ub, vb = np.moveaxis(np.asarray(uv_b, dtype=np.float64), -1, 0)
+    la0, la1, la2 = ua * f[0] + va * f[1] + f[2], ua * f[3] + va * f[4] + f[5], ua * f[6] + va * f[7] + f[8]  # in b: F x_a
+    lb0, lb1 = ub * f[0] + vb * f[3] + f[6], ub * f[1] + vb * f[4] + f[7]  # in a: F^T x_b
+    algebraic = ub * la0 + vb * la1 + la2
+    return 0.5 * np.abs(algebraic) * (1.0 / np.sqrt(la0 * la0 + la1 * la1) + 1.0 / np.sqrt(lb0 * lb0 + lb1 * lb1))
 
 
 def epipolar_distance(cam_a: Camera, uv_a: np.ndarray, cam_b: Camera, uv_b: np.ndarray) -> np.ndarray:
@@ -60,16 +59,26 @@ def line_distance(o_a: np.ndarray, d_a: np.ndarray, o_b: np.ndarray, d_b: np.nda
 
     Precompute rays once per view (Rig.rays) and call this per view pair in hot loops.
     """
-    wx, wy, wz = np.moveaxis(np.asarray(o_b, dtype=np.float64) - o_a, -1, 0)
-    ax, ay, az = np.moveaxis(d_a, -1, 0)
-    bx, by, bz = np.moveaxis(d_b, -1, 0)
-    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # d_a x d_b, written out for speed
+    # contiguous components, so the broadcasts over all pairs have long inner loops
+    oax, oay, oaz = _components(o_a)
+    obx, oby, obz = _components(o_b)
+    ax, ay, az = _components(d_a)
+    bx, by, bz = _components(d_b)
+    wx, wy, wz = obx - oax, oby - oay, obz - oaz
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # d_a x d_b
     n_norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    parallel = ~(n_norm > 1e-12)
     with np.errstate(divide="ignore", invalid="ignore"):
-        skew_lines = np.abs(wx * nx + wy * ny + wz * nz) / n_norm
-    px, py, pz = wy * az - wz * ay, wz * ax - wx * az, wx * ay - wy * ax  # |w x d_a|: parallel lines
-    parallel = np.sqrt(px * px + py * py + pz * pz)
-    return np.where(n_norm > 1e-12, skew_lines, parallel)
+        dist = np.abs(wx * nx + wy * ny + wz * nz) / n_norm
+    if parallel.any():  # rare: then the distance is |w x d_a|
+        px, py, pz = wy * az - wz * ay, wz * ax - wx * az, wx * ay - wy * ax
+        dist = np.where(parallel, np.sqrt(px * px + py * py + pz * pz), dist)
+    return dist
+
+
+def _components(v: np.ndarray) -> list[np.ndarray]:
+    v = np.asarray(v, dtype=np.float64)
+    return [np.ascontiguousarray(v[..., k]) for k in range(3)]
 
 
 def ray_distance(cam_a: Camera, uv_a: np.ndarray, cam_b: Camera, uv_b: np.ndarray) -> np.ndarray:

@@ -1,11 +1,14 @@
 """Confidence-weighted multi-view DLT triangulation with per-view outlier rejection.
 
-Vectorised over points: one batched SVD per pass, no Python loop over points or joints.
+Vectorised over points: every point's normal matrix comes from one small matrix product per view
+and is solved in closed form; no Python loop over points or joints.
 """
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,32 +31,102 @@ class Triangulation:
         return ~np.isnan(self.points[:, 0])
 
 
+# unique entries (i <= j) of a symmetric 4x4 normal matrix, row-major: 00 01 02 03 11 12 13 22 23 33
+_UPPER = np.triu_indices(4)
+
+
+class _DltConstants(NamedTuple):
+    """Per-view constants of _normal_terms: principal point centre (V, 2, 1), basis (V, 10, 5) and
+    the squared-norm pieces n33 (V, 1, 1), n3k, nkk (V, 2, 1) of the centred rows."""
+
+    centre: np.ndarray
+    basis: np.ndarray
+    n33: np.ndarray
+    n3k: np.ndarray
+    nkk: np.ndarray
+
+
+def _dlt_constants(P: np.ndarray) -> _DltConstants:
+    """P (V, 3, 4) -> _DltConstants, centring rows on c_k = P_k . P3 / |P3|^2 over the 3x3 part
+    (the principal point when P = K [R | t]), so that r_k = (u_k - c_k) P3 - (P_k - c_k P3) exactly."""
+    p3 = P[:, 2]  # (V, 4)
+    centre = np.einsum("vki,vi->vk", P[:, :2, :3], p3[:, :3]) / np.einsum("vi,vi->v", p3[:, :3], p3[:, :3])[:, None]
+    pk = P[:, :2] - centre[..., None] * p3[:, None]  # (V, 2, 4)
+    i, j = _UPPER
+    basis = np.stack([
+        p3[:, i] * p3[:, j],
+        p3[:, i] * pk[:, 0, j] + pk[:, 0, i] * p3[:, j],
+        p3[:, i] * pk[:, 1, j] + pk[:, 1, i] * p3[:, j],
+        pk[:, 0, i] * pk[:, 0, j],
+        pk[:, 1, i] * pk[:, 1, j],
+    ], axis=-1)  # (V, 10, 5)
+    return _DltConstants(centre=centre[..., None], basis=basis, n33=np.sum(p3 * p3, axis=-1)[:, None, None],
+                         n3k=np.sum(p3[:, None] * pk, axis=-1)[..., None], nkk=np.sum(pk * pk, axis=-1)[..., None])
+
+
+# per rig (a frozen value, hashed by identity), so a tracker's per-frame calls do not recompute them
+_RIG_CONSTANTS: weakref.WeakKeyDictionary[Rig, _DltConstants] = weakref.WeakKeyDictionary()
+
+
+def _rig_dlt_constants(rig: Rig) -> _DltConstants:
+    c = _RIG_CONSTANTS.get(rig)
+    if c is None:
+        c = _RIG_CONSTANTS[rig] = _dlt_constants(rig._stacked.P)
+    return c
+
+
+def _normal_terms(c: _DltConstants, uv: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """constants of P (V, 3, 4), undistorted uv (V, N, 2), weights (V, N) -> (V, 10, N) each view's share of A^T A.
+
+    Each view contributes the two rows r_k = u_k P3 - P_k, normalised to unit length and scaled by
+    its weight. Their outer products are expanded per view, s_k^2 (a_k^2 P3 P3^T - a_k (P3 P_k^T +
+    P_k P3^T) + P_k P_k^T), so all points' normal matrices come from one small matrix product
+    with per-view constants instead of materialising (N, 2V, 4) rows. Pixels are centred on the
+    principal point (a_k = u_k - c_k) so the expansion does not cancel. Non-finite pixels and
+    weights <= 0 contribute nothing.
+    """
+    finite = np.isfinite(uv).all(-1)
+    w = np.where(finite & (weights > 0), weights, 0.0)
+    a = np.where(finite[..., None], uv, 0.0).transpose(0, 2, 1) - c.centre  # (V, 2, N)
+    s2 = w[:, None] ** 2 / (a * a * c.n33 - 2 * a * c.n3k + c.nkk)  # squared row scale
+    s2a = s2 * a
+    coef = np.concatenate([np.sum(s2a * a, axis=1, keepdims=True), -s2a, s2], axis=1)  # (V, 5, N)
+    return np.matmul(c.basis, coef)
+
+
+def _solve_normal(M: np.ndarray, enough: np.ndarray) -> np.ndarray:
+    """M (10, ...) unique entries of A^T A, enough (...) bool -> (..., 3) X minimising |A [X; 1]|.
+
+    Solves the 3x3 normal equations by the adjugate, written out (no per-point LAPACK calls);
+    NaN where not enough views or the system is singular.
+    """
+    a, b, c, m0, d, e, m1, f, m2 = M[:9]
+    adj00, adj01, adj02 = d * f - e * e, c * e - b * f, b * e - c * d
+    adj11, adj12, adj22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * adj00 + b * adj01 + c * adj02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = -1.0 / det
+        X = np.stack([
+            (adj00 * m0 + adj01 * m1 + adj02 * m2) * inv,
+            (adj01 * m0 + adj11 * m1 + adj12 * m2) * inv,
+            (adj02 * m0 + adj12 * m1 + adj22 * m2) * inv,
+        ], axis=-1)
+    X[~enough | ~(np.abs(det) > 0)] = np.nan
+    return X
+
+
 def triangulate_dlt(P: np.ndarray, uv: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """P (V, 3, 4), undistorted pixels uv (V, N, 2), weights (V, N) >= 0 -> (N, 3) world points.
 
     Each view contributes the two rows u P3 - P1, v P3 - P2, normalised to unit length (so
-    pixel scale does not skew the fit) and then scaled by its weight; X solves the 3x3 normal
-    equations of A [X; 1] = 0 (one batched solve, much faster than a batched SVD). Points with
-    fewer than two weighted views are NaN.
+    pixel scale does not skew the fit) and then scaled by its weight; X minimises |A [X; 1]|
+    through the 3x3 normal equations. Points with fewer than two weighted views are NaN.
     """
     P = np.asarray(P, dtype=np.float64)
     uv = np.asarray(uv, dtype=np.float64)
-    w = np.where(np.isfinite(uv).all(-1), np.asarray(weights, dtype=np.float64), 0.0)
-    uv = np.where(w[..., None] > 0, uv, 0.0)
-    V, N = w.shape
-    rows = uv[..., None] * P[:, None, 2, None, :] - P[:, None, :2, :]  # (V, N, 2, 4)
-    scale = w[..., None] / np.sqrt(np.sum(rows * rows, axis=-1))
-    rows = rows * scale[..., None]
-    A = rows.transpose(1, 0, 2, 3).reshape(N, 2 * V, 4)
-    M = np.matmul(A.transpose(0, 2, 1), A)  # (N, 4, 4)
-    # solve the symmetric 3x3 system M[:3, :3] X = -M[:3, 3] by its adjugate: no per-point LAPACK calls
-    c0, c1, c2 = M[:, :3, 0], M[:, :3, 1], M[:, :3, 2]
-    adj = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=1)  # rows of adj(M3)
-    det = np.sum(c0 * adj[:, 0], axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = -np.matmul(adj, M[:, :3, 3:])[..., 0] / det[:, None]
-    X[((w > 0).sum(0) < 2) | ~(np.abs(det) > 0)] = np.nan
-    return X
+    w = np.asarray(weights, dtype=np.float64)
+    used = (w > 0) & np.isfinite(uv).all(-1)
+    return _solve_normal(_normal_terms(_dlt_constants(P), uv, w).sum(0), used.sum(0) >= 2)
 
 
 def reprojection_error(rig: Rig, X: np.ndarray, keypoints2d: np.ndarray) -> np.ndarray:
@@ -68,8 +141,8 @@ def reprojection_error(rig: Rig, X: np.ndarray, keypoints2d: np.ndarray) -> np.n
 
 
 def _pinhole_error(P: np.ndarray, X: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """P (V, 3, 4), X (M, 3), undistorted uv (V, M, 2) -> (V, M) px; inf behind a camera or for NaN X."""
-    x = np.matmul(X, P[:, :, :3].transpose(0, 2, 1)) + P[:, None, :, 3]  # (V, M, 3)
+    """P (V, 3, 4), X (..., M, 3), undistorted uv (V, M, 2) -> (..., V, M) px; inf behind a camera or for NaN X."""
+    x = np.matmul(X[..., None, :, :], P[:, :, :3].transpose(0, 2, 1)) + P[:, None, :, 3]  # (..., V, M, 3)
     z = x[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         du = x[..., 0] / z - uv[..., 0]
@@ -78,23 +151,26 @@ def _pinhole_error(P: np.ndarray, X: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.where(z > 1e-9, e, np.inf)
 
 
-def _view_to_drop(P, uv, conf, inliers, idx) -> np.ndarray:
-    """(n,) for points idx: the inlier view whose removal leaves the smallest worst residual.
+def _view_to_drop(
+    P: np.ndarray, uv: np.ndarray, inliers: np.ndarray, loo: np.ndarray, enough: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point the inlier view whose removal leaves the smallest worst residual -> (view (n,),
+    the points re-solved without it (n, 3), their errors (V, n) px, -inf in views not used).
 
-    Leave-one-out rather than "drop the worst residual": a gross outlier drags the joint fit
-    towards itself, so the largest residual can sit on a good view. All V candidates of all n
-    points are solved in one batched DLT.
+    uv (V, n, 2), inliers (V, n), loo (10, V, n) normal terms without each candidate view,
+    enough (V, n) whether each candidate keeps two weighted views. Leave-one-out rather than
+    "drop the worst residual": a gross outlier drags the joint fit towards itself, so the largest
+    residual can sit on a good view. All V candidates of all n points are solved at once.
     """
-    V, n = inliers.shape[0], idx.size
-    inl = inliers[:, idx]  # (V, n)
-    keep = inl[None] & ~np.eye(V, dtype=bool)[:, :, None]  # (candidate, V, n)
-    w = np.where(keep, conf[:, idx][None], 0.0).transpose(1, 0, 2).reshape(V, V * n)
-    uv_c = np.broadcast_to(uv[:, None, idx], (V, V, n, 2)).reshape(V, V * n, 2)
-    X = triangulate_dlt(P, uv_c, w)  # (V * n, 3), candidate-major
-    e = _pinhole_error(P, X, uv_c).reshape(V, V, n).transpose(1, 0, 2)  # (candidate, V, n)
-    e = np.where(keep, np.nan_to_num(e, nan=np.inf), -np.inf)
-    score = np.where(inl, e.max(axis=1), np.inf)  # (candidate, n) worst remaining residual
-    return np.argmin(score, axis=0)
+    V, n = inliers.shape
+    X = _solve_normal(loo, enough)  # (candidate, n, 3)
+    keep = inliers[None] & ~np.eye(V, dtype=bool)[:, :, None]  # (candidate, V, n)
+    e = _pinhole_error(P, X, uv)  # (candidate, V, n)
+    e = np.where(keep, np.where(np.isnan(e), np.inf, e), -np.inf)
+    score = np.where(inliers, e.max(axis=1), np.inf)  # (candidate, n) worst remaining residual
+    view = np.argmin(score, axis=0)
+    cols = np.arange(n)
+    return view, X[view, cols], e[view, :, cols].T
 
 
 def triangulate(
@@ -121,29 +197,47 @@ def triangulate(
     V, N, _ = kp.shape
     conf = np.nan_to_num(kp[..., 2], nan=0.0)
     inliers = (conf > min_confidence) & np.isfinite(kp[..., :2]).all(-1)
-    uv = rig.undistort_points(kp[..., :2])
-    P = rig.projection_matrices
+    # only observations in use are undistorted: placeholders (e.g. zeros for an unseen view, an
+    # image corner) can keep Newton's method iterating to its limit for every point
+    uv = rig.undistort_points(np.where(inliers[..., None], kp[..., :2], np.nan))
+    P = rig._stacked.P
+    terms = _normal_terms(_rig_dlt_constants(rig), uv, np.where(inliers, conf, 0.0))  # (V, 10, N), zeroed as views are dropped
+    weighted = inliers & (conf > 0) & np.isfinite(uv).all(-1)
+    count = inliers.sum(0)
 
     points = np.full((N, 3), np.nan)
-    active = np.flatnonzero(inliers.sum(0) >= min_views)
+    errors = np.full((V, N), -np.inf)  # undistorted px of each point's last solve, -inf in views not used
+    active = np.flatnonzero(count >= min_views)
+    if active.size:
+        X = _solve_normal(terms[:, :, active].sum(0), weighted[:, active].sum(0) >= 2)
+        e = np.where(inliers[:, active], _pinhole_error(P, X, uv[:, active]), -np.inf)
+    not_self = 1.0 - np.eye(V)
     for _ in range(V - min_views + 1):
         if active.size == 0:
             break
-        points[active] = triangulate_dlt(P, uv[:, active], np.where(inliers[:, active], conf[:, active], 0.0))
-        e = np.where(inliers[:, active], _pinhole_error(P, points[active], uv[:, active]), -np.inf)
-        drop = (e.max(axis=0) > outlier_px) & (inliers[:, active].sum(0) > min_views)
+        points[active] = X
+        errors[:, active] = e
+        drop = (e.max(axis=0) > outlier_px) & (count[active] > min_views)
         if not drop.any():
             break
         active = active[drop]
-        inliers[_view_to_drop(P, uv, conf, inliers, active), active] = False
+        w_act = weighted[:, active]
+        loo = np.matmul(not_self, terms[:, :, active].transpose(1, 0, 2))  # (10, candidate, n): the other views' sum
+        view, X, e = _view_to_drop(P, uv[:, active], inliers[:, active], loo, w_act.sum(0) - w_act >= 2)
+        inliers[view, active] = False
+        weighted[view, active] = False
+        terms[view, :, active] = 0.0
+        count[active] -= 1
 
-    count = inliers.sum(0)
     ok = (count >= min_views) & np.isfinite(points).all(1)
     points[~ok] = np.nan
     inliers &= ok
-    err = reprojection_error(rig, points, np.concatenate([kp[..., :2], inliers[..., None]], axis=-1))
+    if rig._stacked.distorted.any():
+        err = reprojection_error(rig, points, np.concatenate([kp[..., :2], inliers[..., None]], axis=-1))
+    else:  # raw pixels are the undistorted ones: the last solve's errors are the reprojection errors
+        err = errors
     with np.errstate(invalid="ignore"):
         confidence = np.where(ok, (conf * inliers).sum(0) / np.maximum(count, 1), 0.0)
-        reproj = np.where(inliers, np.nan_to_num(err, nan=np.inf), 0.0).sum(0) / np.maximum(count, 1)
+        reproj = np.where(inliers, np.where(np.isnan(err), np.inf, err), 0.0).sum(0) / np.maximum(count, 1)
     reproj = np.where(ok, reproj, np.nan)
     return Triangulation(points=points, confidence=confidence, inliers=inliers, reprojection_px=reproj)
