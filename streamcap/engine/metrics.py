@@ -1,0 +1,128 @@
+"""Per-frame timing and session counters of the engine.
+
+Every frame carries a `FrameTiming` (when it entered the engine, how long each stage took, how
+long it waited in each queue and how deep that queue was); `SessionMetrics` accumulates them into
+latency percentiles and counts of what was dropped and why, for the statistics messages.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def now_ns() -> int:
+    """Monotonic clock in int64 nanoseconds, the engine's one clock for latencies."""
+    return time.monotonic_ns()
+
+
+@dataclass
+class FrameTiming:
+    """received_ns: monotonic time the frame's last input arrived (live) or was read (offline).
+
+    stage_ms: stage name -> compute time; queue_ms: stage name -> time spent waiting in the
+    stage's input queue; queue_depth: stage name -> items waiting in that queue when this frame
+    was put there; published_ns: monotonic time the publish stage finished (0 until then).
+    """
+
+    received_ns: int
+    stage_ms: dict[str, float] = field(default_factory=dict)
+    queue_ms: dict[str, float] = field(default_factory=dict)
+    queue_depth: dict[str, int] = field(default_factory=dict)
+    published_ns: int = 0
+
+    @property
+    def end_to_end_ms(self) -> float:
+        """Last input received -> body frames published, in milliseconds (NaN until published)."""
+        if not self.published_ns:
+            return float("nan")
+        return (self.published_ns - self.received_ns) / 1e6
+
+
+class RollingPercentiles:
+    """Percentiles over the last `window` samples (bounded memory however long the session)."""
+
+    def __init__(self, window: int = 2048) -> None:
+        self._values: deque[float] = deque(maxlen=window)
+
+    def add(self, value: float) -> None:
+        if np.isfinite(value):
+            self._values.append(float(value))
+
+    def percentile(self, q: float) -> float:
+        if not self._values:
+            return float("nan")
+        return float(np.percentile(np.fromiter(self._values, dtype=np.float64), q))
+
+    def samples(self) -> list[float]:
+        return list(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+
+@dataclass
+class SessionMetrics:
+    """Counters and latency percentiles of one engine session.
+
+    dropped: reason -> count, e.g. "live_queue_full" (the live policy dropped the oldest pending
+    frame), "sync_late:cam_01" (a camera message arrived after its group was emitted).
+    """
+
+    frames_in: int = 0
+    frames_out: int = 0
+    frames_empty: int = 0
+    bodies_out: int = 0
+    dropped: Counter = field(default_factory=Counter)
+    rejected: Counter = field(default_factory=Counter)
+    end_to_end: RollingPercentiles = field(default_factory=RollingPercentiles)
+    stage: dict[str, RollingPercentiles] = field(default_factory=dict)
+    max_queue_depth: dict[str, int] = field(default_factory=dict)
+    started_ns: int = field(default_factory=now_ns)
+
+    def record(self, timing: FrameTiming, num_people: int) -> None:
+        self.frames_out += 1
+        self.bodies_out += num_people
+        if num_people == 0:
+            self.frames_empty += 1
+        self.end_to_end.add(timing.end_to_end_ms)
+        for name, ms in timing.stage_ms.items():
+            self.stage.setdefault(name, RollingPercentiles()).add(ms)
+        for name, depth in timing.queue_depth.items():
+            self.max_queue_depth[name] = max(self.max_queue_depth.get(name, 0), depth)
+
+    @property
+    def elapsed_s(self) -> float:
+        return (now_ns() - self.started_ns) / 1e9
+
+    @property
+    def fps(self) -> float:
+        s = self.elapsed_s
+        return self.frames_out / s if s > 0 else 0.0
+
+    def summary(self) -> dict:
+        """Plain-dict view (JSON-ready) of the counters and latency percentiles (milliseconds)."""
+        return {
+            "frames_in": self.frames_in,
+            "frames_out": self.frames_out,
+            "frames_empty": self.frames_empty,
+            "bodies_out": self.bodies_out,
+            "fps": round(self.fps, 2),
+            "dropped": dict(self.dropped),
+            "rejected": dict(self.rejected),
+            "latency_ms": {"p50": self.end_to_end.percentile(50), "p99": self.end_to_end.percentile(99)},
+            "stage_ms_p50": {k: v.percentile(50) for k, v in self.stage.items()},
+            "stage_ms_p99": {k: v.percentile(99) for k, v in self.stage.items()},
+            "max_queue_depth": dict(self.max_queue_depth),
+        }
+
+    def status_line(self) -> str:
+        drops = sum(self.dropped.values())
+        return (
+            f"frames {self.frames_out}/{self.frames_in}  {self.fps:6.1f} fps  "
+            f"latency p50 {self.end_to_end.percentile(50):6.1f} ms p99 {self.end_to_end.percentile(99):6.1f} ms  "
+            f"dropped {drops}"
+        )

@@ -1,0 +1,265 @@
+"""The asyncio pipeline: source -> [ingress queue] -> track -> fit -> publish -> sinks.
+
+Each compute stage runs in its own single-thread executor, so its state (tracker, fitter warm
+starts, open files) is touched by one thread, frames stay in order, and the event loop — source
+I/O, Zenoh callbacks, signal handling — never waits on a solve. Stages are joined by bounded
+queues.
+
+Policies:
+- ``replay``: every frame is processed; the source waits when the ingress queue is full, so the
+  output is deterministic (same input -> identical body frames).
+- ``live``: nothing upstream ever waits; when a stage's queue is full the oldest pending frame is
+  dropped and counted ("live_queue_full" at the ingress, "live_queue_full:<stage>" further in),
+  so the engine never falls behind real time by more than one frame per queue slot.
+
+Every frame carries its `FrameTiming`; the publish stage encodes the frame once and hands the
+same messages to every sink (what a Zenoh subscriber receives is what the MCAP log holds).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+from streamcap.engine.metrics import FrameTiming, SessionMetrics, now_ns
+from streamcap.engine.stages import FrameResult, Fitter, Tracker, is_published
+from streamcap.frames import MultiViewFrame
+
+log = logging.getLogger(__name__)
+
+POLICIES = ("replay", "live")
+STAGES = ("track", "fit", "publish")
+
+
+class FrameSink(Protocol):
+    """What the publish stage drives (streamcap.io.sinks implements it)."""
+
+    def write(self, result: FrameResult) -> None: ...
+
+    def write_stats(self, metrics: SessionMetrics, queues: dict[str, tuple[int, int]]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class SourceItem:
+    """A frame from a source plus when it was complete (monotonic ns) and how long reading or
+    synchronising it took (the "sync" stage)."""
+
+    frame: MultiViewFrame
+    received_ns: int
+    sync_ms: float = 0.0
+
+
+def rejection_key(reason: str) -> str:
+    """A reader's "<camera>: <what happened>" message -> a countable key "<camera>: missing" or
+    "<camera>: invalid" (the full messages stay in the frame and the log)."""
+    where, _, what = reason.partition(":")
+    kind = "missing" if ("no file" in what or "missing" in what) else "invalid"
+    return f"{where.strip()}: {kind}"
+
+
+class _StageQueue:
+    """Bounded queue in front of a stage, with the live or replay policy. Live: a put into a full
+    queue drops the oldest pending frame and counts it under `drop_reason`."""
+
+    def __init__(self, capacity: int, policy: str, metrics: SessionMetrics, drop_reason: str) -> None:
+        self.capacity = capacity
+        self.policy = policy
+        self.metrics = metrics
+        self.drop_reason = drop_reason
+        self._items: deque = deque()
+        self._not_empty = asyncio.Event()
+        self._not_full = asyncio.Event()
+        self._not_full.set()
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    async def put(self, item: Any) -> None:
+        if item is not None and len(self._items) >= self.capacity:
+            if self.policy == "live":
+                self._items.popleft()
+                self.metrics.dropped[self.drop_reason] += 1
+            else:
+                while len(self._items) >= self.capacity:
+                    self._not_full.clear()
+                    await self._not_full.wait()
+        self._items.append(item)
+        self._not_empty.set()
+
+    async def get(self) -> Any:
+        while not self._items:
+            self._not_empty.clear()
+            await self._not_empty.wait()
+        item = self._items.popleft()
+        self._not_full.set()
+        return item
+
+
+class Pipeline:
+    """source: an async iterator of `SourceItem`s (streamcap.io.sources); tracker: association +
+    tracking; fitter: `Fitter`; sinks: `FrameSink`s; policy: "replay" or "live"; queue_size:
+    capacity of every inter-stage queue; stats_every: frames between statistics messages;
+    on_frame: optional callback after each published frame (progress bars, status lines)."""
+
+    def __init__(
+        self,
+        source,
+        tracker: Tracker,
+        fitter: Fitter,
+        sinks: list[FrameSink],
+        *,
+        policy: str = "replay",
+        queue_size: int = 4,
+        max_frames: int | None = None,
+        stats_every: int = 30,
+        on_frame: Callable[[FrameResult, SessionMetrics], None] | None = None,
+    ) -> None:
+        if policy not in POLICIES:
+            raise ValueError(f"engine policy: expected one of {POLICIES}, got {policy!r}")
+        if queue_size < 1:
+            raise ValueError(f"engine queue_size: expected >= 1, got {queue_size}")
+        self.source = source
+        self.tracker = tracker
+        self.fitter = fitter
+        self.sinks = list(sinks)
+        self.policy = policy
+        self.queue_size = queue_size
+        self.max_frames = max_frames
+        self.stats_every = max(1, stats_every)
+        self.on_frame = on_frame
+        self.metrics = SessionMetrics()
+        self._stop = asyncio.Event()
+        self._queues: dict[str, Any] = {}
+        self._sequence = 0
+
+    def request_stop(self) -> None:
+        """Finish the frames already inside the pipeline, then close every sink (signal-safe)."""
+        self._stop.set()
+
+    def queue_depths(self) -> dict[str, tuple[int, int]]:
+        """{queue name: (depth, capacity)} now."""
+        return {name: (q.qsize(), q.capacity) for name, q in self._queues.items()}
+
+    async def run(self) -> SessionMetrics:
+        """Run until the source ends, `max_frames` frames were read, or `request_stop()`; always
+        closes the sinks."""
+        # live: the frames between stages are single slots, so a slow stage always takes the
+        # newest frame (latency stays near one stage time instead of a queue's worth)
+        inner = 1 if self.policy == "live" else self.queue_size
+        self._queues = {
+            "track": _StageQueue(self.queue_size, self.policy, self.metrics, "live_queue_full"),
+            "fit": _StageQueue(inner, self.policy, self.metrics, "live_queue_full:fit"),
+            "publish": _StageQueue(inner, self.policy, self.metrics, "live_queue_full:publish"),
+        }
+        executors = {name: ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"streamcap-{name}") for name in STAGES}
+        stage_fns = {"track": self._track, "fit": self._fit, "publish": self._publish}
+        try:
+            workers = [
+                asyncio.create_task(self._stage(name, stage_fns[name], executors[name], nxt))
+                for name, nxt in zip(STAGES, (*STAGES[1:], None))
+            ]
+            feeder = asyncio.create_task(self._feed())
+            stopper = asyncio.create_task(self._stop.wait())
+            done, _ = await asyncio.wait({feeder, stopper, *workers}, return_when=asyncio.FIRST_COMPLETED)
+            if stopper in done:  # stop requested: stop reading, finish what is inside
+                feeder.cancel()
+            # the feeder always ends the stream with a sentinel, so the stages drain and return
+            done, pending = await asyncio.wait({feeder, *workers}, return_when=asyncio.FIRST_EXCEPTION)
+            stopper.cancel()
+            failed = [t for t in done if not t.cancelled() and t.exception() is not None]
+            if failed:
+                for t in pending | {feeder}:
+                    t.cancel()
+                await asyncio.gather(*pending, feeder, return_exceptions=True)
+                raise failed[0].exception()
+        finally:
+            await asyncio.get_running_loop().run_in_executor(executors["publish"], self._close_sinks)
+            for ex in executors.values():
+                ex.shutdown(wait=True)
+            aclose = getattr(self.source, "aclose", None)
+            if aclose is not None:
+                await aclose()
+        return self.metrics
+
+    async def _feed(self) -> None:
+        queue = self._queues["track"]
+        try:
+            async for item in self.source:
+                self.metrics.frames_in += 1
+                timing = FrameTiming(received_ns=item.received_ns)
+                timing.stage_ms["sync"] = item.sync_ms
+                for reason in item.frame.rejected:
+                    self.metrics.rejected[rejection_key(reason)] += 1
+                timing.queue_depth["track"] = queue.qsize()
+                await queue.put((FrameResult(frame=item.frame, timing=timing), now_ns()))
+                if self.max_frames is not None and self.metrics.frames_in >= self.max_frames:
+                    break
+        finally:
+            await queue.put(None)  # never blocks: the sentinel bypasses the capacity
+
+    async def _stage(self, name: str, fn, executor: ThreadPoolExecutor, next_name: str | None) -> None:
+        loop = asyncio.get_running_loop()
+        q_in = self._queues[name]
+        q_out = self._queues[next_name] if next_name else None
+        while True:
+            entry = await q_in.get()
+            if entry is None:
+                if q_out is not None:
+                    await q_out.put(None)
+                return
+            result, enqueued_ns = entry
+            start = now_ns()
+            result.timing.queue_ms[name] = (start - enqueued_ns) / 1e6
+            await loop.run_in_executor(executor, fn, result)
+            result.timing.stage_ms[name] = (now_ns() - start) / 1e6
+            if q_out is not None:
+                result.timing.queue_depth[next_name] = q_out.qsize()
+                await q_out.put((result, now_ns()))
+            else:
+                self.metrics.record(result.timing, len(result.people))
+                if self.metrics.frames_out % self.stats_every == 0:
+                    await loop.run_in_executor(executor, self._write_stats)
+                if self.on_frame is not None:
+                    self.on_frame(result, self.metrics)
+
+    # -- stage bodies (each runs in its own worker thread) --------------------------------------
+
+    def _track(self, result: FrameResult) -> None:
+        out = self.tracker.step(result.frame)
+        result.tracked = list(getattr(out, "people", out))  # a tracker FrameResult or a plain list
+
+    def _fit(self, result: FrameResult) -> None:
+        published = [p for p in result.tracked if is_published(p)]
+        result.people = list(self.fitter.fit(published, result.frame)) if published else []
+
+    def _publish(self, result: FrameResult) -> None:
+        result.sequence = self._sequence
+        self._sequence += 1
+        for sink in self.sinks:
+            sink.write(result)
+        result.timing.published_ns = now_ns()
+
+    def _write_stats(self) -> None:
+        queues = self.queue_depths()
+        for sink in self.sinks:
+            sink.write_stats(self.metrics, queues)
+
+    def _close_sinks(self) -> None:
+        errors = []
+        try:
+            self._write_stats()
+        except Exception as e:  # a failing sink must not keep the others from closing
+            errors.append(e)
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as e:
+                errors.append(e)
+        if errors:
+            raise errors[0]

@@ -1,0 +1,162 @@
+"""The engine's stage interfaces: what flows between stages and what a fitter must provide.
+
+A frame moves through  sync -> associate/track -> fit -> publish.  The tracker (association +
+tracking, `streamcap.tracking.Tracker`) turns a `MultiViewFrame` into tracked people; a `Fitter`
+turns those into `PersonFit`s (one body per tracked person). Until a real fitter is configured,
+`TriangulatedPassThrough` publishes the tracker's triangulated keypoints with status
+TRIANGULATED, so every sink and client already works end to end.
+
+Plugging a fitter in: implement `Fitter.fit(people, frame) -> list[PersonFit]` (keep per-track
+warm-start state inside the fitter; it is called from one worker thread, frames in order),
+optionally `set_rig(rig)` (called once with the session's rig), and expose
+`streamcap.fitting.create_fitter(solver: str, body_model: str) -> Fitter`; `create_fitter` below
+finds it. Set `PersonFit.rest_joints` when a track's shape changes to publish its skeleton.
+"""
+
+from __future__ import annotations
+
+import enum
+import importlib
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+
+from streamcap.engine.metrics import FrameTiming
+from streamcap.frames import MultiViewFrame
+
+log = logging.getLogger(__name__)
+
+
+class FitStatus(str, enum.Enum):
+    """How a body frame was obtained (the wire schema's FitQuality.status, by name)."""
+
+    FITTED = "fitted"  # body-model parameters solved this frame
+    PREDICTED = "predicted"  # too few observations this frame: the track's prediction
+    ROLLED_BACK = "rolled_back"  # the solve diverged; the previous good fit was kept
+    TRIANGULATED = "triangulated"  # keypoints triangulated by the tracker, no body-model fit
+
+
+@dataclass
+class PersonFit:
+    """One tracked person's body in one frame.
+
+    track_id: the tracker's id. keypoints3d: (135, 4) `(x, y, z, conf)` metres, wholebody135,
+    conf 0 = missing. params: SMPL-X parameter name -> (D,) float array (axis-angle, metres), empty
+    when not fitted. local_rotations: (55, 4) unit quaternions (x, y, z, w) per SMPL-X joint
+    relative to its parent, or None. joints3d: (55, 3) posed joint positions or None.
+    detections: camera name -> index into `frame.views[camera]` used for this person.
+    quality: fields of the wire schema's FitQuality (reprojection_body_px, reprojection_hands_px,
+    reprojection_face_px, views_used, iterations, converged); status is set from `status`.
+    rest_joints: (55, 3) the track's rest joint positions (model frame) for its current betas —
+    set it on the frames where the track's shape changed: the engine then publishes a new
+    per-track SkeletonDefinition (revision + 1) and stamps later body frames with that revision.
+    """
+
+    track_id: int
+    keypoints3d: np.ndarray
+    status: FitStatus
+    params: dict[str, np.ndarray] = field(default_factory=dict)
+    local_rotations: np.ndarray | None = None
+    joints3d: np.ndarray | None = None
+    detections: dict[str, int] = field(default_factory=dict)
+    quality: dict[str, float] = field(default_factory=dict)
+    rest_joints: np.ndarray | None = None
+
+
+@dataclass
+class FrameResult:
+    """Everything the engine produced for one input frame; what the publish stage hands to sinks.
+
+    tracked: the tracker's raw output for this frame (its own TrackedPerson objects, including
+    tentative and lost tracks); people: the published bodies (confirmed tracks, fitted or passed
+    through).
+    """
+
+    frame: MultiViewFrame
+    timing: FrameTiming
+    sequence: int = 0
+    tracked: list[Any] = field(default_factory=list)
+    people: list[PersonFit] = field(default_factory=list)
+
+
+class Tracker(Protocol):
+    """Association + tracking (`streamcap.tracking.Tracker` satisfies it)."""
+
+    def step(self, frame: MultiViewFrame) -> list[Any]: ...
+
+
+class Fitter(Protocol):
+    """Turns this frame's tracked people into bodies; called in frame order from one thread."""
+
+    def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list[PersonFit]: ...
+
+
+def track_status_name(person: Any) -> str:
+    """Lower-case lifecycle name of a tracked person ("confirmed", "tentative", "lost", ...)."""
+    status = getattr(person, "status", "confirmed")
+    return str(getattr(status, "name", status)).lower()
+
+
+def is_published(person: Any) -> bool:
+    """Only confirmed tracks become body frames: tentative ones may be false positives, lost ones
+    have no observation this frame."""
+    return track_status_name(person) == "confirmed"
+
+
+class TriangulatedPassThrough:
+    """The fit stage when no fitter is configured: confirmed tracks' triangulated keypoints."""
+
+    def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list[PersonFit]:
+        out = []
+        for p in people:
+            kp = np.asarray(p.keypoints3d, dtype=np.float64)
+            out.append(
+                PersonFit(
+                    track_id=int(p.track_id),
+                    keypoints3d=kp,
+                    status=FitStatus.TRIANGULATED,
+                    detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
+                    quality={"views_used": len(getattr(p, "detections", {}) or {})},
+                )
+            )
+        return out
+
+
+def create_fitter(solver: str = "streaming", body_model: str = "default", enabled: bool = True,
+                  rig=None) -> tuple[Fitter, str]:
+    """The configured fitter and a one-line description of it.
+
+    `enabled=False` (CLI `--no-fit`) selects the pass-through explicitly. Otherwise the fitter
+    comes from `streamcap.fitting.create_fitter(solver, body_model)`, and gets the session's rig
+    through its `set_rig(rig)` when it has one; while streamcap.fitting does not provide a
+    factory the engine passes triangulated keypoints through and says so.
+    """
+    if not enabled:
+        return TriangulatedPassThrough(), "no fit (triangulated keypoints)"
+    try:
+        fitting = importlib.import_module("streamcap.fitting")
+    except ImportError:
+        fitting = None
+    factory = getattr(fitting, "create_fitter", None)
+    if factory is None:
+        log.warning("streamcap.fitting.create_fitter is not available: publishing triangulated keypoints")
+        return TriangulatedPassThrough(), "fitting unavailable: triangulated keypoints passed through"
+    fitter = factory(solver, body_model)
+    if rig is not None and hasattr(fitter, "set_rig"):
+        fitter.set_rig(rig)
+    return fitter, f"{solver} solver, body model {body_model}"
+
+
+def create_tracker(rig, config: dict | None = None) -> Tracker:
+    """`streamcap.tracking.Tracker(rig, config)` with the pipeline's `[tracking]` options."""
+    from streamcap.tracking import Tracker as _Tracker  # the association/tracking engineer's class
+
+    if config:
+        try:
+            from streamcap.tracking import TrackerConfig
+        except ImportError:
+            return _Tracker(rig, config)
+        return _Tracker(rig, TrackerConfig(**config))
+    return _Tracker(rig)

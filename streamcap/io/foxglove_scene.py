@@ -1,0 +1,80 @@
+"""Foxglove `SceneUpdate` messages of the tracked skeletons, so a recording opens as a 3D scene.
+
+One `SceneEntity` per person ("person/<track_id>"): a LINE_LIST of the wholebody135 bones whose
+two ends are both present; colours are fixed per track id. Entities carry a lifetime of `lifetime_s` so a person that disappears fades out of the view.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.duration_pb2 import Duration
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from streamcap.keypoints.wholebody135 import FACE, LEFT_HAND, RIGHT_HAND
+
+# OpenPose BODY_25 limbs (pairs of keypoint indices).
+BODY_BONES = (
+    (1, 8), (1, 2), (2, 3), (3, 4), (1, 5), (5, 6), (6, 7), (8, 9), (9, 10), (10, 11), (8, 12),
+    (12, 13), (13, 14), (1, 0), (0, 15), (15, 17), (0, 16), (16, 18), (14, 19), (19, 20), (14, 21),
+    (11, 22), (22, 23), (11, 24),
+)
+# 21-point hand: wrist -> each finger's four joints.
+_HAND = tuple((0 if k % 4 == 0 else k, k + 1) for k in range(20))
+
+
+def _hand_bones(part: slice, wrist: int) -> tuple[tuple[int, int], ...]:
+    # the hand's own wrist point hangs off the body wrist so the hand attaches to the arm
+    return ((wrist, part.start),) + tuple((part.start + a, part.start + b) for a, b in _HAND)
+
+
+# face: the jaw contour (0-16) as a polyline
+_FACE_BONES = tuple((FACE.start + i, FACE.start + i + 1) for i in range(16))
+
+BONES: np.ndarray = np.array(
+    BODY_BONES + _hand_bones(LEFT_HAND, 7) + _hand_bones(RIGHT_HAND, 4) + _FACE_BONES, dtype=np.int64
+)
+
+_PALETTE = (
+    (0.90, 0.30, 0.24), (0.20, 0.60, 0.86), (0.18, 0.80, 0.44), (0.95, 0.77, 0.06),
+    (0.61, 0.35, 0.71), (0.90, 0.49, 0.13), (0.10, 0.74, 0.61), (0.93, 0.44, 0.65),
+)
+
+
+def track_color(track_id: int) -> Color:
+    r, g, b = _PALETTE[track_id % len(_PALETTE)]
+    return Color(r=r, g=g, b=b, a=1.0)
+
+
+def _timestamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def skeleton_entity(track_id: int, keypoints3d: np.ndarray, timestamp_ns: int, frame_id: str = "world",
+                    lifetime_s: float = 0.5) -> SceneEntity:
+    """(135, 4) keypoints (x, y, z, conf) metres -> SceneEntity "person/<track_id>": one LINE_LIST
+    over the present keypoints (`indices` pick the bones) — one primitive per person keeps the
+    message cheap to build every frame."""
+    kp = np.asarray(keypoints3d, dtype=np.float64)
+    present = (kp[:, 3] > 0) & np.all(np.isfinite(kp[:, :3]), axis=1)
+    bones = BONES[present[BONES[:, 0]] & present[BONES[:, 1]]]
+    used = np.unique(bones)
+    slot = np.full(len(kp), -1, dtype=np.int64)
+    slot[used] = np.arange(used.size)
+    entity = SceneEntity(timestamp=_timestamp(timestamp_ns), frame_id=frame_id, id=f"person/{track_id}",
+                         lifetime=Duration(seconds=int(lifetime_s), nanos=int((lifetime_s % 1) * 1e9)), frame_locked=False)
+    line = entity.lines.add(type=LinePrimitive.LINE_LIST, thickness=0.015, scale_invariant=False, color=track_color(track_id))
+    line.pose.orientation.w = 1.0
+    add = line.points.add
+    for x, y, z in kp[used, :3].tolist():
+        add(x=x, y=y, z=z)
+    line.indices.extend(slot[bones.ravel()].tolist())
+    return entity
+
+
+def skeleton_scene_update(people: list[tuple[int, np.ndarray]], timestamp_ns: int, frame_id: str = "world") -> SceneUpdate:
+    """[(track_id, (135, 4) keypoints)] of one frame -> SceneUpdate with one entity per person."""
+    return SceneUpdate(entities=[skeleton_entity(t, kp, timestamp_ns, frame_id) for t, kp in people])

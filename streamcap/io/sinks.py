@@ -1,0 +1,351 @@
+"""Engine sinks: where the engine's output goes. All of them are fed the same messages.
+
+`Fanout` is the one sink the pipeline drives: it encodes each `FrameResult` once
+(`encode_result`: BodyFrame per person, Associations, the input frame, a Foxglove SceneUpdate)
+and hands that `EncodedFrame` to every `EncodedSink`:
+
+- `McapSink`: the recording (inputs, associations, body frames, stats, skeletons, scene);
+- `ZenohSink`: body streams, stats, skeleton/session/history queryables, liveliness;
+- `JsonlSink`: 3D keypoints as JSON Lines (the association issue's format);
+- `NpzSink`: one .npz per track of SMPL-X parameters (and keypoints) over time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from streamcap.engine.metrics import SessionMetrics, now_ns
+from streamcap.engine.stages import FrameResult, PersonFit, track_status_name
+from streamcap.io.convert import (
+    associations_to_proto,
+    body_frame_to_proto,
+    frame_to_proto,
+    pipeline_stats_to_proto,
+    skeleton_to_proto,
+)
+from streamcap.io.foxglove_scene import skeleton_scene_update
+from streamcap.io.schema import pb
+
+# SMPL-X parameter names an npz per track carries (when the fitter produced them).
+SMPLX_PARAMS = (
+    "global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose",
+    "reye_pose", "betas", "expression", "transl",
+)
+
+
+@dataclass
+class EncodedFrame:
+    """The wire messages of one frame, built once and shared by every sink."""
+
+    frame_index: int
+    timestamp_ns: int
+    input: pb.MultiViewFrame
+    associations: pb.Associations
+    bodies: list[pb.BodyFrame]
+    body_bytes: list[tuple[int, bytes]]  # (track_id, serialized BodyFrame), same order as bodies
+    scene: object  # foxglove SceneUpdate
+    skeletons: list[pb.SkeletonDefinition] = field(default_factory=list)  # per-track shapes that changed
+
+
+def _latency_ns(result: FrameResult) -> dict[str, int]:
+    """Per-stage durations known when the frame is encoded (queue waits folded into "queue")."""
+    t = result.timing
+    out = {name: int(ms * 1e6) for name, ms in t.stage_ms.items()}
+    out["queue"] = int(sum(t.queue_ms.values()) * 1e6)
+    out["total"] = now_ns() - t.received_ns
+    return out
+
+
+_QUALITY_TYPES = {f.name: f.cpp_type for f in pb.FitQuality.DESCRIPTOR.fields}
+
+
+def _quality_fields(quality: dict) -> dict:
+    """A fitter's quality numbers -> FitQuality fields of the right types (others are left out)."""
+    F = pb.FitQuality.DESCRIPTOR.fields[0]
+    out = {}
+    for k, v in quality.items():
+        t = _QUALITY_TYPES.get(k)
+        if t is None or k == "status":
+            continue
+        if t == F.CPPTYPE_BOOL:
+            out[k] = bool(v)
+        elif t in (F.CPPTYPE_UINT32, F.CPPTYPE_INT32, F.CPPTYPE_UINT64, F.CPPTYPE_INT64):
+            out[k] = int(v)
+        else:
+            out[k] = float(v)
+    return out
+
+
+def body_frame_message(person: PersonFit, result: FrameResult, session_id: str, latency_ns: dict[str, int],
+                       skeleton_revision: int = 0) -> pb.BodyFrame:
+    arrays = {name: person.params[name] for name in SMPLX_PARAMS if name in person.params}
+    arrays["keypoints3d"] = np.nan_to_num(person.keypoints3d, nan=0.0)
+    if person.local_rotations is not None:
+        arrays["local_rotations"] = person.local_rotations
+    if person.joints3d is not None:
+        arrays["root_translation"] = np.asarray(person.joints3d)[0]
+    quality = _quality_fields(person.quality)
+    quality["status"] = person.status.value
+    return body_frame_to_proto(
+        track_id=person.track_id,
+        frame_index=result.frame.index,
+        timestamp_ns=result.frame.timestamp_ns,
+        session_id=session_id,
+        quality=quality,
+        latency_ns=latency_ns,
+        skeleton_revision=skeleton_revision,
+        track_state="confirmed",
+        **arrays,
+    )
+
+
+def encode_result(result: FrameResult, session_id: str, cameras: list[str],
+                  revisions: dict[int, int] | None = None, skeleton_info: tuple[str, int, int] = ("", 0, 0)) -> EncodedFrame:
+    """FrameResult -> EncodedFrame (the same bytes go to every sink).
+
+    revisions: track id -> current skeleton revision, updated here when a person carries new
+    rest_joints; skeleton_info: (model name, num_betas, num_expression) for those definitions.
+    """
+    frame = result.frame
+    latency = _latency_ns(result)
+    revisions = {} if revisions is None else revisions
+    skeletons = []
+    for p in result.people:
+        if p.rest_joints is not None:
+            revisions[p.track_id] = revisions.get(p.track_id, 0) + 1
+            name, num_betas, num_expression = skeleton_info
+            skeletons.append(skeleton_to_proto(name, p.rest_joints, betas=p.params.get("betas"), num_betas=num_betas or None,
+                                               num_expression=num_expression, track_id=p.track_id, revision=revisions[p.track_id]))
+    bodies = [body_frame_message(p, result, session_id, latency, revisions.get(p.track_id, 0)) for p in result.people]
+    owned = {int(t.track_id): {c: int(i) for c, i in (getattr(t, "detections", None) or {}).items()} for t in result.tracked}
+    used = {(c, i) for dets in owned.values() for c, i in dets.items()}
+    unassigned: dict[str, list[int]] = {}
+    for c, dets in frame.views.items():
+        free = [i for i in range(len(dets)) if (c, i) not in used]
+        if free:
+            unassigned[c] = free
+    associations = associations_to_proto(frame.index, frame.timestamp_ns, cameras, owned, unassigned)
+    scene = skeleton_scene_update([(p.track_id, p.keypoints3d) for p in result.people], frame.timestamp_ns)
+    return EncodedFrame(
+        frame_index=frame.index,
+        timestamp_ns=frame.timestamp_ns,
+        input=frame_to_proto(frame),
+        associations=associations,
+        bodies=bodies,
+        body_bytes=[(b.track_id, b.SerializeToString()) for b in bodies],
+        scene=scene,
+        skeletons=skeletons,
+    )
+
+
+def stats_message(metrics: SessionMetrics, queues: dict[str, tuple[int, int]], session_id: str,
+                  tracked_people: int, extra_dropped: dict[str, int] | None = None) -> pb.PipelineStats:
+    samples = {name: [int(v * 1e6) for v in p.samples()] for name, p in metrics.stage.items()}
+    samples["total"] = [int(v * 1e6) for v in metrics.end_to_end.samples()]
+    dropped = dict(metrics.dropped)
+    dropped.update(extra_dropped or {})
+    return pipeline_stats_to_proto(
+        timestamp_ns=now_ns(),
+        frames_in=metrics.frames_in,
+        frames_processed=metrics.frames_out,
+        dropped_by_reason=dropped,
+        rejected_by_reason=dict(metrics.rejected),
+        queues=queues,
+        latency_samples_ns=samples,
+        window_ns=0,
+        tracked_people=tracked_people,
+        frames_per_second=metrics.fps,
+        session_id=session_id,
+    )
+
+
+class EncodedSink(Protocol):
+    def write(self, result: FrameResult, encoded: EncodedFrame) -> None: ...
+
+    def write_stats(self, stats: pb.PipelineStats) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class Fanout:
+    """The pipeline's sink: encodes each frame once, feeds every EncodedSink the same messages.
+
+    extra_dropped: optional callable returning a source's own drop counters (the live
+    synchroniser's), merged into every statistics message.
+    """
+
+    def __init__(self, sinks: list[EncodedSink], session_id: str, cameras: list[str], extra_dropped=None,
+                 template: pb.SkeletonDefinition | None = None) -> None:
+        self.sinks = sinks
+        self.session_id = session_id
+        self.cameras = list(cameras)
+        self.extra_dropped = extra_dropped
+        self.last_stats: pb.PipelineStats | None = None
+        self._tracked = 0
+        self._revisions: dict[int, int] = {}
+        self._skeleton_info = (template.model_name, template.num_betas, template.num_expression) if template else ("", 0, 0)
+
+    def write(self, result: FrameResult) -> None:
+        encoded = encode_result(result, self.session_id, self.cameras, self._revisions, self._skeleton_info)
+        self._tracked = tracked_people_count(result)
+        for s in self.sinks:
+            s.write(result, encoded)
+
+    def write_stats(self, metrics: SessionMetrics, queues: dict[str, tuple[int, int]]) -> None:
+        extra = self.extra_dropped() if self.extra_dropped is not None else None
+        stats = stats_message(metrics, queues, self.session_id, self._tracked, extra)
+        self.last_stats = stats
+        for s in self.sinks:
+            s.write_stats(stats)
+
+    def close(self) -> None:
+        errors = []
+        for s in self.sinks:
+            try:
+                s.close()
+            except Exception as e:  # close the others anyway: their files must stay valid
+                errors.append(e)
+        if errors:
+            raise errors[0]
+
+
+class McapSink:
+    """The recording, through streamcap.io.recording.RecordingWriter (zstd chunks, schemas
+    registered, complete chunks on disk as it goes). Per-frame messages are logged at the frame's
+    capture timestamp; statistics at the timestamp of the last frame written."""
+
+    def __init__(self, path: str | Path, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition,
+                 scene: bool = True) -> None:
+        from streamcap.io import recording
+
+        self._topics = recording
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = recording.RecordingWriter(self.path, session_info)
+        self._writer.write(recording.TOPIC_SKELETON, skeleton, session_info.start_time_ns)
+        self._scene = scene
+        self._last_ts = session_info.start_time_ns
+
+    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+        t, w, ts = self._topics, self._writer, encoded.timestamp_ns
+        for skeleton in encoded.skeletons:
+            w.write(t.TOPIC_SKELETON, skeleton, ts)
+        w.write(t.TOPIC_INPUT_FRAMES, encoded.input, ts)
+        w.write(t.TOPIC_ASSOCIATIONS, encoded.associations, ts)
+        for body in encoded.bodies:
+            w.write(t.TOPIC_BODY, body, ts)
+        if self._scene:
+            w.write(t.TOPIC_SCENE, encoded.scene, ts)
+        self._last_ts = ts
+
+    def write_stats(self, stats: pb.PipelineStats) -> None:
+        self._writer.write(self._topics.TOPIC_STATS, stats, self._last_ts)
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class ZenohSink:
+    """Body streams on an open Zenoh session through `BodyStreamPublisher` (the session belongs
+    to the caller, who may share it with a live Zenoh source)."""
+
+    def __init__(self, session, session_id: str, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition, *,
+                 history_size: int = 4096, congestion: str = "block") -> None:
+        from streamcap.io.zenoh_transport import BodyStreamPublisher
+
+        self._publisher = BodyStreamPublisher(session, session_id, session_info, skeleton,
+                                              history_size=history_size, congestion=congestion)
+        self.keys = self._publisher.keys
+
+    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+        for skeleton in encoded.skeletons:
+            self._publisher.set_skeleton(skeleton)
+        self._publisher.publish_frame(encoded.frame_index, encoded.body_bytes)
+
+    def write_stats(self, stats: pb.PipelineStats) -> None:
+        self._publisher.publish_stats(stats)
+
+    def close(self) -> None:
+        self._publisher.close()
+
+
+class JsonlSink:
+    """3D keypoints per frame as JSON Lines (streamcap.io.jsonl's line format), one line per frame,
+    flushed per line so a killed session leaves every finished frame."""
+
+    def __init__(self, path: str | Path) -> None:
+        from streamcap.io.jsonl import frame_to_json
+
+        self._to_json = frame_to_json
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(path, "w", encoding="utf-8")
+
+    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+        people = {p.track_id: p.keypoints3d for p in result.people}
+        self._file.write(self._to_json(result.frame.index, result.frame.timestamp_ns, people) + "\n")
+        self._file.flush()
+
+    def write_stats(self, stats: pb.PipelineStats) -> None:
+        pass
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@dataclass
+class _TrackSeries:
+    frame_index: list[int] = field(default_factory=list)
+    timestamp_ns: list[int] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
+    keypoints3d: list[np.ndarray] = field(default_factory=list)
+    params: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+
+class NpzSink:
+    """One `track_<id>.npz` per track in `directory`, written at close: frame_index (T,),
+    timestamp_ns (T,), status (T,) str, keypoints3d (T, 135, 4) and each SMPL-X parameter present
+    (T, D) under its SMPL-X name (frames without it hold NaN)."""
+
+    def __init__(self, directory: str | Path) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self._tracks: dict[int, _TrackSeries] = {}
+
+    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+        for p in result.people:
+            s = self._tracks.setdefault(p.track_id, _TrackSeries())
+            s.frame_index.append(result.frame.index)
+            s.timestamp_ns.append(result.frame.timestamp_ns)
+            s.status.append(p.status.value)
+            s.keypoints3d.append(np.asarray(p.keypoints3d, dtype=np.float32))
+            n = len(s.frame_index)
+            for name in SMPLX_PARAMS:
+                if name in p.params:
+                    s.params.setdefault(name, [None] * (n - 1)).append(np.asarray(p.params[name], np.float32).ravel())
+            for values in s.params.values():
+                if len(values) < n:
+                    values.append(None)
+
+    def write_stats(self, stats: pb.PipelineStats) -> None:
+        pass
+
+    def close(self) -> None:
+        for track_id, s in self._tracks.items():
+            arrays = {
+                "frame_index": np.asarray(s.frame_index, dtype=np.int64),
+                "timestamp_ns": np.asarray(s.timestamp_ns, dtype=np.int64),
+                "status": np.asarray(s.status),
+                "keypoints3d": np.stack(s.keypoints3d),
+            }
+            for name, values in s.params.items():
+                dim = next(v.size for v in values if v is not None)
+                arrays[name] = np.stack([v if v is not None else np.full(dim, np.nan, np.float32) for v in values])
+            np.savez(self.directory / f"track_{track_id}.npz", **arrays)
+
+
+def tracked_people_count(result: FrameResult) -> int:
+    return sum(1 for t in result.tracked if track_status_name(t) == "confirmed")

@@ -1,0 +1,201 @@
+"""Engine sources: where multi-view frames come from.
+
+Every source has a `rig`, a `description` (for SessionInfo.source), `live` (True: frames arrive
+in real time and the engine uses the live policy), `total` (frames, when known, for progress
+bars) and is an async iterator of `streamcap.engine.pipeline.SourceItem`.
+
+Offline sources wrap a plain iterator of `MultiViewFrame` (OpenPose folders, 4D Association
+folders, MCAP recordings, the synthetic studio); reading runs in a worker thread so the event
+loop stays free. An MCAP source can be paced (recorded pace × speed), stepped (wait for a
+step request before each frame) and started at a time offset. The live Zenoh source lives in
+`streamcap.io.zenoh_transport.ZenohCameraSource`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Awaitable, Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from streamcap.cameras.camera import Rig
+from streamcap.engine.metrics import now_ns
+from streamcap.engine.pipeline import SourceItem
+from streamcap.frames import MultiViewFrame
+
+SOURCE_KINDS = ("openpose", "4da", "mcap", "studio", "zenoh")
+
+
+class SourceError(ValueError):
+    """A source cannot be opened: the message names the path or option and what was expected."""
+
+
+class FrameSource:
+    """An offline source over an iterator of frames.
+
+    pace: None (as fast as the engine takes them) or a speed factor (1.0 = recorded pace, by the
+    frames' timestamps); step: optional coroutine function awaited before each frame (frame by
+    frame replay); videos: optional `VideoFrames` whose images are attached to each frame.
+    """
+
+    live = False
+
+    def __init__(
+        self,
+        rig: Rig,
+        frames: Iterable[MultiViewFrame],
+        description: str,
+        total: int | None = None,
+        *,
+        pace: float | None = None,
+        step: Callable[[], Awaitable[bool]] | None = None,
+        videos: "VideoFrames | None" = None,
+    ) -> None:
+        if pace is not None and pace <= 0:
+            raise SourceError(f"{description}: speed must be > 0, got {pace}")
+        self.rig = rig
+        self._frames = frames
+        self.description = description
+        self.total = total
+        self.pace = pace
+        self.step = step
+        self.videos = videos
+        self._reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="streamcap-source")
+
+    def __aiter__(self):
+        return self._iterate()
+
+    async def _iterate(self):
+        loop = asyncio.get_running_loop()
+        it: Iterator[MultiViewFrame] = iter(self._frames)
+        done = object()
+        first_ts = start_ns = None
+        while True:
+            if self.step is not None and not await self.step():
+                return
+            t0 = now_ns()
+            frame = await loop.run_in_executor(self._reader, next, it, done)
+            if frame is done:
+                return
+            if self.videos is not None:
+                frame.images = await loop.run_in_executor(self._reader, self.videos.read, frame.index)
+            read_ms = (now_ns() - t0) / 1e6
+            if self.pace is not None:
+                if first_ts is None:
+                    first_ts, start_ns = frame.timestamp_ns, now_ns()
+                due = start_ns + (frame.timestamp_ns - first_ts) / self.pace
+                delay = (due - now_ns()) / 1e9
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            yield SourceItem(frame=frame, received_ns=now_ns(), sync_ms=read_ms)
+
+    async def aclose(self) -> None:
+        self._reader.shutdown(wait=False, cancel_futures=True)
+        if self.videos is not None:
+            self.videos.close()
+
+
+class VideoFrames:
+    """One video file per camera, frames aligned by index with the keypoint frames.
+
+    read(index) -> {camera: BGR uint8 (H, W, 3)}; reads sequentially and seeks only on a jump.
+    A camera whose video has ended is absent from the dict (and counted in `missing`).
+    """
+
+    def __init__(self, paths: dict[str, str | Path]) -> None:
+        import cv2
+
+        self._cv2 = cv2
+        self._caps = {}
+        self._next = {}
+        self.missing: dict[str, int] = {}
+        for cam, p in paths.items():
+            cap = cv2.VideoCapture(str(p))
+            if not cap.isOpened():
+                raise SourceError(f"video for camera {cam!r}: cannot open {p}")
+            self._caps[cam] = cap
+            self._next[cam] = 0
+
+    def read(self, index: int) -> dict[str, np.ndarray]:
+        images = {}
+        for cam, cap in self._caps.items():
+            if self._next[cam] != index:
+                cap.set(self._cv2.CAP_PROP_POS_FRAMES, index)
+            ok, image = cap.read()
+            self._next[cam] = index + 1
+            if ok:
+                images[cam] = image
+            else:
+                self.missing[cam] = self.missing.get(cam, 0) + 1
+        return images
+
+    def close(self) -> None:
+        for cap in self._caps.values():
+            cap.release()
+
+
+def openpose_source(root: str | Path, calibration: str | Path, layout: str = "body25", fps: float = 30.0,
+                    videos: dict[str, str] | None = None) -> FrameSource:
+    """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder."""
+    from streamcap.cameras.calibration import load_calibration
+    from streamcap.io.openpose import read_openpose_folder
+
+    if not calibration:
+        raise SourceError(f"openpose:{root}: a calibration is needed (--calibration FILE|DIR)")
+    rig = load_calibration(calibration)
+    seq = read_openpose_folder(root, rig, layout=layout, fps=fps)
+    return FrameSource(rig, seq, f"openpose:{root}", total=len(seq), videos=VideoFrames(videos) if videos else None)
+
+
+def fourdassoc_source(root: str | Path, fps: float = 25.0) -> FrameSource:
+    """A folder laid out like shelf-4dassoc (calibration.json + detection/)."""
+    from streamcap.io.fourdassoc import load_fourdassoc_dataset
+
+    rig, frames = load_fourdassoc_dataset(root, fps=fps)
+    return FrameSource(rig, frames, f"4da:{root}", total=len(frames))
+
+
+def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: int = 120, seed: int = 0,
+                  fps: float = 30.0, detector: str = "realistic") -> FrameSource:
+    """The synthetic studio (streamcap.studio.render_scene): a simulated take, no files needed."""
+    from streamcap.studio import render_scene
+
+    capture = render_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed, detector=detector)
+    return FrameSource(capture.rig, capture.frames, f"studio:{scene}:{people}p{views}v:seed{seed}", total=len(capture.frames))
+
+
+def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFrame]:
+    """Input frames of an open RecordingReader, in capture order, from `start_ns` (log time)."""
+    from streamcap.io.convert import frame_from_proto
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES
+
+    for m in reader.messages(TOPIC_INPUT_FRAMES, starting_at=start_ns):
+        yield frame_from_proto(m.message, where=f"{reader.path} {TOPIC_INPUT_FRAMES}")
+
+
+def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[[], Awaitable[bool]] | None = None,
+                start_s: float = 0.0) -> FrameSource:
+    """The input frames of a streamcap recording. speed: None = as fast as possible, else the
+    recorded pace times `speed`; step: awaited before each frame; start_s: seek to this many
+    seconds after the first input frame."""
+    from streamcap.io.convert import rig_from_proto
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
+
+    if not Path(path).is_file():
+        raise SourceError(f"replay: recording not found: {path}")
+    reader = RecordingReader(path)
+    info = reader.session_info()
+    rig = rig_from_proto(info.rig, where=str(path))
+    summary = reader.summary()
+    total = summary.message_counts.get(TOPIC_INPUT_FRAMES, 0)
+    if total == 0:
+        raise SourceError(f"replay: {path} has no {TOPIC_INPUT_FRAMES} messages to replay")
+    start_ns = None
+    if start_s:
+        first = next(reader.messages(TOPIC_INPUT_FRAMES)).log_time_ns
+        start_ns = first + int(start_s * 1e9)
+    source = FrameSource(rig, recorded_frames(reader, start_ns), f"replay:{path}", total=total, pace=speed, step=step)
+    source.clock_start_ns = info.start_time_ns
+    return source

@@ -1,0 +1,359 @@
+"""Zenoh transport: key space, safe session configuration, the live camera source and the
+body-stream publisher the engine's Zenoh sink uses.
+
+Key space of a session `<s>` (all payloads are streamcap.v1 protobuf messages):
+
+    streamcap/<s>/input/<camera>   MultiViewFrame with that camera's one View (live cameras publish)
+    streamcap/<s>/body/<track_id>  BodyFrame, one per tracked person per frame
+    streamcap/<s>/stats            PipelineStats
+    streamcap/<s>/skeleton         SkeletonDefinition (queryable: late joiners ask for it)
+    streamcap/<s>/session          SessionInfo (queryable)
+    streamcap/<s>/history          queryable: BodyFrames still in the engine's history window,
+                                   selector parameter `since=<frame_index>` (inclusive)
+    streamcap/<s>/alive/<track_id> liveliness token while the person is tracked
+
+Sessions are peer mode with multicast and gossip scouting off and explicit endpoints only (the
+zenoh default scouts the network and listens on every interface); every session is closed by a
+context manager, because a callback subscriber still declared at interpreter exit hangs it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Sequence
+
+import zenoh
+
+from streamcap.engine.metrics import now_ns
+from streamcap.engine.pipeline import SourceItem
+from streamcap.engine.sync import CameraMessage, FrameSynchronizer
+from streamcap.frames import MultiViewFrame
+from streamcap.io.convert import detection_to_proto, frame_from_proto
+from streamcap.io.schema import pb
+
+PREFIX = "streamcap"
+
+
+class Keys:
+    """Key expressions of one session (see the module docstring)."""
+
+    def __init__(self, session_id: str) -> None:
+        if not session_id or any(c in session_id for c in "/*$?#"):
+            raise ValueError(f"zenoh session id: expected a non-empty name without / * $ ? #, got {session_id!r}")
+        self.session_id = session_id
+        self.root = f"{PREFIX}/{session_id}"
+
+    def input(self, camera: str = "*") -> str:
+        return f"{self.root}/input/{camera}"
+
+    def body(self, track_id: int | str = "*") -> str:
+        return f"{self.root}/body/{track_id}"
+
+    def alive(self, track_id: int | str = "*") -> str:
+        return f"{self.root}/alive/{track_id}"
+
+    @property
+    def stats(self) -> str:
+        return f"{self.root}/stats"
+
+    @property
+    def skeleton(self) -> str:
+        return f"{self.root}/skeleton"
+
+    @property
+    def session(self) -> str:
+        return f"{self.root}/session"
+
+    @property
+    def history(self) -> str:
+        return f"{self.root}/history"
+
+
+def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str = "peer") -> zenoh.Config:
+    """A Zenoh config with only the given endpoints: multicast and gossip scouting off.
+
+    listen/connect: endpoints such as "tcp/127.0.0.1:7447". With neither, the session talks to
+    nothing outside the process (still useful for tests inside one process).
+    """
+    for e in (*listen, *connect):
+        if "/" not in e:
+            raise ValueError(f"zenoh endpoint {e!r}: expected <protocol>/<address>:<port>, e.g. tcp/127.0.0.1:7447")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return cfg
+
+
+def wait_until(predicate, timeout_s: float, interval_s: float = 0.005) -> bool:
+    """Poll `predicate()` until true or `timeout_s` passes; returns its last value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval_s)
+
+
+# ---------------------------------------------------------------------------------------------
+# Body stream publishing (the engine side)
+
+
+class BodyStreamPublisher:
+    """Publishes one session's body frames, stats, skeleton and session info on a Zenoh session.
+
+    history_size: BodyFrames kept for the history queryable (a client that restarts asks for
+    what it missed; memory stays bounded). congestion: "block" (replay: never drop) or "drop"
+    (live: a slow subscriber must not stall the engine; it recovers from the history).
+    alive_grace: frames a track may be absent before its liveliness token is withdrawn.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        session_id: str,
+        session_info: pb.SessionInfo,
+        skeleton: pb.SkeletonDefinition,
+        *,
+        history_size: int = 4096,
+        congestion: str = "block",
+        alive_grace: int = 30,
+    ) -> None:
+        if congestion not in ("block", "drop"):
+            raise ValueError(f"zenoh congestion: expected 'block' or 'drop', got {congestion!r}")
+        self.keys = Keys(session_id)
+        self._session = session
+        self._session_info = session_info.SerializeToString()
+        self._skeletons: dict[int | None, bytes] = {None: skeleton.SerializeToString()}
+        self._congestion = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        self._history: deque[tuple[int, int, bytes]] = deque(maxlen=history_size)
+        self._lock = threading.Lock()
+        self._publishers: dict[int, zenoh.Publisher] = {}
+        self._tokens: dict[int, zenoh.LivelinessToken] = {}
+        self._last_seen: dict[int, int] = {}
+        self._alive_grace = alive_grace
+        self._stats_pub = session.declare_publisher(self.keys.stats, congestion_control=self._congestion)
+        self._queryables = [
+            session.declare_queryable(self.keys.session, self._reply_session),
+            session.declare_queryable(self.keys.skeleton, self._reply_skeleton),
+            session.declare_queryable(self.keys.history, self._reply_history),
+        ]
+
+    # queryable callbacks run on zenoh threads
+    def _reply_session(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.session, self._session_info)
+
+    def _reply_skeleton(self, query: zenoh.Query) -> None:
+        with self._lock:
+            skeletons = list(self._skeletons.values())
+        for payload in skeletons:
+            query.reply(self.keys.skeleton, payload)
+
+    def _reply_history(self, query: zenoh.Query) -> None:
+        since = query.parameters.get("since")
+        try:
+            since_index = int(since) if since is not None else 0
+        except ValueError:
+            query.reply_err(f"history: parameter since={since!r}: expected an integer frame index".encode())
+            return
+        with self._lock:
+            items = [(t, payload) for f, t, payload in self._history if f >= since_index]
+        for track_id, payload in items:
+            query.reply(self.keys.history, payload, attachment=str(track_id).encode())
+
+    def set_skeleton(self, skeleton: pb.SkeletonDefinition) -> None:
+        """A per-track (track_id set) or template skeleton definition; late joiners get all of them."""
+        key = skeleton.track_id if skeleton.HasField("track_id") else None
+        with self._lock:
+            self._skeletons[key] = skeleton.SerializeToString()
+
+    def publish_frame(self, frame_index: int, bodies: Sequence[tuple[int, bytes]]) -> None:
+        """bodies: (track_id, serialized BodyFrame) of one frame, in track order."""
+        with self._lock:
+            for track_id, payload in bodies:
+                self._history.append((frame_index, track_id, payload))
+        for track_id, payload in bodies:
+            pub = self._publishers.get(track_id)
+            if pub is None:
+                pub = self._session.declare_publisher(self.keys.body(track_id), congestion_control=self._congestion)
+                self._publishers[track_id] = pub
+                self._tokens[track_id] = self._session.liveliness().declare_token(self.keys.alive(track_id))
+            pub.put(payload)
+            self._last_seen[track_id] = frame_index
+        for track_id, last in list(self._last_seen.items()):
+            if frame_index - last > self._alive_grace:
+                self._tokens.pop(track_id).undeclare()
+                self._publishers.pop(track_id).undeclare()
+                del self._last_seen[track_id]
+
+    def publish_stats(self, stats: pb.PipelineStats) -> None:
+        self._stats_pub.put(stats.SerializeToString())
+
+    def close(self) -> None:
+        for token in self._tokens.values():
+            token.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+        for q in self._queryables:
+            q.undeclare()
+        self._stats_pub.undeclare()
+        self._tokens.clear()
+        self._publishers.clear()
+        self._queryables.clear()
+
+
+# ---------------------------------------------------------------------------------------------
+# Live cameras
+
+
+def camera_message(camera: str, frame_index: int, timestamp_ns: int, detections) -> bytes:
+    """Serialized MultiViewFrame holding one camera's detections (what a live camera publishes)."""
+    msg = pb.MultiViewFrame(frame_index=frame_index, timestamp_ns=int(timestamp_ns))
+    msg.views.add(camera=camera, detections=[detection_to_proto(d) for d in detections])
+    return msg.SerializeToString()
+
+
+class CameraPublisher:
+    """Publishes per-camera keypoint messages on `streamcap/<s>/input/<camera>` (a live camera,
+    or a recording/synthetic scene pretending to be one)."""
+
+    def __init__(self, session: zenoh.Session, session_id: str, cameras: Sequence[str]) -> None:
+        self.keys = Keys(session_id)
+        self._pubs = {c: session.declare_publisher(self.keys.input(c), congestion_control=zenoh.CongestionControl.BLOCK) for c in cameras}
+
+    def wait_for_subscriber(self, timeout_s: float = 5.0) -> bool:
+        return wait_until(lambda: all(p.matching_status.matching for p in self._pubs.values()), timeout_s)
+
+    def publish(self, camera: str, payload: bytes) -> None:
+        self._pubs[camera].put(payload)
+
+    def publish_frame(self, frame: MultiViewFrame, timestamp_ns: int | None = None) -> None:
+        """Every view of `frame` as its camera's message (same timestamp)."""
+        ts = frame.timestamp_ns if timestamp_ns is None else timestamp_ns
+        for cam, dets in frame.views.items():
+            self.publish(cam, camera_message(cam, frame.index, ts, dets))
+
+    def close(self) -> None:
+        for p in self._pubs.values():
+            p.undeclare()
+        self._pubs.clear()
+
+
+class ZenohCameraSource:
+    """The live source: one subscriber on `streamcap/<s>/input/*`, a `FrameSynchronizer`, and
+    multi-view frames out (async iterator of SourceItem). Garbage payloads, unknown cameras, late,
+    duplicate and clock-jumped messages are counted in `synchronizer.stats` and never stop the
+    session. Frames are numbered in emission order; a frame's timestamp is its group's earliest.
+
+    idle_timeout_s: end the session after this long without any camera message (None: run until
+    stopped).
+    """
+
+    live = True
+    total = None
+
+    def __init__(
+        self,
+        rig,
+        session: zenoh.Session,
+        session_id: str,
+        *,
+        fps: float = 30.0,
+        tolerance_s: float | None = None,
+        max_wait_s: float | None = None,
+        jump_s: float = 2.0,
+        idle_timeout_s: float | None = None,
+    ) -> None:
+        period = 1.0 / fps
+        self.rig = rig
+        self.keys = Keys(session_id)
+        self.description = f"zenoh:{self.keys.input()}"
+        self.clock_start_ns = time.time_ns()  # live cameras stamp frames with Unix-epoch times
+        self.synchronizer = FrameSynchronizer(
+            rig.names,
+            tolerance_ns=int((tolerance_s if tolerance_s is not None else period / 3) * 1e9),
+            max_wait_ns=int((max_wait_s if max_wait_s is not None else 2 * period) * 1e9),
+            jump_ns=int(jump_s * 1e9),
+        )
+        self._session = session
+        self._poll_s = min(period / 4, 0.01)
+        self._idle_timeout_s = idle_timeout_s
+        self._lock = threading.Lock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._queue: asyncio.Queue | None = None
+        self._subscriber = None
+        self._next_index = 0
+        self._last_message_ns = now_ns()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread
+        arrival = now_ns()
+        key_camera = str(sample.key_expr).rsplit("/", 1)[-1]
+        self._last_message_ns = arrival
+        try:
+            msg = pb.MultiViewFrame.FromString(sample.payload.to_bytes())
+            if len(msg.views) != 1 or msg.views[0].camera != key_camera:
+                raise ValueError(f"expected one view for camera {key_camera!r}")
+            frame = frame_from_proto(msg, where=str(sample.key_expr))
+            detections = frame.views[key_camera]
+        except Exception:
+            with self._lock:
+                self.synchronizer.count_garbage(key_camera)
+            return
+        with self._lock:
+            groups = self.synchronizer.push(CameraMessage(key_camera, msg.timestamp_ns, arrival, detections))
+        self._deliver(groups)
+
+    def _deliver(self, groups) -> None:
+        if groups and self._loop is not None:
+            self._loop.call_soon_threadsafe(self._enqueue, groups)
+
+    def _enqueue(self, groups) -> None:
+        for g in groups:
+            frame = MultiViewFrame(
+                index=self._next_index,
+                timestamp_ns=g.timestamp_ns,
+                views={c: g.views[c] for c in self.rig.names if c in g.views},
+                rejected=[f"{c}: missing (no message within max_wait)" for c in g.missing],
+            )
+            self._next_index += 1
+            sync_ms = (g.last_arrival_ns - g.first_arrival_ns) / 1e6
+            self._queue.put_nowait(SourceItem(frame=frame, received_ns=g.last_arrival_ns, sync_ms=sync_ms))
+
+    def __aiter__(self):
+        return self._iterate()
+
+    async def _iterate(self):
+        self._loop = asyncio.get_running_loop()
+        self._queue = asyncio.Queue()
+        self._last_message_ns = now_ns()
+        self._subscriber = self._session.declare_subscriber(self.keys.input(), self._on_sample)
+        try:
+            while True:
+                try:
+                    yield await asyncio.wait_for(self._queue.get(), timeout=self._poll_s)
+                    continue
+                except asyncio.TimeoutError:
+                    pass
+                with self._lock:
+                    groups = self.synchronizer.poll(now_ns())
+                self._enqueue(groups)
+                if self._idle_timeout_s is not None and (now_ns() - self._last_message_ns) / 1e9 > self._idle_timeout_s:
+                    with self._lock:
+                        self._enqueue(self.synchronizer.flush())
+                    while not self._queue.empty():
+                        yield self._queue.get_nowait()
+                    return
+        finally:
+            await self.aclose()
+
+    async def aclose(self) -> None:
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
+            self._subscriber = None

@@ -1,0 +1,116 @@
+"""tools/retarget_bvh.py: the BVH it writes, read back by an independent parser and forward
+kinematics, puts every joint where the stream said it was."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from engine_scene import people_at
+from streamcap.body.skeleton import PARENTS
+
+REPO = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("retarget_bvh", REPO / "tools" / "retarget_bvh.py")
+bvh = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bvh)
+
+
+def elementary(axis: str, deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    return {"X": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "Y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "Z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def parse_and_pose(text: str) -> tuple[list[str], np.ndarray]:
+    """Minimal BVH reader + forward kinematics: (joint names incl. 'End Site of X', positions (T, N, 3))."""
+    tokens = text.split("MOTION")
+    nodes, stack = [], []  # (name, parent index, offset, channels)
+    for line in tokens[0].splitlines():
+        w = line.split()
+        if not w:
+            continue
+        if w[0] in ("ROOT", "JOINT") or w[:2] == ["End", "Site"]:
+            name = w[1] if w[0] != "End" else f"End Site of {nodes[stack[-1]][0]}"
+            nodes.append([name, stack[-1] if stack else -1, None, []])
+            stack.append(len(nodes) - 1)
+        elif w[0] == "OFFSET":
+            nodes[stack[-1]][2] = np.array([float(v) for v in w[1:4]])
+        elif w[0] == "CHANNELS":
+            nodes[stack[-1]][3] = w[2:]
+        elif w[0] == "}":
+            stack.pop()
+    motion = [list(map(float, l.split())) for l in tokens[1].splitlines()[3:] if l.strip()]
+    out = np.zeros((len(motion), len(nodes), 3))
+    for t, values in enumerate(motion):
+        k = 0
+        R = [None] * len(nodes)
+        for n, (name, parent, offset, channels) in enumerate(nodes):
+            Rp = R[parent] if parent >= 0 else np.eye(3)
+            pos = (out[t, parent] if parent >= 0 else 0) + Rp @ offset
+            local = np.eye(3)
+            for ch in channels:
+                v = values[k]
+                k += 1
+                if ch.endswith("position"):
+                    pos = pos + v * np.eye(3)["XYZ".index(ch[0])]
+                else:
+                    local = local @ elementary(ch[0], v)
+            R[n] = Rp @ local
+            out[t, n] = pos
+    return [n[0] for n in nodes], out
+
+
+def test_keypoint_retargeting_reproduces_the_skeleton():
+    samples = []
+    for f in range(20):
+        kp = np.zeros((135, 4))
+        kp[:25, :3] = people_at(f)[1]
+        kp[:25, 3] = 1
+        samples.append(SimpleNamespace(keypoints3d=kp, timestamp_ns=f * 33_333_333))
+    w2b = bvh.world_to_bvh("z")
+    names, pos = parse_and_pose(bvh.bvh_from_keypoints(samples, w2b, scale=100.0))
+    kp_of = {j[0]: j[1] for j in bvh.KEYPOINT_SKELETON}
+    joint_of_end = {"End Site of RightFoot": "RightToe", "End Site of LeftFoot": "LeftToe", "End Site of Neck": "Head",
+                    "End Site of RightForeArm": "RightHand", "End Site of LeftForeArm": "LeftHand"}
+    for n, name in enumerate(names):
+        joint = joint_of_end.get(name, name)
+        expected = np.stack([w2b @ s.keypoints3d[kp_of[joint], :3] for s in samples]) * 100
+        np.testing.assert_allclose(pos[:, n], expected, atol=1e-2, err_msg=name)  # 0.1 mm
+    assert "MOTION" in bvh.bvh_from_keypoints(samples, w2b) and len(pos) == 20
+
+
+def test_fitted_retargeting_follows_the_stream_rotations(rng):
+    rest = np.cumsum(rng.normal(0, 0.1, (55, 3)), axis=0)  # any rest pose will do
+    offsets = rest.copy()
+    offsets[1:] = rest[1:] - rest[PARENTS[1:]]
+    skeleton = {"parents": PARENTS, "rest_offsets": offsets, "joint_names": [f"j{i}" for i in range(55)]}
+    samples, expected = [], []
+    for f in range(5):
+        q = Rotation.from_rotvec(rng.normal(0, 0.4, (55, 3))).as_quat()
+        root = rng.normal(0, 1, 3)
+        samples.append(SimpleNamespace(local_rotations=q, root_translation=root, timestamp_ns=f * 10**7))
+        Rl = Rotation.from_quat(q).as_matrix()
+        W, P = [None] * 55, np.zeros((55, 3))
+        for j in range(55):  # world frame = model frame here (w2b = identity)
+            if PARENTS[j] < 0:
+                W[j], P[j] = Rl[j], root
+            else:
+                W[j] = W[PARENTS[j]] @ Rl[j]
+                P[j] = P[PARENTS[j]] + W[PARENTS[j]] @ offsets[j]
+        expected.append(P)
+    names, pos = parse_and_pose(bvh.bvh_from_fitted(skeleton, samples, np.eye(3), scale=1.0))
+    expected = np.stack(expected)
+    for n, name in enumerate(names):
+        if not name.startswith("End Site"):  # the file lists joints depth first
+            np.testing.assert_allclose(pos[:, n], expected[:, int(name[1:])], atol=1e-4, err_msg=name)
+
+
+def test_world_up_mapping():
+    np.testing.assert_allclose(bvh.world_to_bvh("z") @ [0, 0, 1], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(bvh.world_to_bvh("y"), np.eye(3))
+    np.testing.assert_allclose(bvh.world_to_bvh(np.array([0, -1.0, 0])) @ [0, -1, 0], [0, 1, 0], atol=1e-12)

@@ -1,0 +1,247 @@
+"""Example retargeting client: subscribe to a session's body streams and write one BVH per person.
+
+    .venv/bin/python tools/retarget_bvh.py zenoh://demo@tcp/127.0.0.1:7447 --out out/bvh   # live
+    .venv/bin/python tools/retarget_bvh.py out/demo.mcap --out out/bvh                      # a recording
+
+Stops after --idle-timeout seconds without a body frame (live) or at the end of the recording,
+then writes out/bvh/track_<id>.bvh. Two cases, chosen per track from what the engine sent:
+
+- fitted body frames (local_rotations present): the 55-joint SMPL-X hierarchy with the session's
+  rest offsets (SkeletonDefinition), joint rotations straight from the stream;
+- triangulated keypoints only (the engine ran without a fit): a BODY_25 skeleton whose bone
+  lengths are the track's median lengths, joint rotations solved per frame from the keypoints
+  (swing of each bone onto its observed direction; hips and chest get full orientations from
+  their side and up vectors). A joint whose keypoints are missing keeps its last rotation.
+
+BVH frame: y up, metres x --scale (100: centimetres). The world's up axis is SessionInfo.world_up
+when set, else --up (z for Shelf, Pose2Sim and the studio).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# BODY_25 skeleton for keypoint retargeting: (joint, keypoint index, parent joint, rest direction
+# in the BVH frame: y up, subject facing +z, subject's left +x). Leaves become End Sites.
+KEYPOINT_SKELETON = (
+    ("Hips", 8, None, None),
+    ("RightUpLeg", 9, "Hips", (-1, 0, 0)), ("RightLeg", 10, "RightUpLeg", (0, -1, 0)),
+    ("RightFoot", 11, "RightLeg", (0, -1, 0)), ("RightToe", 22, "RightFoot", (0, 0, 1)),
+    ("LeftUpLeg", 12, "Hips", (1, 0, 0)), ("LeftLeg", 13, "LeftUpLeg", (0, -1, 0)),
+    ("LeftFoot", 14, "LeftLeg", (0, -1, 0)), ("LeftToe", 19, "LeftFoot", (0, 0, 1)),
+    ("Neck", 1, "Hips", (0, 1, 0)), ("Head", 0, "Neck", (0, 1, 0)),
+    ("RightArm", 2, "Neck", (-1, 0, 0)), ("RightForeArm", 3, "RightArm", (-1, 0, 0)), ("RightHand", 4, "RightForeArm", (-1, 0, 0)),
+    ("LeftArm", 5, "Neck", (1, 0, 0)), ("LeftForeArm", 6, "LeftArm", (1, 0, 0)), ("LeftHand", 7, "LeftForeArm", (1, 0, 0)),
+)
+# joints oriented from two vectors (side: from the right child to the left child; up: to the up child)
+FRAME_JOINTS = {"Hips": ("RightUpLeg", "LeftUpLeg", "Neck"), "Neck": ("RightArm", "LeftArm", "Head")}
+
+
+def world_to_bvh(up: str | np.ndarray) -> np.ndarray:
+    """(3, 3) rotation taking world coordinates to the BVH frame (world up -> +y)."""
+    u = np.asarray({"z": (0, 0, 1), "y": (0, 1, 0)}[up] if isinstance(up, str) else up, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    y = np.array([0.0, 1.0, 0.0])
+    if np.allclose(u, y):
+        return np.eye(3)
+    if np.allclose(u, -y):
+        return np.diag([1.0, -1.0, -1.0])
+    axis = np.cross(u, y)
+    angle = np.arccos(np.clip(u @ y, -1, 1))
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+
+
+def swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) smallest rotation taking direction a onto direction b."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0]) if abs(a[0]) < 0.9 else np.cross(a, [0, 1.0, 0])
+        return Rotation.from_rotvec(perp / np.linalg.norm(perp) * np.pi).as_matrix()
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()
+
+
+def frame_from(side: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(3, 3) orthonormal frame, columns (x = side, y = up made orthogonal, z = x × y)."""
+    x = side / np.linalg.norm(side)
+    y = up - (up @ x) * x
+    y /= np.linalg.norm(y)
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def _euler_zxy(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 3) degrees for BVH channels "Zrotation Xrotation Yrotation" (R = Rz Rx Ry)."""
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler("ZXY", degrees=True).reshape(R.shape[:-2] + (3,))
+
+
+def _write(names, parents, offsets, root_pos, rotations, frame_time: float, leaves: dict[int, np.ndarray]) -> str:
+    """BVH text. names/parents (J,), offsets (J, 3) (root: 0), root_pos (T, 3), rotations (T, J, 3, 3)
+    local; leaves: joint index -> End Site offset."""
+    children: dict[int, list[int]] = {j: [] for j in range(len(names))}
+    for j, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(j)
+    lines = ["HIERARCHY"]
+    order: list[int] = []  # motion channels follow the hierarchy's depth-first order
+
+    def emit(j: int, depth: int) -> None:
+        order.append(j)
+        pad = "  " * depth
+        kind = "ROOT" if parents[j] < 0 else "JOINT"
+        lines.append(f"{pad}{kind} {names[j]}")
+        lines.append(f"{pad}{{")
+        lines.append(f"{pad}  OFFSET {offsets[j][0]:.6f} {offsets[j][1]:.6f} {offsets[j][2]:.6f}")
+        ch = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if parents[j] < 0 else \
+            "CHANNELS 3 Zrotation Xrotation Yrotation"
+        lines.append(f"{pad}  {ch}")
+        for c in children[j]:
+            emit(c, depth + 1)
+        if j in leaves:
+            e = leaves[j]
+            lines.extend([f"{pad}  End Site", f"{pad}  {{", f"{pad}    OFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}", f"{pad}  }}"])
+        lines.append(f"{pad}}}")
+
+    emit(0, 0)
+    angles = _euler_zxy(rotations)[:, order]  # (T, J, 3)
+    lines += ["MOTION", f"Frames: {len(root_pos)}", f"Frame Time: {frame_time:.6f}"]
+    for t in range(len(root_pos)):
+        vals = list(root_pos[t]) + list(angles[t].ravel())
+        lines.append(" ".join(f"{v:.5f}" for v in vals))
+    return "\n".join(lines) + "\n"
+
+
+def _frame_time(samples) -> float:
+    ts = np.array([s.timestamp_ns for s in samples], dtype=np.float64)
+    return float(np.median(np.diff(ts)) / 1e9) if len(ts) > 1 and np.any(np.diff(ts) > 0) else 1 / 30
+
+
+def bvh_from_fitted(skeleton: dict, samples: list, w2b: np.ndarray, scale: float = 100.0) -> str:
+    """SMPL-X hierarchy from skeleton arrays (streamcap.io.convert.skeleton_arrays) and BodySamples
+    with local_rotations (55, 4) xyzw and root_translation (3,)."""
+    parents = np.asarray(skeleton["parents"])
+    offsets = np.asarray(skeleton["rest_offsets"], dtype=np.float64) * scale
+    offsets[0] = 0
+    R = Rotation.from_quat(np.stack([s.local_rotations for s in samples]).reshape(-1, 4)).as_matrix().reshape(len(samples), -1, 3, 3)
+    R[:, 0] = w2b @ R[:, 0]  # joint 0's local rotation is global_orient: model frame -> world
+    root = np.stack([w2b @ s.root_translation for s in samples]) * scale
+    leaves = {j: np.zeros(3) for j in range(len(parents)) if j not in set(parents.tolist())}
+    return _write(list(skeleton["joint_names"]), parents, offsets, root, R, _frame_time(samples), leaves)
+
+
+def bvh_from_keypoints(samples: list, w2b: np.ndarray, scale: float = 100.0) -> str:
+    """BODY_25 hierarchy with rotations solved from each frame's (135, 4) keypoints."""
+    names = [j[0] for j in KEYPOINT_SKELETON]
+    index = {n: i for i, n in enumerate(names)}
+    kp_of = np.array([j[1] for j in KEYPOINT_SKELETON])
+    parents = np.array([-1 if j[2] is None else index[j[2]] for j in KEYPOINT_SKELETON])
+    rest_dir = np.array([(0, 0, 0) if j[3] is None else j[3] for j in KEYPOINT_SKELETON], dtype=np.float64)
+    pts = np.stack([w2b @ s.keypoints3d[:, :3].T for s in samples]).transpose(0, 2, 1)[:, kp_of] * scale  # (T, J, 3)
+    ok = np.stack([s.keypoints3d[kp_of, 3] > 0 for s in samples]) & np.isfinite(pts).all(-1)
+    J = len(names)
+    lengths = np.zeros(J)
+    for j in range(1, J):
+        both = ok[:, j] & ok[:, parents[j]]
+        d = np.linalg.norm(pts[:, j] - pts[:, parents[j]], axis=-1)[both]
+        lengths[j] = np.median(d) if d.size else 10.0
+    offsets = rest_dir * lengths[:, None]
+    kids = {j: [c for c in range(J) if parents[c] == j] for j in range(J)}
+    T = len(samples)
+    # hips and chest: their local frame is the observed (side, up) frame; their children's rest
+    # offsets are the track's median offsets in that frame (hips sit below the pelvis centre, ...)
+    observed_frames = {}
+    for name, (rn, ln, un) in FRAME_JOINTS.items():
+        j, r, l, u = index[name], index[rn], index[ln], index[un]
+        valid = ok[:, [j, r, l, u]].all(axis=1)
+        F = np.tile(np.eye(3), (T, 1, 1))
+        for t in np.flatnonzero(valid):
+            F[t] = frame_from(pts[t, l] - pts[t, r], pts[t, u] - pts[t, j])
+        observed_frames[j] = (F, valid)
+        for c in kids[j]:
+            use = valid & ok[:, c]
+            if use.any():
+                offsets[c] = np.median(np.einsum("tji,tj->ti", F[use], pts[use, c] - pts[use, j]), axis=0)
+    # a joint's rotation turns its child bone; leaves (no child) become End Sites of their parent
+    leaves_set = [j for j in range(J) if not kids[j]]
+    world = np.tile(np.eye(3), (T, J, 1, 1))
+    local = np.tile(np.eye(3), (T, J, 1, 1))
+    root = np.zeros((T, 3))
+    for t in range(T):
+        root[t] = pts[t, 0] if ok[t, 0] else (root[t - 1] if t else 0)
+        for j in range(J):
+            p = parents[j]
+            Wp = world[t, p] if p >= 0 else np.eye(3)
+            prev = local[t - 1, j] if t else np.eye(3)
+            if j in observed_frames:
+                F, valid = observed_frames[j]
+                local[t, j] = Wp.T @ F[t] if valid[t] else prev
+                world[t, j] = Wp @ local[t, j]
+            elif kids[j]:
+                c = kids[j][0]
+                if ok[t, j] and ok[t, c]:
+                    world[t, j] = swing(Wp @ rest_dir[c], pts[t, c] - pts[t, j]) @ Wp
+                    local[t, j] = Wp.T @ world[t, j]
+                else:
+                    local[t, j] = prev
+                    world[t, j] = Wp @ prev
+            else:
+                world[t, j] = Wp
+    keep = [j for j in range(J) if j not in leaves_set]
+    remap = {j: k for k, j in enumerate(keep)}
+    leaves = {remap[parents[j]]: offsets[j] for j in leaves_set}
+    return _write([names[j] for j in keep], np.array([remap.get(parents[j], -1) for j in keep]), offsets[keep], root,
+                  local[:, keep], _frame_time(samples), leaves)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("uri", help="zenoh://<session>@<endpoint> or a recording path")
+    p.add_argument("--out", default="out/bvh", help="output folder")
+    p.add_argument("--since", type=int, default=None, help="live: also fetch frames >= N from the engine's history")
+    p.add_argument("--idle-timeout", type=float, default=5.0, help="live: stop after this many seconds without a frame")
+    p.add_argument("--wait", type=float, default=10.0, help="live: seconds to wait for the engine")
+    p.add_argument("--up", choices=("z", "y"), default="z", help="world up axis when the session does not say")
+    p.add_argument("--scale", type=float, default=100.0, help="BVH units per metre (100: centimetres)")
+    p.add_argument("--min-frames", type=int, default=10, help="skip tracks with fewer frames")
+    args = p.parse_args(argv)
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from streamcap.client import open_stream
+
+    live = args.uri.startswith("zenoh://")
+    kwargs = {"since": args.since, "idle_timeout_s": args.idle_timeout, "wait_s": args.wait} if live else {}
+    tracks: dict[int, list] = {}
+    with open_stream(args.uri, **kwargs) as stream:
+        info = stream.session_info
+        if info is None:
+            raise SystemExit(f"retarget_bvh: no session found at {args.uri}")
+        up = np.asarray(info.world_up) if len(info.world_up) == 3 else args.up
+        for body in stream:
+            tracks.setdefault(body.track_id, []).append(body)
+            if live and sum(map(len, tracks.values())) % 100 == 0:
+                print(f"\rreceived {sum(map(len, tracks.values()))} body frames from {len(tracks)} people", end="", file=sys.stderr)
+        skeletons = {t: stream.skeleton(t) for t in tracks}
+    w2b = world_to_bvh(up)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for track_id, samples in sorted(tracks.items()):
+        if len(samples) < args.min_frames:
+            print(f"track {track_id}: {len(samples)} frames, skipped (< --min-frames)")
+            continue
+        fitted = all(s.local_rotations is not None and s.root_translation is not None for s in samples)
+        text = bvh_from_fitted(skeletons[track_id], samples, w2b, args.scale) if fitted else bvh_from_keypoints(samples, w2b, args.scale)
+        path = out / f"track_{track_id}.bvh"
+        path.write_text(text)
+        print(f"track {track_id}: {len(samples)} frames -> {path} ({'SMPL-X rotations' if fitted else 'solved from keypoints'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
