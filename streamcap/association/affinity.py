@@ -16,30 +16,46 @@ ASSOCIATION_JOINTS = slice(0, 25)
 
 def detection_scale(keypoints: np.ndarray, min_confidence: float) -> np.ndarray:
     """keypoints (D, J, 3) px -> (D,) person scale in px: diagonal of the confident keypoints' box (>= 1)."""
-    ok = keypoints[..., 2] > min_confidence
-    big = np.where(ok[..., None], keypoints[..., :2], np.inf)
-    small = np.where(ok[..., None], keypoints[..., :2], -np.inf)
-    lo = big.min(axis=1)
-    hi = small.max(axis=1)
-    diag = np.linalg.norm(np.where(np.isfinite(hi - lo), hi - lo, 0.0), axis=-1)
-    return np.maximum(diag, 1.0)
+    ok = (keypoints[..., 2] > min_confidence)[..., None]
+    xy = keypoints[..., :2]
+    size = np.where(ok, xy, -np.inf).max(axis=1) - np.where(ok, xy, np.inf).min(axis=1)
+    size = np.where(np.isfinite(size), size, 0.0)
+    return np.maximum(np.sqrt(np.einsum("...k,...k->...", size, size)), 1.0)
 
 
 def ray_pair_distance(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """origins (D, J, 3), unit directions (D, J, 3) of rays -> (D, D, J) closest distance between rays
+    """origins (D, J or 1, 3), unit directions (D, J, 3) of rays -> (D, D, J) closest distance between rays
     (m) of the same joint of every detection pair; inf for (near-)parallel rays, which carry no evidence.
 
     Plucker form: with moments m = o x d, |d_i . m_j + d_j . m_i| / |d_i x d_j|, and
     |d_i x d_j|^2 = 1 - (d_i . d_j)^2; two batched matmuls, no cross product per pair.
     """
+    return _ray_pair_distance_jdd(origins, directions).transpose(1, 2, 0)
+
+
+def _ray_pair_distance_jdd(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """ray_pair_distance laid out (J, D, D), the order the matmuls produce (no transposed copy)."""
     d = np.ascontiguousarray(directions.transpose(1, 0, 2))  # (J, D, 3)
-    m = np.cross(origins, directions).transpose(1, 0, 2)  # (J, D, 3)
-    dm = d @ m.transpose(0, 2, 1)  # (J, D, D): d_i . m_j
-    cos = d @ d.transpose(0, 2, 1)
-    sin = np.sqrt(np.clip(1.0 - cos * cos, 0.0, None))
+    o = np.broadcast_to(origins.transpose(1, 0, 2), d.shape)
+    # o x d written out: np.cross costs more in argument handling than in arithmetic at these sizes
+    m = np.empty_like(d)
+    m[..., 0] = o[..., 1] * d[..., 2] - o[..., 2] * d[..., 1]
+    m[..., 1] = o[..., 2] * d[..., 0] - o[..., 0] * d[..., 2]
+    m[..., 2] = o[..., 0] * d[..., 1] - o[..., 1] * d[..., 0]
+    # the (J, D, D) arrays dominate for many detections: computed in place, few temporaries
+    dt = d.transpose(0, 2, 1)
+    sin = d @ dt  # cos, then sin
+    np.multiply(sin, sin, out=sin)
+    np.subtract(1.0, sin, out=sin)
+    np.maximum(sin, 0.0, out=sin)
+    np.sqrt(sin, out=sin)
+    dist = d @ m.transpose(0, 2, 1)  # d_i . m_j
+    dist += m @ dt  # + d_j . m_i (the transpose, as a second matmul rather than a strided add)
+    np.abs(dist, out=dist)
     with np.errstate(divide="ignore", invalid="ignore"):
-        dist = np.abs(dm + dm.transpose(0, 2, 1)) / sin
-    return np.where(sin > 1e-6, dist, np.inf).transpose(1, 2, 0)
+        np.divide(dist, sin, out=dist)
+    np.copyto(dist, np.inf, where=~(sin > 1e-6))
+    return dist
 
 
 def ray_pair_affinity(
@@ -52,7 +68,7 @@ def ray_pair_affinity(
 ) -> np.ndarray:
     """Pairwise cross-view affinity of detections from back-projected keypoint rays.
 
-    origins, directions (D, J, 3) world rays per detection joint; confidence (D, J), <= 0 missing;
+    origins (D, J or 1, 3), directions (D, J, 3) world rays per detection joint; confidence (D, J), <= 0 missing;
     view (D,) int view index -> (D, D) symmetric affinity in [0, 1], 0 on the diagonal, for
     same-view pairs and pairs with fewer than min_common_joints joints seen by both. Per joint,
     1 - d / max_distance (clipped at 0) with d the closest distance in metres between the two
@@ -61,13 +77,18 @@ def ray_pair_affinity(
     D = origins.shape[0]
     if D == 0:
         return np.zeros((0, 0))
-    with np.errstate(over="ignore"):
-        joint_aff = np.clip(1.0 - np.nan_to_num(ray_pair_distance(origins, directions), nan=np.inf) / max_distance, 0.0, 1.0)
-    c = np.sqrt(np.clip(confidence, 0.0, None))  # (D, J)
+    joint_aff = _ray_pair_distance_jdd(origins, directions)  # (J, D, D) distances, turned into affinities in place
+    # NaN (missing joint) and inf (parallel) compare False: no evidence
+    none = ~(joint_aff < max_distance)
+    np.divide(joint_aff, max_distance, out=joint_aff)
+    np.subtract(1.0, joint_aff, out=joint_aff)
+    np.copyto(joint_aff, 0.0, where=none)
+    c = np.sqrt(np.maximum(confidence, 0.0))  # (D, J)
     seen = (c > 0).astype(np.float64)
     common = seen @ seen.T  # joints seen by both, as matmuls rather than (D, D, J) reductions
     wsum = c @ c.T
-    aff = np.einsum("dj,ej,dej->de", c, c, joint_aff) / np.where(wsum > 0, wsum, 1.0)
+    ct = c.T
+    aff = np.einsum("jd,je,jde->de", ct, ct, joint_aff) / np.where(wsum > 0, wsum, 1.0)
     return np.where((common >= min_common_joints) & (view[:, None] != view[None, :]), aff, 0.0)
 
 
@@ -89,13 +110,16 @@ def reprojection_affinity(
     T, D = projected.shape[0], keypoints.shape[0]
     if T == 0 or D == 0:
         return np.zeros((T, D))
-    dist = np.linalg.norm(projected - keypoints[None, :, :, :2], axis=-1)  # (T, D, J)
-    w = np.where(predicted_valid & np.isfinite(dist), np.clip(keypoints[None, :, :, 2], 0.0, None), 0.0)
+    delta = projected - keypoints[None, :, :, :2]
+    dist = np.sqrt(np.einsum("...k,...k->...", delta, delta))  # (T, D, J)
+    finite = np.isfinite(dist)
+    w = np.where(predicted_valid & finite, np.maximum(keypoints[None, :, :, 2], 0.0), 0.0)
     common = (w > 0).sum(-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        err = (w * np.nan_to_num(dist)).sum(-1) / w.sum(-1) / scale[None, :]
-    aff = np.clip(1.0 - err / max_normalized_error, 0.0, 1.0)
-    return np.where(common >= min_common_joints, np.nan_to_num(aff), 0.0)
+        err = (w * np.where(finite, dist, 0.0)).sum(-1) / w.sum(-1) / scale[None, :]
+    aff = np.minimum(np.maximum(1.0 - err / max_normalized_error, 0.0), 1.0)
+    # aff is NaN where no joint is common
+    return np.where((common >= min_common_joints) & ~np.isnan(aff), aff, 0.0)
 
 
 def combine_affinity(geometric: np.ndarray, appearance: np.ndarray | None, appearance_weight: float) -> np.ndarray:

@@ -118,30 +118,37 @@ class Associator:
         self._centre = np.stack([cam.center for cam in rig.cameras])
         self._trans = np.stack([cam.t for cam in rig.cameras])
         self._k = np.stack([cam.K for cam in rig.cameras])
-        self._distorted = [cam.has_distortion for cam in rig.cameras]
+        self._distorted_views = [v for v, cam in enumerate(rig.cameras) if cam.has_distortion]
+        self._rot_t = np.ascontiguousarray(self._rot.transpose(0, 2, 1))
+        self._k_t = np.ascontiguousarray(self._k.transpose(0, 2, 1))
 
     def _project(self, X: np.ndarray) -> np.ndarray:
         """World points X (..., 3) -> (V, ..., 2) distorted pixels in every view; NaN behind a camera."""
-        xc = np.einsum("vij,...j->v...i", self._rot, X) + self._trans.reshape((-1,) + (1,) * (X.ndim - 1) + (3,))
+        lead = X.shape[:-1]
+        flat = X.reshape(1, -1, 3)
+        xc = flat @ self._rot_t + self._trans[:, None, :]  # (V, M, 3)
         z = xc[..., 2:]
         with np.errstate(divide="ignore", invalid="ignore"):
             xn = np.where(z > 1e-9, xc[..., :2] / z, np.nan)
-        for v in np.flatnonzero(self._distorted):
+        for v in self._distorted_views:
             xn[v] = distort_normalized(xn[v], self.rig.cameras[v].dist)
-        K = self._k.reshape((-1,) + (1,) * (X.ndim - 1) + (3, 3))
-        return np.einsum("v...ij,v...j->v...i", K[..., :2, :2], xn) + K[..., :2, 2]
+        uv = xn @ self._k_t[:, :2, :2] + self._k[:, None, :2, 2]
+        return uv.reshape((len(self._k),) + lead + (2,))
 
     def _rays(self, uv: np.ndarray, view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distorted pixels uv (D, J, 2) of detections in views view (D,) -> world ray origins, unit dirs (D, J, 3)."""
+        """Distorted pixels uv (D, J, 2) of detections in views view (D,) -> world ray origins (D, 1, 3)
+        (the camera centres, broadcast over joints) and unit directions (D, J, 3)."""
         kinv = self._kinv[view]  # (D, 3, 3)
-        xn = np.einsum("dij,dkj->dki", kinv[:, :2, :2], uv) + kinv[:, None, :2, 2]
-        for v in np.flatnonzero(self._distorted):
+        xn = uv @ kinv[:, :2, :2].transpose(0, 2, 1) + kinv[:, None, :2, 2]
+        for v in self._distorted_views:
             sel = view == v
             if sel.any():
                 xn[sel] = self.rig.cameras[v].pixels_to_normalized(uv[sel])
-        d = np.einsum("dkj,dji->dki", np.concatenate([xn, np.ones_like(xn[..., :1])], axis=-1), self._rot[view])  # R^T x
-        d /= np.linalg.norm(d, axis=-1, keepdims=True)
-        return np.broadcast_to(self._centre[view][:, None], d.shape), d
+        # R^T [x, y, 1] per joint, as row vectors: x @ R[:2] + R[2]
+        rot = self._rot[view]
+        d = xn @ rot[:, :2] + rot[:, None, 2]
+        d /= np.sqrt(np.einsum("...k,...k->...", d, d))[..., None]
+        return self._centre[view][:, None], d
 
     def appearance_affinity(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Descriptors a (A, D), b (B, D) -> (A, B) similarity in (0, 1), NaN where not comparable.
@@ -167,16 +174,15 @@ class Associator:
             for i, det in enumerate(frame.views.get(cam.name, ())):
                 view_l.append(v)
                 local_l.append(i)
-                kp_l.append(det.keypoints)
+                kp_l.append(det.keypoints[ASSOCIATION_JOINTS])
         D = len(view_l)
         view = np.asarray(view_l, dtype=np.int64)
         local = np.asarray(local_l, dtype=np.int64)
-        kp = np.stack(kp_l) if D else np.zeros((0, NUM_KEYPOINTS, 3))
-        body = kp[:, ASSOCIATION_JOINTS].copy()
+        body = np.stack(kp_l) if D else np.zeros((0, NUM_KEYPOINTS, 3))[:, ASSOCIATION_JOINTS]
         body[..., 2] = np.where(body[..., 2] > c.min_confidence, body[..., 2], 0.0)
         usable = (body[..., 2] > 0).sum(-1) >= c.min_joints
 
-        descriptors = self._descriptors(frame, view, local, kp)
+        descriptors = self._descriptors(frame)
         det_desc = None
         if descriptors:
             size = len(next(iter(descriptors.values())))
@@ -216,19 +222,24 @@ class Associator:
         if T and D:
             owner = self._validate(owner, temporal, pair, view)
 
-        tracks = [{int(view[k]): int(local[k]) for k in np.flatnonzero(owner == t)} for t in range(T)]
+        owner_l = owner.tolist()
+        tracks: list[dict[int, int]] = [{} for _ in range(T)]
+        for k, t in enumerate(owner_l):
+            if t >= 0:
+                tracks[t][view_l[k]] = local_l[k]
         left = np.flatnonzero((owner < 0) & usable)
-        sub = pair[np.ix_(left, left)]
-        if c.matching == "multiway":
-            clusters = cluster_views(sub, view[left], c.pair_min_affinity, c.cluster_min_linkage)
-        else:
-            clusters = reference_view_matching(sub, view[left], c.pair_min_affinity, reference=int(view[left].min()) if left.size else 0)
         groups, grouped = [], set()
-        for cl in clusters:
-            if len(cl) >= 2:
-                groups.append({int(view[left[k]]): int(local[left[k]]) for k in cl})
-                grouped.update(int(left[k]) for k in cl)
-        unassigned = [(int(view[k]), int(local[k])) for k in range(D) if owner[k] < 0 and k not in grouped]
+        if left.size >= 2:  # grouping needs two detections; skipping it saves the matcher's setup
+            sub = pair[np.ix_(left, left)]
+            if c.matching == "multiway":
+                clusters = cluster_views(sub, view[left], c.pair_min_affinity, c.cluster_min_linkage)
+            else:
+                clusters = reference_view_matching(sub, view[left], c.pair_min_affinity, reference=int(view[left].min()))
+            for cl in clusters:
+                if len(cl) >= 2:
+                    groups.append({view_l[left[k]]: local_l[left[k]] for k in cl})
+                    grouped.update(int(left[k]) for k in cl)
+        unassigned = [(view_l[k], local_l[k]) for k in range(D) if owner_l[k] < 0 and k not in grouped]
         return Association(tracks=tracks, groups=groups, unassigned=unassigned, descriptors=descriptors)
 
     def _validate(self, owner: np.ndarray, temporal: np.ndarray, pair: np.ndarray, view: np.ndarray) -> np.ndarray:
@@ -242,8 +253,7 @@ class Associator:
         T = temporal.shape[0]
         V = len(self.rig)
         own = (owner[None, :] == np.arange(T)[:, None]).astype(np.float64)  # (T, D)
-        per_view = np.zeros((T, V))
-        np.add.at(per_view, (slice(None), view), own)
+        per_view = own @ (view[:, None] == np.arange(V)).astype(np.float64)  # (T, V) owned per view
         others = per_view.sum(1, keepdims=True) - per_view[:, view]  # (T, D) owned detections elsewhere
         support = (own @ pair) / np.maximum(others, 1)  # same-view pairs are 0, so only other views add
         w = np.where(others > 0, c.spatial_weight, 0.0)
@@ -253,7 +263,7 @@ class Associator:
         score = np.where((temporal > 0) | (support >= c.cluster_min_linkage), score, 0.0)
         return per_view_assignment(score, view, V, c.track_min_affinity)
 
-    def _descriptors(self, frame: MultiViewFrame, view: np.ndarray, local: np.ndarray, kp: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    def _descriptors(self, frame: MultiViewFrame) -> dict[tuple[int, int], np.ndarray]:
         """Given descriptors, else descriptors computed from frame.images by the extractor."""
         out: dict[tuple[int, int], np.ndarray] = {}
         for v, cam in enumerate(self.rig.cameras):

@@ -93,23 +93,33 @@ class JointFilter:
         self.p_pv = self.p_pv + dt * self.p_vv + Q[0, 1]
         self.p_vv = self.p_vv + Q[1, 1]
 
-    def update(self, points: np.ndarray, confidence: np.ndarray) -> None:
-        """points (N, 3) m, NaN where unobserved; confidence (N,) in (0, 1], 0 where unobserved."""
+    def update(self, points: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+        """points (N, 3) m, NaN where unobserved; confidence (N,) in (0, 1], 0 where unobserved
+        -> (N,) bool, the joints observed (and so updated)."""
         obs = np.isfinite(points[:, 0]) & (confidence > 0)
-        new = obs & ~self.valid
         upd = obs & self.valid
-        r = self.meas_std**2 / np.clip(confidence, 1e-3, None)
-        s = self.p_pp + r
-        k_p = np.where(upd, self.p_pp / s, 0.0)
-        k_v = np.where(upd, self.p_pv / s, 0.0)
-        innov = np.where(upd[:, None], points - self.position, 0.0)
-        self.position = np.where(new[:, None], points, self.position + k_p[:, None] * innov)
-        self.velocity = np.where(new[:, None], 0.0, self.velocity + k_v[:, None] * innov)
-        p_pp, p_pv, p_vv = self.p_pp, self.p_pv, self.p_vv
-        self.p_pp = np.where(new, self.meas_std**2, (1 - k_p) * p_pp)
-        self.p_pv = np.where(new, 0.0, (1 - k_p) * p_pv)
-        self.p_vv = np.where(new, self.init_vel_std**2, p_vv - k_v * p_pv)
+        # only the rows that change are touched: a slice when all are (no gather/scatter), else their indices
+        i = slice(None) if upd.all() else np.flatnonzero(upd)
+        if isinstance(i, slice) or i.size:
+            p_pp, p_pv = self.p_pp[i], self.p_pv[i]
+            s = p_pp + self.meas_std**2 / np.maximum(confidence[i], 1e-3)
+            k_p = p_pp / s
+            k_v = p_pv / s
+            innov = points[i] - self.position[i]
+            self.position[i] += k_p[:, None] * innov
+            self.velocity[i] += k_v[:, None] * innov
+            self.p_vv[i] -= k_v * p_pv
+            self.p_pp[i] = (1 - k_p) * p_pp
+            self.p_pv[i] = (1 - k_p) * p_pv
+        new = np.flatnonzero(obs & ~self.valid)
+        if new.size:
+            self.position[new] = points[new]
+            self.velocity[new] = 0.0
+            self.p_pp[new] = self.meas_std**2
+            self.p_pv[new] = 0.0
+            self.p_vv[new] = self.init_vel_std**2
         self.valid |= obs
+        return obs
 
     def predicted(self, dt: float) -> np.ndarray:
         """(N, 3) positions dt seconds ahead without changing the state."""

@@ -37,6 +37,7 @@ BODY_JOINTS = slice(0, 25)
 # BODY_25 bones used as the person's shape signature: arms, legs, shoulder and hip width, trunk.
 SHAPE_BONES = np.array([(2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (13, 14), (2, 5), (9, 12), (1, 8)])
 _ROOT_JOINTS = np.array([8, 9, 12, 1, 2, 5])  # mid hip, hips, neck, shoulders
+_BONE_A, _BONE_B = SHAPE_BONES[:, 0].copy(), SHAPE_BONES[:, 1].copy()
 
 
 @dataclass
@@ -145,16 +146,19 @@ class FrameResult:
 
 def bone_lengths(points: np.ndarray) -> np.ndarray:
     """points (..., 135 or 25, 3) m, NaN missing -> (..., len(SHAPE_BONES)) lengths, NaN where an end is missing."""
-    return np.linalg.norm(points[..., SHAPE_BONES[:, 0], :] - points[..., SHAPE_BONES[:, 1], :], axis=-1)
+    delta = points[..., _BONE_A, :] - points[..., _BONE_B, :]
+    return np.sqrt(np.einsum("...k,...k->...", delta, delta))
 
 
 def root_position(points: np.ndarray) -> np.ndarray | None:
     """points (135, 3) m, NaN missing -> (3,) root: mean of the valid hip/torso joints, else of all valid body joints."""
-    for idx in (_ROOT_JOINTS, np.arange(25)):
+    for idx in (_ROOT_JOINTS, BODY_JOINTS):
         p = points[idx]
         ok = np.isfinite(p).all(-1)
-        if ok.any():
-            return p[ok].mean(0)
+        n = np.count_nonzero(ok)
+        if n:
+            # sum over the valid rows (adding exact zeros elsewhere) / count: the mean without a boolean gather
+            return np.where(ok[:, None], p, 0.0).sum(0) / n
     return None
 
 
@@ -184,7 +188,7 @@ class _Track:
         self.predicted = np.concatenate([self.joints.position, conf[:, None]], axis=1)
 
     def update(self, keypoints3d: np.ndarray, appearance: np.ndarray | None, t: float, config: TrackerConfig) -> None:
-        self.joints.update(keypoints3d[:, :3], keypoints3d[:, 3])
+        seen = self.joints.update(keypoints3d[:, :3], keypoints3d[:, 3])
         root = root_position(keypoints3d[:, :3])
         if root is not None:
             self.root.update(root)
@@ -200,12 +204,13 @@ class _Track:
             else:
                 self.appearance = _blend_descriptors(self.appearance, appearance, config.appearance_momentum)
         # joints missed this frame but seen moments ago keep their prediction, at reduced confidence
-        seen = np.isfinite(keypoints3d[:, 0]) & (keypoints3d[:, 3] > 0)
         self.joint_seen[seen] = t
-        fill = ~seen & self.joints.valid & (t - self.joint_seen <= config.fill_missing_s + 1e-9)
         self.last = keypoints3d.copy()
-        self.last[fill, :3] = self.predicted[fill, :3]
-        self.last[fill, 3] = self.predicted[fill, 3] * config.fill_confidence
+        missed = ~seen & self.joints.valid
+        if missed.any():  # usually nothing is missed: skip the masking
+            fill = missed & (t - self.joint_seen <= config.fill_missing_s + 1e-9)
+            self.last[fill, :3] = self.predicted[fill, :3]
+            self.last[fill, 3] = self.predicted[fill, 3] * config.fill_confidence
         self.last_seen = t
         self.hits += 1
         if self.status == LOST or self.hits >= config.confirm_hits:
@@ -226,6 +231,7 @@ class Tracker:
         self.rig = rig
         self.config = config or TrackerConfig()
         self.associator = Associator(rig, self.config.association, extractor)
+        self._image_size = np.array([cam.size for cam in rig.cameras], dtype=np.float64)  # (V, 2) width, height
         self.tracks: list[_Track] = []
         self._next_id = 0
         self._time: float | None = None
@@ -326,7 +332,7 @@ class Tracker:
                 )
             )
         # a detection owned by a track that could not be triangulated stays reported by that track
-        owned = {(v, i) for p in people for v, i in ((self.rig.index(n), j) for n, j in p.detections.items())}
+        owned = {vi for tr in self.tracks for vi in track_views.get(tr.id, {}).items()}
         unassigned = sorted({u for u in unassigned if u not in owned})
         return FrameResult(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
 
@@ -348,38 +354,38 @@ class Tracker:
             for n, p in enumerate(todo):
                 for v, i in owners[p].items():
                     kp[v, n] = frame.views[names[v]][i].keypoints
-            kp = np.nan_to_num(kp).reshape(V, -1, 3)
+            kp4 = np.nan_to_num(kp, copy=False)
+            kp = kp4.reshape(V, -1, 3)
             # only joints seen by enough views are worth solving (hands and face are often absent)
             cols = np.flatnonzero((kp[..., 2] > c.min_confidence).sum(0) >= c.min_views)
-            gate = max(c.outlier_px, c.outlier_ratio * self._median_scale(kp.reshape(V, len(todo), NUM_KEYPOINTS, 3)))
+            gate = max(c.outlier_px, c.outlier_ratio * self._median_scale(kp4))
             tri = triangulate(self.rig, kp[:, cols], c.min_views, gate, c.min_confidence)
             # with min_views views no view can be dropped, so inconsistent joints are removed here
-            bad = ~(tri.reprojection_px <= gate)
-            pts = np.full((kp.shape[1], 3), np.nan)
-            pts[cols] = np.where(bad[:, None], np.nan, tri.points)
-            pts = pts.reshape(len(todo), NUM_KEYPOINTS, 3)
-            conf = np.zeros(kp.shape[1])
-            conf[cols] = np.where(bad, 0.0, tri.confidence)
-            conf = conf.reshape(len(todo), NUM_KEYPOINTS)
+            good = tri.reprojection_px <= gate  # False for NaN
+            sel = cols[good]
+            result = np.zeros((kp.shape[1], 4))
+            result[:, :3] = np.nan
+            result[sel, :3] = tri.points[good]
+            result[sel, 3] = tri.confidence[good]
+            result = result.reshape(len(todo), NUM_KEYPOINTS, 4)
             inliers = np.zeros((V, kp.shape[1]), dtype=bool)
             inliers[:, cols] = tri.inliers
             inl = inliers.reshape(V, len(todo), NUM_KEYPOINTS)[:, :, BODY_JOINTS]
-            kp = kp.reshape(V, len(todo), NUM_KEYPOINTS, 3)
-            seen = (kp[:, :, BODY_JOINTS, 2] > c.min_confidence) & np.isfinite(pts[None, :, BODY_JOINTS, 0])
-            retry = []
+            valid = np.isfinite(result[:, BODY_JOINTS, 0])  # (P, 25)
+            seen = (kp4[:, :, BODY_JOINTS, 2] > c.min_confidence) & valid[None]
             n_seen = seen.sum(-1)  # (V, P)
-            frac = np.where(n_seen > 0, (inl & seen).sum(-1) / np.maximum(n_seen, 1), 0.0)
-            n_valid = np.isfinite(pts[:, BODY_JOINTS, 0]).sum(-1)
+            frac = np.where(n_seen > 0, (inl & seen).sum(-1) / np.maximum(n_seen, 1), 0.0).T.tolist()  # [P][V]
+            n_valid = valid.sum(-1).tolist()
+            retry = []
             for n, p in enumerate(todo):
-                views = list(owners[p])
-                worst = views[int(np.argmin(frac[views, n]))]
-                if frac[worst, n] < c.min_view_inlier_fraction:
-                    if len(views) > c.min_views:
+                worst = min(owners[p], key=frac[n].__getitem__)  # first of the lowest, like argmin
+                if frac[n][worst] < c.min_view_inlier_fraction:
+                    if len(owners[p]) > c.min_views:
                         removed.append((worst, owners[p].pop(worst)))
                         retry.append(p)
                     continue
                 if n_valid[n] >= c.min_valid_joints:
-                    out[p] = np.concatenate([pts[n], conf[n, :, None]], axis=1)
+                    out[p] = result[n]
             todo = retry
         return out, removed
 
@@ -389,18 +395,17 @@ class Tracker:
         present = (body[..., 2] > self.config.min_confidence).sum(-1) >= 2
         if not present.any():
             return 0.0
-        return float(np.median(detection_scale(body[present], self.config.min_confidence)))
+        # the scale is per detection, so scoring every row and then selecting is the same (and cheaper)
+        scale = np.sort(detection_scale(body, self.config.min_confidence)[present])
+        mid = scale.size // 2  # np.median, without its general-axis machinery
+        return float(scale[mid] if scale.size % 2 else (scale[mid - 1] + scale[mid]) / 2)
 
     def _in_capture_volume(self, keypoints3d: np.ndarray) -> bool:
         root = root_position(keypoints3d[:, :3])
         need = min(self.config.capture_volume_views, len(self.rig))
-        count = 0
-        for cam in self.rig.cameras:
-            uv = cam.project(root)
-            w, h = cam.size
-            if np.isfinite(uv).all() and 0 <= uv[0] < w and 0 <= uv[1] < h:
-                count += 1
-        return count >= need
+        uv = self.associator._project(root)  # (V, 2), NaN behind a camera (fails every comparison)
+        inside = (uv >= 0).all(-1) & (uv < self._image_size).all(-1)
+        return int(inside.sum()) >= need
 
     def _mean_descriptor(self, views: dict[int, int], descriptors: dict[tuple[int, int], np.ndarray]) -> np.ndarray | None:
         ds = [descriptors[(v, i)] for v, i in views.items() if (v, i) in descriptors]
