@@ -148,8 +148,6 @@ async def run_session_async(
         source = build_source(config, zsession, step)
         fitter, fitter_note = create_fitter(config["fit"]["solver"], config["fit"]["body_model"], bool(config["fit"]["enabled"]),
                                           rig=source.rig)
-        if hasattr(fitter, "set_rig"):  # the body-model fitter projects into the session's cameras
-            fitter.set_rig(source.rig)
         tracker = create_tracker(source.rig, config.get("tracking") or None)
         # a fitter may fit fewer shape/expression coefficients than the model has
         skeleton, skeleton_note = skeleton_template(config["fit"]["body_model"], getattr(fitter, "num_betas", None),

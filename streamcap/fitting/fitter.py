@@ -1,0 +1,404 @@
+"""Per-frame multi-person body fitting with per-track state (warm start, consensus shape, status).
+
+`MultiPersonFitter(model, rig, config)` keeps, per track id, the last good fit, the root velocity
+and the track's consensus shape. `fit_frame(observations, timestamp_ns)` solves every observed
+person of the frame in one batch and returns a `PersonResult` per person:
+
+- a new track (or one lost for longer than `config.reinit_after_s`) is initialised from its
+  triangulated skeleton (Procrustes for the root, then LM on the 3D keypoints with free shape),
+  then refined on the 2D detections through the paper's three annealing stages;
+- a known track is warm-started from its last fit moved by the root velocity and refined by a few
+  LM iterations (streaming) or by the three L-BFGS stages (paper);
+- a person with too few observations (fewer than `min_views` views with `min_view_keypoints`
+  confident body keypoints each) is PREDICTED, not fitted; a solve that diverges (non-finite,
+  a body reprojection error over `rollback_px`, or a root jump over `rollback_jump_m`) is
+  ROLLED_BACK to the prediction. No NaN or inf leaves the fitter.
+
+The shape: betas are free for the first `shape_frames` fits of a track, each pulled towards the
+consensus (the running mean of the track's fitted betas) by the temporal term mu |b - b_ref|
+(Eq. 13; the paper uses the previous frame's betas: `config.solver == "paper"` does that); after
+that the consensus is frozen and betas are held fixed (fewer unknowns per frame).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from streamcap.body.collision import Capsules, build_capsules
+from streamcap.body.model import BodyModel
+from streamcap.body.priors import load_pose_prior
+from streamcap.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_quaternion
+from streamcap.body.skeleton import NUM_JOINTS
+from streamcap.cameras.camera import Rig
+from streamcap.fitting.energy import PriorWeights, part_weights
+from streamcap.fitting.kinematics import KeypointKinematics
+from streamcap.fitting.projection import RigTensors, project
+from streamcap.fitting.solver import FitParams, FitProblem, solve_lbfgs, solve_lm, with_stage
+from streamcap.keypoints import wholebody135 as wb
+
+FITTED, PREDICTED, ROLLED_BACK = "fitted", "predicted", "rolled_back"
+# BODY_25 torso points used for the root alignment: neck, shoulders, mid hip, hips
+_TORSO = np.array([1, 2, 5, 8, 9, 12])
+
+
+@dataclass
+class FitterConfig:
+    """Fitting options (weights are relative to the data term, <= 1 per keypoint and view).
+
+    solver: "streaming" (LM, warm start) or "paper" (L-BFGS, three stages every frame).
+    stages: (body, hands, face) gamma, prior scale, collision weight of the three annealing stages.
+    """
+
+    solver: str = "streaming"
+    sigma: float | None = None  # Geman-McClure sigma, px; None: 100 (the paper's) for "paper", 30 for "streaming"
+    stages: tuple = (((1.0, 0.0, 0.0), 10.0, 10.0), ((1.0, 0.1, 0.0), 3.0, 30.0), ((1.0, 2.0, 2.0), 1.0, 100.0))
+    priors: PriorWeights = field(default_factory=lambda: PriorWeights().scaled(0.1))
+    shape_mu: float = 50.0
+    collision_weight: float = 100.0
+    self_collision: bool = False
+    smooth_pose: float = 0.02  # streaming only (the paper has no pose smoothness term)
+    smooth_transl: float = 20.0
+    iterations: int = 2  # streaming: LM iterations per frame
+    stage_iterations: int = 6  # streaming: LM iterations per annealing stage at a track's birth
+    init3d_iterations: int = 8
+    lbfgs_iterations: int = 30  # paper: L-BFGS iterations per stage
+    shape_frames: int = 30
+    min_views: int = 2
+    min_view_keypoints: int = 4
+    min_confidence: float = 0.1
+    rollback_px: float = 60.0
+    rollback_jump_m: float = 0.5
+    reinit_after_s: float = 1.0
+
+
+@dataclass
+class PersonObservation:
+    """One person's input for a frame: track_id; keypoints2d (V, 135, 3) per rig view (zeros where
+    unseen); keypoints3d (135, 4) triangulated (NaN/conf 0 missing) or None; root_velocity (3,) m/s or None."""
+
+    track_id: int
+    keypoints2d: np.ndarray
+    keypoints3d: np.ndarray | None = None
+    root_velocity: np.ndarray | None = None
+
+
+@dataclass
+class PersonResult:
+    """One person's fit: status FITTED / PREDICTED / ROLLED_BACK; params SMPL-X-named (D,) arrays
+    (empty if never fitted); keypoints3d (135, 4); joints3d (55, 3) or None; local_rotations (55, 4)
+    xyzw or None (all finite); quality: reprojection_{body,hands,face}_px (NaN: part not observed or
+    not fitted), views_used, iterations, converged (0/1), solve_ms (this person's share)."""
+
+    track_id: int
+    status: str
+    params: dict[str, np.ndarray]
+    keypoints3d: np.ndarray
+    joints3d: np.ndarray | None
+    local_rotations: np.ndarray | None
+    quality: dict[str, float]
+
+
+@dataclass
+class _Track:
+    params: FitParams  # batch of 1
+    consensus: np.ndarray
+    shape_count: int
+    capsules: Capsules
+    time_s: float
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class MultiPersonFitter:
+    """See the module docstring. model: a BodyModel (any dtype; the fitter works in float64)."""
+
+    def __init__(self, model: BodyModel, rig: Rig, config: FitterConfig | None = None):
+        if (config or FitterConfig()).solver not in ("streaming", "paper"):
+            raise ValueError(f"fitter solver: expected 'streaming' or 'paper', got {config.solver!r}")
+        self.model = model
+        self.config = config or FitterConfig()
+        self.kin = KeypointKinematics(model, dtype=torch.float64)
+        self.rig = rig
+        self.rig_t = RigTensors.from_rig(rig)
+        self.pose_prior = load_pose_prior().to(torch.float64)
+        self.tracks: dict[int, _Track] = {}
+        self.num_betas = self.kin.num_betas
+        self.num_coeffs = self.kin.num_coeffs
+        with torch.no_grad():
+            zero = torch.zeros(1, NUM_JOINTS, 3, dtype=torch.float64)
+            st = self.kin.forward(zero, torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, self.num_coeffs, dtype=torch.float64))
+        self.rest_keypoints = st.keypoints[0].numpy()
+        self.rest_pelvis = st.joints[0, 0].numpy()
+
+    def reset(self) -> None:
+        self.tracks = {}
+
+    # ------------------------------------------------------------------ public
+    def fit_frame(self, people: list[PersonObservation], timestamp_ns: int) -> list[PersonResult]:
+        c = self.config
+        t_s = timestamp_ns * 1e-9
+        for tid in [k for k, tr in self.tracks.items() if t_s - tr.time_s > 30.0]:
+            del self.tracks[tid]  # long gone: forget its state
+        results: dict[int, PersonResult] = {}
+        births, warm = [], []
+        for p in people:
+            obs = _sanitize(p.keypoints2d)
+            views = self._views_used(obs)
+            tr = self.tracks.get(p.track_id)
+            if tr is not None and t_s - tr.time_s > c.reinit_after_s:
+                tr = None
+            if views < c.min_views:
+                results[p.track_id] = self._predicted(p, tr, t_s, PREDICTED, views)
+                continue
+            if tr is None:
+                init = self._init_from_3d(p.keypoints3d)
+                if init is None:
+                    results[p.track_id] = self._predicted(p, None, t_s, PREDICTED, views)
+                    continue
+                births.append((p, obs, views, init))
+            else:
+                warm.append((p, obs, views, tr))
+        if not births and not warm:
+            return [results[p.track_id] for p in people]
+
+        t0 = time.perf_counter()
+        # births: 3D alignment + annealing stages (no other person involved yet)
+        start_params, pred_params, iters = [], [], []
+        if births:
+            bp = _cat([b[3] for b in births])
+            target = torch.as_tensor(np.stack([_sanitize3d(b[0].keypoints3d) for b in births]))
+            prob3 = self._problem(target3d=target, keypoint_weight=part_weights(1.0, 1.0, 1.0))
+            bp, _ = solve_lm(prob3, bp, iterations=c.init3d_iterations, damping=1e-2)
+            n_it = 0
+            if c.solver != "paper":  # paper mode: its L-BFGS stages below do the 2D fit of every person
+                obs_b = torch.as_tensor(np.stack([b[1] for b in births]))
+                bp, n_it = self._stages(obs_b, bp, betas_ref=None, capsules=None)
+            for i in range(len(births)):
+                start_params.append(bp.index(slice(i, i + 1)))
+                iters.append(n_it)
+                pred_params.append(None)
+        for p, obs, views, tr in warm:
+            pred = self._predict(tr, p.root_velocity, t_s)
+            start_params.append(pred)
+            pred_params.append(pred)
+            iters.append(0)
+        entries = births + warm
+        x0 = _cat(start_params)
+        obs_all = torch.as_tensor(np.stack([e[1] for e in entries]))
+        capsules = [self._capsules_for(e) for e in entries]
+        refs, free, mu = [], [], []
+        for e, sp in zip(entries, start_params):
+            tr = e[3] if isinstance(e[3], _Track) else None
+            # paper mode: a new track has no previous frame, so no temporal shape term
+            mu.append(0.0 if tr is None and c.solver == "paper" else c.shape_mu)
+            if tr is None:
+                refs.append(sp.coeffs[0, :self.num_betas])
+                free.append(True)
+            elif c.solver == "paper":
+                refs.append(tr.params.coeffs[0, :self.num_betas])
+                free.append(True)
+            else:
+                refs.append(torch.as_tensor(tr.consensus))
+                free.append(tr.shape_count < c.shape_frames)
+        betas_ref = torch.stack(refs)
+        shape_free = torch.tensor(free)
+        if c.solver == "paper":
+            out, n_it = self._stages(obs_all, x0, betas_ref, capsules, paper=True, shape_mu=torch.tensor(mu))
+            conv = torch.ones(len(entries), dtype=torch.bool)
+            it_all = [n_it] * len(entries)
+        else:
+            gam, _, _ = c.stages[-1]
+            pose_ref = x0.pose.clone() if (c.smooth_pose or c.smooth_transl) else None
+            prob = self._problem(observed=obs_all, keypoint_weight=part_weights(*gam), betas_ref=betas_ref,
+                                 capsules=capsules, collision_weight=c.collision_weight, shape_free=shape_free,
+                                 pose_ref=pose_ref, transl_ref=x0.transl.clone() if pose_ref is not None else None)
+            out, info = solve_lm(prob, x0, iterations=c.iterations)
+            conv = info.converged
+            it_all = [i + int(n) for i, n in zip(iters, info.iterations)]
+        solve_ms = (time.perf_counter() - t0) * 1000.0
+
+        with torch.no_grad():
+            st = self.kin.forward(out.pose, out.transl, out.coeffs)
+            uv, valid, _ = project(st.keypoints, self.rig_t)
+        for b, e in enumerate(entries):
+            p, obs, views = e[0], e[1], e[2]
+            tr = e[3] if isinstance(e[3], _Track) else None
+            params_b = out.index(slice(b, b + 1))
+            quality = _reprojection(uv[b].numpy(), valid[b].numpy(), obs, c.min_confidence)
+            finite = bool(torch.isfinite(params_b.vector()).all()) and np.isfinite(st.keypoints[b].numpy()).all()
+            jump = 0.0 if pred_params[b] is None else float((params_b.transl - pred_params[b].transl).norm())
+            bad = (not finite) or not (quality["reprojection_body_px"] <= c.rollback_px) or jump > c.rollback_jump_m
+            if bad:
+                res = self._predicted(p, tr, t_s, ROLLED_BACK, views)
+                res.quality["solve_ms"] = solve_ms / len(entries)
+                results[p.track_id] = res
+                continue
+            self._update_track(p.track_id, tr, params_b, t_s, capsules[b])
+            quality.update(views_used=float(views), iterations=float(it_all[b]), converged=float(bool(conv[b])),
+                           solve_ms=solve_ms / len(entries))
+            results[p.track_id] = self._result(p.track_id, FITTED, params_b, quality,
+                                               (st.keypoints[b].numpy(), st.joints[b].numpy()))
+        return [results[p.track_id] for p in people]
+
+    # ------------------------------------------------------------------ pieces
+    def _problem(self, observed=None, target3d=None, keypoint_weight=None, betas_ref=None, capsules=None,
+                 collision_weight=0.0, shape_free=None, pose_ref=None, transl_ref=None, priors=None) -> FitProblem:
+        c = self.config
+        paper = c.solver == "paper"
+        sigma = c.sigma if c.sigma is not None else (100.0 if paper else 30.0)
+        return FitProblem(self.kin, self.rig_t, observed, keypoint_weight, priors or c.priors, self.pose_prior,
+                          sigma=sigma, target3d=target3d, betas_ref=betas_ref, shape_mu=c.shape_mu,
+                          pose_ref=pose_ref, transl_ref=transl_ref, smooth_pose=0.0 if paper else c.smooth_pose,
+                          smooth_transl=0.0 if paper else c.smooth_transl, capsules=capsules, collision_weight=collision_weight,
+                          self_collision=c.self_collision, shape_free=shape_free)
+
+    def _stages(self, observed: torch.Tensor, params: FitParams, betas_ref, capsules, paper: bool = False,
+                shape_mu=None):
+        """The three annealing stages (part weights up, priors down, collision up) -> (params, iterations)."""
+        c = self.config
+        base = self._problem(observed=observed, keypoint_weight=part_weights(1, 0, 0), betas_ref=betas_ref,
+                             capsules=capsules)
+        if shape_mu is not None:
+            base.shape_mu = shape_mu
+        total = 0
+        for gam, prior_scale, coll in c.stages:
+            prob = with_stage(base, part_weights(*gam), prior_scale, coll * c.collision_weight / c.stages[-1][2]
+                              if capsules is not None else 0.0)
+            if paper:
+                params, info = solve_lbfgs(prob, params, max_iter=c.lbfgs_iterations)
+            else:
+                params, info = solve_lm(prob, params, iterations=c.stage_iterations, damping=1e-2)
+            total += int(info.iterations.max())
+        return params, total
+
+    def _views_used(self, obs: np.ndarray) -> int:
+        conf = obs[:, wb.BODY, 2] > self.config.min_confidence
+        return int((conf.sum(1) >= self.config.min_view_keypoints).sum())
+
+    def _init_from_3d(self, kp3d: np.ndarray | None) -> FitParams | None:
+        """Root orientation and translation from the triangulated torso (Kabsch), rest pose, mean shape."""
+        if kp3d is None:
+            return None
+        kp = _sanitize3d(kp3d)
+        body = np.flatnonzero(kp[:25, 3] > 0)
+        torso = np.intersect1d(_TORSO, body)
+        if len(torso) < 3 or len(body) < 6:
+            return None
+        src = self.rest_keypoints[torso]
+        dst = kp[torso, :3]
+        R, t = _kabsch(src, dst)
+        # the model rotates about its pelvis: X = R (x - j0) + j0 + transl
+        transl = t + R @ self.rest_pelvis - self.rest_pelvis
+        pose = np.zeros((1, NUM_JOINTS, 3))
+        pose[0, 0] = matrix_to_axis_angle(torch.as_tensor(R)).numpy()
+        d = torch.float64
+        return FitParams(torch.as_tensor(pose, dtype=d), torch.as_tensor(transl[None], dtype=d),
+                         torch.zeros(1, self.num_coeffs, dtype=d))
+
+    def _predict(self, tr: _Track, root_velocity: np.ndarray | None, t_s: float) -> FitParams:
+        dt = max(0.0, min(t_s - tr.time_s, self.config.reinit_after_s))
+        v = tr.velocity if root_velocity is None or not np.all(np.isfinite(root_velocity)) else np.asarray(root_velocity, dtype=np.float64)
+        p = tr.params.clone()
+        p.transl = p.transl + torch.as_tensor(v * dt, dtype=torch.float64)[None]
+        if not self.config.solver == "paper" and tr.shape_count >= self.config.shape_frames:
+            p.coeffs[0, :self.num_betas] = torch.as_tensor(tr.consensus)
+        return p
+
+    def _capsules_for(self, entry) -> Capsules:
+        tr = entry[3] if isinstance(entry[3], _Track) else None
+        if tr is not None:
+            return tr.capsules
+        return build_capsules(self.model.data, entry[3].coeffs[0, :self.num_betas].numpy())
+
+    def _update_track(self, track_id: int, tr: _Track | None, params: FitParams, t_s: float, capsules: Capsules) -> None:
+        betas = params.coeffs[0, :self.num_betas].numpy().copy()
+        if tr is None:
+            self.tracks[track_id] = _Track(params.clone(), betas, 1, capsules, t_s)
+            return
+        dt = t_s - tr.time_s
+        if dt > 0:
+            v = (params.transl[0] - tr.params.transl[0]).numpy() / dt
+            tr.velocity = 0.5 * tr.velocity + 0.5 * v
+        if tr.shape_count < self.config.shape_frames:
+            tr.shape_count += 1
+            tr.consensus = tr.consensus + (betas - tr.consensus) / tr.shape_count
+            if tr.shape_count == self.config.shape_frames:  # the shape is final: proxies to match it
+                tr.capsules = build_capsules(self.model.data, tr.consensus)
+        tr.params = params.clone()
+        tr.time_s = t_s
+
+    def _predicted(self, p: PersonObservation, tr: _Track | None, t_s: float, status: str, views: int) -> PersonResult:
+        quality = {"views_used": float(views), "iterations": 0.0, "converged": 0.0, "solve_ms": 0.0,
+                   "reprojection_body_px": float("nan"), "reprojection_hands_px": float("nan"),
+                   "reprojection_face_px": float("nan")}
+        if tr is None:
+            kp = np.zeros((135, 4))
+            if p.keypoints3d is not None:
+                kp = _sanitize3d(p.keypoints3d)
+            return PersonResult(p.track_id, status, {}, kp, None, None, quality)
+        pred = self._predict(tr, p.root_velocity, t_s)
+        return self._result(p.track_id, status, pred, quality)
+
+    def _result(self, track_id: int, status: str, params: FitParams, quality: dict,
+                posed: tuple[np.ndarray, np.ndarray] | None = None) -> PersonResult:
+        """posed: (keypoints (135, 3), joints (55, 3)) at params when already computed."""
+        with torch.no_grad():
+            if posed is None:
+                st = self.kin.forward(params.pose, params.transl, params.coeffs)
+                posed = (st.keypoints[0].numpy(), st.joints[0].numpy())
+            quat = matrix_to_quaternion(axis_angle_to_matrix(params.pose[0]))
+        kp = np.concatenate([posed[0], self.kin.keypoint_valid.numpy()[:, None].astype(np.float64)], 1)
+        kp[~self.kin.keypoint_valid.numpy(), :3] = 0.0
+        pose = params.pose[0].numpy()
+        S = self.num_betas
+        named = {"global_orient": pose[0], "body_pose": pose[1:22].ravel(), "jaw_pose": pose[22], "leye_pose": pose[23],
+                 "reye_pose": pose[24], "left_hand_pose": pose[25:40].ravel(), "right_hand_pose": pose[40:55].ravel(),
+                 "betas": params.coeffs[0, :S].numpy(), "expression": params.coeffs[0, S:].numpy(),
+                 "transl": params.transl[0].numpy()}
+        named = {k: np.array(v, dtype=np.float64) for k, v in named.items()}
+        # reprojection of a part nobody observed is NaN (the wire schema's convention); all else finite
+        quality = {k: float(v) if np.isfinite(v) or k.startswith("reprojection") else 0.0 for k, v in quality.items()}
+        return PersonResult(track_id, status, named, kp, np.array(posed[1]), quat.numpy().copy(), quality)
+
+
+def _sanitize(kp2d: np.ndarray) -> np.ndarray:
+    """(V, 135, 3) with NaN/inf or non-positive confidence -> zeros there (missing)."""
+    kp = np.array(kp2d, dtype=np.float64)
+    bad = ~np.isfinite(kp).all(-1) | ~(kp[..., 2] > 0)
+    kp[bad] = 0.0
+    return kp
+
+
+def _sanitize3d(kp3d: np.ndarray) -> np.ndarray:
+    kp = np.array(kp3d, dtype=np.float64)
+    bad = ~np.isfinite(kp).all(-1) | ~(kp[..., 3] > 0)
+    kp[bad] = 0.0
+    return kp
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) -> rotation R, translation t minimising |R src + t - dst|^2."""
+    cs, cd = src.mean(0), dst.mean(0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1, 1, d]) @ u.T
+    return R, cd - R @ cs
+
+
+def _cat(params: list[FitParams]) -> FitParams:
+    return FitParams(torch.cat([p.pose for p in params]), torch.cat([p.transl for p in params]),
+                     torch.cat([p.coeffs for p in params]))
+
+
+def _reprojection(uv: np.ndarray, valid: np.ndarray, obs: np.ndarray, min_conf: float) -> dict[str, float]:
+    """uv (V, 135, 2), valid (V, 135), obs (V, 135, 3) -> mean reprojection px per part (NaN if none)."""
+    err = np.linalg.norm(uv - obs[..., :2], axis=-1)
+    ok = valid & (obs[..., 2] > min_conf)
+    out = {}
+    for name, part in (("body", wb.BODY), ("hands", slice(wb.LEFT_HAND.start, wb.RIGHT_HAND.stop)), ("face", wb.FACE)):
+        m = ok[:, part]
+        out[f"reprojection_{name}_px"] = float(err[:, part][m].mean()) if m.any() else float("nan")
+    return out

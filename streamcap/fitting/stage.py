@@ -1,0 +1,87 @@
+"""The engine's fit stage: `EngineFitter` adapts `MultiPersonFitter` to streamcap.engine's `Fitter`
+protocol (tracked people + frame -> `PersonFit`s). The rig comes from the session (`set_rig`)."""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from streamcap.cameras.camera import Rig
+from streamcap.fitting.fitter import FitterConfig, MultiPersonFitter, PersonObservation
+from streamcap.frames import MultiViewFrame
+from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+
+
+class EngineFitter:
+    """fit(people: TrackedPerson-like (track_id, detections {camera: index}, keypoints3d (135, 4),
+    root_velocity (3,)), frame) -> list[PersonFit]; one fitter state per session, frames in order.
+    num_betas / num_expression: the coefficients it fits (the published params' sizes)."""
+
+    num_betas = 10
+    num_expression = 10
+
+    def __init__(self, solver: str = "streaming", body_model: str = "default", rig: Rig | None = None,
+                 config: FitterConfig | None = None):
+        self.config = config or FitterConfig(solver=solver)
+        self.config.solver = solver
+        self.body_model = body_model
+        self._model = None
+        self._fitter: MultiPersonFitter | None = None
+        self.rig = rig
+
+    def set_rig(self, rig: Rig) -> None:
+        """The session's camera rig (must be called before the first frame)."""
+        self.rig = rig
+        self._fitter = None
+
+    def _get(self) -> MultiPersonFitter:
+        if self._fitter is None:
+            if self.rig is None:
+                raise RuntimeError("EngineFitter: no camera rig; the session must call set_rig(rig) before fitting")
+            if self._model is None:
+                from streamcap.body import load_model
+
+                self._model = load_model(self.body_model, num_betas=self.num_betas, num_expression=self.num_expression)
+            self._fitter = MultiPersonFitter(self._model, self.rig, self.config)
+        return self._fitter
+
+    def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
+        from streamcap.engine.stages import FitStatus, PersonFit
+
+        fitter = self._get()
+        names = fitter.rig_t.names
+        obs = []
+        for p in people:
+            kp2 = np.zeros((len(names), NUM_KEYPOINTS, 3))
+            for cam, idx in dict(getattr(p, "detections", {}) or {}).items():
+                dets = frame.views.get(cam, [])
+                if cam in names and 0 <= int(idx) < len(dets):
+                    kp2[names.index(cam)] = dets[int(idx)].keypoints
+            kp3 = getattr(p, "keypoints3d", None)
+            vel = getattr(p, "root_velocity", None)
+            obs.append(PersonObservation(int(p.track_id), kp2, None if kp3 is None else np.asarray(kp3, dtype=np.float64),
+                                         None if vel is None else np.asarray(vel, dtype=np.float64)))
+        results = fitter.fit_frame(obs, frame.timestamp_ns)
+        out = []
+        for p, r in zip(people, results):
+            out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=FitStatus(r.status),
+                                 params=r.params, local_rotations=r.local_rotations, joints3d=r.joints3d,
+                                 detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
+                                 quality=_wire_quality(r.quality)))
+        return out
+
+
+def _wire_quality(q: dict) -> dict:
+    """PersonResult.quality -> the wire schema's FitQuality fields and types."""
+    return {"reprojection_body_px": q["reprojection_body_px"], "reprojection_hands_px": q["reprojection_hands_px"],
+            "reprojection_face_px": q["reprojection_face_px"], "views_used": int(q["views_used"]),
+            "iterations": int(q["iterations"]), "converged": bool(q["converged"])}
+
+
+def create_fitter(solver: str = "streaming", body_model: str = "default") -> EngineFitter:
+    """What streamcap.engine.stages.create_fitter calls: a fitter for `solver` ("streaming" | "paper")
+    and `body_model` ("default" | SMPL-X path). The model loads at the first frame."""
+    if solver not in ("streaming", "paper"):
+        raise ValueError(f"fit.solver: expected 'streaming' or 'paper', got {solver!r}")
+    return EngineFitter(solver, body_model)

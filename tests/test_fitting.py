@@ -1,0 +1,344 @@
+"""Multi-view body fitting: energy terms, analytic Jacobians, both solvers, the per-track fitter."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from streamcap.body import load_model
+from streamcap.body.collision import build_capsules, capsule_penetration, pose_capsules
+from streamcap.body.priors import load_pose_prior
+from streamcap.body.skeleton import JOINT_NAMES
+from streamcap.cameras.triangulation import triangulate
+from streamcap.fitting import (FITTED, PREDICTED, ROLLED_BACK, EngineFitter, FitParams, FitProblem, FitterConfig,
+                               KeypointKinematics, MultiPersonFitter, PersonObservation, PriorWeights, data_term,
+                               evaluate, gauss_newton_system, geman_mcclure, part_weights, pose_smoothness_term,
+                               prior_term, solve_lbfgs, solve_lm, temporal_shape_term)
+from streamcap.fitting.projection import RigTensors, project
+from streamcap.studio import make_rig, render_scene
+
+REPO = Path(__file__).resolve().parents[1]
+D = torch.float64
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model("default", num_betas=10, num_expression=10)
+
+
+@pytest.fixture(scope="module")
+def kin(model):
+    return KeypointKinematics(model)
+
+
+@pytest.fixture(scope="module")
+def capture(model):
+    return render_scene("hug", num_people=2, num_views=8, num_frames=60, seed=0, model=model, detector="clean")
+
+
+def _observations(capture, f):
+    rig = capture.rig
+    frame, truth = capture.frames[f], capture.truth[f]
+    out = []
+    for pid in sorted(truth.people):
+        kp2 = np.zeros((len(rig), 135, 3))
+        for v, name in enumerate(rig.names):
+            for det, lab in zip(frame.views[name], truth.labels[name]):
+                if lab == pid:
+                    kp2[v] = det.keypoints
+        tri = triangulate(rig, kp2, min_views=2, outlier_px=25.0, min_confidence=0.1)
+        out.append(PersonObservation(pid, kp2, np.concatenate([tri.points, tri.confidence[:, None]], 1)))
+    return out
+
+
+def _random_params(kin, batch, seed, scale=0.3):
+    g = torch.Generator().manual_seed(seed)
+    pose = torch.randn(batch, 55, 3, generator=g, dtype=D) * scale
+    pose[:, 0] = torch.tensor([np.pi / 2, 0, 0], dtype=D)  # y-up model upright in a z-up world
+    transl = torch.randn(batch, 3, generator=g, dtype=D) * 0.3 + torch.tensor([0, 0, 1.0], dtype=D)
+    return FitParams(pose, transl, torch.randn(batch, kin.num_coeffs, generator=g, dtype=D) * 0.5)
+
+
+# ---------------------------------------------------------------- energy terms, hand-computed
+def test_geman_mcclure_and_data_term_hand_computed():
+    assert float(geman_mcclure(torch.tensor(100.0 ** 2), 100.0)) == pytest.approx(0.5)
+    assert float(geman_mcclure(torch.tensor(0.0))) == 0.0
+    uv = torch.zeros(1, 2, 135, 2, dtype=D)
+    obs = torch.zeros(1, 2, 135, 3, dtype=D)
+    obs[0, 0, 0] = torch.tensor([30.0, 40.0, 0.5])  # body point, |r| = 50 px, conf 0.5
+    obs[0, 1, 30] = torch.tensor([100.0, 0.0, 1.0])  # hand point, |r| = 100 px
+    obs[0, 1, 100] = torch.tensor([10.0, 0.0, 1.0])  # face point, weight 0 below
+    valid = torch.ones(1, 2, 135, dtype=torch.bool)
+    gamma = part_weights(1.0, 2.0, 0.0)
+    expected = 0.5 * 1.0 * (2500 / (10000 + 2500)) + 1.0 * 2.0 * 0.5
+    assert float(data_term(uv, valid, obs, gamma, sigma=100.0)[0]) == pytest.approx(expected)
+    valid[0, 1, 30] = False  # behind the camera: no contribution
+    assert float(data_term(uv, valid, obs, gamma)[0]) == pytest.approx(0.5 * 0.2)
+
+
+def test_shape_smoothness_and_prior_terms_hand_computed():
+    betas = torch.tensor([[3.0, 4.0]], dtype=D)
+    e = temporal_shape_term(betas, torch.zeros(1, 2, dtype=D), mu=50.0, eps=0.01)
+    assert float(e[0]) == pytest.approx(50 * (np.sqrt(25 + 1e-4) - 0.01))
+    assert float(temporal_shape_term(betas, None)[0]) == 0.0
+    pose = torch.zeros(1, 55, 3, dtype=D)
+    ref = pose.clone()
+    ref[0, 3, 1] = 0.2
+    e = pose_smoothness_term(pose, torch.zeros(1, 3, dtype=D), ref, torch.ones(1, 3, dtype=D), 2.0, 3.0)
+    assert float(e[0]) == pytest.approx(2.0 * 0.04 + 3.0 * 3)
+    # the L2 parts of Eq. 11: hands at 0.1 rad (inside the joint limits) add lambda_h * 90 * 0.01
+    w = PriorWeights(hands=0.5, betas=0.25, expression=0.0)
+    hands = pose.clone()
+    hands[0, 25:55] = 0.1
+    z = torch.zeros(1, 10, dtype=D)
+    d = prior_term(hands, z, z, w) - prior_term(pose, z, z, w)
+    assert float(d[0]) == pytest.approx(0.5 * 90 * 0.01)
+    d = prior_term(pose, torch.full((1, 10), 2.0, dtype=D), z, w) - prior_term(pose, z, z, w)
+    assert float(d[0]) == pytest.approx(0.25 * 40)
+
+
+def test_projection_matches_rig_and_its_jacobian():
+    rig = make_rig(4, distortion=0.05, seed=2)
+    rt = RigTensors.from_rig(rig)
+    X = torch.tensor(np.random.default_rng(0).normal([0, 0, 1], 0.4, (1, 20, 3)), dtype=D)
+    uv, valid, jac = project(X, rt, with_jacobian=True)
+    assert valid.all()
+    assert np.allclose(uv[0].numpy(), rig.project(X[0].numpy()), atol=1e-9)
+    auto = torch.autograd.functional.jacobian(lambda x: project(x, rt)[0], X, vectorize=True)  # (1,V,N,2,1,N,3)
+    auto = torch.stack([auto[0, :, n, :, 0, n] for n in range(20)], 1)
+    assert torch.allclose(jac[0], auto, atol=1e-6)
+
+
+# ---------------------------------------------------------------- kinematics
+@pytest.fixture(scope="module")
+def smplx_model(tmp_path_factory):
+    name = "make_synthetic_smplx"
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    path = mod.write_synthetic_smplx(tmp_path_factory.mktemp("smplx_fit"), "npz")
+    return load_model(path, dtype=D)
+
+
+@pytest.mark.parametrize("which", ["default", "smplx"])
+def test_kinematics_equal_the_model_and_jacobians_are_exact(which, model, smplx_model):
+    m = smplx_model if which == "smplx" else load_model("default", dtype=D, num_betas=10, num_expression=10)
+    k = KeypointKinematics(m)
+    p = _random_params(k, 2, seed=1)
+    ref = m.forward_full_pose(p.coeffs, p.pose, p.transl, keypoints_only=True)
+    st = k.forward(p.pose, p.transl, p.coeffs)
+    assert torch.allclose(st.keypoints, ref.keypoints, atol=1e-9)
+    assert torch.allclose(st.joints, ref.joints, atol=1e-9)
+    k.has_posedirs = False  # the analytic pose Jacobian leaves out the pose blend shapes' derivative
+    st = k.forward(p.pose, p.transl, p.coeffs)
+    auto = torch.autograd.functional.jacobian(lambda x: k.forward(x, p.transl, p.coeffs).keypoints, p.pose, vectorize=True)
+    auto = torch.stack([auto[b, :, :, b] for b in range(2)])
+    assert torch.allclose(k.pose_jacobian(st, p.pose), auto, atol=1e-9)
+    auto = torch.autograd.functional.jacobian(lambda c: k.forward(p.pose, p.transl, c).keypoints, p.coeffs, vectorize=True)
+    auto = torch.stack([auto[b, :, :, b] for b in range(2)])
+    assert torch.allclose(k.coeff_jacobian(st), auto, atol=1e-9)
+
+
+def test_gauss_newton_gradient_is_the_energy_gradient(kin, model, capture):
+    """g of the normal equations equals autograd's gradient of Eq. 8 (default model: no pose blends)."""
+    obs = torch.as_tensor(np.stack([o.keypoints2d for o in _observations(capture, 30)]))
+    gt = [capture.truth[30].people[i].params for i in (0, 1)]
+    p0 = _params_from_truth(gt, kin)
+    g = torch.Generator().manual_seed(3)
+    p0 = FitParams(p0.pose + 0.05 * torch.randn(p0.pose.shape, generator=g, dtype=D), p0.transl + 0.02, p0.coeffs + 0.1)
+    caps = [build_capsules(model.data, np.zeros(10)) for _ in range(2)]
+    ref = p0.clone()
+    prob = FitProblem(kin, RigTensors.from_rig(capture.rig), obs, part_weights(1, 2, 2), PriorWeights(), load_pose_prior(),
+                      betas_ref=p0.coeffs[:, :10] - 0.2, pose_ref=ref.pose + 0.01, transl_ref=ref.transl, smooth_pose=0.1,
+                      smooth_transl=1.0, capsules=caps, collision_weight=100.0, self_collision=True)
+    obstacles = torch.cat([pose_capsules(c, *_fk(kin, p0, b)) for b, c in enumerate(caps)]).detach()
+    ev, A, grad = gauss_newton_system(prob, p0, obstacles=obstacles)
+    assert float(ev.terms["collision"].sum()) > 0, "the test must exercise the collision term"
+    x = p0.vector().clone().requires_grad_(True)
+    evaluate(prob, FitParams.from_vector(x), obstacles=obstacles).energy.sum().backward()
+    assert torch.allclose(grad, x.grad, rtol=1e-6, atol=1e-8 * float(x.grad.abs().max()))
+    assert torch.all(torch.linalg.eigvalsh(A) > -1e-9)  # a Gauss-Newton matrix is positive semi-definite
+
+
+def _fk(kin, p, b):
+    st = kin.forward(p.pose[b:b + 1], p.transl[b:b + 1], p.coeffs[b:b + 1])
+    return st.rot_world, st.joints
+
+
+def _params_from_truth(params: list[dict], kin) -> FitParams:
+    pose, transl, coeffs = [], [], []
+    for pr in params:
+        pose.append(np.concatenate([pr["global_orient"], pr["body_pose"], pr["jaw_pose"], pr["leye_pose"], pr["reye_pose"],
+                                    pr["left_hand_pose"], pr["right_hand_pose"]]).reshape(55, 3))
+        transl.append(pr["transl"])
+        coeffs.append(np.concatenate([pr["betas"][:10], pr["expression"][:kin.num_coeffs - 10]]))
+    return FitParams(*(torch.as_tensor(np.stack(x), dtype=D) for x in (pose, transl, coeffs)))
+
+
+# ---------------------------------------------------------------- solvers and fitter
+def test_streaming_fit_recovers_exact_keypoints(model, capture):
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig())
+    for f in (0, 1):
+        res = fitter.fit_frame(_observations(capture, f), capture.frames[f].timestamp_ns)
+    for r in res:
+        assert r.status == FITTED
+        gt_joints = capture.people.joints[r.track_id, 1]
+        err = np.linalg.norm(r.joints3d[:22] - gt_joints[:22], axis=1).mean()
+        assert err < 0.005, f"body joint error {err * 1000:.1f} mm"
+        assert r.quality["reprojection_body_px"] < 1.0
+        q = r.local_rotations
+        assert q.shape == (55, 4) and np.allclose(np.linalg.norm(q, axis=1), 1.0)
+        assert set(r.params) >= {"global_orient", "body_pose", "left_hand_pose", "betas", "expression", "transl"}
+
+
+def test_paper_solver_lbfgs_reduces_the_energy(kin, capture):
+    obs = torch.as_tensor(_observations(capture, 10)[0].keypoints2d[None])
+    gt = _params_from_truth([capture.truth[10].people[0].params], kin)
+    start = FitParams(gt.pose + 0.05, gt.transl + 0.03, gt.coeffs)
+    prob = FitProblem(kin, RigTensors.from_rig(capture.rig), obs, part_weights(1, 0, 0), PriorWeights().scaled(0.1),
+                      load_pose_prior())
+    out, info = solve_lbfgs(prob, start, max_iter=15)
+    assert float(info.energy[0]) < 0.2 * float(info.energy0[0])
+    st0 = kin.forward(gt.pose, gt.transl, gt.coeffs)
+    st = kin.forward(out.pose, out.transl, out.coeffs)
+    assert float((st.joints - st0.joints)[0, :22].norm(dim=-1).mean()) < 0.03
+
+
+def test_warm_start_converges_in_fewer_iterations_than_cold(model, kin, capture):
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig())
+    fitter.fit_frame(_observations(capture, 20), capture.frames[20].timestamp_ns)
+    obs21 = _observations(capture, 21)
+    warm = fitter._predict(fitter.tracks[obs21[0].track_id], None, capture.frames[21].timestamp_ns * 1e-9)
+    cold = fitter._init_from_3d(obs21[0].keypoints3d)
+    prob = FitProblem(kin, fitter.rig_t, torch.as_tensor(obs21[0].keypoints2d[None]), part_weights(1, 2, 2),
+                      FitterConfig().priors, fitter.pose_prior)
+    _, info_w = solve_lm(prob, warm, iterations=15, rel_tol=1e-4)
+    _, info_c = solve_lm(prob, cold, iterations=15, rel_tol=1e-4)
+    assert bool(info_w.converged[0])
+    assert int(info_w.iterations[0]) < int(info_c.iterations[0])
+    assert float(info_w.energy[0]) <= float(info_c.energy[0]) * 1.01
+
+
+def test_temporal_shape_term_reduces_frame_to_frame_shape_change(model):
+    cap = render_scene("walk", num_people=1, num_views=4, num_frames=60, seed=4, model=model)  # noisy detector
+    changes = {}
+    for mu in (0.0, 50.0):
+        cfg = FitterConfig(shape_mu=mu, shape_frames=1000)
+        fitter = MultiPersonFitter(model, cap.rig, cfg)
+        betas = []
+        for f in range(0, 8):
+            r = fitter.fit_frame(_observations(cap, f), cap.frames[f].timestamp_ns)[0]
+            if r.status == FITTED:
+                betas.append(r.params["betas"])
+        b = np.stack(betas)
+        changes[mu] = float(np.linalg.norm(np.diff(b, axis=0), axis=1).mean())
+    assert changes[50.0] < 0.5 * changes[0.0], changes
+
+
+def test_collision_separates_interpenetrating_people_keeping_reprojection(model, kin):
+    """Two people whose detections put them 4 cm inside each other: the collision term pushes them
+    apart at a small reprojection cost."""
+    rig = make_rig(8, seed=1)
+    rt = RigTensors.from_rig(rig)
+    pose = torch.zeros(2, 55, 3, dtype=D)
+    pose[:, 0] = torch.tensor([np.pi / 2, 0, 0], dtype=D)  # upright
+    for b in range(2):
+        pose[b, JOINT_NAMES.index("left_shoulder"), 2] = -1.2  # arms down
+        pose[b, JOINT_NAMES.index("right_shoulder"), 2] = 1.2
+    caps = [build_capsules(model.data, np.zeros(10)) for _ in range(2)]
+    coeffs = torch.zeros(2, kin.num_coeffs, dtype=D)
+    # side by side, hips and hands overlapping
+    gap = None
+    for dx in np.linspace(0.5, 0.2, 31):
+        transl = torch.tensor([[0.0, 0, 1.0], [dx, 0, 1.0]], dtype=D)
+        st = kin.forward(pose, transl, coeffs)
+        ends = pose_capsules(caps[0], st.rot_world, st.joints)
+        pen = float(capsule_penetration(ends[:1], caps[0].radius, ends[1:], caps[1].radius).max())
+        if pen > 0.04:
+            gap = transl
+            break
+    assert gap is not None
+    st = kin.forward(pose, gap, coeffs)
+    uv, _, _ = project(st.keypoints, rt)
+    obs = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)
+    start = FitParams(pose.clone(), gap.clone(), coeffs.clone())
+    result = {}
+    for w in (0.0, 1000.0):
+        prob = FitProblem(kin, rt, obs, part_weights(1, 2, 2), FitterConfig().priors, load_pose_prior(),
+                          capsules=caps, collision_weight=w, self_collision=False)
+        out, _ = solve_lm(prob, start, iterations=15)
+        s = kin.forward(out.pose, out.transl, out.coeffs)
+        ends = [pose_capsules(caps[b], s.rot_world[b:b + 1], s.joints[b:b + 1]) for b in range(2)]
+        pen = float(capsule_penetration(ends[0], caps[0].radius, ends[1], caps[1].radius).max())
+        uvf, _, _ = project(s.keypoints, rt)
+        reproj = float((uvf - uv).norm(dim=-1).mean())
+        result[w] = (pen, reproj)
+    assert result[1000.0][0] < 0.5 * result[0.0][0], result
+    assert result[1000.0][1] < 6.0, result
+
+
+def test_degenerate_frames_are_predicted_and_never_nan(model, capture):
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig())
+    obs = _observations(capture, 5)
+    fitter.fit_frame(obs, capture.frames[5].timestamp_ns)
+    t6 = capture.frames[6].timestamp_ns
+    one_view = obs[0].keypoints2d.copy()
+    one_view[1:] = 0.0
+    nan_frame = np.full_like(obs[1].keypoints2d, np.nan)
+    res = fitter.fit_frame([PersonObservation(obs[0].track_id, one_view, obs[0].keypoints3d),
+                            PersonObservation(obs[1].track_id, nan_frame, None)], t6)
+    assert [r.status for r in res] == [PREDICTED, PREDICTED]
+    # a handful of confident keypoints in every view is not enough either
+    few = obs[0].keypoints2d.copy()
+    few[:, 3:, 2] = 0.0
+    # a brand-new person seen once, without a triangulation, cannot be fitted
+    res += fitter.fit_frame([PersonObservation(obs[0].track_id, few, None),
+                             PersonObservation(99, obs[1].keypoints2d, None)], t6)
+    assert [r.status for r in res[2:]] == [PREDICTED, PREDICTED] and res[3].params == {}
+    # garbage detections far from the body: rolled back to the prediction, not fitted
+    garbage = obs[0].keypoints2d.copy()
+    garbage[..., :2] = np.random.default_rng(0).uniform(0, 1280, garbage[..., :2].shape)
+    res += fitter.fit_frame([PersonObservation(obs[0].track_id, garbage, obs[0].keypoints3d)], t6)
+    assert res[-1].status in (ROLLED_BACK, PREDICTED)
+    for r in res:
+        assert np.isfinite(r.keypoints3d).all()
+        for v in r.params.values():
+            assert np.isfinite(v).all()
+        if r.local_rotations is not None:
+            assert np.isfinite(r.local_rotations).all() and np.isfinite(r.joints3d).all()
+    # the track was not poisoned: the next good frame fits again
+    nxt = fitter.fit_frame(_observations(capture, 7), capture.frames[7].timestamp_ns)
+    assert all(r.status == FITTED for r in nxt)
+
+
+def test_engine_fitter_produces_person_fits(model, capture):
+    from streamcap.engine.stages import FitStatus
+
+    class Tracked:  # what the tracker hands the fit stage
+        def __init__(self, o, names):
+            self.track_id = o.track_id
+            self.detections = {}
+            self.keypoints3d = o.keypoints3d
+            self.root_velocity = np.zeros(3)
+            frame = capture.frames[0]
+            for v, name in enumerate(names):
+                for i, lab in enumerate(capture.truth[0].labels[name]):
+                    if lab == o.track_id:
+                        self.detections[name] = i
+
+    ef = EngineFitter("streaming", "default")
+    ef._model = model
+    ef.set_rig(capture.rig)
+    people = [Tracked(o, capture.rig.names) for o in _observations(capture, 0)]
+    fits = ef.fit(people, capture.frames[0])
+    assert [f.status for f in fits] == [FitStatus.FITTED] * 2
+    f = fits[0]
+    assert f.keypoints3d.shape == (135, 4) and f.local_rotations.shape == (55, 4) and f.joints3d.shape == (55, 3)
+    assert isinstance(f.quality["views_used"], int) and f.quality["views_used"] == 8
+    assert isinstance(f.quality["converged"], bool)
+    with pytest.raises(RuntimeError, match="set_rig"):
+        EngineFitter().fit(people, capture.frames[0])
