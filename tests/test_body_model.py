@@ -4,9 +4,6 @@ The reference here is the SMPL-X formulation written out independently: plain nu
 rotations, one joint at a time, textbook linear blend skinning on the raw file arrays.
 """
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,18 +13,12 @@ from scipy.spatial.transform import Rotation
 from streamcap.body import BodyModel, load_model, load_smplx_data
 from streamcap.body.skeleton import JOINT_NAMES, PARENTS
 from streamcap.keypoints import wholebody135
+from conftest import load_tool
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _tool():
-    name = "make_synthetic_smplx"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
+    return load_tool("make_synthetic_smplx")
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,7 @@
 """SMPL-X file loader: path resolution, env var, pkl variants, clear errors for bad files."""
 
-import importlib.util
 import pickle
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,18 +10,12 @@ import torch
 import streamcap.body as body
 from streamcap.body import SMPLXFileError, load_model, load_smplx_data
 from streamcap.body.smplx_file import VERTEX_IDS
+from conftest import load_tool
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _tool():
-    name = "make_synthetic_smplx"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
+    return load_tool("make_synthetic_smplx")
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,6 @@
 """The synthetic capture studio on a synthetic SMPL-X-layout body (tools/make_synthetic_smplx.py)."""
 
 import dataclasses
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,18 +15,12 @@ from streamcap.studio import (FALSE_POSITIVE_LABEL, PRESETS, DetectorModel, make
 from streamcap.studio.detector import synthesize_detections, visibility
 from streamcap.studio.kinematics import J
 from streamcap.studio.people import simulate_people
+from conftest import load_tool
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _tool():
-    name = "make_synthetic_smplx"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
+    return load_tool("make_synthetic_smplx")
 
 
 @pytest.fixture(scope="module")
