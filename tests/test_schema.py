@@ -43,7 +43,7 @@ def test_committed_descriptor_matches_proto_source(tmp_path):
         for field in message.field:
             field.ClearField("json_name")
     committed = descriptor_pb2.FileDescriptorProto.FromString(pb.DESCRIPTOR.serialized_pb)
-    assert committed == compiled, f"streamcap_pb2.py is stale: run `.venv/bin/python tools/gen_proto.py`"
+    assert committed == compiled, "streamcap_pb2.py is stale: run `.venv/bin/python tools/gen_proto.py`"
 
 
 def test_generated_code_was_made_by_a_protoc_the_runtime_accepts():
