@@ -21,7 +21,7 @@ demo: $(STAMP)
 $(NODE_STAMP):
 	@mkdir -p $(NODE_DIR)
 	@if command -v npm >/dev/null 2>&1; then \
-	  npm install --silent --no-audit --no-fund --prefix $(NODE_DIR) @mcap/core@2 @mcap/support@1 >/dev/null 2>&1 \
+	  npm install --silent --no-audit --no-fund --prefix $(NODE_DIR) @mcap/core@2 fzstd@0 protobufjs@7 >/dev/null 2>&1 \
 	    && touch $(NODE_STAMP) || echo "note: npm install of @mcap/core failed; its test will skip"; \
 	else echo "note: npm not found; the @mcap/core cross-reader test will skip"; fi
 

@@ -33,6 +33,19 @@ def shared_path(*parts: str) -> Path:
 
 
 @pytest.fixture
+def node_modules() -> Path:
+    """node_modules with @mcap/core, fzstd and protobufjs (installed by `make test`), or skip."""
+    import shutil
+
+    modules = os.environ.get("STREAMCAP_NODE_MODULES")
+    if shutil.which("node") is None:
+        pytest.skip("node is not installed: the TypeScript @mcap/core cross-reader check needs it")
+    if not modules or not all((Path(modules) / p).is_dir() for p in ("@mcap/core", "fzstd", "protobufjs")):
+        pytest.skip("@mcap/core, fzstd and protobufjs not installed (make test installs them into .cache/node)")
+    return Path(modules)
+
+
+@pytest.fixture
 def shelf_dir() -> Path:
     return shared_path("shelf-4dassoc")
 

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -20,9 +18,6 @@ from streamcap.io.recording import TOPIC_BODY, TOPIC_INPUT_FRAMES, TOPIC_STATS, 
 
 REPO = Path(__file__).resolve().parents[1]
 STREAMCAP = [sys.executable, "-m", "streamcap.cli"]
-NODE_PACKAGES = ("@mcap/core@2", "fzstd@0", "protobufjs@7")
-
-
 def session_config(**over) -> dict:
     return merge(DEFAULTS, merge({"session": {"id": "rec"}, "fit": {"enabled": False}}, over))
 
@@ -65,24 +60,8 @@ def test_replay_twice_gives_identical_body_frames(recording, tmp_path):
     assert len(outs[0]) >= 70 and outs[0] == outs[1]
 
 
-def _node_modules() -> Path:
-    """@mcap/core + fzstd + protobufjs in a cache folder outside the repository (installed once)."""
-    if shutil.which("node") is None or shutil.which("npm") is None:
-        pytest.skip("node/npm not installed: the @mcap/core cross-reader check needs them")
-    cache = Path(tempfile.gettempdir()) / "streamcap-node"
-    modules = cache / "node_modules"
-    if not all((modules / p.rsplit("@", 1)[0]).is_dir() for p in NODE_PACKAGES):
-        cache.mkdir(exist_ok=True)
-        try:
-            subprocess.run(["npm", "install", "--prefix", str(cache), "--no-audit", "--no-fund", *NODE_PACKAGES],
-                           check=True, capture_output=True, timeout=180)
-        except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as e:
-            pytest.skip(f"could not npm install {NODE_PACKAGES} (no registry access?): {e}")
-    return modules
-
-
-def test_typescript_mcap_reader_reads_the_recording(recording):
-    modules = _node_modules()
+def test_typescript_mcap_reader_reads_the_recording(recording, node_modules):
+    modules = node_modules
     res = subprocess.run(["node", str(REPO / "tests" / "js" / "read_mcap.js"), str(recording)], capture_output=True, text=True,
                          timeout=60, env={**os.environ, "NODE_PATH": str(modules)})
     assert res.returncode == 0, res.stderr
@@ -92,6 +71,7 @@ def test_typescript_mcap_reader_reads_the_recording(recording):
         first = next(r.messages(TOPIC_BODY)).message
     assert {t: v["schema"] for t, v in seen["topics"].items()} == s.topics
     assert all(v["encoding"] == "protobuf" for v in seen["topics"].values())
+    assert seen["compression"] == ["zstd"]
     assert seen["counts"] == s.message_counts
     assert seen["firstBody"] == {"trackId": first.track_id, "frameIndex": first.frame_index, "keypoints3d": 135 * 4,
                                  "status": first.quality.status}

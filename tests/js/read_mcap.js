@@ -47,7 +47,8 @@ async function main(path) {
     }
   }
   await fh.close();
-  console.log(JSON.stringify({ profile: reader.header.profile, library: reader.header.library, topics, counts, firstBody }));
+  const compression = [...new Set(reader.chunkIndexes.map((c) => c.compression))];
+  console.log(JSON.stringify({ profile: reader.header.profile, library: reader.header.library, compression, topics, counts, firstBody }));
 }
 
 main(process.argv[2]).catch((e) => { console.error(String(e && e.stack || e)); process.exit(1); });
