@@ -16,11 +16,13 @@ ASSOCIATION_JOINTS = slice(0, 25)
 
 def detection_scale(keypoints: np.ndarray, min_confidence: float) -> np.ndarray:
     """keypoints (D, J, 3) px -> (D,) person scale in px: diagonal of the confident keypoints' box (>= 1)."""
-    ok = (keypoints[..., 2] > min_confidence)[..., None]
-    xy = keypoints[..., :2]
-    size = np.where(ok, xy, -np.inf).max(axis=1) - np.where(ok, xy, np.inf).min(axis=1)
-    size = np.where(np.isfinite(size), size, 0.0)
-    return np.maximum(np.sqrt(np.einsum("...k,...k->...", size, size)), 1.0)
+    ok = keypoints[..., 2] > min_confidence
+    # per coordinate over the last axis: reducing (D, J, 2) over its middle axis is 3x slower
+    x, y = keypoints[..., 0], keypoints[..., 1]
+    w = np.where(ok, x, -np.inf).max(-1) - np.where(ok, x, np.inf).min(-1)
+    h = np.where(ok, y, -np.inf).max(-1) - np.where(ok, y, np.inf).min(-1)
+    diag = np.sqrt(w * w + h * h)  # NaN (inf - inf) where no keypoint is confident
+    return np.maximum(np.where(np.isfinite(diag), diag, 0.0), 1.0)
 
 
 def ray_pair_distance(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:

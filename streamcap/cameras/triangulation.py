@@ -104,14 +104,15 @@ def _solve_normal(M: np.ndarray, enough: np.ndarray) -> np.ndarray:
     adj00, adj01, adj02 = d * f - e * e, c * e - b * f, b * e - c * d
     adj11, adj12, adj22 = a * f - c * c, b * c - a * e, a * d - b * b
     det = a * adj00 + b * adj01 + c * adj02
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = -1.0 / det
-        X = np.stack([
-            (adj00 * m0 + adj01 * m1 + adj02 * m2) * inv,
-            (adj01 * m0 + adj11 * m1 + adj12 * m2) * inv,
-            (adj02 * m0 + adj12 * m1 + adj22 * m2) * inv,
-        ], axis=-1)
-    X[~enough | ~(np.abs(det) > 0)] = np.nan
+    singular = ~(np.abs(det) > 0)
+    # where= rather than np.errstate: the context manager costs more than the solve at these sizes
+    inv = np.divide(-1.0, det, out=np.zeros_like(det), where=~singular)
+    X = np.stack([
+        (adj00 * m0 + adj01 * m1 + adj02 * m2) * inv,
+        (adj01 * m0 + adj11 * m1 + adj12 * m2) * inv,
+        (adj02 * m0 + adj12 * m1 + adj22 * m2) * inv,
+    ], axis=-1)
+    X[~enough | singular] = np.nan
     return X
 
 
@@ -140,24 +141,13 @@ def reprojection_error(rig: Rig, X: np.ndarray, keypoints2d: np.ndarray) -> np.n
     return np.where(kp[..., 2] > 0, err, np.nan)
 
 
-def _pinhole_error(P: np.ndarray, X: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """P (V, 3, 4), X (..., M, 3), undistorted uv (V, M, 2) -> (..., V, M) px; inf behind a camera or for NaN X."""
-    x = np.matmul(X[..., None, :, :], P[:, :, :3].transpose(0, 2, 1)) + P[:, None, :, 3]  # (..., V, M, 3)
-    z = x[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        du = x[..., 0] / z - uv[..., 0]
-        dv = x[..., 1] / z - uv[..., 1]
-        e = np.sqrt(du * du + dv * dv)
-    return np.where(z > 1e-9, e, np.inf)
-
-
 def _view_to_drop(
-    P: np.ndarray, uv: np.ndarray, inliers: np.ndarray, loo: np.ndarray, enough: np.ndarray
+    P: np.ndarray, u: np.ndarray, v: np.ndarray, inliers: np.ndarray, loo: np.ndarray, enough: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per point the inlier view whose removal leaves the smallest worst residual -> (view (n,),
     the points re-solved without it (n, 3), their errors (V, n) px, -inf in views not used).
 
-    uv (V, n, 2), inliers (V, n), loo (10, V, n) normal terms without each candidate view,
+    undistorted u, v (V, n), inliers (V, n), loo (10, V, n) normal terms without each candidate view,
     enough (V, n) whether each candidate keeps two weighted views. Leave-one-out rather than
     "drop the worst residual": a gross outlier drags the joint fit towards itself, so the largest
     residual can sit on a good view. All V candidates of all n points are solved at once.
@@ -165,12 +155,53 @@ def _view_to_drop(
     V, n = inliers.shape
     X = _solve_normal(loo, enough)  # (candidate, n, 3)
     keep = inliers[None] & ~np.eye(V, dtype=bool)[:, :, None]  # (candidate, V, n)
-    e = _pinhole_error(P, X, uv)  # (candidate, V, n)
-    e = np.where(keep, np.where(np.isnan(e), np.inf, e), -np.inf)
+    # every candidate's points in every view in one product: columns candidate-major
+    e = _projection_error(P, X.reshape(V * n, 3), np.tile(u, V), np.tile(v, V)).reshape(V, V, n).transpose(1, 0, 2)
+    e = np.where(keep, np.where(np.isnan(e), np.inf, e), -np.inf)  # (candidate, V, n)
     score = np.where(inliers, e.max(axis=1), np.inf)  # (candidate, n) worst remaining residual
     view = np.argmin(score, axis=0)
     cols = np.arange(n)
     return view, X[view, cols], e[view, :, cols].T
+
+
+def _coefficients(c: _DltConstants, u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """constants, undistorted u, v (V, N) px (0 where unused), weights w (V, N) (0 where unused)
+    -> (V, 5, N) per-view coefficients of the basis: each view's share of A^T A is basis[v] @ coef[v].
+
+    The same expansion as _normal_terms, on contiguous per-coordinate rows (the (V, N, 2) layout
+    makes every elementwise op strided, which costs more than the arithmetic at these sizes).
+    """
+    au = u - c.centre[:, 0]
+    av = v - c.centre[:, 1]
+    w2 = w * w
+    s2u = w2 / (au * au * c.n33[:, 0] - 2 * au * c.n3k[:, 0] + c.nkk[:, 0])
+    s2v = w2 / (av * av * c.n33[:, 0] - 2 * av * c.n3k[:, 1] + c.nkk[:, 1])
+    coef = np.empty((u.shape[0], 5, u.shape[1]))
+    su, sv = s2u * au, s2v * av
+    coef[:, 0] = su * au + sv * av
+    np.negative(su, out=coef[:, 1])
+    np.negative(sv, out=coef[:, 2])
+    coef[:, 3] = s2u
+    coef[:, 4] = s2v
+    return coef
+
+
+def _projection_error(P: np.ndarray, X: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """P (V, 3, 4), X (N, 3), undistorted u, v (V, N) -> (V, N) px; inf behind a camera or for NaN X.
+
+    One small product per view ((3, 3) @ (3, N)): a single (3V, 3) @ (3, N) GEMM is no faster and,
+    past OpenBLAS's size threshold, wakes its worker threads, whose spinning then slows everything
+    else on a 2-core machine.
+    """
+    x = np.matmul(P[:, :, :3], X.T) + P[:, :, 3:]  # (V, 3, N)
+    z = x[:, 2]
+    front = z > 1e-9  # False for NaN X
+    inv_z = np.divide(1.0, z, out=np.zeros_like(z), where=front)
+    du = x[:, 0] * inv_z - u
+    dv = x[:, 1] * inv_z - v
+    e = np.sqrt(du * du + dv * dv)
+    e[~front] = np.inf
+    return e
 
 
 def triangulate(
@@ -195,39 +226,58 @@ def triangulate(
     if kp.ndim != 3 or kp.shape[0] != len(rig) or kp.shape[2] != 3:
         raise ValueError(f"triangulate: keypoints2d must be (V={len(rig)}, N, 3), got {kp.shape}")
     V, N, _ = kp.shape
-    conf = np.nan_to_num(kp[..., 2], nan=0.0)
-    inliers = (conf > min_confidence) & np.isfinite(kp[..., :2]).all(-1)
-    # only observations in use are undistorted: placeholders (e.g. zeros for an unseen view, an
-    # image corner) can keep Newton's method iterating to its limit for every point
-    uv = rig.undistort_points(np.where(inliers[..., None], kp[..., :2], np.nan))
+    u, v = kp[..., 0], kp[..., 1]
+    inliers = (kp[..., 2] > min_confidence) & np.isfinite(u) & np.isfinite(v)  # False for NaN confidence
+    conf = np.where(inliers, kp[..., 2], 0.0)
+    if rig._stacked.distorted.any():
+        # only observations in use are undistorted: placeholders (e.g. zeros for an unseen view, an
+        # image corner) can keep Newton's method iterating to its limit for every point
+        uv = rig.undistort_points(np.where(inliers[..., None], kp[..., :2], np.nan))
+        u, v = uv[..., 0], uv[..., 1]
+        weighted = inliers & (conf > 0) & np.isfinite(u) & np.isfinite(v)
+    else:
+        weighted = inliers & (conf > 0)
+    u = np.where(weighted, u, 0.0)  # unused observations contribute nothing (weight 0) and stay finite
+    v = np.where(weighted, v, 0.0)
     P = rig._stacked.P
-    terms = _normal_terms(_rig_dlt_constants(rig), uv, np.where(inliers, conf, 0.0))  # (V, 10, N), zeroed as views are dropped
-    weighted = inliers & (conf > 0) & np.isfinite(uv).all(-1)
+    consts = _rig_dlt_constants(rig)
+    coef = _coefficients(consts, u, v, np.where(weighted, conf, 0.0))  # (V, 5, N)
     count = inliers.sum(0)
 
     points = np.full((N, 3), np.nan)
     errors = np.full((V, N), -np.inf)  # undistorted px of each point's last solve, -inf in views not used
     active = np.flatnonzero(count >= min_views)
     if active.size:
-        X = _solve_normal(terms[:, :, active].sum(0), weighted[:, active].sum(0) >= 2)
-        e = np.where(inliers[:, active], _pinhole_error(P, X, uv[:, active]), -np.inf)
-    not_self = 1.0 - np.eye(V)
-    for _ in range(V - min_views + 1):
-        if active.size == 0:
-            break
+        # per-view products summed (not one (10, 5V) @ (5V, N) GEMM: see _projection_error on threads)
+        sub = active.size < N
+        c_act = coef[:, :, active] if sub else coef
+        X = _solve_normal(np.matmul(consts.basis, c_act).sum(0), weighted[:, active].sum(0) >= 2 if sub else weighted.sum(0) >= 2)
+        uu, vv, inl = (u[:, active], v[:, active], inliers[:, active]) if sub else (u, v, inliers)
+        e = np.where(inl, _projection_error(P, X, uu, vv), -np.inf)
         points[active] = X
         errors[:, active] = e
+        # the outlier passes run only on the points whose worst view is off (most points are clean)
         drop = (e.max(axis=0) > outlier_px) & (count[active] > min_views)
-        if not drop.any():
-            break
-        active = active[drop]
-        w_act = weighted[:, active]
-        loo = np.matmul(not_self, terms[:, :, active].transpose(1, 0, 2))  # (10, candidate, n): the other views' sum
-        view, X, e = _view_to_drop(P, uv[:, active], inliers[:, active], loo, w_act.sum(0) - w_act >= 2)
-        inliers[view, active] = False
-        weighted[view, active] = False
-        terms[view, :, active] = 0.0
-        count[active] -= 1
+        if drop.any():
+            active = active[drop]
+            uu, vv = u[:, active], v[:, active]
+            terms = np.matmul(consts.basis, coef[:, :, active])  # (V, 10, n) per-view shares
+            not_self = 1.0 - np.eye(V)
+            for _ in range(V - min_views):
+                w_act = weighted[:, active]
+                loo = np.matmul(not_self, terms.transpose(1, 0, 2))  # (10, candidate, n): the other views' sum
+                view, X, e = _view_to_drop(P, uu, vv, inliers[:, active], loo, w_act.sum(0) - w_act >= 2)
+                inliers[view, active] = False
+                weighted[view, active] = False
+                cols = np.arange(active.size)
+                terms[view, :, cols] = 0.0
+                count[active] -= 1
+                points[active] = X
+                errors[:, active] = e
+                drop = (e.max(axis=0) > outlier_px) & (count[active] > min_views)
+                if not drop.any():
+                    break
+                active, uu, vv, terms = active[drop], uu[:, drop], vv[:, drop], terms[:, :, drop]
 
     ok = (count >= min_views) & np.isfinite(points).all(1)
     points[~ok] = np.nan

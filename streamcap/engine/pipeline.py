@@ -1,4 +1,4 @@
-"""The asyncio pipeline: source -> [ingress queue] -> track -> fit -> publish -> sinks.
+"""The asyncio pipeline: source -> [ingress queue] -> associate/track -> fit -> publish -> sinks.
 
 Each compute stage runs in its own single-thread executor, so its state (tracker, fitter warm
 starts, open files) is touched by one thread, frames stay in order, and the event loop — source
@@ -11,6 +11,11 @@ Policies:
 - ``live``: nothing upstream ever waits; when a stage's queue is full the oldest pending frame is
   dropped and counted ("live_queue_full" at the ingress, "live_queue_full:<stage>" further in),
   so the engine never falls behind real time by more than one frame per queue slot.
+
+Association and tracking share one worker (the update of frame t must precede the association of
+frame t+1); with a tracker that exposes both halves (`associate(frame)`, `update(frame,
+association)`, as `streamcap.tracking.Tracker` does) they are timed as the "associate" and "track"
+stages, otherwise `step(frame)` is timed as "track".
 
 Every frame carries its `FrameTiming`; the publish stage encodes the frame once and hands the
 same messages to every sink (what a Zenoh subscriber receives is what the MCAP log holds).
@@ -217,7 +222,8 @@ class Pipeline:
             start = now_ns()
             result.timing.queue_ms[name] = (start - enqueued_ns) / 1e6
             await loop.run_in_executor(executor, fn, result)
-            result.timing.stage_ms[name] = (now_ns() - start) / 1e6
+            # a stage body that timed itself (track split into associate + track) keeps its numbers
+            result.timing.stage_ms.setdefault(name, (now_ns() - start) / 1e6)
             if q_out is not None:
                 result.timing.queue_depth[next_name] = q_out.qsize()
                 await q_out.put((result, now_ns()))
@@ -231,7 +237,16 @@ class Pipeline:
     # -- stage bodies (each runs in its own worker thread) --------------------------------------
 
     def _track(self, result: FrameResult) -> None:
-        out = self.tracker.step(result.frame)
+        frame, tracker = result.frame, self.tracker
+        if callable(getattr(tracker, "associate", None)) and callable(getattr(tracker, "update", None)):
+            start = now_ns()
+            association = tracker.associate(frame)
+            mid = now_ns()
+            out = tracker.update(frame, association)
+            result.timing.stage_ms["associate"] = (mid - start) / 1e6
+            result.timing.stage_ms["track"] = (now_ns() - mid) / 1e6
+        else:
+            out = tracker.step(frame)
         result.tracked = list(getattr(out, "people", out))  # a tracker FrameResult or a plain list
 
     def _fit(self, result: FrameResult) -> None:

@@ -1,6 +1,6 @@
 """The engine's stage interfaces: what flows between stages and what a fitter must provide.
 
-A frame moves through  sync -> associate/track -> fit -> publish.  The tracker (association +
+A frame moves through  sync -> associate -> track -> fit -> publish.  The tracker (association +
 tracking, `streamcap.tracking.Tracker`) turns a `MultiViewFrame` into tracked people; a `Fitter`
 turns those into `PersonFit`s (one body per tracked person). Until a real fitter is configured,
 `TriangulatedPassThrough` publishes the tracker's triangulated keypoints with status
@@ -82,7 +82,9 @@ class FrameResult:
 
 
 class Tracker(Protocol):
-    """Association + tracking (`streamcap.tracking.Tracker` satisfies it)."""
+    """Association + tracking (`streamcap.tracking.Tracker` satisfies it). A tracker may also offer
+    the two halves of `step`, `associate(frame) -> association` and `update(frame, association) ->
+    people`; the pipeline then reports them as the "associate" and "track" stages."""
 
     def step(self, frame: MultiViewFrame) -> list[Any]: ...
 

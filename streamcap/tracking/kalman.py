@@ -57,6 +57,11 @@ class RootFilter:
         return self.kf.x[3:, 0].copy()
 
     @property
+    def covariance(self) -> np.ndarray:
+        """(6, 6) state covariance."""
+        return self.kf.P.copy()
+
+    @property
     def position_std(self) -> float:
         """sqrt of the mean positional variance, m."""
         return float(np.sqrt(np.trace(self.kf.P[:3, :3]) / 3))
@@ -98,19 +103,17 @@ class JointFilter:
         -> (N,) bool, the joints observed (and so updated)."""
         obs = np.isfinite(points[:, 0]) & (confidence > 0)
         upd = obs & self.valid
-        # only the rows that change are touched: a slice when all are (no gather/scatter), else their indices
-        i = slice(None) if upd.all() else np.flatnonzero(upd)
-        if isinstance(i, slice) or i.size:
-            p_pp, p_pv = self.p_pp[i], self.p_pv[i]
-            s = p_pp + self.meas_std**2 / np.maximum(confidence[i], 1e-3)
-            k_p = p_pp / s
-            k_v = p_pv / s
-            innov = points[i] - self.position[i]
-            self.position[i] += k_p[:, None] * innov
-            self.velocity[i] += k_v[:, None] * innov
-            self.p_vv[i] -= k_v * p_pv
-            self.p_pp[i] = (1 - k_p) * p_pp
-            self.p_pv[i] = (1 - k_p) * p_pv
+        # masked rather than gathered: a gain of exactly 0 leaves the other rows bit-for-bit unchanged,
+        # and whole-array ops beat index gathers/scatters at these sizes
+        s = self.p_pp + self.meas_std**2 / np.maximum(confidence, 1e-3)
+        k_p = np.where(upd, self.p_pp / s, 0.0)
+        k_v = np.where(upd, self.p_pv / s, 0.0)
+        innov = np.where(upd[:, None], points - self.position, 0.0)
+        self.position += k_p[:, None] * innov
+        self.velocity += k_v[:, None] * innov
+        self.p_vv -= k_v * self.p_pv
+        self.p_pv *= 1 - k_p
+        self.p_pp *= 1 - k_p
         new = np.flatnonzero(obs & ~self.valid)
         if new.size:
             self.position[new] = points[new]
@@ -120,6 +123,50 @@ class JointFilter:
             self.p_vv[new] = self.init_vel_std**2
         self.valid |= obs
         return obs
+
+    @staticmethod
+    def _stacked(filters: list[JointFilter]) -> JointFilter:
+        """The filters' states as one filter of B * N joints (copies; `_unstack` hands rows back)."""
+        first = filters[0]
+        if any((f.meas_std, f.accel_std, f.init_vel_std) != (first.meas_std, first.accel_std, first.init_vel_std) for f in filters):
+            raise ValueError("JointFilter: filters updated together must share meas_std, accel_std and init_vel_std")
+        bank = JointFilter(0, first.meas_std, first.accel_std, first.init_vel_std)
+        for name in ("position", "velocity", "p_pp", "p_pv", "p_vv", "valid"):
+            setattr(bank, name, np.concatenate([getattr(f, name) for f in filters]))
+        return bank
+
+    def _unstack(self, filters: list[JointFilter]) -> None:
+        """Give each filter its rows of this bank back (views of the bank's arrays, disjoint per filter)."""
+        B = len(filters)
+        for name in ("position", "velocity", "p_pp", "p_pv", "p_vv", "valid"):
+            rows = getattr(self, name).reshape((B, -1) + getattr(self, name).shape[1:])
+            for f, r in zip(filters, rows):
+                setattr(f, name, r)
+
+    @staticmethod
+    def predict_many(filters: list[JointFilter], dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Predict B filters of N joints each at once (the same numbers as each one's predict)
+        -> (position (B, N, 3), valid (B, N)) after the prediction."""
+        if len(filters) == 1:  # nothing to batch: skip the copies
+            filters[0].predict(dt)
+            return filters[0].position[None], filters[0].valid[None]
+        bank = JointFilter._stacked(filters)
+        bank.predict(dt)
+        bank._unstack(filters)
+        B = len(filters)
+        return bank.position.reshape(B, -1, 3), bank.valid.reshape(B, -1)
+
+    @staticmethod
+    def update_many(filters: list[JointFilter], points: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+        """Update B filters of N joints each at once: points (B, N, 3), confidence (B, N) ->
+        (B, N) observed, the same numbers as each filter's update (one pass instead of B, whose
+        per-call numpy overhead dominated with several people)."""
+        if len(filters) == 1:  # nothing to batch: skip the copies
+            return filters[0].update(points[0], confidence[0])[None]
+        bank = JointFilter._stacked(filters)
+        obs = bank.update(points.reshape(-1, 3), confidence.reshape(-1))
+        bank._unstack(filters)
+        return obs.reshape(len(filters), -1)
 
     def predicted(self, dt: float) -> np.ndarray:
         """(N, 3) positions dt seconds ahead without changing the state."""

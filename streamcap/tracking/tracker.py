@@ -1,6 +1,7 @@
 """Online multi-person tracker: association, robust triangulation and per-person state per frame.
 
-`Tracker(rig, config).step(frame) -> FrameResult`. Lifecycle (thresholds in TrackerConfig, see
+`Tracker(rig, config).step(frame) -> FrameResult`, or in two stages (the engine times them apart):
+`association = tracker.associate(frame)` then `tracker.update(frame, association) -> FrameResult`. Lifecycle (thresholds in TrackerConfig, see
 docs/TRACKING.md):
 
 - tentative: born from a cross-view group of >= `min_views` views whose triangulated skeleton has
@@ -25,7 +26,7 @@ from scipy.optimize import linear_sum_assignment
 
 from streamcap.association.affinity import detection_scale
 from streamcap.association.appearance import DescriptorExtractor, PartColorHistogram
-from streamcap.association.associator import AssociationConfig, Associator, TrackPrediction
+from streamcap.association.associator import Association, AssociationConfig, Associator, TrackPrediction
 from streamcap.cameras.camera import Rig
 from streamcap.cameras.triangulation import triangulate
 from streamcap.frames import MultiViewFrame
@@ -150,16 +151,25 @@ def bone_lengths(points: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("...k,...k->...", delta, delta))
 
 
-def root_position(points: np.ndarray) -> np.ndarray | None:
-    """points (135, 3) m, NaN missing -> (3,) root: mean of the valid hip/torso joints, else of all valid body joints."""
+def root_positions(points: np.ndarray) -> np.ndarray:
+    """points (B, 135 or 25, 3) m, NaN missing -> (B, 3) roots: mean of the valid hip/torso joints,
+    else of all valid body joints; NaN where no body joint is valid."""
+    out = np.full((points.shape[0], 3), np.nan)
     for idx in (_ROOT_JOINTS, BODY_JOINTS):
-        p = points[idx]
+        p = points[:, idx]
         ok = np.isfinite(p).all(-1)
-        n = np.count_nonzero(ok)
-        if n:
-            # sum over the valid rows (adding exact zeros elsewhere) / count: the mean without a boolean gather
-            return np.where(ok[:, None], p, 0.0).sum(0) / n
-    return None
+        n = ok.sum(-1)
+        # sum over the valid rows (adding exact zeros elsewhere) / count: the mean without a boolean gather
+        mean = np.where(ok[..., None], p, 0.0).sum(1) / np.maximum(n, 1)[:, None]
+        take = (n > 0) & np.isnan(out[:, 0])
+        out[take] = mean[take]
+    return out
+
+
+def root_position(points: np.ndarray) -> np.ndarray | None:
+    """points (135, 3) m, NaN missing -> (3,) root (see root_positions), None when no body joint is valid."""
+    root = root_positions(points[None])[0]
+    return None if np.isnan(root[0]) else root
 
 
 class _Track:
@@ -181,40 +191,61 @@ class _Track:
         self.joint_seen = np.where(keypoints3d[:, 3] > 0, t, -np.inf)
         self.last_root = root_position(keypoints3d[:, :3])
 
-    def predict(self, dt: float) -> None:
-        self.joints.predict(dt)
-        self.root.predict(dt)
-        conf = np.where(self.joints.valid, np.maximum(self.last[:, 3], 0.05), 0.0)
-        self.predicted = np.concatenate([self.joints.position, conf[:, None]], axis=1)
-
-    def update(self, keypoints3d: np.ndarray, appearance: np.ndarray | None, t: float, config: TrackerConfig) -> None:
-        seen = self.joints.update(keypoints3d[:, :3], keypoints3d[:, 3])
-        root = root_position(keypoints3d[:, :3])
-        if root is not None:
-            self.root.update(root)
-            self.last_root = root
-        b = bone_lengths(keypoints3d[:, :3])
-        known = np.isfinite(self.bones)
-        self.bones = np.where(
-            known & np.isfinite(b), config.bone_momentum * self.bones + (1 - config.bone_momentum) * b, np.where(known, self.bones, b)
-        )
+    def update_appearance(self, appearance: np.ndarray | None, config: TrackerConfig) -> None:
         if appearance is not None:
             if self.appearance is None:
                 self.appearance = appearance
             else:
                 self.appearance = _blend_descriptors(self.appearance, appearance, config.appearance_momentum)
-        # joints missed this frame but seen moments ago keep their prediction, at reduced confidence
-        self.joint_seen[seen] = t
-        self.last = keypoints3d.copy()
-        missed = ~seen & self.joints.valid
-        if missed.any():  # usually nothing is missed: skip the masking
-            fill = missed & (t - self.joint_seen <= config.fill_missing_s + 1e-9)
-            self.last[fill, :3] = self.predicted[fill, :3]
-            self.last[fill, 3] = self.predicted[fill, 3] * config.fill_confidence
-        self.last_seen = t
-        self.hits += 1
-        if self.status == LOST or self.hits >= config.confirm_hits:
-            self.status = CONFIRMED
+
+
+def _predict_tracks(tracks: list[_Track], dt: float) -> None:
+    """Advance every track's filters by dt and set its predicted keypoints3d (all people at once)."""
+    if not tracks:
+        return
+    position, valid = JointFilter.predict_many([tr.joints for tr in tracks], dt)
+    last_conf = np.stack([tr.last[:, 3] for tr in tracks])
+    predicted = np.concatenate([position, np.where(valid, np.maximum(last_conf, 0.05), 0.0)[..., None]], axis=-1)
+    for tr, pred in zip(tracks, predicted):
+        tr.root.predict(dt)
+        tr.predicted = pred
+
+
+def _update_tracks(tracks: list[_Track], keypoints3d: list[np.ndarray], appearance: list[np.ndarray | None], t: float,
+                   config: TrackerConfig) -> None:
+    """Apply this frame's observations keypoints3d (135, 4) per track (all people at once): joint and
+    root filters, bone-length and appearance models, the missing-joint fill, lifecycle counters."""
+    if not tracks:
+        return
+    points = np.stack(keypoints3d)  # (B, 135, 4), also the tracks' new `last` (rows are disjoint views)
+    xyz = points[..., :3]
+    seen = JointFilter.update_many([tr.joints for tr in tracks], xyz, points[..., 3])
+    roots = root_positions(xyz)
+    new = bone_lengths(xyz)
+    old = np.stack([tr.bones for tr in tracks])
+    known = np.isfinite(old)
+    bones = np.where(known & np.isfinite(new), config.bone_momentum * old + (1 - config.bone_momentum) * new, np.where(known, old, new))
+    joint_seen = np.stack([tr.joint_seen for tr in tracks])
+    joint_seen[seen] = t
+    # joints missed this frame but seen moments ago keep their prediction, at reduced confidence
+    missed = ~seen & np.stack([tr.joints.valid for tr in tracks])
+    if missed.any():  # usually nothing is missed: skip the masking
+        fill = missed & (t - joint_seen <= config.fill_missing_s + 1e-9)
+        predicted = np.stack([tr.predicted for tr in tracks])
+        points[fill, :3] = predicted[fill, :3]
+        points[fill, 3] = predicted[fill, 3] * config.fill_confidence
+    for b, tr in enumerate(tracks):
+        if not np.isnan(roots[b, 0]):
+            tr.root.update(roots[b])
+            tr.last_root = roots[b]
+        tr.bones = bones[b]
+        tr.update_appearance(appearance[b], config)
+        tr.joint_seen = joint_seen[b]
+        tr.last = points[b]
+        tr.last_seen = t
+        tr.hits += 1
+        if tr.status == LOST or tr.hits >= config.confirm_hits:
+            tr.status = CONFIRMED
 
 
 def _blend_descriptors(model: np.ndarray, new: np.ndarray, momentum: float) -> np.ndarray:
@@ -225,7 +256,8 @@ def _blend_descriptors(model: np.ndarray, new: np.ndarray, momentum: float) -> n
 
 
 class Tracker:
-    """Tracker(rig, config, extractor).step(frame) -> FrameResult; see the module docstring."""
+    """Tracker(rig, config, extractor).step(frame) -> FrameResult (= update(frame, associate(frame)));
+    see the module docstring."""
 
     def __init__(self, rig: Rig, config: TrackerConfig | None = None, extractor: DescriptorExtractor | None = PartColorHistogram()):
         self.rig = rig
@@ -235,24 +267,46 @@ class Tracker:
         self.tracks: list[_Track] = []
         self._next_id = 0
         self._time: float | None = None
+        self._pending: tuple[int, Association, list[_Track]] | None = None  # associate() awaiting update()
 
     def reset(self) -> None:
         self.tracks = []
         self._next_id = 0
         self._time = None
+        self._pending = None
 
     def step(self, frame: MultiViewFrame) -> FrameResult:
+        """Associate then update: `update(frame, associate(frame))`."""
+        return self.update(frame, self.associate(frame))
+
+    def associate(self, frame: MultiViewFrame) -> Association:
+        """First half of a step: advance every track to the frame's time and associate the frame's
+        detections with the predictions (`Associator.associate`). Must be followed by
+        `update(frame, association)` before the next frame's `associate`."""
+        if self._pending is not None:
+            raise RuntimeError(f"Tracker.associate: frame {self._pending[0]}'s association was never passed to update()")
         c = self.config
         t = frame.timestamp_ns * 1e-9
         dt = c.default_dt if self._time is None or t <= self._time else t - self._time
         if self._time is not None and t <= self._time:
             t = self._time + dt
         self._time = t
-        for tr in self.tracks:
-            tr.predict(dt)
-
+        _predict_tracks(self.tracks, dt)
         active = [tr for tr in self.tracks if tr.status != LOST or t - tr.last_seen <= c.coast_s + 1e-9]
         assoc = self.associator.associate(frame, [TrackPrediction(tr.predicted, tr.appearance) for tr in active])
+        self._pending = (frame.index, assoc, active)
+        return assoc
+
+    def update(self, frame: MultiViewFrame, association: Association) -> FrameResult:
+        """Second half of a step: triangulate the associated people, update their state and
+        lifecycle, start or re-identify new ones -> FrameResult. association: what `associate(frame)`
+        returned for this same frame."""
+        if self._pending is None or self._pending[1] is not association or self._pending[0] != frame.index:
+            raise RuntimeError(f"Tracker.update: frame {frame.index} was not associated by this tracker's associate() just before")
+        _, assoc, active = self._pending
+        self._pending = None
+        c = self.config
+        t = self._time
 
         # triangulate every multi-view track and group in one batch
         owners = [dict(d) for d in assoc.tracks] + [dict(g) for g in assoc.groups]
@@ -260,11 +314,14 @@ class Tracker:
         unassigned = list(assoc.unassigned) + removed
         observed: set[int] = set()
         track_views: dict[int, dict[int, int]] = {}
+        seen_k = []
         for k, tr in enumerate(active):
             track_views[tr.id] = owners[k]
             if points[k] is not None:
-                tr.update(points[k], self._mean_descriptor(owners[k], assoc.descriptors), t, c)
+                seen_k.append(k)
                 observed.add(tr.id)
+        _update_tracks([active[k] for k in seen_k], [points[k] for k in seen_k],
+                       [self._mean_descriptor(owners[k], assoc.descriptors) for k in seen_k], t, c)
         # new groups: re-identify lost tracks first, else start tentative tracks
         births = []
         for g in range(len(assoc.groups)):
@@ -287,7 +344,7 @@ class Tracker:
                 if t - tr.last_seen > c.coast_s:  # the old motion state is stale after a long absence
                     tr.joints = JointFilter(NUM_KEYPOINTS)
                     tr.root = RootFilter(root_position(points[k][:, :3]))
-                tr.update(points[k], desc, t, c)
+                _update_tracks([tr], [points[k]], [desc], t, c)
             else:
                 tr = _Track(self._next_id, points[k], desc, t)
                 self._next_id += 1
@@ -326,7 +383,7 @@ class Tracker:
                     appearance=None if tr.appearance is None else tr.appearance.copy(),
                     root_position=tr.root.position,
                     root_velocity=tr.root.velocity,
-                    root_covariance=tr.root.kf.P.copy(),
+                    root_covariance=tr.root.covariance,
                     age_s=t - tr.born,
                     lost_s=t - tr.last_seen,
                 )
@@ -350,11 +407,11 @@ class Tracker:
         for _ in range(V):  # each pass may remove one view per person
             if not todo:
                 break
-            kp = np.zeros((V, len(todo), NUM_KEYPOINTS, 3))
+            kp4 = np.zeros((V, len(todo), NUM_KEYPOINTS, 3))
             for n, p in enumerate(todo):
                 for v, i in owners[p].items():
-                    kp[v, n] = frame.views[names[v]][i].keypoints
-            kp4 = np.nan_to_num(kp, copy=False)
+                    kp4[v, n] = frame.views[names[v]][i].keypoints
+            np.copyto(kp4, 0.0, where=np.isnan(kp4))  # NaN -> 0 (unseen); nan_to_num's generality costs 6x more
             kp = kp4.reshape(V, -1, 3)
             # only joints seen by enough views are worth solving (hands and face are often absent)
             cols = np.flatnonzero((kp[..., 2] > c.min_confidence).sum(0) >= c.min_views)
