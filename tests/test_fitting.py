@@ -101,9 +101,11 @@ def test_shape_smoothness_and_prior_terms_hand_computed():
     assert float(d[0]) == pytest.approx(0.25 * 40)
 
 
-def test_projection_matches_rig_and_its_jacobian():
-    rig = make_rig(4, distortion=0.05, seed=2)
+@pytest.mark.parametrize("distortion", [0.05, 0.0])  # 0: the pinhole fast path
+def test_projection_matches_rig_and_its_jacobian(distortion):
+    rig = make_rig(4, distortion=distortion, seed=2)
     rt = RigTensors.from_rig(rig)
+    assert rt.distorted == (distortion != 0)
     X = torch.tensor(np.random.default_rng(0).normal([0, 0, 1], 0.4, (1, 20, 3)), dtype=D)
     uv, valid, jac = project(X, rt, with_jacobian=True)
     assert valid.all()
@@ -156,6 +158,7 @@ def test_gauss_newton_gradient_is_the_energy_gradient(kin, model, capture):
                       betas_ref=p0.coeffs[:, :10] - 0.2, pose_ref=ref.pose + 0.01, transl_ref=ref.transl, smooth_pose=0.1,
                       smooth_transl=1.0, capsules=caps, collision_weight=100.0, self_collision=True)
     obstacles = torch.cat([pose_capsules(c, *_fk(kin, p0, b)) for b, c in enumerate(caps)]).detach()
+    solve_lm(prob, p0, iterations=1)  # the LM path (inference mode) first: autograd must still work after it
     ev, A, grad = gauss_newton_system(prob, p0, obstacles=obstacles)
     assert float(ev.terms["collision"].sum()) > 0, "the test must exercise the collision term"
     x = p0.vector().clone().requires_grad_(True)
@@ -221,6 +224,26 @@ def test_warm_start_converges_in_fewer_iterations_than_cold(model, kin, capture)
     assert bool(info_w.converged[0])
     assert int(info_w.iterations[0]) < int(info_c.iterations[0])
     assert float(info_w.energy[0]) <= float(info_c.energy[0]) * 1.01
+
+
+def test_pose_rate_brings_the_prediction_closer_to_the_next_fit(model, kin, capture):
+    """The warm start carries the track's pose rate: it lands closer to the frame's solution."""
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig(pose_velocity=1.0))
+    errors = {1.0: [], 0.0: []}
+    for f in range(30, 40):
+        preds = {}
+        for rate in errors:
+            fitter.config.pose_velocity = rate
+            for pid, tr in fitter.tracks.items():
+                pred = fitter._predict(tr, None, capture.frames[f].timestamp_ns * 1e-9)
+                preds[rate, pid] = kin.forward(pred.pose, pred.transl, pred.coeffs).joints[0, :22].numpy()
+        fitter.config.pose_velocity = 1.0
+        for r in fitter.fit_frame(_observations(capture, f), capture.frames[f].timestamp_ns):
+            if f >= 32:  # the track has a pose rate
+                for rate in errors:
+                    errors[rate].append(np.linalg.norm(preds[rate, r.track_id] - r.joints3d[:22], axis=1).mean())
+    with_rate, without = np.mean(errors[1.0]), np.mean(errors[0.0])
+    assert with_rate < 0.8 * without, (with_rate, without)
 
 
 def test_temporal_shape_term_reduces_frame_to_frame_shape_change(model):

@@ -22,21 +22,28 @@ scorer); `--pose2sim` fits the Pose2Sim demo subject and reports reprojection er
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-import time
-from pathlib import Path
+import os
 
-import numpy as np
-import torch
+# One BLAS thread: on this 2-core machine OpenBLAS's idle worker threads (woken by numpy in the
+# triangulation between fits) spin on the core the fitter needs and double its time per frame.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from streamcap.body import load_model
-from streamcap.body.collision import build_capsules, capsule_penetration, mesh_penetration, pose_capsules
-from streamcap.cameras.triangulation import triangulate
-from streamcap.fitting import FitterConfig, MultiPersonFitter, PersonObservation
-from streamcap.keypoints import wholebody135 as wb
-from streamcap.studio import render_scene
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from streamcap.body import load_model  # noqa: E402
+from streamcap.body.collision import build_capsules, capsule_penetration, mesh_penetration, pose_capsules  # noqa: E402
+from streamcap.cameras.triangulation import triangulate  # noqa: E402
+from streamcap.fitting import FitterConfig, MultiPersonFitter, PersonObservation  # noqa: E402
+from streamcap.keypoints import wholebody135 as wb  # noqa: E402
+from streamcap.studio import render_scene  # noqa: E402
 
 PARTS = {"body": wb.BODY, "hands": slice(wb.LEFT_HAND.start, wb.RIGHT_HAND.stop), "face": wb.FACE}
 BONES = [(1, 8), (2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (13, 14), (2, 5), (9, 12)]
@@ -297,6 +304,8 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=FitterConfig.iterations, help="streaming LM iterations per frame")
     ap.add_argument("--smooth", type=float, nargs=2, default=(FitterConfig.smooth_pose, FitterConfig.smooth_transl),
                     metavar=("POSE", "TRANSL"), help="streaming pose smoothness weights")
+    ap.add_argument("--pose-velocity", type=float, default=FitterConfig.pose_velocity,
+                    help="streaming: fraction of the pose rate carried into the prediction")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     model = load_model(args.model, num_betas=10, num_expression=10)
@@ -311,7 +320,8 @@ def main(argv=None) -> int:
     rows = []
     for scene, p, v in cases:
         row = {"scene": scene, "people": p, "views": v}
-        cfg = {"iterations": args.iterations, "smooth_pose": args.smooth[0], "smooth_transl": args.smooth[1]}
+        cfg = {"iterations": args.iterations, "smooth_pose": args.smooth[0], "smooth_transl": args.smooth[1],
+               "pose_velocity": args.pose_velocity}
         row["streaming"] = run_case(model, scene, p, v, frames, 0, "streaming", mesh_frames=2 if p >= 2 else 0, config=cfg,
                                     compare_frames=0 if args.no_paper else args.paper_frames)
         if not args.no_paper:

@@ -127,16 +127,31 @@ def pose_capsules_batch(capsules: list[Capsules], rot_world: torch.Tensor, joint
     return torch.einsum("bnij,bnej->bnei", rot_world[:, joint], ends) + joints[:, joint, None]
 
 
+_ONES: dict[tuple, torch.Tensor] = {}
+
+
+def _dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """(..., 3) x (..., 3) -> (...) dot products; a product with a ones vector, which is several
+    times faster than .sum(-1) over a length-3 last axis on CPU."""
+    w = u * v
+    key = (w.dtype, w.device)
+    ones = _ONES.get(key)
+    if ones is None:
+        with torch.inference_mode(False):  # a plain tensor: autograd may save it later
+            ones = _ONES[key] = torch.ones(3, dtype=w.dtype, device=w.device)
+    return w @ ones
+
+
 def segment_distance(a0: torch.Tensor, a1: torch.Tensor, b0: torch.Tensor, b1: torch.Tensor):
     """Closest points of segments a0-a1 and b0-b1, (..., 3) each (broadcast) -> (distance (...),
     s (...), t (...)) with the closest points a0 + s (a1 - a0), b0 + t (b1 - b0), s, t in [0, 1]
     (Ericson, Real-Time Collision Detection, 5.1.9; degenerate segments handled)."""
     d1, d2, r = a1 - a0, b1 - b0, a0 - b0
-    a = (d1 * d1).sum(-1)
-    e = (d2 * d2).sum(-1)
-    f = (d2 * r).sum(-1)
-    c = (d1 * r).sum(-1)
-    b = (d1 * d2).sum(-1)
+    a = _dot(d1, d1)
+    e = _dot(d2, d2)
+    f = _dot(d2, r)
+    c = _dot(d1, r)
+    b = _dot(d1, d2)
     eps = 1e-12
     denom = a * e - b * b
     # (nearly) parallel axes: start from s = 0; a relative threshold keeps s from cancellation noise
@@ -154,7 +169,7 @@ def segment_distance(a0: torch.Tensor, a1: torch.Tensor, b0: torch.Tensor, b1: t
     p = a0 + s[..., None] * d1
     q = b0 + t[..., None] * d2
     diff = p - q
-    dist = torch.sqrt((diff * diff).sum(-1) + 1e-18)
+    dist = torch.sqrt(_dot(diff, diff) + 1e-18)
     return dist, s, t
 
 
@@ -174,6 +189,9 @@ def pairwise_penetration(ends: torch.Tensor, capsules: list[Capsules], obstacles
     capsule j (b == a: a's own non-neighbouring pairs, zero unless self_collision) and the closest
     points' parameters along i and j."""
     B, N = ends.shape[:2]
+    if B == 1 and not self_collision:  # nobody to collide with
+        zero = ends.new_zeros(1, 1, N, N)
+        return zero, zero, zero
     other = ends if obstacles is None else obstacles
     radius = torch.stack([c.radius.to(ends.dtype) for c in capsules])  # (B, N)
     d, s, t = segment_distance(ends[:, None, :, None, 0], ends[:, None, :, None, 1],

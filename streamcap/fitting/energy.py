@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from streamcap.body.priors import GaussianMixturePrior, body_pose_prior, joint_limit_penalty, l2_prior
+from streamcap.body.priors import JOINT_LIMITS, GaussianMixturePrior, body_pose_prior, joint_limit_penalty, l2_prior
 from streamcap.keypoints import wholebody135 as wb
 
 PART_BODY, PART_HANDS, PART_FACE = 0, 1, 2
@@ -24,6 +24,12 @@ assert KEYPOINT_PART.numel() == wb.NUM_KEYPOINTS
 BODY_POSE = slice(1, 22)
 HANDS = slice(25, 55)
 JAW_EYES = slice(22, 25)
+
+
+def squared_norm(x: torch.Tensor) -> torch.Tensor:
+    """(..., D) -> (...) |x|^2 over the last axis, as a product with a ones vector: several times
+    faster than .sum(-1) on CPU for the short (2, 3) axes of residuals and points."""
+    return (x * x) @ x.new_ones(x.shape[-1])
 
 
 def geman_mcclure(sq_error: torch.Tensor, sigma: float = 100.0) -> torch.Tensor:
@@ -43,7 +49,18 @@ def data_term(uv: torch.Tensor, valid: torch.Tensor, observed: torch.Tensor, key
     missing), keypoint_weight (K,) gamma -> (B,) sum_v sum_i gamma_i conf_i rho(|uv - obs|)."""
     w = observed[..., 2] * keypoint_weight * valid
     r = torch.where(valid[..., None], uv - observed[..., :2], torch.zeros_like(uv))
-    return (w * geman_mcclure((r * r).sum(-1), sigma)).flatten(1).sum(1)
+    return (w * geman_mcclure(squared_norm(r), sigma)).flatten(1).sum(1)
+
+
+_LIMITS: dict[torch.dtype, torch.Tensor] = {}
+
+
+def joint_limits(dtype: torch.dtype) -> torch.Tensor:
+    """`streamcap.body.priors.JOINT_LIMITS` (55, 3, 2) as a tensor of dtype (converted once)."""
+    if dtype not in _LIMITS:
+        with torch.inference_mode(False):  # a plain tensor: autograd may save it later
+            _LIMITS[dtype] = torch.as_tensor(JOINT_LIMITS, dtype=dtype)
+    return _LIMITS[dtype]
 
 
 @dataclass
@@ -68,7 +85,7 @@ def prior_term(pose: torch.Tensor, betas: torch.Tensor, expression: torch.Tensor
     body-pose prior, joint-limit penalty, and L2 priors on hands, jaw/eyes, shape and expression."""
     B = pose.shape[0]
     e = weights.body_pose * body_pose_prior(pose[:, BODY_POSE].reshape(B, 63), pose_prior)
-    e = e + weights.joint_limits * joint_limit_penalty(pose)
+    e = e + weights.joint_limits * joint_limit_penalty(pose, joint_limits(pose.dtype))
     e = e + weights.hands * l2_prior(pose[:, HANDS])
     e = e + weights.jaw_eyes * l2_prior(pose[:, JAW_EYES])
     e = e + weights.betas * l2_prior(betas)

@@ -7,8 +7,9 @@ person of the frame in one batch and returns a `PersonResult` per person:
 - a new track (or one lost for longer than `config.reinit_after_s`) is initialised from its
   triangulated skeleton (Procrustes for the root, then LM on the 3D keypoints with free shape),
   then refined on the 2D detections through the paper's three annealing stages;
-- a known track is warm-started from its last fit moved by the root velocity and refined by a few
-  LM iterations (streaming) or by the three L-BFGS stages (paper);
+- a known track is warm-started from its last fit moved by the root velocity (streaming: and by
+  `pose_velocity` of its per-joint pose rate) and refined by a few LM iterations (streaming) or by
+  the three L-BFGS stages (paper);
 - a person with too few observations (fewer than `min_views` views with `min_view_keypoints`
   confident body keypoints each) is PREDICTED, not fitted; a solve that diverges (non-finite,
   a body reprojection error over `rollback_px`, or a root jump over `rollback_jump_m`) is
@@ -31,7 +32,7 @@ import torch
 from streamcap.body.collision import Capsules, build_capsules
 from streamcap.body.model import BodyModel
 from streamcap.body.priors import load_pose_prior
-from streamcap.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_quaternion
+from streamcap.body.rotations import matrix_to_axis_angle, matrix_to_quaternion
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.energy import PriorWeights, part_weights
@@ -43,6 +44,8 @@ from streamcap.keypoints import wholebody135 as wb
 FITTED, PREDICTED, ROLLED_BACK = "fitted", "predicted", "rolled_back"
 # BODY_25 torso points used for the root alignment: neck, shoulders, mid hip, hips
 _TORSO = np.array([1, 2, 5, 8, 9, 12])
+_MAX_POSE_STEP = 0.5  # rad per frame and axis-angle component
+_MAX_POSE_EXTRAPOLATION_S = 0.1
 
 
 @dataclass
@@ -60,8 +63,9 @@ class FitterConfig:
     shape_mu: float = 50.0
     collision_weight: float = 100.0
     self_collision: bool = False
-    smooth_pose: float = 0.02  # streaming only (the paper has no pose smoothness term)
+    smooth_pose: float = 1.0  # streaming only (the paper has no pose smoothness term)
     smooth_transl: float = 20.0
+    pose_velocity: float = 0.5  # streaming: fraction of the track's pose rate carried into the prediction
     iterations: int = 2  # streaming: LM iterations per frame
     stage_iterations: int = 6  # streaming: LM iterations per annealing stage at a track's birth
     init3d_iterations: int = 8
@@ -110,6 +114,7 @@ class _Track:
     capsules: Capsules
     time_s: float
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    pose_rate: torch.Tensor | None = None  # (1, 55, 3) axis-angle change per second, smoothed
 
 
 class MultiPersonFitter:
@@ -131,6 +136,7 @@ class MultiPersonFitter:
             zero = torch.zeros(1, NUM_JOINTS, 3, dtype=torch.float64)
             st = self.kin.forward(zero, torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, self.num_coeffs, dtype=torch.float64))
         self.rest_keypoints = st.keypoints[0].numpy()
+        self._keypoint_valid = self.kin.keypoint_valid.numpy()
         self.rest_pelvis = st.joints[0, 0].numpy()
 
     def reset(self) -> None:
@@ -209,6 +215,9 @@ class MultiPersonFitter:
             out, n_it = self._stages(obs_all, x0, betas_ref, capsules, paper=True, shape_mu=torch.tensor(mu))
             conv = torch.ones(len(entries), dtype=torch.bool)
             it_all = [n_it] * len(entries)
+            with torch.no_grad():
+                st = self.kin.forward(out.pose, out.transl, out.coeffs)
+            posed = (st.keypoints, st.joints, st.rot_local)
         else:
             gam, _, _ = c.stages[-1]
             pose_ref = x0.pose.clone() if (c.smooth_pose or c.smooth_transl) else None
@@ -217,18 +226,23 @@ class MultiPersonFitter:
                                  pose_ref=pose_ref, transl_ref=x0.transl.clone() if pose_ref is not None else None)
             out, info = solve_lm(prob, x0, iterations=c.iterations)
             conv = info.converged
-            it_all = [i + int(n) for i, n in zip(iters, info.iterations)]
+            it_all = [i + int(n) for i, n in zip(iters, info.iterations.tolist())]
+            posed = info.posed
         solve_ms = (time.perf_counter() - t0) * 1000.0
 
+        keypoints, joints, rot_local = posed
         with torch.no_grad():
-            st = self.kin.forward(out.pose, out.transl, out.coeffs)
-            uv, valid, _ = project(st.keypoints, self.rig_t)
+            uv, valid, _ = project(keypoints, self.rig_t)
+        uv, valid = uv.numpy(), valid.numpy()
+        keypoints_np, joints_np = keypoints.numpy(), joints.numpy()
+        quats = matrix_to_quaternion(rot_local).numpy()
+        finite_all = (torch.isfinite(out.vector()).all(1).numpy() & np.isfinite(keypoints_np).all((1, 2)))
         for b, e in enumerate(entries):
             p, obs, views = e[0], e[1], e[2]
             tr = e[3] if isinstance(e[3], _Track) else None
             params_b = out.index(slice(b, b + 1))
-            quality = _reprojection(uv[b].numpy(), valid[b].numpy(), obs, c.min_confidence)
-            finite = bool(torch.isfinite(params_b.vector()).all()) and np.isfinite(st.keypoints[b].numpy()).all()
+            quality = _reprojection(uv[b], valid[b], obs, c.min_confidence)
+            finite = bool(finite_all[b])
             jump = 0.0 if pred_params[b] is None else float((params_b.transl - pred_params[b].transl).norm())
             bad = (not finite) or not (quality["reprojection_body_px"] <= c.rollback_px) or jump > c.rollback_jump_m
             if bad:
@@ -240,7 +254,7 @@ class MultiPersonFitter:
             quality.update(views_used=float(views), iterations=float(it_all[b]), converged=float(bool(conv[b])),
                            solve_ms=solve_ms / len(entries))
             results[p.track_id] = self._result(p.track_id, FITTED, params_b, quality,
-                                               (st.keypoints[b].numpy(), st.joints[b].numpy()))
+                                               (keypoints_np[b], joints_np[b], quats[b]))
         return [results[p.track_id] for p in people]
 
     # ------------------------------------------------------------------ pieces
@@ -303,7 +317,11 @@ class MultiPersonFitter:
         v = tr.velocity if root_velocity is None or not np.all(np.isfinite(root_velocity)) else np.asarray(root_velocity, dtype=np.float64)
         p = tr.params.clone()
         p.transl = p.transl + torch.as_tensor(v * dt, dtype=torch.float64)[None]
-        if not self.config.solver == "paper" and tr.shape_count >= self.config.shape_frames:
+        streaming = self.config.solver != "paper"  # the paper's frame t starts from frame t-1 as it is
+        if streaming and tr.pose_rate is not None and self.config.pose_velocity > 0:
+            # a short extrapolation only: a track predicted for long keeps its last pose
+            p.pose = p.pose + (self.config.pose_velocity * min(dt, _MAX_POSE_EXTRAPOLATION_S)) * tr.pose_rate
+        if streaming and tr.shape_count >= self.config.shape_frames:
             p.coeffs[0, :self.num_betas] = torch.as_tensor(tr.consensus)
         return p
 
@@ -322,6 +340,12 @@ class MultiPersonFitter:
         if dt > 0:
             v = (params.transl[0] - tr.params.transl[0]).numpy() / dt
             tr.velocity = 0.5 * tr.velocity + 0.5 * v
+            # per-joint pose rate; a jump over _MAX_POSE_STEP (an axis-angle wrap near pi, a
+            # re-fit) carries no rate
+            step = params.pose - tr.params.pose
+            step = torch.where(step.abs() < _MAX_POSE_STEP, step, torch.zeros_like(step))
+            rate = step / dt
+            tr.pose_rate = rate if tr.pose_rate is None else 0.5 * tr.pose_rate + 0.5 * rate
         if tr.shape_count < self.config.shape_frames:
             tr.shape_count += 1
             tr.consensus = tr.consensus + (betas - tr.consensus) / tr.shape_count
@@ -343,15 +367,15 @@ class MultiPersonFitter:
         return self._result(p.track_id, status, pred, quality)
 
     def _result(self, track_id: int, status: str, params: FitParams, quality: dict,
-                posed: tuple[np.ndarray, np.ndarray] | None = None) -> PersonResult:
-        """posed: (keypoints (135, 3), joints (55, 3)) at params when already computed."""
-        with torch.no_grad():
-            if posed is None:
+                posed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> PersonResult:
+        """posed: (keypoints (135, 3), joints (55, 3), local quaternions (55, 4)) at params when already computed."""
+        if posed is None:
+            with torch.no_grad():
                 st = self.kin.forward(params.pose, params.transl, params.coeffs)
-                posed = (st.keypoints[0].numpy(), st.joints[0].numpy())
-            quat = matrix_to_quaternion(axis_angle_to_matrix(params.pose[0]))
-        kp = np.concatenate([posed[0], self.kin.keypoint_valid.numpy()[:, None].astype(np.float64)], 1)
-        kp[~self.kin.keypoint_valid.numpy(), :3] = 0.0
+                posed = (st.keypoints[0].numpy(), st.joints[0].numpy(), matrix_to_quaternion(st.rot_local[0]).numpy())
+        kv = self._keypoint_valid
+        kp = np.concatenate([posed[0], kv[:, None].astype(np.float64)], 1)
+        kp[~kv, :3] = 0.0
         pose = params.pose[0].numpy()
         S = self.num_betas
         named = {"global_orient": pose[0], "body_pose": pose[1:22].ravel(), "jaw_pose": pose[22], "leye_pose": pose[23],
@@ -361,7 +385,7 @@ class MultiPersonFitter:
         named = {k: np.array(v, dtype=np.float64) for k, v in named.items()}
         # reprojection of a part nobody observed is NaN (the wire schema's convention); all else finite
         quality = {k: float(v) if np.isfinite(v) or k.startswith("reprojection") else 0.0 for k, v in quality.items()}
-        return PersonResult(track_id, status, named, kp, np.array(posed[1]), quat.numpy().copy(), quality)
+        return PersonResult(track_id, status, named, kp, np.array(posed[1]), np.array(posed[2]), quality)
 
 
 def _sanitize(kp2d: np.ndarray) -> np.ndarray:

@@ -61,9 +61,9 @@ def so3_right_jacobian(theta: torch.Tensor) -> torch.Tensor:
     t = torch.sqrt(t2s)
     a = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
     b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t))
-    k = skew(theta)
+    # [theta]_x^2 = theta theta^T - |theta|^2 I: elementwise, no tiny batched matmul
     eye = torch.eye(3, dtype=theta.dtype, device=theta.device)
-    return eye - a * k + b * (k @ k)
+    return (1.0 - b * t2) * eye - a * skew(theta) + b * (theta.unsqueeze(-1) * theta.unsqueeze(-2))
 
 
 @dataclass
@@ -80,6 +80,7 @@ class KinematicState:
     a: torch.Tensor
     contour_coef: torch.Tensor | None
     contour_vid: torch.Tensor | None
+    world_axes: torch.Tensor | None = None  # G_j Jr(theta_j), filled by KeypointKinematics.world_axes
 
 
 class KeypointKinematics:
@@ -194,6 +195,7 @@ class KeypointKinematics:
         # static pairs' c_p shape derivative: M_p @ sub_dirs - m_p * jd_i  (Np_s, 3, L)
         self.static_c_dirs = torch.einsum("pv,vcl->pcl", self.static_M, self.sub_dirs) - self.static_m[:, None, None] * jd[self.pair_i[:n_static]]
         self.keypoint_valid = torch.as_tensor(np.asarray(data.keypoint_valid, dtype=bool))
+        self._entries_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     # ------------------------------------------------------------------ forward
     def rest_joints(self, coeffs: torch.Tensor) -> torch.Tensor:
@@ -225,7 +227,9 @@ class KeypointKinematics:
             v = v + (feat @ self.sub_posedirs_t).reshape(B, -1, 3)
         ns = self.n_static
         pi = self.pair_i
-        c_static = self.static_M @ v - self.static_m[:, None] * j_rest[:, pi[:ns]]
+        # one (Np, Nsub) x (Nsub, B*3) product rather than B tiny batched ones
+        mv = (self.static_M @ v.permute(1, 0, 2).reshape(v.shape[1], -1)).reshape(ns, B, 3).transpose(0, 1)
+        c_static = mv - self.static_m[:, None] * j_rest[:, pi[:ns]]
         a = self.static_a.expand(B, ns)
         coef = vid = None
         if self.has_contour:
@@ -256,9 +260,14 @@ class KeypointKinematics:
         B = pose.shape[0]
         y = s.q[:, self.ent_p] - s.a[:, self.ent_p].unsqueeze(-1) * s.joints[:, self.ent_j]
         Y = torch.zeros(B, len(self.block_k), 3, dtype=y.dtype).index_add_(1, self.ent_block, y)
-        jr = so3_right_jacobian(pose)  # (B, J, 3, 3)
-        gj = s.rot_world @ jr  # world axis per unit axis-angle change
-        return -skew(Y) @ gj[:, self.block_j]
+        return -skew(Y) @ self.world_axes(s, pose)[:, self.block_j]
+
+    @staticmethod
+    def world_axes(s: KinematicState, pose: torch.Tensor) -> torch.Tensor:
+        """-> (B, J, 3, 3) G_j Jr(theta_j): world rotation axis per unit axis-angle change (cached on s)."""
+        if s.world_axes is None:
+            s.world_axes = s.rot_world @ so3_right_jacobian(pose)
+        return s.world_axes
 
     def pose_jacobian(self, s: KinematicState, pose: torch.Tensor) -> torch.Tensor:
         """-> (B, 135, 3, J, 3): d keypoints / d axis-angle pose (dense)."""
@@ -293,9 +302,20 @@ class KeypointKinematics:
                             joint_idx: torch.Tensor) -> torch.Tensor:
         """points (B, N, 3) rigidly attached to joints joint_idx (N,) -> (B, N, 3, J, 3) d points / d pose."""
         B, N = points.shape[:2]
-        mask = self.anc_t[joint_idx].to(points.dtype)  # (N, J)
-        rel = points[:, :, None, :] - s.joints[:, None, :, :]  # (B, N, J, 3)
-        gj = s.rot_world @ so3_right_jacobian(pose)
-        jac = -skew(rel) @ gj[:, None]  # (B, N, J, 3, 3)
-        jac = jac * mask[None, :, :, None, None]
+        ent_n, ent_j = self._ancestor_entries(joint_idx)
+        # only (point, ancestor joint) entries are nonzero: compute those, scatter into the dense layout
+        rel = points[:, ent_n] - s.joints[:, ent_j]  # (B, Ne, 3)
+        gj = self.world_axes(s, pose)
+        jac = points.new_zeros(B, N, NUM_JOINTS, 3, 3)
+        jac[:, ent_n, ent_j] = -skew(rel) @ gj[:, ent_j]
         return jac.permute(0, 1, 3, 2, 4)
+
+    def _ancestor_entries(self, joint_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,) joints -> (point index, ancestor-or-self joint) pairs (Ne,) each, cached per index set."""
+        key = tuple(joint_idx.tolist())
+        hit = self._entries_cache.get(key)
+        if hit is None:
+            with torch.inference_mode(False):  # plain tensors: autograd may save them later
+                hit = tuple(torch.nonzero(self.anc_t[joint_idx] > 0).unbind(1))
+            self._entries_cache[key] = hit
+        return hit

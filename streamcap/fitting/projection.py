@@ -6,7 +6,7 @@ Convention (docs/CONVENTIONS.md): x_cam = R X + t; pixel = K distort(x_cam / z),
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -18,13 +18,17 @@ MIN_DEPTH = 1e-3
 
 @dataclass(frozen=True)
 class RigTensors:
-    """K (V, 3, 3), R (V, 3, 3), t (V, 3), dist (V, 5) of a rig; names in rig order."""
+    """K (V, 3, 3), R (V, 3, 3), t (V, 3), dist (V, 5) of a rig; names in rig order; derived: KR, Kt
+    and `distorted` (False: every view is a pinhole camera, `project` takes its fast path)."""
 
     K: torch.Tensor
     R: torch.Tensor
     t: torch.Tensor
     dist: torch.Tensor
     names: tuple[str, ...]
+    KR: torch.Tensor = field(init=False, repr=False)  # K R (V, 3, 3)
+    Kt: torch.Tensor = field(init=False, repr=False)  # K t (V, 3)
+    distorted: bool = field(init=False)  # any view with nonzero distortion
 
     @classmethod
     def from_rig(cls, rig: Rig, dtype: torch.dtype = torch.float64) -> "RigTensors":
@@ -33,13 +37,37 @@ class RigTensors:
         return cls(st([c.K for c in cams]), st([c.R for c in cams]), st([c.t for c in cams]),
                    st([c.dist for c in cams]), tuple(rig.names))
 
+    def __post_init__(self):
+        # constants of the pinhole fast path
+        object.__setattr__(self, "KR", self.K @ self.R)
+        object.__setattr__(self, "Kt", (self.K @ self.t.unsqueeze(-1)).squeeze(-1))
+        object.__setattr__(self, "distorted", bool((self.dist != 0).any()))
+
     def __len__(self) -> int:
         return self.K.shape[0]
 
 
 def project(X: torch.Tensor, rig: RigTensors, with_jacobian: bool = False):
     """X (B, N, 3) world -> uv (B, V, N, 2) pixels, valid (B, V, N) bool (in front of the camera),
-    and with_jacobian: d uv / d X (B, V, N, 2, 3) (else None)."""
+    and with_jacobian: d uv / d X (B, V, N, 2, 3) (else None). A rig without distortion takes the
+    pinhole path (a few ops instead of ~150; same numbers)."""
+    if rig.distorted:
+        return project_distorted(X, rig, with_jacobian)
+    uvw = torch.einsum("vij,bnj->bvni", rig.KR, X) + rig.Kt[None, :, None, :]
+    z = uvw[..., 2]
+    valid = z > MIN_DEPTH
+    iz = (1.0 / torch.where(valid, z, torch.ones_like(z))).unsqueeze(-1)
+    uv = uvw[..., :2] * iz
+    if not with_jacobian:
+        return uv, valid, None
+    # d (u, v) / d X = (KR_row0,1 - (u, v) KR_row2) / z
+    KR = rig.KR[None, :, None]  # (1, V, 1, 3, 3)
+    jac = (KR[..., :2, :] - uv.unsqueeze(-1) * KR[..., 2:, :]) * iz.unsqueeze(-1)
+    return uv, valid, jac
+
+
+def project_distorted(X: torch.Tensor, rig: RigTensors, with_jacobian: bool = False):
+    """`project` with the full OpenCV distortion model (any rig)."""
     xc = torch.einsum("vij,bnj->bvni", rig.R, X) + rig.t[None, :, None, :]
     z = xc[..., 2]
     valid = z > MIN_DEPTH
@@ -65,10 +93,10 @@ def project(X: torch.Tensor, rig: RigTensors, with_jacobian: bool = False):
     a01 = fx * j01 + sk * j11
     a10 = fy * j01
     a11 = fy * j11
-    # d (x, y) / d xc = [[1/z, 0, -x/z], [0, 1/z, -y/z]]
-    iz = 1.0 / zs
-    zero = torch.zeros_like(iz)
-    dn = torch.stack((torch.stack((iz, zero, -x * iz), -1), torch.stack((zero, iz, -y * iz), -1)), -2)
-    a = torch.stack((torch.stack((a00, a01), -1), torch.stack((a10, a11), -1)), -2)  # (B, V, N, 2, 2)
-    jac = a @ dn @ rig.R[None, :, None]
+    # d (x, y) / d X = (R_row0,1 - (x, y) R_row2) / z, then the 2x2 above: elementwise, no tiny matmuls
+    iz = (1.0 / zs).unsqueeze(-1)
+    R = rig.R[None, :, None]  # (1, V, 1, 3, 3)
+    dx = (R[..., 0, :] - x.unsqueeze(-1) * R[..., 2, :]) * iz
+    dy = (R[..., 1, :] - y.unsqueeze(-1) * R[..., 2, :]) * iz
+    jac = torch.stack((a00.unsqueeze(-1) * dx + a01.unsqueeze(-1) * dy, a10.unsqueeze(-1) * dx + a11.unsqueeze(-1) * dy), -2)
     return uv, valid, jac

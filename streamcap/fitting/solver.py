@@ -20,10 +20,10 @@ from dataclasses import dataclass, replace
 import torch
 
 from streamcap.body.collision import Capsules, pairwise_penetration, pose_capsules_batch
-from streamcap.body.priors import GaussianMixturePrior, JOINT_LIMITS
+from streamcap.body.priors import GaussianMixturePrior
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.fitting.energy import (BODY_POSE, HANDS, JAW_EYES, SHAPE_NORM_EPS, PriorWeights, data_term, geman_mcclure,
-                                      pose_smoothness_term, prior_term, temporal_shape_term)
+                                      joint_limits, pose_smoothness_term, prior_term, squared_norm, temporal_shape_term)
 from streamcap.fitting.kinematics import KeypointKinematics, KinematicState
 from streamcap.fitting.projection import RigTensors, project
 
@@ -128,7 +128,7 @@ def evaluate(problem: FitProblem, params: FitParams, with_jacobian: bool = False
     if problem.target3d is not None:
         w = problem.target3d[..., 3] * problem.keypoint_weight * kv
         r = st.keypoints - problem.target3d[..., :3].nan_to_num()
-        terms["data"] = (w * geman_mcclure((r * r).sum(-1), problem.sigma3d)).sum(1)
+        terms["data"] = (w * geman_mcclure(squared_norm(r), problem.sigma3d)).sum(1)
     else:
         uv, valid, jac = project(st.keypoints, problem.rig, with_jacobian)
         valid = valid & kv
@@ -164,7 +164,7 @@ def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch
         w = problem.target3d[..., 3] * problem.keypoint_weight * kv  # (B, K)
         r = st.keypoints - problem.target3d[..., :3].nan_to_num()
         s2 = problem.sigma3d ** 2
-        sq = (r * r).sum(-1)
+        sq = squared_norm(r)
         W = 2 * w * s2 / (s2 + sq) ** 2  # d(w rho)/d(sq) * 2
         Hk = W[..., None, None] * torch.eye(3, dtype=dt)
         gk = W[..., None] * r
@@ -172,7 +172,7 @@ def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch
         w = problem.observed[..., 2] * problem.keypoint_weight * ev.valid  # (B, V, K)
         r = torch.where(ev.valid[..., None], ev.uv - problem.observed[..., :2], torch.zeros_like(ev.uv))
         s2 = problem.sigma ** 2
-        sq = (r * r).sum(-1)
+        sq = squared_norm(r)
         W = 2 * w * s2 / (s2 + sq) ** 2
         ju = ev.jac_uv  # (B, V, K, 2, 3)
         Hk = torch.einsum("bvk,bvkci,bvkcj->bkij", W, ju, ju)
@@ -205,13 +205,12 @@ def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch
     z = torch.einsum("bkd,kde->bke", diff, gp.precisions_cholesky)
     const = -torch.log(gp.weights) - 0.5 * gp.log_det_precision
     k = (0.5 * (z * z).sum(-1) + const).argmin(1)
-    Lc = gp.precisions_cholesky[k]  # (B, 63, 63)
-    P = Lc @ Lc.transpose(1, 2)
+    P = _precisions(gp)[k]  # (B, 63, 63)
     sl = slice(3, 66)
     A[:, sl, sl] += pr.body_pose * P
     g[:, sl] += pr.body_pose * (P @ diff[torch.arange(B), k].unsqueeze(-1)).squeeze(-1)
     # joint limits
-    lim = torch.as_tensor(JOINT_LIMITS, dtype=dt)
+    lim = joint_limits(dt)
     below = torch.relu(lim[..., 0] - pose)
     above = torch.relu(pose - lim[..., 1])
     g[:, :NP] += 2 * pr.joint_limits * (above - below).flatten(1)
@@ -242,6 +241,20 @@ def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch
     return ev, A, g
 
 
+_PRECISION_CACHE: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _precisions(prior: GaussianMixturePrior) -> torch.Tensor:
+    """(K, D, D) precision matrices L L^T of the prior's components (cached per prior tensors)."""
+    Lc = prior.precisions_cholesky
+    hit = _PRECISION_CACHE.get(id(Lc))
+    if hit is None or hit[0] is not Lc:
+        with torch.inference_mode(False):  # a plain tensor: autograd may save it later
+            hit = (Lc, Lc @ Lc.transpose(1, 2))
+        _PRECISION_CACHE[id(Lc)] = hit
+    return hit[1]
+
+
 @dataclass
 class _Group:
     """A part's keypoints (Kg,), its joints (Jg,) and the parameter columns they move (ng,):
@@ -266,21 +279,26 @@ def _keypoint_groups(kin: KeypointKinematics, n: int) -> list[_Group]:
     block sparsity (a finger never moves a face point)."""
     key = (id(kin), n)
     if key not in _GROUPS_CACHE:
-        from streamcap.keypoints import wholebody135 as wb
-
-        out = []
-        for part in (wb.BODY, wb.LEFT_HAND, wb.RIGHT_HAND, wb.FACE):
-            kps = torch.arange(part.start, part.stop)
-            in_part = torch.nonzero((kin.block_k >= part.start) & (kin.block_k < part.stop)).squeeze(1)
-            joints = torch.unique(kin.block_j[in_part])
-            pos = torch.full((NUM_JOINTS,), -1, dtype=torch.int64)
-            pos[joints] = torch.arange(len(joints))
-            pose_cols = (joints[:, None] * 3 + torch.arange(3)).flatten()
-            cols = torch.cat([pose_cols, torch.arange(NP, n)])
-            out.append(_Group(kps, len(joints), cols, (cols[:, None] * n + cols[None, :]).flatten(), in_part,
-                              kin.block_k[in_part] - part.start, pos[kin.block_j[in_part]]))
-        _GROUPS_CACHE[key] = out
+        with torch.inference_mode(False):  # plain tensors: autograd may save them later
+            _GROUPS_CACHE[key] = _build_keypoint_groups(kin, n)
     return _GROUPS_CACHE[key]
+
+
+def _build_keypoint_groups(kin: KeypointKinematics, n: int) -> list[_Group]:
+    from streamcap.keypoints import wholebody135 as wb
+
+    out = []
+    for part in (wb.BODY, wb.LEFT_HAND, wb.RIGHT_HAND, wb.FACE):
+        kps = torch.arange(part.start, part.stop)
+        in_part = torch.nonzero((kin.block_k >= part.start) & (kin.block_k < part.stop)).squeeze(1)
+        joints = torch.unique(kin.block_j[in_part])
+        pos = torch.full((NUM_JOINTS,), -1, dtype=torch.int64)
+        pos[joints] = torch.arange(len(joints))
+        pose_cols = (joints[:, None] * 3 + torch.arange(3)).flatten()
+        cols = torch.cat([pose_cols, torch.arange(NP, n)])
+        out.append(_Group(kps, len(joints), cols, (cols[:, None] * n + cols[None, :]).flatten(), in_part,
+                          kin.block_k[in_part] - part.start, pos[kin.block_j[in_part]]))
+    return out
 
 
 def _add_collision_system(problem, ev, params, obstacles, A, g) -> None:
@@ -304,25 +322,31 @@ def _add_collision_system(problem, ev, params, obstacles, A, g) -> None:
     je = torch.cat([je, torch.eye(3, dtype=dt).expand(B, 2 * N, 3, 3), jc], -1)
     je = je.reshape(B, N, 2, 3, n)
     lam = problem.collision_weight
-    for a in range(B):
-        idx = torch.nonzero(active[a])  # (R, 3): other person b, capsule i (of a), capsule j (of b)
-        if len(idx) == 0:
-            continue
-        b_, i, j = idx.unbind(1)
-        sa, tb = s[a, b_, i, j], t[a, b_, i, j]
-        is_self = b_ == a
-        pa = ends[a, i, 0] + sa[:, None] * (ends[a, i, 1] - ends[a, i, 0])
-        ob = torch.where(is_self[:, None, None], ends[a, j], other[b_, j])
-        pb = ob[:, 0] + tb[:, None] * (ob[:, 1] - ob[:, 0])
-        nrm = (pa - pb) / (pa - pb).norm(dim=1, keepdim=True).clamp(min=1e-9)
-        # d dist / d x for a's own moving capsule(s)
-        jd = torch.einsum("rc,rcn->rn", nrm, (1 - sa)[:, None, None] * je[a, i, 0] + sa[:, None, None] * je[a, i, 1])
-        jself = torch.einsum("rc,rcn->rn", nrm, (1 - tb)[:, None, None] * je[a, j, 0] + tb[:, None, None] * je[a, j, 1])
-        jd = jd - torch.where(is_self[:, None], jself, torch.zeros_like(jself))
-        jp = -jd  # d pen / d x
-        p = pen[a, b_, i, j]
-        A[a] += 2 * lam * jp.T @ jp
-        g[a] += 2 * lam * jp.T @ p
+    # all active pairs of all persons at once: (R, 4) rows of (person a, other b, capsule i of a, j of b)
+    idx = torch.nonzero(active)
+    a_, b_, i, j = idx.unbind(1)
+    sa, tb = s[a_, b_, i, j], t[a_, b_, i, j]
+    is_self = b_ == a_
+    pa = ends[a_, i, 0] + sa[:, None] * (ends[a_, i, 1] - ends[a_, i, 0])
+    ob = torch.where(is_self[:, None, None], ends[a_, j], other[b_, j])
+    pb = ob[:, 0] + tb[:, None] * (ob[:, 1] - ob[:, 0])
+    nrm = (pa - pb) / (pa - pb).norm(dim=1, keepdim=True).clamp(min=1e-9)
+    # d dist / d x for a's own moving capsule(s); the other person's capsule is an obstacle
+    moving = (1 - sa)[:, None, None] * je[a_, i, 0] + sa[:, None, None] * je[a_, i, 1]
+    if bool(is_self.any()):
+        own_j = (1 - tb)[:, None, None] * je[a_, j, 0] + tb[:, None, None] * je[a_, j, 1]
+        moving = moving - torch.where(is_self[:, None, None], own_j, torch.zeros_like(own_j))
+    jp = -(nrm[:, :, None] * moving).sum(1)  # (R, n) d pen / d x
+    p = pen[a_, b_, i, j]
+    # rows padded per person (nonzero lists them sorted by a): one batched J^T J
+    counts = torch.bincount(a_, minlength=B)
+    rank = torch.arange(len(a_)) - (torch.cumsum(counts, 0) - counts)[a_]
+    rows = jp.new_zeros(B, int(counts.max()), n)
+    rows[a_, rank] = jp
+    vals = jp.new_zeros(B, rows.shape[1])
+    vals[a_, rank] = p
+    A += (2 * lam) * (rows.transpose(1, 2) @ rows)
+    g += (2 * lam) * (rows.transpose(1, 2) @ vals.unsqueeze(-1)).squeeze(-1)
 
 
 def _fix_shape(A: torch.Tensor, g: torch.Tensor, problem: FitProblem) -> None:
@@ -342,13 +366,14 @@ def _fix_shape(A: torch.Tensor, g: torch.Tensor, problem: FitProblem) -> None:
 
 @dataclass
 class SolveInfo:
-    """iterations (B,), converged (B,) bool, energy (B,) final, energy0 (B,) initial."""
+    """iterations (B,), converged (B,) bool, energy (B,) final, energy0 (B,) initial; posed: the
+    final point's (keypoints (B, 135, 3), joints (B, 55, 3), local rotations (B, 55, 3, 3)) or None."""
 
     iterations: torch.Tensor
     converged: torch.Tensor
     energy: torch.Tensor
     energy0: torch.Tensor
-    evaluation: Evaluation | None = None
+    posed: tuple[torch.Tensor, ...] | None = None
 
 
 def solve_lm(problem: FitProblem, params: FitParams, iterations: int = 4, damping: float = 1e-3,
@@ -356,17 +381,27 @@ def solve_lm(problem: FitProblem, params: FitParams, iterations: int = 4, dampin
     """Levenberg-Marquardt over all persons of the frame in one batch: each iteration solves
     (A + lambda (diag A + eps)) dx = -g per person, accepts per person if the energy decreased
     (lambda / 3) or keeps the previous point (lambda * 5). Stops per person when the relative
-    decrease falls under rel_tol."""
+    decrease falls under rel_tol. SolveInfo.posed holds the accepted point's keypoints (B, 135, 3),
+    joints (B, 55, 3) and local rotations (B, 55, 3, 3) (no second forward pass needed)."""
+    with torch.inference_mode():  # analytic Jacobians: no autograd bookkeeping on the hot path
+        cur, info = _solve_lm(problem, params, iterations, damping, rel_tol)
+    # plain tensors again (inference tensors may not enter a later autograd graph or in-place update)
+    return cur.clone(), SolveInfo(info.iterations.clone(), info.converged.clone(), info.energy.clone(),
+                                  info.energy0.clone(), posed=tuple(x.clone() for x in info.posed))
+
+
+def _solve_lm(problem, params, iterations, damping, rel_tol):
     B = params.pose.shape[0]
     dt = params.pose.dtype
     # at the start point the others' capsules are where they are: no separate obstacle pass needed
     ev, A, g = gauss_newton_system(problem, params)
     # the others' capsules where they are at the current accepted point (a Jacobi sweep)
-    cur_ends = None if ev.ends is None or B < 2 else ev.ends.detach()
+    cur_ends = None if ev.ends is None or B < 2 else ev.ends
     _fix_shape(A, g, problem)
-    e0 = ev.energy.detach().clone()
-    cur = params.clone()
-    cur_e = e0.clone()
+    e0 = ev.energy
+    cur = params
+    cur_e = e0
+    posed = (ev.state.keypoints, ev.state.joints, ev.state.rot_local)
     lam = torch.full((B,), damping, dtype=dt)
     done = torch.zeros(B, dtype=torch.bool)
     iters = torch.zeros(B, dtype=torch.int64)
@@ -396,8 +431,11 @@ def solve_lm(problem: FitProblem, params: FitParams, iterations: int = 4, dampin
         rel = (cur_e - ev_t.energy) / cur_e.abs().clamp(min=1e-12)
         iters = iters + (~done).long()
         cur = trial.select(better, cur)
+        st = ev_t.state
+        posed = tuple(torch.where(better.reshape((B,) + (1,) * (new.dim() - 1)), new, old)
+                      for new, old in zip((st.keypoints, st.joints, st.rot_local), posed))
         if cur_ends is not None:
-            cur_ends = torch.where(better[:, None, None, None], ev_t.ends.detach(), cur_ends)
+            cur_ends = torch.where(better[:, None, None, None], ev_t.ends, cur_ends)
         if not last:
             A = torch.where(better[:, None, None], A_t, A)
             g = torch.where(better[:, None], g_t, g)
@@ -407,7 +445,7 @@ def solve_lm(problem: FitProblem, params: FitParams, iterations: int = 4, dampin
         done = done | newly | (lam >= 1e7)
         if bool(done.all()):
             break
-    return cur, SolveInfo(iters, done, cur_e, e0)
+    return cur, SolveInfo(iters, done, cur_e, e0, posed=posed)
 
 
 def solve_lbfgs(problem: FitProblem, params: FitParams, max_iter: int = 30) -> tuple[FitParams, SolveInfo]:
