@@ -13,6 +13,12 @@ Failures exit non-zero with a one-line reason on stderr (`--debug` shows the tra
 
 from __future__ import annotations
 
+import os
+
+# Before numpy loads: OpenBLAS worker threads spin between the engine's small matrix products and
+# take a core from the fitter (measured: 2 people x 8 views fit 35 -> 80 ms/frame on 2 cores).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import asyncio
 import json

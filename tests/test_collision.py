@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,18 +12,12 @@ from streamcap.body.collision import (build_capsules, capsule_penetration, colli
                                       pose_capsules, pose_capsules_batch, segment_distance)
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.fitting.kinematics import KeypointKinematics
+from conftest import load_tool
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _tool():
-    name = "make_synthetic_smplx"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
+    return load_tool("make_synthetic_smplx")
 
 
 @pytest.fixture(scope="module")

@@ -41,16 +41,9 @@ def capture(model):
 
 
 def _observations(capture, f):
-    rig = capture.rig
-    frame, truth = capture.frames[f], capture.truth[f]
     out = []
-    for pid in sorted(truth.people):
-        kp2 = np.zeros((len(rig), 135, 3))
-        for v, name in enumerate(rig.names):
-            for det, lab in zip(frame.views[name], truth.labels[name]):
-                if lab == pid:
-                    kp2[v] = det.keypoints
-        tri = triangulate(rig, kp2, min_views=2, outlier_px=25.0, min_confidence=0.1)
+    for pid, kp2 in capture.labelled_keypoints2d(f).items():
+        tri = triangulate(capture.rig, kp2, min_views=2, outlier_px=25.0, min_confidence=0.1)
         out.append(PersonObservation(pid, kp2, np.concatenate([tri.points, tri.confidence[:, None]], 1)))
     return out
 
@@ -347,7 +340,6 @@ def test_engine_fitter_produces_person_fits(model, capture):
             self.detections = {}
             self.keypoints3d = o.keypoints3d
             self.root_velocity = np.zeros(3)
-            frame = capture.frames[0]
             for v, name in enumerate(names):
                 for i, lab in enumerate(capture.truth[0].labels[name]):
                     if lab == o.track_id:

@@ -51,16 +51,9 @@ BONES = [(1, 8), (2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (1
 
 def oracle_observations(capture, f: int, min_views: int = 2) -> list[PersonObservation]:
     """Frame f's detections grouped by the studio's person labels, with their triangulation."""
-    rig = capture.rig
-    frame, truth = capture.frames[f], capture.truth[f]
     out = []
-    for pid in sorted(truth.people):
-        kp2 = np.zeros((len(rig), 135, 3))
-        for v, name in enumerate(rig.names):
-            for det, lab in zip(frame.views[name], truth.labels[name]):
-                if lab == pid:
-                    kp2[v] = det.keypoints
-        tri = triangulate(rig, kp2, min_views=min_views, outlier_px=25.0, min_confidence=0.1)
+    for pid, kp2 in capture.labelled_keypoints2d(f).items():
+        tri = triangulate(capture.rig, kp2, min_views=min_views, outlier_px=25.0, min_confidence=0.1)
         kp3 = np.concatenate([tri.points, tri.confidence[:, None]], axis=1)
         out.append(PersonObservation(pid, kp2, kp3))
     return out

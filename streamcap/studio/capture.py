@@ -61,6 +61,20 @@ class SyntheticCapture:
     def num_people(self) -> int:
         return self.people.num_people
 
+    def labelled_keypoints2d(self, f: int) -> dict[int, np.ndarray]:
+        """Frame f's detections grouped by their true person: person id -> (V, 135, 3) in rig order
+        (zeros where that view has no detection of the person); false positives are left out."""
+        frame, truth = self.frames[f], self.truth[f]
+        out = {}
+        for pid in sorted(truth.people):
+            kp2 = np.zeros((len(self.rig), 135, 3))
+            for v, name in enumerate(self.rig.names):
+                for det, label in zip(frame.views[name], truth.labels[name]):
+                    if label == pid:
+                        kp2[v] = det.keypoints
+            out[pid] = kp2
+        return out
+
     def keypoints3d(self) -> np.ndarray:
         """(F, P, 135, 4) ground truth; conf 0 where a person is absent or a point has no model counterpart."""
         kp = self.people.keypoints.transpose(1, 0, 2, 3)
