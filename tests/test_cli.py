@@ -4,24 +4,18 @@ from __future__ import annotations
 
 import io
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from conftest import free_port
 from engine_scene import cached_recording
 from streamcap.cli import inspect_recording, main
 from streamcap.engine.config import ConfigError, apply_set, load_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -1,6 +1,7 @@
 """The embedded default body model (streamcap/body/data/default_model.npz, exported from anny)."""
 
 import glob
+import importlib
 import os
 from pathlib import Path
 
@@ -140,7 +141,7 @@ def test_keypoints_lie_on_or_inside_the_body(model, data, posed):
 
 def _anny_ready() -> str | None:
     try:
-        import anny  # noqa: F401
+        importlib.import_module("anny")
     except ImportError:
         return "anny is not installed (export-time dependency)"
     cache = Path(os.environ.get("ANNY_CACHE_DIR", Path.home() / ".cache" / "anny"))

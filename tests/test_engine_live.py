@@ -3,22 +3,16 @@
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 
 import zenoh
 
+from conftest import free_port
 from engine_scene import capture
 from streamcap.cameras.calibration import save_calibration
 from streamcap.engine import DEFAULTS, merge, run_session_async
 from streamcap.io.recording import TOPIC_BODY, TOPIC_STATS, RecordingReader
 from streamcap.io.zenoh_transport import CameraPublisher, camera_message, zenoh_config
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_bad_live_input_is_counted_and_the_session_keeps_running(tmp_path):

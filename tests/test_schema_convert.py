@@ -91,6 +91,16 @@ def test_frame_from_proto_rejects_wrong_keypoint_count():
         convert.frame_from_proto(msg)
 
 
+@pytest.mark.parametrize("bad, what", [(float("nan"), "finite values"), (float("inf"), "finite values"),
+                                       (-1.0, "confidences >= 0")])
+def test_frame_from_proto_rejects_nonfinite_keypoints_and_negative_confidence(bad, what):
+    kp = np.zeros((135, 3))
+    kp[3, 2 if bad == -1.0 else 0] = bad
+    msg = pb.MultiViewFrame(frame_index=3, views=[pb.View(camera="c1", detections=[pb.Detection2D(keypoints=kp.ravel())])])
+    with pytest.raises(ValueError, match=rf"MultiViewFrame 3 .*'c1'.*detections\[0\].*keypoints: expected {what}"):
+        convert.frame_from_proto(msg)
+
+
 def test_skeleton_round_trip_recovers_rest_joints(rng):
     rest_joints = rng.normal(scale=0.3, size=(55, 3))
     valid = rng.random(135) > 0.1

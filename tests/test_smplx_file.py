@@ -1,5 +1,6 @@
 """SMPL-X file loader: path resolution, env var, pkl variants, clear errors for bad files."""
 
+import importlib
 import pickle
 import sys
 
@@ -117,7 +118,7 @@ def test_num_components_out_of_range(tmp_path, arrays):
 
 def test_load_model_default_spec():
     try:
-        import streamcap.body.default_model  # noqa: F401
+        importlib.import_module("streamcap.body.default_model")
     except ImportError:
         with pytest.raises(RuntimeError, match="default body model is not available"):
             load_model("default")

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 
 import numpy as np
 import pytest
 import zenoh
 
+from conftest import free_port
 from streamcap.cameras.camera import Camera, Rig
 from streamcap.client import subscribe
 from streamcap.frames import Detection2D, MultiViewFrame
@@ -17,12 +17,6 @@ from streamcap.io.convert import body_frame_to_proto, session_info_to_proto, ske
 from streamcap.io.zenoh_transport import (
     BodyStreamPublisher, CameraPublisher, Keys, ZenohCameraSource, camera_message, wait_until, zenoh_config,
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def small_rig(n: int = 3) -> Rig:

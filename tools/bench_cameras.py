@@ -35,7 +35,7 @@ JOINTS = 135
 ALTERNATIVES = {"triangulate (same, 30% of views unseen = zeros)"}  # rows not counted in the per-frame total
 
 
-def make_rig(views: int, rng: np.random.Generator, distorted: bool = True) -> Rig:
+def make_rig(views: int, distorted: bool = True) -> Rig:
     dist = [-0.2, 0.05, 1e-3, -1e-3, 0.0] if distorted else [0.0] * 5
     cams = []
     for i in range(views):
@@ -298,7 +298,7 @@ def main() -> None:
     print(f"views={args.views} people={args.people} joints={JOINTS} threads={threads} load={os.getloadavg()[0]:.1f}")
     print(f"{'kernel':52s} {'rig':9s} {'before ms':>10s} {'after ms':>9s} {'speedup':>8s} {'max |diff|':>11s}")
     for rig_name, distorted in (("distorted", True), ("pinhole", False)):
-        rows = bench_rig(make_rig(args.views, np.random.default_rng(0), distorted), np.random.default_rng(1),
+        rows = bench_rig(make_rig(args.views, distorted), np.random.default_rng(1),
                          args.people, args.repeats, args.rounds)
         for name, r in rows.items():
             print(f"{name:52s} {rig_name:9s} {r['baseline_ms']:10.3f} {r['ms']:9.3f} {r['speedup']:7.1f}x {r['max_abs_diff']:11.1e}")

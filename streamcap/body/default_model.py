@@ -29,7 +29,7 @@ _REQUIRED = ("v_template", "faces", "shapedirs", "expr_vertex_ids", "expr_values
 _SPARSE = ("J_regressor", "lbs_weights", "keypoint_vertex_weights")
 
 
-def _dense(f, name: str, path: Path) -> np.ndarray:
+def _dense(f, name: str) -> np.ndarray:
     shape = tuple(int(s) for s in f[f"{name}_shape"])
     out = np.zeros(shape, dtype=np.float32)
     out[f[f"{name}_rows"], f[f"{name}_cols"]] = f[f"{name}_values"]
@@ -59,7 +59,7 @@ def _load(path: Path) -> BodyModelData:
         expr_values = f["expr_values"]
         exprdirs = np.zeros((nv, 3, expr_values.shape[2]), dtype=np.float32)
         exprdirs[expr_ids] = expr_values
-        sparse = {n: _dense(f, n, path) for n in _SPARSE}
+        sparse = {n: _dense(f, n) for n in _SPARSE}
         for n, expected in (("J_regressor", (55, nv)), ("lbs_weights", (nv, 55)), ("keypoint_vertex_weights", (135, nv))):
             if sparse[n].shape != expected:
                 raise ValueError(f"{path}: field {n} has shape {sparse[n].shape}, expected {expected}")

@@ -62,8 +62,9 @@ def hand_pca_to_pose(coeffs: torch.Tensor, components: torch.Tensor,
     return pose if mean is None else pose + mean
 
 
-def _pointer_jumping_ancestors(parents: np.ndarray) -> list[np.ndarray]:
-    """Ancestor index arrays, one per pointer-jumping step, over J joints + 1 identity sentinel."""
+def pointer_jumping_ancestors(parents: np.ndarray) -> list[np.ndarray]:
+    """(J,) parents (-1 root) -> ancestor index arrays (J + 1,) int64, one per pointer-jumping
+    forward-kinematics step (index J is an identity sentinel)."""
     j = len(parents)
     anc = np.where(parents < 0, j, parents).astype(np.int64)
     anc = np.append(anc, j)
@@ -137,7 +138,7 @@ class BodyModel(nn.Module):
         self.register_buffer("parent_or_self", torch.as_tensor(np.where(parents_np < 0, 0, parents_np), device=device))
         self.register_buffer("root_mask", t((parents_np < 0).astype(np.float64)[None, :, None]))
         self._fk_step_names = []
-        for i, anc in enumerate(_pointer_jumping_ancestors(parents_np)):
+        for i, anc in enumerate(pointer_jumping_ancestors(parents_np)):
             self.register_buffer(f"fk_ancestors_{i}", torch.as_tensor(anc, device=device))
             self._fk_step_names.append(f"fk_ancestors_{i}")
 

@@ -26,7 +26,7 @@ def _eye3(like: torch.Tensor) -> torch.Tensor:
     return eye
 
 
-def _skew(v: torch.Tensor) -> torch.Tensor:
+def skew(v: torch.Tensor) -> torch.Tensor:
     """(..., 3) -> (..., 3, 3) cross-product matrix [v]_x."""
     x, y, z = v.unbind(-1)
     o = torch.zeros_like(x)
@@ -46,7 +46,7 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     # R = I + a K + b K^2 = cos(t) I + a K + b r r^T, built elementwise (no tiny batched matmuls).
     cos = (1.0 - b * theta_sq).unsqueeze(-1)
     br = (b * axis_angle).unsqueeze(-1)
-    return cos * _eye3(axis_angle) + _skew(a * axis_angle) + br * axis_angle.unsqueeze(-2)
+    return cos * _eye3(axis_angle) + skew(a * axis_angle) + br * axis_angle.unsqueeze(-2)
 
 
 def quaternion_to_matrix(quaternion: torch.Tensor) -> torch.Tensor:

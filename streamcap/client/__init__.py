@@ -161,7 +161,7 @@ class ZenohBodyStream(BodyStream):
         self._zenoh = zenoh
         self.keys = Keys(session_id)
         self.idle_timeout_s = idle_timeout_s
-        self._queue: queue.Queue[tuple[int, int, bytes]] = queue.Queue()
+        self._queue: queue.Queue[tuple[int, int, pb.BodyFrame]] = queue.Queue()
         self._session = zenoh.open(zenoh_config(listen=listen, connect=connect))
         try:
             self._subscriber = self._session.declare_subscriber(self.keys.body(), self._on_sample)
@@ -198,8 +198,7 @@ class ZenohBodyStream(BodyStream):
             time.sleep(0.05)
         if infos:
             self.session_info = pb.SessionInfo.FromString(infos[0])
-        for payload in self._query(self.keys.skeleton, timeout_s):
-            self._add_skeleton(pb.SkeletonDefinition.FromString(payload))
+        self.refresh_skeletons(timeout_s)
 
     def refresh_skeletons(self, timeout_s: float = 2.0) -> None:
         """Ask again for skeleton definitions (per-track ones appear as tracks are confirmed)."""

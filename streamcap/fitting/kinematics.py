@@ -25,32 +25,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from streamcap.body.model import BodyModel
-from streamcap.body.rotations import axis_angle_to_matrix
+from streamcap.body.model import BodyModel, pointer_jumping_ancestors
+from streamcap.body.rotations import axis_angle_to_matrix, skew
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.keypoints import wholebody135
 
 _NECK = 12
 _CONTOUR = wholebody135.FACE.start  # the 17 dynamic contour points are face points 0..16
 _SMALL_ANGLE_SQ = 1e-6
-
-
-def _pointer_jumping_steps(parents: np.ndarray) -> list[np.ndarray]:
-    """Ancestor index arrays (J joints + 1 identity sentinel), one per pointer-jumping FK step."""
-    j = len(parents)
-    anc = np.append(np.where(parents < 0, j, parents), j).astype(np.int64)
-    steps = []
-    while not np.all(anc == j):
-        steps.append(anc.copy())
-        anc = anc[anc]
-    return steps
-
-
-def skew(v: torch.Tensor) -> torch.Tensor:
-    """(..., 3) -> (..., 3, 3) cross-product matrix [v]_x."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack((o, -z, y, z, o, -x, -y, x, o), dim=-1).reshape(v.shape[:-1] + (3, 3))
 
 
 def so3_right_jacobian(theta: torch.Tensor) -> torch.Tensor:
@@ -98,7 +80,7 @@ class KeypointKinematics:
         parents = np.asarray(data.parents, dtype=np.int64)
         self.parent_or_self = torch.as_tensor(np.where(parents < 0, 0, parents))
         self.root_mask = t((parents < 0).astype(np.float64)[None, :, None])
-        self.fk_steps = [torch.as_tensor(a) for a in _pointer_jumping_steps(parents)]
+        self.fk_steps = [torch.as_tensor(a) for a in pointer_jumping_ancestors(parents)]
         # ancestor-or-self matrix: anc[i, j] = 1 if j is i or an ancestor of i
         anc = np.zeros((J, J))
         for i in range(J):

@@ -232,7 +232,7 @@ def synthesize_detections(rig: Rig, geo: ViewGeometry, model: DetectorModel, rng
                 dets.append(Detection2D(kp, bbox=box, descriptor=desc))
                 labs.append(p)
             for _ in range(rng.poisson(m.false_positive_rate) if m.false_positive_rate > 0 else 0):
-                fp = _false_positive(geo, v, f, (W, H), rng)
+                fp = _false_positive(geo, v, (W, H), rng)
                 if fp is None:
                     continue
                 box = _padded_box(fp[fp[:, 2] > 0, :2], cam.size, None) if bboxes else None
@@ -265,7 +265,7 @@ def _descriptor(signature: np.ndarray, rng: np.random.Generator, noise: float) -
     return (d / np.linalg.norm(d)).astype(np.float32)
 
 
-def _false_positive(geo: ViewGeometry, v: int, f: int, size: tuple[int, int], rng: np.random.Generator):
+def _false_positive(geo: ViewGeometry, v: int, size: tuple[int, int], rng: np.random.Generator):
     """A partial skeleton (3-8 body points) shaped like a real person's projection (taken from a
     random person and frame of this view), moved to a random place, with low confidence; or None."""
     ok = geo.in_image[v][..., :25].sum(-1) >= 8  # (P, F) templates with enough points
