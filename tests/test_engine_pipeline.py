@@ -122,17 +122,33 @@ def test_max_frames():
     assert m.frames_out == 12 and len(sink.results) == 12
 
 
-def test_a_failing_stage_raises_without_hanging_and_still_closes_sinks():
+def test_a_frame_that_breaks_the_tracker_is_counted_and_skipped_and_the_session_goes_on():
     class Broken(CountingTracker):
         def step(self, frame):
-            if frame.index == 5:
+            if frame.index in (5, 9):
                 raise RuntimeError("tracker exploded")
             return super().step(frame)
 
-    good = MemorySink()
-    with pytest.raises(RuntimeError, match="tracker exploded"):
-        asyncio.run(asyncio.wait_for(Pipeline(ListSource(1000), Broken(), TriangulatedPassThrough(), [good]).run(), 10))
-    assert good.closed and len(good.results) <= 5
+    sink = MemorySink()
+    m = asyncio.run(asyncio.wait_for(Pipeline(ListSource(20), Broken(), TriangulatedPassThrough(), [sink]).run(), 10))
+    assert m.rejected["stage_error:track"] == 2 and m.frames_out == 20
+    assert [len(r.people) for r in sink.results if r.frame.index in (5, 9)] == [0, 0]
+    assert all(len(r.people) == 1 for r in sink.results if r.frame.index not in (5, 9))
+    assert sink.closed
+
+
+def test_a_frame_that_breaks_the_fitter_goes_out_triangulated_and_is_counted():
+    class BrokenFitter:
+        def fit(self, people, frame):
+            if frame.index == 3:
+                raise FloatingPointError("solver diverged into an exception")
+            return TriangulatedPassThrough().fit(people, frame)
+
+    sink = MemorySink()
+    m = asyncio.run(asyncio.wait_for(Pipeline(ListSource(8), CountingTracker(), BrokenFitter(), [sink]).run(), 10))
+    assert m.rejected["stage_error:fit"] == 1 and m.frames_out == 8
+    third = next(r for r in sink.results if r.frame.index == 3)
+    assert [p.status for p in third.people] == [FitStatus.TRIANGULATED] and third.people[0].keypoints3d[0, 0] == 3
 
 
 def test_a_failing_sink_raises_and_the_others_are_closed():

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 from streamcap.engine.metrics import FrameTiming, SessionMetrics, now_ns
-from streamcap.engine.stages import FrameResult, Fitter, Tracker, is_published
+from streamcap.engine.stages import FrameResult, Fitter, Tracker, TriangulatedPassThrough, is_published
 from streamcap.frames import MultiViewFrame
 
 log = logging.getLogger(__name__)
@@ -237,6 +237,31 @@ class Pipeline:
     # -- stage bodies (each runs in its own worker thread) --------------------------------------
 
     def _track(self, result: FrameResult) -> None:
+        try:
+            self._track_frame(result)
+        except Exception as e:  # one bad frame is counted and skipped; the session goes on
+            cancel = getattr(self.tracker, "cancel", None)
+            if callable(cancel):
+                cancel()
+            self._stage_failed("track", result, e)
+            result.tracked = []
+
+    def _fit(self, result: FrameResult) -> None:
+        published = [p for p in result.tracked if is_published(p)]
+        try:
+            result.people = list(self.fitter.fit(published, result.frame)) if published else []
+        except Exception as e:  # the frame goes out with its triangulated keypoints instead
+            self._stage_failed("fit", result, e)
+            result.people = list(TriangulatedPassThrough().fit(published, result.frame))
+
+    def _stage_failed(self, stage: str, result: FrameResult, error: Exception) -> None:
+        reason = f"stage_error:{stage}"
+        if not self.metrics.rejected[reason]:  # the first one with its traceback, the rest counted
+            log.warning("%s failed on frame %d (counted as %s, frame skipped)", stage, result.frame.index, reason,
+                        exc_info=error)
+        self.metrics.rejected[reason] += 1
+
+    def _track_frame(self, result: FrameResult) -> None:
         frame, tracker = result.frame, self.tracker
         if callable(getattr(tracker, "associate", None)) and callable(getattr(tracker, "update", None)):
             start = now_ns()
@@ -248,10 +273,6 @@ class Pipeline:
         else:
             out = tracker.step(frame)
         result.tracked = list(getattr(out, "people", out))  # a tracker FrameResult or a plain list
-
-    def _fit(self, result: FrameResult) -> None:
-        published = [p for p in result.tracked if is_published(p)]
-        result.people = list(self.fitter.fit(published, result.frame)) if published else []
 
     def _publish(self, result: FrameResult) -> None:
         result.sequence = self._sequence

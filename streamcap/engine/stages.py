@@ -16,7 +16,6 @@ finds it. Set `PersonFit.rest_joints` when a track's shape changes to publish it
 from __future__ import annotations
 
 import enum
-import importlib
 import logging
 from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence
@@ -131,34 +130,22 @@ def create_fitter(solver: str = "streaming", body_model: str = "default", enable
     """The configured fitter and a one-line description of it.
 
     `enabled=False` (CLI `--no-fit`) selects the pass-through explicitly. Otherwise the fitter
-    comes from `streamcap.fitting.create_fitter(solver, body_model)`, and gets the session's rig
-    through its `set_rig(rig)` when it has one; while streamcap.fitting does not provide a
-    factory the engine passes triangulated keypoints through and says so.
+    comes from `streamcap.fitting.create_fitter(solver, body_model)` and gets the session's rig
+    through its `set_rig(rig)`. Imported here, not at module level, so a `--no-fit` session never
+    loads torch.
     """
     if not enabled:
         return TriangulatedPassThrough(), "no fit (triangulated keypoints)"
-    try:
-        fitting = importlib.import_module("streamcap.fitting")
-    except ImportError:
-        fitting = None
-    factory = getattr(fitting, "create_fitter", None)
-    if factory is None:
-        log.warning("streamcap.fitting.create_fitter is not available: publishing triangulated keypoints")
-        return TriangulatedPassThrough(), "fitting unavailable: triangulated keypoints passed through"
-    fitter = factory(solver, body_model)
-    if rig is not None and hasattr(fitter, "set_rig"):
+    from streamcap.fitting import create_fitter as create_body_fitter
+
+    fitter = create_body_fitter(solver, body_model)
+    if rig is not None:
         fitter.set_rig(rig)
     return fitter, f"{solver} solver, body model {body_model}"
 
 
 def create_tracker(rig, config: dict | None = None) -> Tracker:
     """`streamcap.tracking.Tracker(rig, config)` with the pipeline's `[tracking]` options."""
-    from streamcap.tracking import Tracker as _Tracker  # the association/tracking engineer's class
+    from streamcap.tracking import Tracker as _Tracker, TrackerConfig
 
-    if config:
-        try:
-            from streamcap.tracking import TrackerConfig
-        except ImportError:
-            return _Tracker(rig, config)
-        return _Tracker(rig, TrackerConfig(**config))
-    return _Tracker(rig)
+    return _Tracker(rig, TrackerConfig(**config)) if config else _Tracker(rig)

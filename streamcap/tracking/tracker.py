@@ -275,6 +275,11 @@ class Tracker:
         self._time = None
         self._pending = None
 
+    def cancel(self) -> None:
+        """Forget an association that will not reach `update` (its frame failed and was skipped), so
+        the next frame can be associated; the tracks keep their state."""
+        self._pending = None
+
     def step(self, frame: MultiViewFrame) -> FrameResult:
         """Associate then update: `update(frame, associate(frame))`."""
         return self.update(frame, self.associate(frame))
