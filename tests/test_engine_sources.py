@@ -70,3 +70,24 @@ def test_bad_sources_name_what_is_wrong(tmp_path):
         mcap_source(tmp_path / "nope.mcap")
     with pytest.raises(SourceError, match="speed must be > 0"):
         mcap_source(cached_recording(45), speed=-1)
+
+
+def test_a_malformed_recorded_frame_is_replayed_empty_with_its_reason(tmp_path):
+    from streamcap.io import recording as rec
+    from streamcap.io.schema import streamcap_pb2 as pb
+
+    good = rec.RecordingReader(cached_recording(10))
+    bad_path = tmp_path / "one-bad-frame.mcap"
+    with rec.RecordingWriter(bad_path, good.session_info()) as writer:
+        for m in good.messages():
+            if m.topic == rec.TOPIC_INPUT_FRAMES and m.message.frame_index == 4:
+                broken = pb.MultiViewFrame()
+                broken.CopyFrom(m.message)
+                broken.views[0].detections[0].keypoints[0] = float("nan")
+                writer.write(m.topic, broken, m.log_time_ns)
+            else:
+                writer.write(m.topic, m.message, m.log_time_ns)
+    items = take(mcap_source(bad_path))
+    assert [i.frame.index for i in items] == list(range(10))
+    assert not items[4].frame.views and "invalid frame" in items[4].frame.rejected[0]
+    assert all(i.frame.views and not i.frame.rejected for k, i in enumerate(items) if k != 4)

@@ -171,8 +171,13 @@ def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFr
     from streamcap.io.convert import frame_from_proto
     from streamcap.io.recording import TOPIC_INPUT_FRAMES
 
+    where = f"{reader.path} {TOPIC_INPUT_FRAMES}"
     for m in reader.messages(TOPIC_INPUT_FRAMES, starting_at=start_ns):
-        yield frame_from_proto(m.message, where=f"{reader.path} {TOPIC_INPUT_FRAMES}")
+        try:
+            yield frame_from_proto(m.message, where=where)
+        except ValueError as e:  # a malformed recorded frame is replayed empty, with the reason counted
+            yield MultiViewFrame(index=int(m.message.frame_index), timestamp_ns=int(m.message.timestamp_ns),
+                                 views={}, rejected=[f"{where}: invalid frame: {e}"])
 
 
 def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[[], Awaitable[bool]] | None = None,
