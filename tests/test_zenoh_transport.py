@@ -141,3 +141,23 @@ def test_camera_source_synchronises_and_counts_garbage():
     assert sorted(got[4].frame.views) == ["cam0", "cam2"] and "cam1: missing (no message within max_wait)" in got[4].frame.rejected
     assert all(len(v) == 0 for v in got[6].frame.views.values()) and len(got[6].frame.views) == 3
     assert all(isinstance(i.frame, MultiViewFrame) for i in got)
+
+
+def test_subscriber_counts_and_skips_garbage_body_messages(engine_side):
+    endpoint, pub = engine_side
+    with subscribe("s", connect=[endpoint], idle_timeout_s=1.0) as stream:
+        probe = stream._session.declare_publisher("streamcap/s/body/probe")
+        probe.undeclare()
+        time.sleep(0.3)  # let the subscription propagate to the engine side
+        short = body_frame_to_proto(track_id=2, frame_index=1, timestamp_ns=10, session_id="s",
+                                    keypoints3d=np.zeros((135, 4), np.float32), quality={"status": "triangulated"})
+        del short.keypoints3d[-4:]  # 134 keypoints: decodes, but its arrays are the wrong size
+        pub.publish_frame(0, [(2, body(2, 0))])
+        pub.publish_frame(1, [(2, b"\xff\xff not a protobuf")])
+        pub.publish_frame(1, [(2, short.SerializeToString())])
+        pub.publish_frame(2, [(2, body(2, 2))])
+        got = [b.frame_index for b in stream]
+        rejected = dict(stream.rejected)
+    assert got == [0, 2]
+    assert sum(v for k, v in rejected.items() if "undecodable" in k) == 1
+    assert sum(v for k, v in rejected.items() if "keypoints3d" in k) == 1

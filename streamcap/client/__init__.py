@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import queue
 import time
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from google.protobuf.message import DecodeError
 
 from streamcap.io.convert import body_frame_arrays, skeleton_arrays
 from streamcap.io.schema import pb
@@ -160,6 +162,7 @@ class ZenohBodyStream(BodyStream):
         super().__init__()
         self._zenoh = zenoh
         self.keys = Keys(session_id)
+        self.rejected: Counter = Counter()  # reason -> count of live messages that could not be used
         self.idle_timeout_s = idle_timeout_s
         self._queue: queue.Queue[tuple[int, int, pb.BodyFrame]] = queue.Queue()
         self._session = zenoh.open(zenoh_config(listen=listen, connect=connect))
@@ -174,8 +177,19 @@ class ZenohBodyStream(BodyStream):
         self._last_frame = -1
 
     def _on_sample(self, sample) -> None:  # zenoh thread
-        msg = pb.BodyFrame.FromString(sample.payload.to_bytes())
+        try:
+            msg = pb.BodyFrame.FromString(sample.payload.to_bytes())
+        except DecodeError:  # counted and skipped: one bad message must not end the stream
+            self.rejected[f"{sample.key_expr}: undecodable BodyFrame"] += 1
+            return
         self._queue.put((msg.frame_index, msg.track_id, msg))
+
+    def _sample(self, msg: pb.BodyFrame, where: str) -> BodySample | None:
+        try:
+            return BodySample.from_message(msg, where)
+        except ValueError as e:
+            self.rejected[f"{where}: {e}"] += 1
+            return None
 
     def _query(self, key: str, timeout_s: float, parameters: str = "") -> list[bytes]:
         selector = f"{key}?{parameters}" if parameters else key
@@ -231,15 +245,15 @@ class ZenohBodyStream(BodyStream):
         where = self.keys.body()
         while self._backlog:
             f, t, msg = self._backlog.pop(0)
-            if self._accept(f, t):
-                yield BodySample.from_message(msg, where)
+            if self._accept(f, t) and (body := self._sample(msg, where)) is not None:
+                yield body
         while True:
             try:
                 f, t, msg = self._queue.get(timeout=self.idle_timeout_s)
             except queue.Empty:
                 return
-            if self._accept(f, t):
-                yield BodySample.from_message(msg, where)
+            if self._accept(f, t) and (body := self._sample(msg, where)) is not None:
+                yield body
 
     def close(self) -> None:
         if self._session is not None:
