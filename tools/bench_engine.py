@@ -17,6 +17,11 @@ fit stage passed triangulated keypoints through. Prints a table and writes JSON.
 
 from __future__ import annotations
 
+import os
+
+# As the CLI does: one BLAS thread (idle OpenBLAS workers spin and take a core from the fitter).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import asyncio
 import json
