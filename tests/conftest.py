@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from streamcap.cameras.camera import Camera, Rig
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("STREAMCAP_SHARED_DATA", REPO.parent / "shared" / "data"))
 
@@ -30,6 +32,26 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def ring_rig(num_views: int, radius: float = 4.5, height: float = 2.0, focal: float = 900.0,
+             image_size: tuple[int, int] = (1280, 960)) -> Rig:
+    """Pinhole cameras on a circle around the origin at `height`, looking at (0, 0, 1), principal
+    point at the image centre."""
+    w, h = image_size
+    cams = []
+    for i in range(num_views):
+        a = 2 * np.pi * i / num_views
+        centre = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        z = np.array([0.0, 0.0, 1.0]) - centre
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z])
+        K = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1]])
+        cams.append(Camera(f"cam{i}", K, np.zeros(5), R, -R @ centre, (w, h)))
+    return Rig(tuple(cams))
 
 
 def shared_path(*parts: str) -> Path:

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from streamcap.cameras.camera import Camera, Rig
+from conftest import ring_rig
+from streamcap.cameras.camera import Rig
 from streamcap.frames import Detection2D, MultiViewFrame
 
 # BODY_25 of a standing adult facing +y, metres, z up
@@ -22,19 +23,6 @@ BODY25_STANDING = np.array([
 FPS = 30.0
 
 
-def ring_rig(num_views: int = 6, radius: float = 4.0, height: float = 1.6) -> Rig:
-    cams = []
-    for i in range(num_views):
-        a = 2 * np.pi * i / num_views
-        c = np.array([radius * np.cos(a), radius * np.sin(a), height])
-        forward = np.array([0, 0, 1.0]) - c
-        forward /= np.linalg.norm(forward)
-        right = np.cross(forward, [0, 0, 1.0])
-        right /= np.linalg.norm(right)
-        down = np.cross(forward, right)
-        R = np.stack([right, down, forward])
-        cams.append(Camera(f"cam{i}", K=[[800, 0, 640], [0, 800, 360], [0, 0, 1]], dist=np.zeros(5), R=R, t=-R @ c, size=(1280, 720)))
-    return Rig(tuple(cams))
 
 
 def people_at(frame: int) -> list[np.ndarray]:
@@ -46,7 +34,7 @@ def people_at(frame: int) -> list[np.ndarray]:
 
 
 def capture(num_frames: int = 40, num_views: int = 6, seed: int = 0, noise_px: float = 0.5) -> tuple[Rig, list[MultiViewFrame]]:
-    rig = ring_rig(num_views)
+    rig = ring_rig(num_views, radius=4.0, height=1.6, focal=800.0, image_size=(1280, 720))
     rng = np.random.default_rng(seed)
     frames = []
     for f in range(num_frames):

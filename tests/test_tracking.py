@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from streamcap.cameras import Camera, Rig
+from conftest import ring_rig
+from streamcap.cameras import Rig
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 from streamcap.tracking import CONFIRMED, Tracker, bone_lengths
@@ -21,21 +22,6 @@ TEMPLATE = np.array([
 FPS = 30.0
 
 
-def ring_rig(num_views: int, radius: float = 4.5, height: float = 2.0) -> Rig:
-    """Cameras on a circle around the origin, looking at (0, 0, 1), 1280 x 960, f = 900 px."""
-    cams = []
-    for i in range(num_views):
-        a = 2 * np.pi * i / num_views
-        centre = np.array([radius * np.cos(a), radius * np.sin(a), height])
-        z = np.array([0.0, 0.0, 1.0]) - centre
-        z /= np.linalg.norm(z)
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        R = np.stack([x, y, z])
-        K = np.array([[900.0, 0, 640], [0, 900.0, 480], [0, 0, 1]])
-        cams.append(Camera(f"cam{i}", K, np.zeros(5), R, -R @ centre, (1280, 960)))
-    return Rig(tuple(cams))
 
 
 def person(position: np.ndarray, scale: float = 1.0, heading: float = 0.0) -> np.ndarray:
