@@ -17,8 +17,8 @@ from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 class Detection2D:
     """One person detected in one view (no identity).
 
-    keypoints: (135, 3) float64 `(x_px, y_px, confidence)` in `wholebody135` order; confidence 0
-    means missing. bbox: optional (4,) `(x0, y0, x1, y1)` pixels. descriptor: optional appearance
+    keypoints: (135, 3) float64 `(x_px, y_px, confidence)` in `wholebody135` order, finite, confidence
+    >= 0 (0 means missing: a missing point is (0, 0, 0), never NaN). bbox: optional (4,) `(x0, y0, x1, y1)` pixels. descriptor: optional appearance
     descriptor (D,) float32. source_index: the detection's position in its source (file order).
     """
 
@@ -31,6 +31,11 @@ class Detection2D:
         kp = np.asarray(self.keypoints, dtype=np.float64)
         if kp.shape != (NUM_KEYPOINTS, 3):
             raise ValueError(f"Detection2D.keypoints: expected shape ({NUM_KEYPOINTS}, 3), got {kp.shape}")
+        # checked here, once for every source: NaN/inf would poison association downstream
+        if not np.isfinite(kp).all():
+            raise ValueError("Detection2D.keypoints: expected finite values, found NaN/inf")
+        if (kp[:, 2] < 0).any():
+            raise ValueError(f"Detection2D.keypoints: expected confidences >= 0, got {kp[:, 2].min()}")
         object.__setattr__(self, "keypoints", kp)
 
     def bounding_box(self, min_confidence: float = 0.05) -> np.ndarray | None:

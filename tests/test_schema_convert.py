@@ -101,6 +101,14 @@ def test_frame_from_proto_rejects_nonfinite_keypoints_and_negative_confidence(ba
         convert.frame_from_proto(msg)
 
 
+@pytest.mark.parametrize("bad, what", [(float("nan"), "finite values"), (-0.5, "confidences >= 0")])
+def test_detection_built_in_python_rejects_what_the_wire_rejects(bad, what):
+    kp = np.zeros((135, 3))
+    kp[7, 2 if bad == -0.5 else 1] = bad
+    with pytest.raises(ValueError, match=rf"Detection2D.keypoints: expected {what}"):
+        Detection2D(kp)
+
+
 def test_skeleton_round_trip_recovers_rest_joints(rng):
     rest_joints = rng.normal(scale=0.3, size=(55, 3))
     valid = rng.random(135) > 0.1

@@ -149,15 +149,14 @@ def detection_to_proto(det: Detection2D) -> pb.Detection2D:
 def detection_from_proto(msg: pb.Detection2D, where: str = "") -> Detection2D:
     """streamcap.v1.Detection2D -> Detection2D (keypoints float64, descriptor float32)."""
     kp = _array(msg.keypoints, (NUM_KEYPOINTS, 3), "Detection2D.keypoints", where).astype(np.float64)
-    if not np.isfinite(kp).all():  # as the file readers do: NaN/inf would poison association downstream
-        raise ValueError(f"{_prefix(where)}Detection2D.keypoints: expected finite values, found NaN/inf")
-    if (kp[:, 2] < 0).any():
-        raise ValueError(f"{_prefix(where)}Detection2D.keypoints: expected confidences >= 0, got {kp[:, 2].min()}")
     bbox = None
     if msg.HasField("bbox"):
         bbox = np.array([msg.bbox.x0, msg.bbox.y0, msg.bbox.x1, msg.bbox.y1], dtype=np.float64)
     descriptor = np.asarray(msg.descriptor, dtype=np.float32) if len(msg.descriptor) else None
-    return Detection2D(keypoints=kp, bbox=bbox, descriptor=descriptor, source_index=msg.source_index)
+    try:
+        return Detection2D(keypoints=kp, bbox=bbox, descriptor=descriptor, source_index=msg.source_index)
+    except ValueError as e:  # Detection2D checks values; say where the message came from
+        raise ValueError(f"{_prefix(where)}{e}") from None
 
 
 def frame_to_proto(frame: MultiViewFrame) -> pb.MultiViewFrame:
