@@ -139,6 +139,54 @@ def test_triangulate_matches_per_point_reference_with_outliers(rng, dist):
         assert (inliers.sum(0) < (kp[..., 2] > 0.15).sum(0)).sum() > 20  # many points did drop views
 
 
+def _tracker_triangulation_inputs(monkeypatch, rig, frames) -> list[tuple]:
+    """The (keypoints2d, min_views, outlier_px, min_confidence) of every triangulate() call a Tracker makes on frames."""
+    import streamcap.tracking.tracker as tracker_module
+    from streamcap.tracking import Tracker
+
+    calls = []
+
+    def recording(rig_, kp, *args):
+        calls.append((kp.copy(),) + args)
+        return triangulate(rig_, kp, *args)
+
+    monkeypatch.setattr(tracker_module, "triangulate", recording)
+    tracker = Tracker(rig)
+    calls.clear()  # the construction's warm-up call
+    for frame in frames:
+        tracker.step(frame)
+    return calls
+
+
+@pytest.mark.parametrize("dataset", ["shelf", "pose2sim"])
+def test_triangulate_matches_per_point_reference_on_real_detections(monkeypatch, request, dataset):
+    """Real OpenPose detections as the tracker groups them (Shelf: pinhole, bottom-up, 4 people; Pose2Sim: distorted lenses)."""
+    if dataset == "shelf":
+        from streamcap.io.fourdassoc import load_fourdassoc_dataset
+
+        rig, seq = load_fourdassoc_dataset(request.getfixturevalue("shelf_dir"))
+    else:
+        from streamcap.cameras.calibration import load_calibration
+        from streamcap.io.openpose import read_openpose_folder
+
+        root = request.getfixturevalue("pose2sim_dir")
+        rig = load_calibration(root / "calibration" / "Calib_qualisys.toml")
+        seq = read_openpose_folder(root / "single_person_balancing" / "pose", rig, layout="body25b")
+    frames = [f for _, f in zip(range(12), seq)]
+    calls = _tracker_triangulation_inputs(monkeypatch, rig, frames)[-3:]
+    assert calls and all(kp.shape[1] > 20 for kp, *_ in calls)
+    dropped = 0
+    for kp, min_views, outlier_px, min_confidence in calls:
+        got = triangulate(rig, kp, min_views, outlier_px, min_confidence)
+        points, conf, inliers, reproj = reference_triangulate(rig, kp, min_views, outlier_px, min_confidence)
+        np.testing.assert_array_equal(got.inliers, inliers)
+        np.testing.assert_allclose(got.points, points, atol=1e-9)
+        np.testing.assert_allclose(got.confidence, conf, atol=1e-12)
+        np.testing.assert_allclose(got.reprojection_px, reproj, atol=1e-7)
+        dropped += int((inliers.sum(0) < (kp[..., 2] > min_confidence).sum(0)).sum())
+    assert dropped > 0  # the detections have outlier views to reject: the leave-one-out passes ran
+
+
 def test_line_and_epipolar_distances_broadcast_like_per_element(rng):
     o_a, o_b = rng.normal(size=(3, 1, 4, 3)), rng.normal(size=(1, 5, 4, 3))
     d_a = rng.normal(size=(3, 1, 4, 3))

@@ -1,7 +1,7 @@
-"""Tracker in two stages (associate, update) and the batched filters behind its per-frame update.
+"""Tracker in two stages (associate, update), its compiled kernels and the filters behind its per-frame update.
 
-The root filter (filterpy) is checked to learn a constant velocity, the batched joint filters
-against one filter per person, and the engine's stage timing with the real tracker.
+The root filter (filterpy) is checked to learn a constant velocity, the joint filter's kernels
+against its equations in numpy, and the engine's stage timing with the real tracker.
 """
 
 from __future__ import annotations
@@ -36,32 +36,54 @@ def test_root_filter_learns_constant_velocity_and_grows_uncertain_when_unobserve
     assert root.covariance.shape == (6, 6) and np.allclose(root.covariance, root.covariance.T)
 
 
-def test_batched_joint_filters_equal_one_filter_per_person(rng):
-    N, B = 12, 3
-    single = [JointFilter(N) for _ in range(B)]
-    batched = [JointFilter(N) for _ in range(B)]
-    for step in range(20):
+class ReferenceJointFilter:
+    """The joint filter's equations in plain numpy, one array op per equation (JointFilter's kernels must match)."""
+
+    def __init__(self, n: int, meas_std: float = 0.03, accel_std: float = 15.0, init_vel_std: float = 1.0):
+        self.position, self.velocity = np.zeros((n, 3)), np.zeros((n, 3))
+        self.p_pp, self.p_pv, self.p_vv = np.full(n, 1e6), np.zeros(n), np.full(n, init_vel_std**2)
+        self.valid = np.zeros(n, dtype=bool)
+        self.meas_std, self.accel_std, self.init_vel_std = meas_std, accel_std, init_vel_std
+
+    def predict(self, dt: float) -> None:
+        q = self.accel_std**2
+        self.position = self.position + self.velocity * dt
+        self.p_pp = self.p_pp + 2 * dt * self.p_pv + dt * dt * self.p_vv + q * dt**4 / 4
+        self.p_pv = self.p_pv + dt * self.p_vv + q * dt**3 / 2
+        self.p_vv = self.p_vv + q * dt**2
+
+    def update(self, points: np.ndarray, conf: np.ndarray) -> np.ndarray:
+        obs = np.isfinite(points[:, 0]) & (conf > 0)
+        upd = obs & self.valid
+        s = self.p_pp + self.meas_std**2 / np.maximum(conf, 1e-3)
+        k_p, k_v = np.where(upd, self.p_pp / s, 0.0), np.where(upd, self.p_pv / s, 0.0)
+        innov = np.where(upd[:, None], points - self.position, 0.0)
+        self.position = self.position + k_p[:, None] * innov
+        self.velocity = self.velocity + k_v[:, None] * innov
+        self.p_vv = self.p_vv - k_v * self.p_pv
+        self.p_pv, self.p_pp = self.p_pv * (1 - k_p), self.p_pp * (1 - k_p)
+        new = obs & ~self.valid
+        self.position[new], self.velocity[new] = points[new], 0.0
+        self.p_pp[new], self.p_pv[new], self.p_vv[new] = self.meas_std**2, 0.0, self.init_vel_std**2
+        self.valid = self.valid | obs
+        return obs
+
+
+def test_joint_filter_kernels_equal_the_numpy_equations(rng):
+    N = 40
+    kernel, reference = JointFilter(N, meas_std=0.05), ReferenceJointFilter(N, meas_std=0.05)
+    for step in range(30):
         dt = float(rng.uniform(0.02, 0.05))
-        for f in single:
-            f.predict(dt)
-        pos, valid = JointFilter.predict_many(batched, dt)
-        np.testing.assert_allclose(pos, np.stack([f.position for f in single]), rtol=1e-12, atol=1e-15)
-        np.testing.assert_array_equal(valid, np.stack([f.valid for f in single]))
-        points = rng.normal(0, 1, (B, N, 3))
-        conf = rng.uniform(0.1, 1.0, (B, N))
-        points[rng.random((B, N)) < 0.3] = np.nan  # joints appear late and drop out
-        conf[np.isnan(points[..., 0])] = 0.0
-        obs_single = np.stack([f.update(p, c) for f, p, c in zip(single, points, conf)])
-        obs_batched = JointFilter.update_many(batched, points, conf)
-        np.testing.assert_array_equal(obs_batched, obs_single)
-        for a, b in zip(single, batched):
-            for name in ("position", "velocity", "p_pp", "p_pv", "p_vv", "valid"):
-                np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-12, atol=1e-15, err_msg=name)
-
-
-def test_joint_filters_with_different_noise_are_not_batched():
-    with pytest.raises(ValueError, match="meas_std"):
-        JointFilter.update_many([JointFilter(3), JointFilter(3, meas_std=0.1)], np.zeros((2, 3, 3)), np.ones((2, 3)))
+        kernel.predict(dt)
+        reference.predict(dt)
+        points = rng.normal(0, 1, (N, 3))
+        conf = rng.uniform(0.0005, 1.0, N)  # some below the 1e-3 floor of the measurement weight
+        points[rng.random(N) < 0.3] = np.nan  # joints appear late and drop out
+        conf[rng.random(N) < 0.1] = 0.0
+        np.testing.assert_array_equal(kernel.update(points, conf), reference.update(points, conf))
+        for name in ("position", "velocity", "p_pp", "p_pv", "p_vv", "valid"):
+            np.testing.assert_allclose(getattr(kernel, name), getattr(reference, name), rtol=1e-12, atol=1e-15, err_msg=name)
+    assert kernel.valid.sum() > N // 2 and np.abs(kernel.velocity).max() > 0  # joints were tracked, not only born
 
 
 def test_associate_then_update_is_step(rng):
@@ -79,6 +101,30 @@ def test_associate_then_update_is_step(rng):
             np.testing.assert_array_equal(p.keypoints3d, q.keypoints3d)
         assert r1.unassigned == r2.unassigned
     assert len(r2.confirmed) == 2
+
+
+def _kernel_signatures() -> dict[str, int]:
+    """Compiled signatures of every numba kernel behind a tracker step (helpers inlined into kernels have none)."""
+    from numba.core.registry import CPUDispatcher
+
+    from streamcap.association import affinity, associator, matching
+    from streamcap.cameras import triangulation
+    from streamcap.tracking import kalman, tracker
+
+    return {f"{m.__name__}.{name}": len(obj.signatures) for m in (affinity, associator, matching, triangulation, kalman, tracker)
+            for name, obj in vars(m).items() if isinstance(obj, CPUDispatcher) and obj.targetoptions.get("inline") != "always"}
+
+
+def test_tracker_construction_compiles_every_kernel_its_steps_use(rng):
+    from streamcap.studio import render_scene
+
+    capture = render_scene("crossing", num_people=2, num_views=4, num_frames=40, seed=2)
+    tracker = Tracker(capture.rig)
+    before = _kernel_signatures()
+    assert all(before.values()) and len(before) >= 10, before  # all compiled (or loaded from the cache) already
+    results = [tracker.step(f) for f in capture.frames]
+    assert len(results[-1].confirmed) == 2  # births, updates, predictions and validation all ran
+    assert _kernel_signatures() == before  # no compilation (seconds) while stepping
 
 
 def test_update_needs_the_association_of_the_same_frame(rng):

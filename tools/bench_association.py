@@ -19,6 +19,7 @@ usage: python tools/bench_association.py [--frames N] [--scenes a,b] [--views 2,
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import time
@@ -103,6 +104,9 @@ def run(capture, matching: str = "multiway") -> tuple[list, float, float, float]
         return out
 
     tracker.associator.associate = timed
+    # a full garbage collection now, so that one (~0.1 s with this heap, about once a minute) does not
+    # land in a short timed run and halve its rate
+    gc.collect()
     t0, c0 = time.perf_counter(), time.process_time()
     results = [tracker.step(f) for f in capture.frames]
     n = len(capture.frames)

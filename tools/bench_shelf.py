@@ -20,6 +20,7 @@ usage: python tools/bench_shelf.py [--data DIR] [--jsonl OUT] [--json OUT] [--fr
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import time
@@ -116,6 +117,7 @@ def run_tracker(data: Path, frames: int | None, jsonl: Path | None, matching: st
     inputs = [seq[i] for i in range(n)]  # PAF assembly is the reader's cost, outside the timed loop
     tracker = Tracker(rig, TrackerConfig(association=AssociationConfig(matching=matching)))
     results = []
+    gc.collect()  # so that a full collection (~0.1 s) does not land in the timed loop
     t0, c0 = time.perf_counter(), time.process_time()
     for f in inputs:
         if not temporal:

@@ -1,6 +1,7 @@
 """Affinity kernels between 2D detections and between detections and predicted 3D people.
 
-Pure, vectorised numpy: one call scores every pair, no Python loop over joints. Affinities lie in
+Pure functions; one call scores every pair in a compiled (numba) loop, which at association sizes
+(tens of detections) costs less than numpy's per-call overhead. Affinities lie in
 [0, 1] (1 = certainly the same person); 0 also means "no evidence" (too few common joints), so a
 matcher can gate on a positive value. Only the 25 BODY_25 joints are used to associate: hands and
 face are small, noisy and would cost 5x more for no gain in identity.
@@ -8,6 +9,7 @@ face are small, noisy and would cost 5x more for no gain in identity.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -16,48 +18,32 @@ ASSOCIATION_JOINTS = slice(0, 25)
 
 def detection_scale(keypoints: np.ndarray, min_confidence: float) -> np.ndarray:
     """keypoints (D, J, 3) px -> (D,) person scale in px: diagonal of the confident keypoints' box (>= 1)."""
-    ok = keypoints[..., 2] > min_confidence
-    # per coordinate over the last axis: reducing (D, J, 2) over its middle axis is 3x slower
-    x, y = keypoints[..., 0], keypoints[..., 1]
-    w = np.where(ok, x, -np.inf).max(-1) - np.where(ok, x, np.inf).min(-1)
-    h = np.where(ok, y, -np.inf).max(-1) - np.where(ok, y, np.inf).min(-1)
+    kp = np.ascontiguousarray(keypoints, dtype=np.float64)
+    out = np.empty(kp.shape[0])
+    _detection_scales(kp, float(min_confidence), out)
+    return out
+
+
+@numba.njit(cache=True)
+def _detection_scales(keypoints: np.ndarray, min_confidence: float, out: np.ndarray) -> None:
+    """keypoints (D, J, 3) px -> out (D,) detection_scale."""
+    for d in range(keypoints.shape[0]):
+        out[d] = _box_diagonal(keypoints[d], keypoints.shape[1], min_confidence)
+
+
+@numba.njit(cache=True, inline="always")
+def _box_diagonal(keypoints: np.ndarray, num_joints: int, min_confidence: float) -> float:
+    """keypoints (>= num_joints, 3) px -> diagonal of the box of the first num_joints keypoints with
+    conf > min_confidence, at least 1 (1 when none is)."""
+    x0 = y0 = np.inf
+    x1 = y1 = -np.inf
+    for j in range(num_joints):
+        if keypoints[j, 2] > min_confidence:
+            x0, x1 = min(x0, keypoints[j, 0]), max(x1, keypoints[j, 0])
+            y0, y1 = min(y0, keypoints[j, 1]), max(y1, keypoints[j, 1])
+    w, h = x1 - x0, y1 - y0
     diag = np.sqrt(w * w + h * h)  # NaN (inf - inf) where no keypoint is confident
-    return np.maximum(np.where(np.isfinite(diag), diag, 0.0), 1.0)
-
-
-def ray_pair_distance(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """origins (D, J or 1, 3), unit directions (D, J, 3) of rays -> (D, D, J) closest distance between rays
-    (m) of the same joint of every detection pair; inf for (near-)parallel rays, which carry no evidence.
-
-    Plucker form: with moments m = o x d, |d_i . m_j + d_j . m_i| / |d_i x d_j|, and
-    |d_i x d_j|^2 = 1 - (d_i . d_j)^2; two batched matmuls, no cross product per pair.
-    """
-    return _ray_pair_distance_jdd(origins, directions).transpose(1, 2, 0)
-
-
-def _ray_pair_distance_jdd(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """ray_pair_distance laid out (J, D, D), the order the matmuls produce (no transposed copy)."""
-    d = np.ascontiguousarray(directions.transpose(1, 0, 2))  # (J, D, 3)
-    o = np.broadcast_to(origins.transpose(1, 0, 2), d.shape)
-    # o x d written out: np.cross costs more in argument handling than in arithmetic at these sizes
-    m = np.empty_like(d)
-    m[..., 0] = o[..., 1] * d[..., 2] - o[..., 2] * d[..., 1]
-    m[..., 1] = o[..., 2] * d[..., 0] - o[..., 0] * d[..., 2]
-    m[..., 2] = o[..., 0] * d[..., 1] - o[..., 1] * d[..., 0]
-    # the (J, D, D) arrays dominate for many detections: computed in place, few temporaries
-    dt = d.transpose(0, 2, 1)
-    sin = d @ dt  # cos, then sin
-    np.multiply(sin, sin, out=sin)
-    np.subtract(1.0, sin, out=sin)
-    np.maximum(sin, 0.0, out=sin)
-    np.sqrt(sin, out=sin)
-    dist = d @ m.transpose(0, 2, 1)  # d_i . m_j
-    dist += m @ dt  # + d_j . m_i (the transpose, as a second matmul rather than a strided add)
-    np.abs(dist, out=dist)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(dist, sin, out=dist)
-    np.copyto(dist, np.inf, where=~(sin > 1e-6))
-    return dist
+    return max(diag if np.isfinite(diag) else 0.0, 1.0)
 
 
 def ray_pair_affinity(
@@ -74,24 +60,59 @@ def ray_pair_affinity(
     view (D,) int view index -> (D, D) symmetric affinity in [0, 1], 0 on the diagonal, for
     same-view pairs and pairs with fewer than min_common_joints joints seen by both. Per joint,
     1 - d / max_distance (clipped at 0) with d the closest distance in metres between the two
-    rays; joints are averaged with weights sqrt(conf_a conf_b).
+    rays ((near-)parallel rays carry no evidence); joints are averaged with weights sqrt(conf_a conf_b).
     """
-    D = origins.shape[0]
-    if D == 0:
-        return np.zeros((0, 0))
-    joint_aff = _ray_pair_distance_jdd(origins, directions)  # (J, D, D) distances, turned into affinities in place
-    # NaN (missing joint) and inf (parallel) compare False: no evidence
-    none = ~(joint_aff < max_distance)
-    np.divide(joint_aff, max_distance, out=joint_aff)
-    np.subtract(1.0, joint_aff, out=joint_aff)
-    np.copyto(joint_aff, 0.0, where=none)
-    c = np.sqrt(np.maximum(confidence, 0.0))  # (D, J)
-    seen = (c > 0).astype(np.float64)
-    common = seen @ seen.T  # joints seen by both, as matmuls rather than (D, D, J) reductions
-    wsum = c @ c.T
-    ct = c.T
-    aff = np.einsum("jd,je,jde->de", ct, ct, joint_aff) / np.where(wsum > 0, wsum, 1.0)
-    return np.where((common >= min_common_joints) & (view[:, None] != view[None, :]), aff, 0.0)
+    D = directions.shape[0]
+    out = np.zeros((D, D))
+    if D:
+        _ray_pair_affinity(np.ascontiguousarray(origins, dtype=np.float64), np.ascontiguousarray(directions, dtype=np.float64),
+                           np.ascontiguousarray(confidence, dtype=np.float64), np.ascontiguousarray(view, dtype=np.int64),
+                           float(max_distance), int(min_common_joints), out)
+    return out
+
+
+@numba.njit(cache=True)
+def _ray_pair_affinity(origins, directions, confidence, view, max_distance, min_common_joints, out):
+    """ray_pair_affinity into out (D, D) (zeros on entry). Ray distances in Plucker form: with moments
+    m = o x d, |d_a . m_b + d_b . m_a| / |d_a x d_b|, and |d_a x d_b|^2 = 1 - (d_a . d_b)^2."""
+    D, J = directions.shape[0], directions.shape[1]
+    per_joint_origin = origins.shape[1] > 1
+    moment = np.empty((D, J, 3))
+    root_conf = np.zeros((D, J))  # sqrt(conf), 0 where missing
+    for a in range(D):
+        for j in range(J):
+            if confidence[a, j] > 0:
+                root_conf[a, j] = np.sqrt(confidence[a, j])
+            o = j if per_joint_origin else 0
+            ox, oy, oz = origins[a, o, 0], origins[a, o, 1], origins[a, o, 2]
+            dx, dy, dz = directions[a, j, 0], directions[a, j, 1], directions[a, j, 2]
+            moment[a, j, 0] = oy * dz - oz * dy
+            moment[a, j, 1] = oz * dx - ox * dz
+            moment[a, j, 2] = ox * dy - oy * dx
+    for a in range(D):
+        for b in range(a + 1, D):
+            if view[a] == view[b]:
+                continue
+            common = 0
+            weight_sum = 0.0
+            total = 0.0
+            for j in range(J):
+                w = root_conf[a, j] * root_conf[b, j]
+                if w == 0:
+                    continue
+                common += 1
+                weight_sum += w
+                cos = directions[a, j, 0] * directions[b, j, 0] + directions[a, j, 1] * directions[b, j, 1] + directions[a, j, 2] * directions[b, j, 2]
+                sin = np.sqrt(max(1.0 - cos * cos, 0.0))
+                if not sin > 1e-6:  # (near-)parallel or missing: no evidence
+                    continue
+                num = (directions[a, j, 0] * moment[b, j, 0] + directions[a, j, 1] * moment[b, j, 1] + directions[a, j, 2] * moment[b, j, 2]
+                       + directions[b, j, 0] * moment[a, j, 0] + directions[b, j, 1] * moment[a, j, 1] + directions[b, j, 2] * moment[a, j, 2])
+                dist = abs(num) / sin
+                if dist < max_distance:  # False for NaN
+                    total += w * (1.0 - dist / max_distance)
+            if common >= min_common_joints and weight_sum > 0:
+                out[a, b] = out[b, a] = total / weight_sum
 
 
 def reprojection_affinity(
@@ -110,18 +131,37 @@ def reprojection_affinity(
     distance divided by the detection's scale; 0 where fewer than min_common_joints joints are in both.
     """
     T, D = projected.shape[0], keypoints.shape[0]
-    if T == 0 or D == 0:
-        return np.zeros((T, D))
-    delta = projected - keypoints[None, :, :, :2]
-    dist = np.sqrt(np.einsum("...k,...k->...", delta, delta))  # (T, D, J)
-    finite = np.isfinite(dist)
-    w = np.where(predicted_valid & finite, np.maximum(keypoints[None, :, :, 2], 0.0), 0.0)
-    common = (w > 0).sum(-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        err = (w * np.where(finite, dist, 0.0)).sum(-1) / w.sum(-1) / scale[None, :]
-    aff = np.minimum(np.maximum(1.0 - err / max_normalized_error, 0.0), 1.0)
-    # aff is NaN where no joint is common
-    return np.where((common >= min_common_joints) & ~np.isnan(aff), aff, 0.0)
+    out = np.zeros((T, D))
+    if T and D:
+        _reprojection_affinity(np.ascontiguousarray(projected, dtype=np.float64), np.ascontiguousarray(predicted_valid, dtype=np.bool_),
+                               np.ascontiguousarray(keypoints, dtype=np.float64), np.ascontiguousarray(scale, dtype=np.float64),
+                               float(max_normalized_error), int(min_common_joints), out)
+    return out
+
+
+@numba.njit(cache=True)
+def _reprojection_affinity(projected, predicted_valid, keypoints, scale, max_normalized_error, min_common_joints, out):
+    """reprojection_affinity into out (T, D)."""
+    T, D, J = projected.shape[0], projected.shape[1], projected.shape[2]
+    for t in range(T):
+        for d in range(D):
+            common = 0
+            weight_sum = 0.0
+            total = 0.0
+            for j in range(J):
+                w = keypoints[d, j, 2]
+                if not (predicted_valid[t, d, j] and w > 0):
+                    continue
+                dx = projected[t, d, j, 0] - keypoints[d, j, 0]
+                dy = projected[t, d, j, 1] - keypoints[d, j, 1]
+                dist = np.sqrt(dx * dx + dy * dy)
+                if np.isfinite(dist):
+                    common += 1
+                    weight_sum += w
+                    total += w * dist
+            if common >= min_common_joints:
+                aff = min(max(1.0 - total / weight_sum / scale[d] / max_normalized_error, 0.0), 1.0)
+                out[t, d] = aff if aff == aff else 0.0  # NaN (e.g. a zero scale) is no evidence
 
 
 def combine_affinity(geometric: np.ndarray, appearance: np.ndarray | None, appearance_weight: float) -> np.ndarray:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from streamcap.association.affinity import (
@@ -119,35 +120,28 @@ class Associator:
         self._trans = np.stack([cam.t for cam in rig.cameras])
         self._k = np.stack([cam.K for cam in rig.cameras])
         self._distorted_views = [v for v, cam in enumerate(rig.cameras) if cam.has_distortion]
-        self._rot_t = np.ascontiguousarray(self._rot.transpose(0, 2, 1))
-        self._k_t = np.ascontiguousarray(self._k.transpose(0, 2, 1))
 
     def _project(self, X: np.ndarray) -> np.ndarray:
         """World points X (..., 3) -> (V, ..., 2) distorted pixels in every view; NaN behind a camera."""
-        lead = X.shape[:-1]
-        flat = X.reshape(1, -1, 3)
-        xc = flat @ self._rot_t + self._trans[:, None, :]  # (V, M, 3)
-        z = xc[..., 2:]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xn = np.where(z > 1e-9, xc[..., :2] / z, np.nan)
+        X = np.asarray(X, dtype=np.float64)
+        uv = np.empty((len(self._k), int(np.prod(X.shape[:-1])), 2))
+        _world_to_normalized(np.ascontiguousarray(X.reshape(-1, 3)), self._rot, self._trans, uv)
         for v in self._distorted_views:
-            xn[v] = distort_normalized(xn[v], self.rig.cameras[v].dist)
-        uv = xn @ self._k_t[:, :2, :2] + self._k[:, None, :2, 2]
-        return uv.reshape((len(self._k),) + lead + (2,))
+            uv[v] = distort_normalized(uv[v], self.rig.cameras[v].dist)
+        _normalized_to_pixels(self._k, uv)
+        return uv.reshape((len(self._k),) + X.shape[:-1] + (2,))
 
     def _rays(self, uv: np.ndarray, view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distorted pixels uv (D, J, 2) of detections in views view (D,) -> world ray origins (D, 1, 3)
+        """Distorted pixels uv (D, J, >= 2) of detections in views view (D,) -> world ray origins (D, 1, 3)
         (the camera centres, broadcast over joints) and unit directions (D, J, 3)."""
-        kinv = self._kinv[view]  # (D, 3, 3)
-        xn = uv @ kinv[:, :2, :2].transpose(0, 2, 1) + kinv[:, None, :2, 2]
+        xn = np.empty(uv.shape[:2] + (2,))
+        _pixels_to_normalized(uv, view, self._kinv, xn)
         for v in self._distorted_views:
             sel = view == v
             if sel.any():
-                xn[sel] = self.rig.cameras[v].pixels_to_normalized(uv[sel])
-        # R^T [x, y, 1] per joint, as row vectors: x @ R[:2] + R[2]
-        rot = self._rot[view]
-        d = xn @ rot[:, :2] + rot[:, None, 2]
-        d /= np.sqrt(np.einsum("...k,...k->...", d, d))[..., None]
+                xn[sel] = self.rig.cameras[v].pixels_to_normalized(uv[sel][..., :2])
+        d = np.empty(uv.shape[:2] + (3,))
+        _unit_directions(xn, view, self._rot, d)
         return self._centre[view][:, None], d
 
     def appearance_affinity(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -179,8 +173,8 @@ class Associator:
         view = np.asarray(view_l, dtype=np.int64)
         local = np.asarray(local_l, dtype=np.int64)
         body = np.stack(kp_l) if D else np.zeros((0, NUM_KEYPOINTS, 3))[:, ASSOCIATION_JOINTS]
-        body[..., 2] = np.where(body[..., 2] > c.min_confidence, body[..., 2], 0.0)
-        usable = (body[..., 2] > 0).sum(-1) >= c.min_joints
+        usable = np.empty(D, dtype=bool)
+        _gate_confidence(body, float(c.min_confidence), int(c.min_joints), usable)
 
         descriptors = self._descriptors(frame)
         det_desc = None
@@ -193,12 +187,13 @@ class Associator:
                     det_desc[k] = d
 
         # cross-view pair affinity of all detections
-        origins, dirs = self._rays(body[..., :2], view)
+        origins, dirs = self._rays(body, view)
         pair = ray_pair_affinity(origins, dirs, body[..., 2], view, c.ray_max_distance, c.min_common_joints)
         if det_desc is not None:
             pair = combine_affinity(pair, self.appearance_affinity(det_desc, det_desc), c.appearance_weight)
-        pair[~usable] = 0.0
-        pair[:, ~usable] = 0.0
+        if not usable.all():
+            pair[~usable] = 0.0
+            pair[:, ~usable] = 0.0
 
         # temporal affinity of every prediction to every detection (its own view's projection)
         T = len(predictions)
@@ -250,18 +245,11 @@ class Associator:
         other views (from the incoming assignment, for all views at once).
         """
         c = self.config
-        T = temporal.shape[0]
-        V = len(self.rig)
-        own = (owner[None, :] == np.arange(T)[:, None]).astype(np.float64)  # (T, D)
-        per_view = own @ (view[:, None] == np.arange(V)).astype(np.float64)  # (T, V) owned per view
-        others = per_view.sum(1, keepdims=True) - per_view[:, view]  # (T, D) owned detections elsewhere
-        support = (own @ pair) / np.maximum(others, 1)  # same-view pairs are 0, so only other views add
-        w = np.where(others > 0, c.spatial_weight, 0.0)
-        score = (1.0 - w) * temporal + w * support
-        # a track with no temporal evidence in a view may still claim a detection its other views agree
-        # on (re-appearance after occlusion or a camera drop-out)
-        score = np.where((temporal > 0) | (support >= c.cluster_min_linkage), score, 0.0)
-        return per_view_assignment(score, view, V, c.track_min_affinity)
+        score = np.empty(temporal.shape)
+        _validation_scores(np.asarray(owner, dtype=np.int64), np.ascontiguousarray(temporal, dtype=np.float64),
+                           np.ascontiguousarray(pair, dtype=np.float64), np.asarray(view, dtype=np.int64), len(self.rig),
+                           float(c.spatial_weight), float(c.cluster_min_linkage), score)
+        return per_view_assignment(score, view, len(self.rig), c.track_min_affinity)
 
     def _descriptors(self, frame: MultiViewFrame) -> dict[tuple[int, int], np.ndarray]:
         """Given descriptors, else descriptors computed from frame.images by the extractor."""
@@ -280,3 +268,97 @@ class Associator:
                 for i, d in zip(missing, desc):
                     out[(v, i)] = d
         return out
+
+
+@numba.njit(cache=True)
+def _validation_scores(owner, temporal, pair, view, num_views, spatial_weight, min_linkage, out):
+    """Associator._validate's scores: owner (D,) track per detection or -1, temporal (T, D), pair (D, D),
+    view (D,) -> out (T, D) (1 - w) temporal + w support, w = spatial_weight where the track owns
+    detections in other views (else 0); 0 where there is neither temporal evidence nor support
+    >= min_linkage: a track with no temporal evidence in a view may still claim a detection its
+    other views agree on (re-appearance after occlusion or a camera drop-out)."""
+    T, D = temporal.shape
+    per_view = np.zeros((T, num_views))
+    for d in range(D):
+        if owner[d] >= 0:
+            per_view[owner[d], view[d]] += 1
+    for t in range(T):
+        owned = 0.0
+        for v in range(num_views):
+            owned += per_view[t, v]
+        for d in range(D):
+            others = owned - per_view[t, view[d]]  # owned detections in other views
+            total = 0.0
+            for k in range(D):
+                if owner[k] == t:
+                    total += pair[k, d]  # same-view pairs are 0, so only other views add
+            support = total / max(others, 1.0)
+            w = spatial_weight if others > 0 else 0.0
+            score = (1.0 - w) * temporal[t, d] + w * support
+            out[t, d] = score if temporal[t, d] > 0 or support >= min_linkage else 0.0
+
+
+@numba.njit(cache=True)
+def _gate_confidence(body, min_confidence, min_joints, usable):
+    """In place: body (D, J, 3) confidences at or below min_confidence set to 0 -> usable (D,) detections
+    with >= min_joints confident joints."""
+    for d in range(body.shape[0]):
+        n = 0
+        for j in range(body.shape[1]):
+            if not body[d, j, 2] > min_confidence:  # NaN too
+                body[d, j, 2] = 0.0
+            n += body[d, j, 2] > 0
+        usable[d] = n >= min_joints
+
+
+@numba.njit(cache=True)
+def _world_to_normalized(X, R, t, out):
+    """World points X (M, 3) m, camera rotations R (V, 3, 3), translations t (V, 3) -> out (V, M, 2)
+    normalized coordinates (x / z, y / z) of R X + t; NaN behind a camera (z <= 1e-9)."""
+    for v in range(R.shape[0]):
+        for m in range(X.shape[0]):
+            xc = R[v, 0, 0] * X[m, 0] + R[v, 0, 1] * X[m, 1] + R[v, 0, 2] * X[m, 2] + t[v, 0]
+            yc = R[v, 1, 0] * X[m, 0] + R[v, 1, 1] * X[m, 1] + R[v, 1, 2] * X[m, 2] + t[v, 1]
+            zc = R[v, 2, 0] * X[m, 0] + R[v, 2, 1] * X[m, 1] + R[v, 2, 2] * X[m, 2] + t[v, 2]
+            if zc > 1e-9:
+                out[v, m, 0] = xc / zc
+                out[v, m, 1] = yc / zc
+            else:
+                out[v, m, 0] = out[v, m, 1] = np.nan
+
+
+@numba.njit(cache=True)
+def _normalized_to_pixels(K, xn):
+    """In place: xn (V, M, 2) (distorted) normalized coordinates -> pixels by K (V, 3, 3)."""
+    for v in range(xn.shape[0]):
+        for m in range(xn.shape[1]):
+            x, y = xn[v, m, 0], xn[v, m, 1]
+            xn[v, m, 0] = K[v, 0, 0] * x + K[v, 0, 1] * y + K[v, 0, 2]
+            xn[v, m, 1] = K[v, 1, 0] * x + K[v, 1, 1] * y + K[v, 1, 2]
+
+
+@numba.njit(cache=True)
+def _pixels_to_normalized(uv, view, K_inv, out):
+    """uv (D, J, >= 2) px of detections in views view (D,), inverse intrinsics K_inv (V, 3, 3) -> out
+    (D, J, 2) normalized coordinates, lens distortion ignored."""
+    for d in range(uv.shape[0]):
+        k = K_inv[view[d]]
+        for j in range(uv.shape[1]):
+            u, w = uv[d, j, 0], uv[d, j, 1]
+            out[d, j, 0] = k[0, 0] * u + k[0, 1] * w + k[0, 2]
+            out[d, j, 1] = k[1, 0] * u + k[1, 1] * w + k[1, 2]
+
+
+@numba.njit(cache=True)
+def _unit_directions(xn, view, R, out):
+    """Normalized coordinates xn (D, J, 2) of detections in views view (D,), camera rotations R (V, 3, 3)
+    -> out (D, J, 3) unit world directions R^T [x, y, 1] / |.|."""
+    for d in range(xn.shape[0]):
+        r = R[view[d]]
+        for j in range(xn.shape[1]):
+            x, y = xn[d, j, 0], xn[d, j, 1]
+            dx = x * r[0, 0] + y * r[1, 0] + r[2, 0]
+            dy = x * r[0, 1] + y * r[1, 1] + r[2, 1]
+            dz = x * r[0, 2] + y * r[1, 2] + r[2, 2]
+            n = np.sqrt(dx * dx + dy * dy + dz * dz)
+            out[d, j, 0], out[d, j, 1], out[d, j, 2] = dx / n, dy / n, dz / n

@@ -9,6 +9,7 @@ comparison.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -35,13 +36,31 @@ def per_view_assignment(affinity: np.ndarray, view: np.ndarray, num_views: int, 
     owner = np.full(D, -1)
     if T == 0 or D == 0:
         return owner
-    gated = np.where(affinity >= min_affinity, affinity, 0.0)
-    block = np.zeros((T, num_views, D))
-    block[:, view, np.arange(D)] = gated
-    rows, cols = linear_sum_assignment(-block.reshape(T * num_views, D))
-    ok = block.reshape(T * num_views, D)[rows, cols] > 0
-    owner[cols[ok]] = rows[ok] // num_views
+    block = np.zeros((T * num_views, D))
+    _gated_view_blocks(np.ascontiguousarray(affinity, dtype=np.float64), np.ascontiguousarray(view, dtype=np.int64), num_views,
+                       float(min_affinity), block)
+    rows, cols = linear_sum_assignment(-block)
+    _owners(block, rows, cols, num_views, owner)
     return owner
+
+
+@numba.njit(cache=True)
+def _gated_view_blocks(affinity, view, num_views, min_affinity, block):
+    """affinity (T, D), view (D,) -> block (T * num_views, D), zeros on entry: row t * num_views + v holds
+    person t's affinities (0 below min_affinity) to the detections of view v."""
+    for t in range(affinity.shape[0]):
+        for d in range(affinity.shape[1]):
+            a = affinity[t, d]
+            block[t * num_views + view[d], d] = a if a >= min_affinity else 0.0
+
+
+@numba.njit(cache=True)
+def _owners(block, rows, cols, num_views, owner):
+    """Assignment rows, cols of block (see _gated_view_blocks) -> owner (D,) person per assigned
+    detection (pairs of affinity 0, which the solver may return, are no assignment)."""
+    for k in range(rows.shape[0]):
+        if block[rows[k], cols[k]] > 0:
+            owner[cols[k]] = rows[k] // num_views
 
 
 def cluster_views(affinity: np.ndarray, view: np.ndarray, min_pair: float, min_linkage: float) -> list[list[int]]:

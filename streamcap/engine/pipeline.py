@@ -24,6 +24,7 @@ same messages to every sink (what a Zenoh subscriber receives is what the MCAP l
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -164,6 +165,11 @@ class Pipeline:
         }
         executors = {name: ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"streamcap-{name}") for name in STAGES}
         stage_fns = {"track": self._track, "fit": self._fit, "publish": self._publish}
+        # What exists now (modules, models, compiled kernels: ~200k objects) lives as long as the run;
+        # frozen, the cyclic collector's full passes skip it instead of stalling a frame for ~0.1 s
+        # about once a minute.
+        gc.collect()
+        gc.freeze()
         try:
             workers = [
                 asyncio.create_task(self._stage(name, stage_fns[name], executors[name], nxt))
@@ -184,6 +190,7 @@ class Pipeline:
                 await asyncio.gather(*pending, feeder, return_exceptions=True)
                 raise failed[0].exception()
         finally:
+            gc.unfreeze()
             await asyncio.get_running_loop().run_in_executor(executors["publish"], self._close_sinks)
             for ex in executors.values():
                 ex.shutdown(wait=True)

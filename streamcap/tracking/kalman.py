@@ -1,4 +1,4 @@
-"""Constant-velocity Kalman filters of a person: root (filterpy) and every joint (batched numpy).
+"""Constant-velocity Kalman filters of a person: root (filterpy) and every joint (a compiled kernel over the joints).
 
 State x = [position (3), velocity (3)]; process noise is white acceleration of standard
 deviation `accel_std` (m/s^2); measurement noise `meas_std` (m) is divided by sqrt(confidence).
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import numba
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
@@ -37,6 +38,7 @@ class RootFilter:
         kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
         kf.P = np.diag([meas_std**2] * 3 + [init_vel_std**2] * 3)
         kf.R = np.eye(3) * meas_std**2
+        kf.inv = _inverse_3x3  # filterpy's documented hook; np.linalg.inv's overhead was a third of update()
         self.kf = kf
         self.meas_std = meas_std
         self.accel_std = accel_std
@@ -67,11 +69,29 @@ class RootFilter:
         return float(np.sqrt(np.trace(self.kf.P[:3, :3]) / 3))
 
 
+@numba.njit(cache=True)
+def _inverse_3x3(S: np.ndarray) -> np.ndarray:
+    """S (3, 3) -> (3, 3) inverse by the adjugate (the innovation covariance: symmetric positive definite)."""
+    a, b, c = S[0, 0], S[0, 1], S[0, 2]
+    d, e, f = S[1, 0], S[1, 1], S[1, 2]
+    g, h, k = S[2, 0], S[2, 1], S[2, 2]
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = e * k - f * h, c * h - b * k, b * f - c * e
+    out[1, 0], out[1, 1], out[1, 2] = f * g - d * k, a * k - c * g, c * d - a * f
+    out[2, 0], out[2, 1], out[2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * out[0, 0] + b * out[1, 0] + c * out[2, 0]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] /= det
+    return out
+
+
 class JointFilter:
-    """Independent constant-velocity filters for N joints, vectorised; the three axes of a joint share
-    one 2x2 covariance [[p_pp, p_pv], [p_pv, p_vv]] (same noise model on every axis).
+    """Independent constant-velocity filters for N joints (compiled kernels over the joints); the three
+    axes of a joint share one 2x2 covariance [[p_pp, p_pv], [p_pv, p_vv]] (same noise model on every axis).
 
     position (N, 3), velocity (N, 3), p_pp / p_pv / p_vv (N,); valid (N,) False until first observed.
+    The arrays are updated in place.
     """
 
     def __init__(self, num_joints: int, meas_std: float = 0.03, accel_std: float = 15.0, init_vel_std: float = 1.0):
@@ -92,82 +112,60 @@ class JointFilter:
 
     def predict(self, dt: float) -> None:
         _, Q = _cv_matrices(dt, self.accel_std)
-        self.position = self.position + self.velocity * dt
-        # F P F^T with F = [[1, dt], [0, 1]], written out per element
-        self.p_pp = self.p_pp + 2 * dt * self.p_pv + dt * dt * self.p_vv + Q[0, 0]
-        self.p_pv = self.p_pv + dt * self.p_vv + Q[0, 1]
-        self.p_vv = self.p_vv + Q[1, 1]
+        _joint_predict(self.position, self.velocity, self.p_pp, self.p_pv, self.p_vv, float(dt), float(Q[0, 0]), float(Q[0, 1]), float(Q[1, 1]))
 
     def update(self, points: np.ndarray, confidence: np.ndarray) -> np.ndarray:
         """points (N, 3) m, NaN where unobserved; confidence (N,) in (0, 1], 0 where unobserved
         -> (N,) bool, the joints observed (and so updated)."""
-        obs = np.isfinite(points[:, 0]) & (confidence > 0)
-        upd = obs & self.valid
-        # masked rather than gathered: a gain of exactly 0 leaves the other rows bit-for-bit unchanged,
-        # and whole-array ops beat index gathers/scatters at these sizes
-        s = self.p_pp + self.meas_std**2 / np.maximum(confidence, 1e-3)
-        k_p = np.where(upd, self.p_pp / s, 0.0)
-        k_v = np.where(upd, self.p_pv / s, 0.0)
-        innov = np.where(upd[:, None], points - self.position, 0.0)
-        self.position += k_p[:, None] * innov
-        self.velocity += k_v[:, None] * innov
-        self.p_vv -= k_v * self.p_pv
-        self.p_pv *= 1 - k_p
-        self.p_pp *= 1 - k_p
-        new = np.flatnonzero(obs & ~self.valid)
-        if new.size:
-            self.position[new] = points[new]
-            self.velocity[new] = 0.0
-            self.p_pp[new] = self.meas_std**2
-            self.p_pv[new] = 0.0
-            self.p_vv[new] = self.init_vel_std**2
-        self.valid |= obs
-        return obs
-
-    @staticmethod
-    def _stacked(filters: list[JointFilter]) -> JointFilter:
-        """The filters' states as one filter of B * N joints (copies; `_unstack` hands rows back)."""
-        first = filters[0]
-        if any((f.meas_std, f.accel_std, f.init_vel_std) != (first.meas_std, first.accel_std, first.init_vel_std) for f in filters):
-            raise ValueError("JointFilter: filters updated together must share meas_std, accel_std and init_vel_std")
-        bank = JointFilter(0, first.meas_std, first.accel_std, first.init_vel_std)
-        for name in ("position", "velocity", "p_pp", "p_pv", "p_vv", "valid"):
-            setattr(bank, name, np.concatenate([getattr(f, name) for f in filters]))
-        return bank
-
-    def _unstack(self, filters: list[JointFilter]) -> None:
-        """Give each filter its rows of this bank back (views of the bank's arrays, disjoint per filter)."""
-        B = len(filters)
-        for name in ("position", "velocity", "p_pp", "p_pv", "p_vv", "valid"):
-            rows = getattr(self, name).reshape((B, -1) + getattr(self, name).shape[1:])
-            for f, r in zip(filters, rows):
-                setattr(f, name, r)
-
-    @staticmethod
-    def predict_many(filters: list[JointFilter], dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Predict B filters of N joints each at once (the same numbers as each one's predict)
-        -> (position (B, N, 3), valid (B, N)) after the prediction."""
-        if len(filters) == 1:  # nothing to batch: skip the copies
-            filters[0].predict(dt)
-            return filters[0].position[None], filters[0].valid[None]
-        bank = JointFilter._stacked(filters)
-        bank.predict(dt)
-        bank._unstack(filters)
-        B = len(filters)
-        return bank.position.reshape(B, -1, 3), bank.valid.reshape(B, -1)
-
-    @staticmethod
-    def update_many(filters: list[JointFilter], points: np.ndarray, confidence: np.ndarray) -> np.ndarray:
-        """Update B filters of N joints each at once: points (B, N, 3), confidence (B, N) ->
-        (B, N) observed, the same numbers as each filter's update (one pass instead of B, whose
-        per-call numpy overhead dominated with several people)."""
-        if len(filters) == 1:  # nothing to batch: skip the copies
-            return filters[0].update(points[0], confidence[0])[None]
-        bank = JointFilter._stacked(filters)
-        obs = bank.update(points.reshape(-1, 3), confidence.reshape(-1))
-        bank._unstack(filters)
-        return obs.reshape(len(filters), -1)
+        observed = np.empty(len(self.valid), dtype=bool)
+        _joint_update(np.asarray(points, dtype=np.float64), np.asarray(confidence, dtype=np.float64), self.position,
+                      self.velocity, self.p_pp, self.p_pv, self.p_vv, self.valid, float(self.meas_std**2), float(self.init_vel_std**2), observed)
+        return observed
 
     def predicted(self, dt: float) -> np.ndarray:
         """(N, 3) positions dt seconds ahead without changing the state."""
         return self.position + self.velocity * dt
+
+
+@numba.njit(cache=True)
+def _joint_predict(position, velocity, p_pp, p_pv, p_vv, dt, q_pp, q_pv, q_vv):
+    """In place: position, velocity (N, 3) m, m/s and covariance entries (N,) advanced by dt s
+    (F P F^T + Q with F = [[1, dt], [0, 1]], written out per element)."""
+    for j in range(position.shape[0]):
+        for k in range(3):
+            position[j, k] = position[j, k] + velocity[j, k] * dt
+        p_pp[j] = p_pp[j] + 2 * dt * p_pv[j] + dt * dt * p_vv[j] + q_pp
+        p_pv[j] = p_pv[j] + dt * p_vv[j] + q_pv
+        p_vv[j] = p_vv[j] + q_vv
+
+
+@numba.njit(cache=True)
+def _joint_update(points, confidence, position, velocity, p_pp, p_pv, p_vv, valid, meas_var, init_vel_var, observed):
+    """In place: the filters of points (N, 3) m (NaN unobserved), confidence (N,) (0 unobserved)
+    -> observed (N,) bool. A valid joint gets the Kalman update with measurement variance
+    meas_var / max(conf, 1e-3); a first observation sets the joint (velocity 0, variances
+    meas_var and init_vel_var) and makes it valid."""
+    for j in range(points.shape[0]):
+        obs = np.isfinite(points[j, 0]) and confidence[j] > 0
+        observed[j] = obs
+        if not obs:
+            continue
+        if valid[j]:
+            s = p_pp[j] + meas_var / max(confidence[j], 1e-3)
+            k_p = p_pp[j] / s
+            k_v = p_pv[j] / s
+            for k in range(3):
+                innov = points[j, k] - position[j, k]
+                position[j, k] += k_p * innov
+                velocity[j, k] += k_v * innov
+            p_vv[j] -= k_v * p_pv[j]
+            p_pv[j] *= 1 - k_p
+            p_pp[j] *= 1 - k_p
+        else:
+            for k in range(3):
+                position[j, k] = points[j, k]
+                velocity[j, k] = 0.0
+            p_pp[j] = meas_var
+            p_pv[j] = 0.0
+            p_vv[j] = init_vel_var
+            valid[j] = True

@@ -21,20 +21,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from streamcap.association.affinity import detection_scale
+from streamcap.association.affinity import _box_diagonal
 from streamcap.association.appearance import DescriptorExtractor, PartColorHistogram
 from streamcap.association.associator import Association, AssociationConfig, Associator, TrackPrediction
 from streamcap.cameras.camera import Rig
 from streamcap.cameras.triangulation import triangulate
-from streamcap.frames import MultiViewFrame
+from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 from streamcap.tracking.kalman import JointFilter, RootFilter
 
 TENTATIVE, CONFIRMED, LOST = "tentative", "confirmed", "lost"
-BODY_JOINTS = slice(0, 25)
 # BODY_25 bones used as the person's shape signature: arms, legs, shoulder and hip width, trunk.
 SHAPE_BONES = np.array([(2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (13, 14), (2, 5), (9, 12), (1, 8)])
 _ROOT_JOINTS = np.array([8, 9, 12, 1, 2, 5])  # mid hip, hips, neck, shoulders
@@ -147,29 +147,50 @@ class FrameResult:
 
 def bone_lengths(points: np.ndarray) -> np.ndarray:
     """points (..., 135 or 25, 3) m, NaN missing -> (..., len(SHAPE_BONES)) lengths, NaN where an end is missing."""
-    delta = points[..., _BONE_A, :] - points[..., _BONE_B, :]
-    return np.sqrt(np.einsum("...k,...k->...", delta, delta))
+    points = np.asarray(points, dtype=np.float64)
+    flat = np.ascontiguousarray(points.reshape((-1,) + points.shape[-2:]))
+    out = np.empty((flat.shape[0], len(SHAPE_BONES)))
+    for b in range(flat.shape[0]):
+        _bone_lengths(flat[b], out[b])
+    return out.reshape(points.shape[:-2] + (len(SHAPE_BONES),))
 
 
-def root_positions(points: np.ndarray) -> np.ndarray:
-    """points (B, 135 or 25, 3) m, NaN missing -> (B, 3) roots: mean of the valid hip/torso joints,
-    else of all valid body joints; NaN where no body joint is valid."""
-    out = np.full((points.shape[0], 3), np.nan)
-    for idx in (_ROOT_JOINTS, BODY_JOINTS):
-        p = points[:, idx]
-        ok = np.isfinite(p).all(-1)
-        n = ok.sum(-1)
-        # sum over the valid rows (adding exact zeros elsewhere) / count: the mean without a boolean gather
-        mean = np.where(ok[..., None], p, 0.0).sum(1) / np.maximum(n, 1)[:, None]
-        take = (n > 0) & np.isnan(out[:, 0])
-        out[take] = mean[take]
-    return out
+@numba.njit(cache=True)
+def _bone_lengths(points: np.ndarray, out: np.ndarray) -> None:
+    """points (135 or 25, >= 3) m, NaN missing -> out (len(SHAPE_BONES),) lengths, NaN where an end is missing."""
+    for b in range(_BONE_A.shape[0]):
+        dx = points[_BONE_A[b], 0] - points[_BONE_B[b], 0]
+        dy = points[_BONE_A[b], 1] - points[_BONE_B[b], 1]
+        dz = points[_BONE_A[b], 2] - points[_BONE_B[b], 2]
+        out[b] = np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@numba.njit(cache=True)
+def _root_position(points: np.ndarray, out: np.ndarray) -> bool:
+    """points (135 or 25, >= 3) m, NaN missing -> out (3,) the mean of the valid hip/torso joints, else of
+    all valid body joints; returns False (out NaN) when no body joint is valid."""
+    for pass_ in range(2):
+        n = 0
+        sx = sy = sz = 0.0
+        for k in range(_ROOT_JOINTS.shape[0] if pass_ == 0 else 25):
+            j = _ROOT_JOINTS[k] if pass_ == 0 else k
+            if np.isfinite(points[j, 0]) and np.isfinite(points[j, 1]) and np.isfinite(points[j, 2]):
+                n += 1
+                sx += points[j, 0]
+                sy += points[j, 1]
+                sz += points[j, 2]
+        if n > 0:
+            out[0], out[1], out[2] = sx / n, sy / n, sz / n
+            return True
+    out[:] = np.nan
+    return False
 
 
 def root_position(points: np.ndarray) -> np.ndarray | None:
-    """points (135, 3) m, NaN missing -> (3,) root (see root_positions), None when no body joint is valid."""
-    root = root_positions(points[None])[0]
-    return None if np.isnan(root[0]) else root
+    """points (135, 3) m, NaN missing -> (3,) root: mean of the valid hip/torso joints, else of all valid
+    body joints; None when no body joint is valid."""
+    root = np.empty(3)
+    return root if _root_position(np.ascontiguousarray(points, dtype=np.float64), root) else None
 
 
 class _Track:
@@ -200,52 +221,146 @@ class _Track:
 
 
 def _predict_tracks(tracks: list[_Track], dt: float) -> None:
-    """Advance every track's filters by dt and set its predicted keypoints3d (all people at once)."""
-    if not tracks:
-        return
-    position, valid = JointFilter.predict_many([tr.joints for tr in tracks], dt)
-    last_conf = np.stack([tr.last[:, 3] for tr in tracks])
-    predicted = np.concatenate([position, np.where(valid, np.maximum(last_conf, 0.05), 0.0)[..., None]], axis=-1)
-    for tr, pred in zip(tracks, predicted):
+    """Advance every track's filters by dt and set its predicted keypoints3d."""
+    for tr in tracks:
+        tr.joints.predict(dt)
         tr.root.predict(dt)
-        tr.predicted = pred
+        _predicted_keypoints(tr.joints.position, tr.joints.valid, tr.last, tr.predicted)
+
+
+@numba.njit(cache=True)
+def _predicted_keypoints(position: np.ndarray, valid: np.ndarray, last: np.ndarray, out: np.ndarray) -> None:
+    """Joint filter position (135, 3) m, valid (135,), last keypoints3d (135, 4) -> out (135, 4) the
+    prediction: the filter's position, confidence the last one (at least 0.05) where valid, else 0."""
+    for j in range(position.shape[0]):
+        for k in range(3):
+            out[j, k] = position[j, k]
+        out[j, 3] = max(last[j, 3], 0.05) if valid[j] else 0.0
 
 
 def _update_tracks(tracks: list[_Track], keypoints3d: list[np.ndarray], appearance: list[np.ndarray | None], t: float,
                    config: TrackerConfig) -> None:
-    """Apply this frame's observations keypoints3d (135, 4) per track (all people at once): joint and
-    root filters, bone-length and appearance models, the missing-joint fill, lifecycle counters."""
-    if not tracks:
-        return
-    points = np.stack(keypoints3d)  # (B, 135, 4), also the tracks' new `last` (rows are disjoint views)
-    xyz = points[..., :3]
-    seen = JointFilter.update_many([tr.joints for tr in tracks], xyz, points[..., 3])
-    roots = root_positions(xyz)
-    new = bone_lengths(xyz)
-    old = np.stack([tr.bones for tr in tracks])
-    known = np.isfinite(old)
-    bones = np.where(known & np.isfinite(new), config.bone_momentum * old + (1 - config.bone_momentum) * new, np.where(known, old, new))
-    joint_seen = np.stack([tr.joint_seen for tr in tracks])
-    joint_seen[seen] = t
-    # joints missed this frame but seen moments ago keep their prediction, at reduced confidence
-    missed = ~seen & np.stack([tr.joints.valid for tr in tracks])
-    if missed.any():  # usually nothing is missed: skip the masking
-        fill = missed & (t - joint_seen <= config.fill_missing_s + 1e-9)
-        predicted = np.stack([tr.predicted for tr in tracks])
-        points[fill, :3] = predicted[fill, :3]
-        points[fill, 3] = predicted[fill, 3] * config.fill_confidence
-    for b, tr in enumerate(tracks):
-        if not np.isnan(roots[b, 0]):
-            tr.root.update(roots[b])
-            tr.last_root = roots[b]
-        tr.bones = bones[b]
-        tr.update_appearance(appearance[b], config)
-        tr.joint_seen = joint_seen[b]
-        tr.last = points[b]
+    """Apply this frame's observations keypoints3d (135, 4) per track (each becomes the track's `last`):
+    joint and root filters, bone-length and appearance models, the missing-joint fill, lifecycle counters."""
+    root = np.empty(3)
+    for tr, points, desc in zip(tracks, keypoints3d, appearance):
+        seen = tr.joints.update(points[:, :3], points[:, 3])
+        if _absorb_observation(points, seen, tr.joints.valid, tr.predicted, tr.joint_seen, tr.bones, float(t), float(config.fill_missing_s),
+                               float(config.fill_confidence), float(config.bone_momentum), root):
+            tr.root.update(root)
+            tr.last_root = root.copy()
+        tr.update_appearance(desc, config)
+        tr.last = points
         tr.last_seen = t
         tr.hits += 1
         if tr.status == LOST or tr.hits >= config.confirm_hits:
             tr.status = CONFIRMED
+
+
+@numba.njit(cache=True)
+def _absorb_observation(points, seen, joint_valid, predicted, joint_seen, bones, t, fill_s, fill_confidence, bone_momentum, root) -> bool:
+    """One track's observation points (135, 4) [x, y, z, conf] m, seen (135,) joints observed, joint_valid
+    (135,) joints its filter knows, predicted (135, 4) this frame's prediction, t s -> in place:
+    bones (len(SHAPE_BONES),) m moving average (a side unknown keeps the other), joint_seen (135,) s
+    last observation times, and points' missed joints seen within fill_s filled with the prediction
+    at confidence x fill_confidence; root (3,) the observed root. Returns whether a root exists."""
+    new = np.empty(bones.shape[0])
+    _bone_lengths(points, new)
+    for b in range(bones.shape[0]):
+        if np.isfinite(bones[b]):
+            if np.isfinite(new[b]):
+                bones[b] = bone_momentum * bones[b] + (1 - bone_momentum) * new[b]
+        else:
+            bones[b] = new[b]
+    has_root = _root_position(points, root)
+    for j in range(points.shape[0]):
+        if seen[j]:
+            joint_seen[j] = t
+        elif joint_valid[j] and t - joint_seen[j] <= fill_s + 1e-9:
+            for k in range(3):
+                points[j, k] = predicted[j, k]
+            points[j, 3] = predicted[j, 3] * fill_confidence
+    return has_root
+
+
+@numba.njit(cache=True)
+def _solvable_joints(kp: np.ndarray, min_confidence: float, min_views: int) -> np.ndarray:
+    """In place: kp (V, P, 135, 3) px NaN -> 0 (unseen). Returns (C,) flat indices p * 135 + joint of the
+    joints seen (conf > min_confidence) by >= min_views views: only those are worth solving (hands
+    and face are often absent)."""
+    V, P, J = kp.shape[0], kp.shape[1], kp.shape[2]
+    cols = np.empty(P * J, dtype=np.int64)
+    n = 0
+    for p in range(P):
+        for j in range(J):
+            views = 0
+            for v in range(V):
+                for k in range(3):
+                    if np.isnan(kp[v, p, j, k]):
+                        kp[v, p, j, k] = 0.0
+                views += kp[v, p, j, 2] > min_confidence
+            if views >= min_views:
+                cols[n] = p * J + j
+                n += 1
+    return cols[:n]
+
+
+@numba.njit(cache=True)
+def _median_body_scale(kp: np.ndarray, min_confidence: float) -> float:
+    """kp (V, P, 135, 3) px -> median box diagonal (px, see detection_scale) of the body detections
+    present (>= 2 body joints above min_confidence); 0 when none is."""
+    V, P = kp.shape[0], kp.shape[1]
+    scales = np.empty(V * P)
+    n = 0
+    for v in range(V):
+        for p in range(P):
+            seen = 0
+            for j in range(25):
+                seen += kp[v, p, j, 2] > min_confidence
+            if seen >= 2:
+                scales[n] = _box_diagonal(kp[v, p], 25, min_confidence)
+                n += 1
+    if n == 0:
+        return 0.0
+    scales = np.sort(scales[:n])
+    mid = n // 2
+    return scales[mid] if n % 2 else (scales[mid - 1] + scales[mid]) / 2
+
+
+@numba.njit(cache=True)
+def _people_from_points(kp, cols, points, confidence, inliers, reprojection, gate, min_confidence, result, fraction, n_valid):
+    """Split a batch triangulation back into people. kp (V, P, 135, 3) the people's 2D keypoints;
+    cols (C,) flat index p * 135 + joint of each triangulated point; points (C, 3), confidence (C,),
+    inliers (V, C), reprojection (C,) px its Triangulation -> result (P, 135, 4) [x, y, z, conf] (NaN
+    xyz, 0 conf where not triangulated or reprojecting beyond gate px: with min_views views no view
+    can be dropped, so inconsistent joints are removed here), fraction (P, V) of each view's seen
+    body joints (2D conf > min_confidence, 3D kept) that are inliers (0 where it sees none), n_valid
+    (P,) body joints kept."""
+    V, P, J = kp.shape[0], kp.shape[1], kp.shape[2]
+    result[:, :, :3] = np.nan
+    result[:, :, 3] = 0.0
+    inlier = np.zeros((V, P, J), dtype=np.bool_)
+    for c in range(cols.shape[0]):
+        p, j = cols[c] // J, cols[c] % J
+        for v in range(V):
+            inlier[v, p, j] = inliers[v, c]
+        if reprojection[c] <= gate:  # False for NaN
+            for k in range(3):
+                result[p, j, k] = points[c, k]
+            result[p, j, 3] = confidence[c]
+    for p in range(P):
+        n_valid[p] = 0
+        for v in range(V):
+            fraction[p, v] = 0.0
+        for v in range(V):
+            seen = kept = 0
+            for j in range(25):
+                if np.isfinite(result[p, j, 0]) and kp[v, p, j, 2] > min_confidence:
+                    seen += 1
+                    kept += inlier[v, p, j]
+            fraction[p, v] = kept / seen if seen > 0 else 0.0
+        for j in range(25):
+            n_valid[p] += np.isfinite(result[p, j, 0])
 
 
 def _blend_descriptors(model: np.ndarray, new: np.ndarray, momentum: float) -> np.ndarray:
@@ -268,6 +383,22 @@ class Tracker:
         self._next_id = 0
         self._time: float | None = None
         self._pending: tuple[int, Association, list[_Track]] | None = None  # associate() awaiting update()
+        # the compiled kernels load (or compile, the first time on a machine: seconds) on first use: do
+        # that here, so that a live session's first frame is not late
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run every kernel of a step once on a tiny input (one zero detection per view, one track)."""
+        c = self.config
+        zeros = np.zeros((NUM_KEYPOINTS, 3))
+        frame = MultiViewFrame(index=-1, timestamp_ns=0, views={name: [Detection2D(zeros)] for name in self.rig.names})
+        keypoints3d = np.zeros((NUM_KEYPOINTS, 4))
+        keypoints3d[:, 3] = 1.0
+        track = _Track(-1, keypoints3d, None, 0.0)
+        _predict_tracks([track], c.default_dt)
+        self.associator.associate(frame, [TrackPrediction(track.predicted)])
+        self._triangulate(frame, [dict.fromkeys(range(len(self.rig)), 0)])
+        _update_tracks([track], [keypoints3d], [None], c.default_dt, c)
 
     def reset(self) -> None:
         self.tracks = []
@@ -416,28 +547,15 @@ class Tracker:
             for n, p in enumerate(todo):
                 for v, i in owners[p].items():
                     kp4[v, n] = frame.views[names[v]][i].keypoints
-            np.copyto(kp4, 0.0, where=np.isnan(kp4))  # NaN -> 0 (unseen); nan_to_num's generality costs 6x more
+            cols = _solvable_joints(kp4, float(c.min_confidence), int(c.min_views))
             kp = kp4.reshape(V, -1, 3)
-            # only joints seen by enough views are worth solving (hands and face are often absent)
-            cols = np.flatnonzero((kp[..., 2] > c.min_confidence).sum(0) >= c.min_views)
-            gate = max(c.outlier_px, c.outlier_ratio * self._median_scale(kp4))
+            gate = float(max(c.outlier_px, c.outlier_ratio * _median_body_scale(kp4, float(c.min_confidence))))
             tri = triangulate(self.rig, kp[:, cols], c.min_views, gate, c.min_confidence)
-            # with min_views views no view can be dropped, so inconsistent joints are removed here
-            good = tri.reprojection_px <= gate  # False for NaN
-            sel = cols[good]
-            result = np.zeros((kp.shape[1], 4))
-            result[:, :3] = np.nan
-            result[sel, :3] = tri.points[good]
-            result[sel, 3] = tri.confidence[good]
-            result = result.reshape(len(todo), NUM_KEYPOINTS, 4)
-            inliers = np.zeros((V, kp.shape[1]), dtype=bool)
-            inliers[:, cols] = tri.inliers
-            inl = inliers.reshape(V, len(todo), NUM_KEYPOINTS)[:, :, BODY_JOINTS]
-            valid = np.isfinite(result[:, BODY_JOINTS, 0])  # (P, 25)
-            seen = (kp4[:, :, BODY_JOINTS, 2] > c.min_confidence) & valid[None]
-            n_seen = seen.sum(-1)  # (V, P)
-            frac = np.where(n_seen > 0, (inl & seen).sum(-1) / np.maximum(n_seen, 1), 0.0).T.tolist()  # [P][V]
-            n_valid = valid.sum(-1).tolist()
+            result = np.empty((len(todo), NUM_KEYPOINTS, 4))
+            fraction, n_valid = np.empty((len(todo), V)), np.empty(len(todo), dtype=np.int64)
+            _people_from_points(kp4, cols, tri.points, tri.confidence, tri.inliers, tri.reprojection_px, gate, float(c.min_confidence),
+                                result, fraction, n_valid)
+            frac, n_valid = fraction.tolist(), n_valid.tolist()  # [P][V], [P]
             retry = []
             for n, p in enumerate(todo):
                 worst = min(owners[p], key=frac[n].__getitem__)  # first of the lowest, like argmin
@@ -450,17 +568,6 @@ class Tracker:
                     out[p] = result[n]
             todo = retry
         return out, removed
-
-    def _median_scale(self, kp: np.ndarray) -> float:
-        """kp (V, P, 135, 3) -> median box diagonal (px) of the body detections present."""
-        body = kp[:, :, BODY_JOINTS].reshape(-1, 25, 3)
-        present = (body[..., 2] > self.config.min_confidence).sum(-1) >= 2
-        if not present.any():
-            return 0.0
-        # the scale is per detection, so scoring every row and then selecting is the same (and cheaper)
-        scale = np.sort(detection_scale(body, self.config.min_confidence)[present])
-        mid = scale.size // 2  # np.median, without its general-axis machinery
-        return float(scale[mid] if scale.size % 2 else (scale[mid - 1] + scale[mid]) / 2)
 
     def _in_capture_volume(self, keypoints3d: np.ndarray) -> bool:
         root = root_position(keypoints3d[:, :3])
