@@ -18,6 +18,7 @@ from streamcap.fitting import (FITTED, PREDICTED, ROLLED_BACK, EngineFitter, Fit
                                KeypointKinematics, MultiPersonFitter, PersonObservation, PriorWeights, data_term,
                                evaluate, gauss_newton_system, geman_mcclure, part_weights, pose_smoothness_term,
                                prior_term, solve_lbfgs, solve_lm, temporal_shape_term)
+from streamcap.fitting.kernels import _project_point
 from streamcap.fitting.projection import RigTensors, project
 from streamcap.studio import make_rig, render_scene
 
@@ -100,12 +101,19 @@ def test_projection_matches_rig_and_its_jacobian(distortion):
     rt = RigTensors.from_rig(rig)
     assert rt.distorted == (distortion != 0)
     X = torch.tensor(np.random.default_rng(0).normal([0, 0, 1], 0.4, (1, 20, 3)), dtype=D)
-    uv, valid, jac = project(X, rt, with_jacobian=True)
+    uv, valid = project(X, rt)
     assert valid.all()
     assert np.allclose(uv[0].numpy(), rig.project(X[0].numpy()), atol=1e-9)
+    # the streaming solver's compiled projection: same pixels, and its Jacobian is autograd's of project
     auto = torch.autograd.functional.jacobian(lambda x: project(x, rt)[0], X, vectorize=True)  # (1,V,N,2,1,N,3)
-    auto = torch.stack([auto[0, :, n, :, 0, n] for n in range(20)], 1)
-    assert torch.allclose(jac[0], auto, atol=1e-6)
+    R, t, K, dist = (x.numpy() for x in (rt.R, rt.t, rt.K, rt.dist))
+    jac = np.zeros((2, 3))
+    for v in range(len(rt)):
+        for n in range(20):
+            u, w, ok = _project_point(X[0, n].numpy(), R[v], t[v], K[v], dist[v], jac)
+            assert ok and np.allclose([u, w], uv[0, v, n].numpy(), atol=1e-9)
+            assert np.allclose(jac, auto[0, v, n, :, 0, n].numpy(), atol=1e-6)
+    assert not _project_point(np.array([0.0, 0.0, -5.0]) @ R[0] - t[0] @ R[0], R[0], t[0], K[0], dist[0], jac)[2]
 
 
 # ---------------------------------------------------------------- kinematics
@@ -125,21 +133,28 @@ def test_kinematics_equal_the_model_and_jacobians_are_exact(which, model, smplx_
     k = KeypointKinematics(m)
     p = _random_params(k, 2, seed=1)
     ref = m.forward_full_pose(p.coeffs, p.pose, p.transl, keypoints_only=True)
-    st = k.forward(p.pose, p.transl, p.coeffs)
+    st = k.forward(p.pose, p.transl, p.coeffs)  # nothing requires grad: the compiled kernel
     assert torch.allclose(st.keypoints, ref.keypoints, atol=1e-9)
     assert torch.allclose(st.joints, ref.joints, atol=1e-9)
+    differentiable = k.forward(p.pose.clone().requires_grad_(True), p.transl, p.coeffs)  # the torch ops
+    assert differentiable.keypoints.requires_grad
+    for name in ("keypoints", "joints", "rot_world", "rot_local", "q", "a"):
+        assert torch.allclose(getattr(differentiable, name).detach(), getattr(st, name), atol=1e-12), name
     k.has_posedirs = False  # the analytic pose Jacobian leaves out the pose blend shapes' derivative
     st = k.forward(p.pose, p.transl, p.coeffs)
     auto = torch.autograd.functional.jacobian(lambda x: k.forward(x, p.transl, p.coeffs).keypoints, p.pose, vectorize=True)
     auto = torch.stack([auto[b, :, :, b] for b in range(2)])
-    assert torch.allclose(k.pose_jacobian(st, p.pose), auto, atol=1e-9)
+    assert torch.allclose(k.pose_jacobian(st), auto, atol=1e-9)
     auto = torch.autograd.functional.jacobian(lambda c: k.forward(p.pose, p.transl, c).keypoints, p.coeffs, vectorize=True)
     auto = torch.stack([auto[b, :, :, b] for b in range(2)])
     assert torch.allclose(k.coeff_jacobian(st), auto, atol=1e-9)
 
 
-def test_gauss_newton_gradient_is_the_energy_gradient(kin, model, capture):
-    """g of the normal equations equals autograd's gradient of Eq. 8 (default model: no pose blends)."""
+@pytest.mark.parametrize("mode", ["pinhole", "distorted", "target3d"])
+def test_gauss_newton_gradient_is_the_energy_gradient(mode, kin, model, capture):
+    """g of the normal equations equals autograd's gradient of Eq. 8 (default model: no pose blends),
+    and the system's energy is evaluate's, for 2D detections through pinhole or distorted cameras
+    and for the 3D initialisation's targets."""
     obs = torch.as_tensor(np.stack([o.keypoints2d for o in _observations(capture, 30)]))
     gt = [capture.truth[30].people[i].params for i in (0, 1)]
     p0 = _params_from_truth(gt, kin)
@@ -147,17 +162,34 @@ def test_gauss_newton_gradient_is_the_energy_gradient(kin, model, capture):
     p0 = FitParams(p0.pose + 0.05 * torch.randn(p0.pose.shape, generator=g, dtype=D), p0.transl + 0.02, p0.coeffs + 0.1)
     caps = [build_capsules(model.data, np.zeros(10)) for _ in range(2)]
     ref = p0.clone()
-    prob = FitProblem(kin, RigTensors.from_rig(capture.rig), obs, part_weights(1, 2, 2), PriorWeights(), load_pose_prior(),
-                      betas_ref=p0.coeffs[:, :10] - 0.2, pose_ref=ref.pose + 0.01, transl_ref=ref.transl, smooth_pose=0.1,
-                      smooth_transl=1.0, capsules=caps, collision_weight=100.0, self_collision=True)
+    rig = RigTensors.from_rig(capture.rig)
+    if mode == "distorted":
+        rig = RigTensors(rig.K, rig.R, rig.t, torch.tensor([0.05, -0.02, 0.001, -0.002, 0.01], dtype=D).expand(len(rig), 5),
+                         rig.names)
+    target3d = None
+    if mode == "target3d":
+        gt3 = np.stack([capture.truth[30].people[i].keypoints3d for i in (0, 1)])
+        target3d = torch.as_tensor(gt3 + np.random.default_rng(4).normal(0, 0.03, gt3.shape) * (gt3[..., 3:] > 0))
+    prob = FitProblem(kin, rig, obs, part_weights(1, 2, 2), PriorWeights(), load_pose_prior(), target3d=target3d,
+                      betas_ref=p0.coeffs[:, :10] - 0.2, pose_ref=ref.pose + 0.01, transl_ref=ref.transl,
+                      smooth_pose=torch.tensor([0.1, 0.3], dtype=D), smooth_transl=1.0, capsules=caps, collision_weight=100.0,
+                      self_collision=True)
     obstacles = torch.cat([pose_capsules(c, *_fk(kin, p0, b)) for b, c in enumerate(caps)]).detach()
     solve_lm(prob, p0, iterations=1)  # the LM path (inference mode) first: autograd must still work after it
     ev, A, grad = gauss_newton_system(prob, p0, obstacles=obstacles)
     assert float(ev.terms["collision"].sum()) > 0, "the test must exercise the collision term"
     x = p0.vector().clone().requires_grad_(True)
-    evaluate(prob, FitParams.from_vector(x), obstacles=obstacles).energy.sum().backward()
+    ref = evaluate(prob, FitParams.from_vector(x), obstacles=obstacles)
+    ref.energy.sum().backward()
     assert torch.allclose(grad, x.grad, rtol=1e-6, atol=1e-8 * float(x.grad.abs().max()))
     assert torch.all(torch.linalg.eigvalsh(A) > -1e-9)  # a Gauss-Newton matrix is positive semi-definite
+    # the system's energy is evaluate's, term by term (the streaming solver accepts steps on it)
+    only, _, _ = gauss_newton_system(prob, p0, obstacles=obstacles, energy_only=True)
+    assert ref.terms.keys() == ev.terms.keys() == only.terms.keys()
+    for name, value in ref.terms.items():
+        assert float(value.detach().abs().max()) > 0, f"the test must exercise the {name} term"
+        assert torch.allclose(ev.terms[name], value.detach(), rtol=1e-9, atol=1e-12), name
+        assert torch.allclose(only.terms[name], value.detach(), rtol=1e-9, atol=1e-12), name
 
 
 def _fk(kin, p, b):
@@ -279,7 +311,7 @@ def test_collision_separates_interpenetrating_people_keeping_reprojection(model,
             break
     assert gap is not None
     st = kin.forward(pose, gap, coeffs)
-    uv, _, _ = project(st.keypoints, rt)
+    uv, _ = project(st.keypoints, rt)
     obs = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)
     start = FitParams(pose.clone(), gap.clone(), coeffs.clone())
     result = {}
@@ -290,7 +322,7 @@ def test_collision_separates_interpenetrating_people_keeping_reprojection(model,
         s = kin.forward(out.pose, out.transl, out.coeffs)
         ends = [pose_capsules(caps[b], s.rot_world[b:b + 1], s.joints[b:b + 1]) for b in range(2)]
         pen = float(capsule_penetration(ends[0], caps[0].radius, ends[1], caps[1].radius).max())
-        uvf, _, _ = project(s.keypoints, rt)
+        uvf, _ = project(s.keypoints, rt)
         reproj = float((uvf - uv).norm(dim=-1).mean())
         result[w] = (pen, reproj)
     assert result[1000.0][0] < 0.5 * result[0.0][0], result

@@ -10,7 +10,8 @@ and scores both solvers side by side against ground truth:
 - acceleration error (mm/frame^2) of the body keypoints, next to per-frame triangulation's;
 - bone-length std over time (mm), and capsule interpenetration depth between people (mm), plus the
   mesh check (fraction of A's vertices inside B) on a few frames;
-- ms per frame (median over frames after the first; whole, per person, per view).
+- ms per frame (CPU time, median over frames after the first; whole, per person, per view), and
+  the streaming solver's speed-up over the paper solver.
 
 The paper solver (L-BFGS, three stages each frame) runs on the first `--paper-frames` frames only
 (it is ~1000x slower); the table says so. Real data: `--shelf` fits the Shelf detections (body only,
@@ -110,9 +111,9 @@ def run_case(model, scene: str, people: int, views: int, frames: int, seed: int,
     mesh = []
     for f in range(n):
         obs = oracle_observations(capture, f)
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time: the machine's other core is shared with other work
         res = fitter.fit_frame(obs, capture.frames[f].timestamp_ns)
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
         fitted_people += len(obs)
         truth = capture.truth[f]
         ends = {}
@@ -319,6 +320,7 @@ def main(argv=None) -> int:
                                     compare_frames=0 if args.no_paper else args.paper_frames)
         if not args.no_paper:
             row["paper"] = run_case(model, scene, p, v, frames, 0, "paper", frame_limit=args.paper_frames)
+            row["speedup"] = row["paper"]["ms_per_frame"] / row["streaming"]["ms_per_frame"]
         rows.append(row)
         _print_row(row)
     out = {"cases": rows}
@@ -352,6 +354,8 @@ def _print_row(row: dict) -> None:
               f"hands {r.get('mpjpe_hands', np.nan):6.1f} face {r.get('mpjpe_face', np.nan):6.1f} | tri body {r.get('tri_mpjpe_body', np.nan):6.1f} | "
               f"accel {r['accel_fit']:5.2f} (tri {r['accel_tri']:5.2f}) bone std {r['bone_std_mm']:5.2f} pen {r['capsule_pen_mm']:5.1f} (truth {r.get('capsule_pen_truth_mm', 0):4.1f}) mm | "
               f"{r['ms_per_frame']:8.1f} ms/frame {r['ms_per_person']:7.1f}/person {r['ms_per_view']:6.2f}/view {r['statuses']}", flush=True)
+    if "speedup" in row:
+        print(f"{head} streaming is {row['speedup']:.0f}x faster than paper", flush=True)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,10 @@ vertices from the axis (the axis is the part's principal direction, clipped to w
 are). Posed: end = G_j (end_rest - J_j^rest) + P_j, exactly how LBS moves a vertex skinned only
 by joint j. Between two people every capsule pair counts; within one person pairs that are close in
 the kinematic tree (<= 2 edges) or already overlap at rest are excluded. Penetration of a pair is
-max(0, r_a + r_b - distance between the axes) (metres); the energy is its square summed.
+max(0, r_a + r_b - distance between the axes) (metres); the energy is its square summed. The
+closest points of every capsule pair come from compiled (numba) kernels; the distances are
+differentiable in torch from them where autograd needs it (at the closest points the distance's
+derivative along the segment parameters is zero or they sit at a bound).
 
 The validation metric `mesh_penetration` is mesh based: a vertex of A is inside B when it lies behind
 B's nearest vertex along that vertex's normal (the sign of the nearest-vertex signed distance, exact
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 
@@ -120,56 +124,115 @@ def pose_capsules(capsules: Capsules, rot_world: torch.Tensor, joints: torch.Ten
     return torch.einsum("bnij,nej->bnei", g, capsules.ends.to(rot_world.dtype)) + joints[:, capsules.joint, None]
 
 
+_STACKED: dict[tuple[int, ...], tuple] = {}
+
+
+def _stacked(capsules: list[Capsules]) -> tuple:
+    """B persons' capsules (same parts) stacked: (capsules, ends (B, N, 2, 3), radius (B, N),
+    radius float64 numpy, self_pairs (B, N, N) numpy), cached (a fitter's tracks keep their
+    Capsules across frames; the last few lists are kept)."""
+    key = tuple(id(c) for c in capsules)
+    hit = _STACKED.get(key)
+    if hit is None or any(a is not b for a, b in zip(hit[0], capsules)):
+        with torch.inference_mode(False):  # plain tensors: autograd may save them later
+            radius = torch.stack([c.radius for c in capsules])
+            hit = (list(capsules), torch.stack([c.ends for c in capsules]), radius,
+                   np.ascontiguousarray(radius.numpy(), dtype=np.float64), np.stack([c.self_pairs.numpy() for c in capsules]))
+        if len(_STACKED) >= 16:
+            _STACKED.pop(next(iter(_STACKED)))
+        _STACKED[key] = hit
+    return hit
+
+
 def pose_capsules_batch(capsules: list[Capsules], rot_world: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
     """One `Capsules` per person (same parts), rot_world (B, J, 3, 3), joints (B, J, 3) -> (B, N, 2, 3)."""
     joint = capsules[0].joint
-    ends = torch.stack([c.ends for c in capsules]).to(rot_world.dtype)  # (B, N, 2, 3)
+    ends = _stacked(capsules)[1].to(rot_world.dtype)  # (B, N, 2, 3)
     return torch.einsum("bnij,bnej->bnei", rot_world[:, joint], ends) + joints[:, joint, None]
 
 
-_ONES: dict[tuple, torch.Tensor] = {}
+@numba.njit(cache=True)
+def _closest(a0, a1, b0, b1):
+    """End points (3,) of segments a0-a1, b0-b1 -> (s, t) in [0, 1]: the closest points' parameters
+    a0 + s (a1 - a0), b0 + t (b1 - b0) (Ericson, Real-Time Collision Detection, 5.1.9; degenerate
+    segments handled)."""
+    eps = 1e-12
+    d1x, d1y, d1z = a1[0] - a0[0], a1[1] - a0[1], a1[2] - a0[2]
+    d2x, d2y, d2z = b1[0] - b0[0], b1[1] - b0[1], b1[2] - b0[2]
+    rx, ry, rz = a0[0] - b0[0], a0[1] - b0[1], a0[2] - b0[2]
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    f = d2x * rx + d2y * ry + d2z * rz
+    c = d1x * rx + d1y * ry + d1z * rz
+    b = d1x * d2x + d1y * d2y + d1z * d2z
+    if a <= eps:
+        sm = 0.0
+        tm = f / e if e > eps else 0.0
+    elif e <= eps:  # b is a point: the closest point of a to it
+        sm = min(max(-c / a, 0.0), 1.0)
+        tm = 0.0
+    else:
+        denom = a * e - b * b
+        # (nearly) parallel axes: start from s = 0; a relative threshold keeps s from cancellation noise
+        sm = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-9 * a * e + eps else 0.0
+        tm = (b * sm + f) / e
+        # t outside [0, 1]: clamp it and recompute s for the clamped t
+        if tm < 0.0:
+            sm = min(max(-c / a, 0.0), 1.0)
+        elif tm > 1.0:
+            sm = min(max((b - c) / a, 0.0), 1.0)
+    return sm, min(max(tm, 0.0), 1.0)
 
 
-def _dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """(..., 3) x (..., 3) -> (...) dot products; a product with a ones vector, which is several
-    times faster than .sum(-1) over a length-3 last axis on CPU."""
-    w = u * v
-    key = (w.dtype, w.device)
-    ones = _ONES.get(key)
-    if ones is None:
-        with torch.inference_mode(False):  # a plain tensor: autograd may save it later
-            ones = _ONES[key] = torch.ones(3, dtype=w.dtype, device=w.device)
-    return w @ ones
+@numba.njit(cache=True)
+def _closest_parameters(a0, a1, b0, b1, s, t):
+    """(M, 3) segment end points a0-a1, b0-b1 -> fills s, t (M,) (see _closest)."""
+    for m in range(a0.shape[0]):
+        s[m], t[m] = _closest(a0[m], a1[m], b0[m], b1[m])
+
+
+@numba.njit(cache=True)
+def _capsule_contacts(ends, other, radius, self_pairs, self_collision, s, t, depth):
+    """ends (B, N, 2, 3) m own capsules, other (B, N, 2, 3) the others', radius (B, N) m, self_pairs
+    (B, N, N) -> fills, per [a, b, i, j] (b == a: a's own pairs, only if self_collision and
+    self_pairs), the closest points' parameters s, t (B, B, N, N) and the penetration depth
+    max(0, r_a + r_b - axis distance) (B, B, N, N) m."""
+    B, N = ends.shape[0], ends.shape[1]
+    for a_ in range(B):
+        for b_ in range(B):
+            for i in range(N):
+                for j in range(N):
+                    if a_ == b_ and not (self_collision and self_pairs[a_, i, j]):
+                        continue
+                    e0, e1 = ends[a_, i, 0], ends[a_, i, 1]
+                    o0 = ends[a_, j, 0] if a_ == b_ else other[b_, j, 0]
+                    o1 = ends[a_, j, 1] if a_ == b_ else other[b_, j, 1]
+                    sm, tm = _closest(e0, e1, o0, o1)
+                    s[a_, b_, i, j] = sm
+                    t[a_, b_, i, j] = tm
+                    d2 = 0.0
+                    for c in range(3):
+                        dc = e0[c] + sm * (e1[c] - e0[c]) - o0[c] - tm * (o1[c] - o0[c])
+                        d2 += dc * dc
+                    depth[a_, b_, i, j] = max(0.0, radius[a_, i] + radius[b_, j] - np.sqrt(d2 + 1e-18))
 
 
 def segment_distance(a0: torch.Tensor, a1: torch.Tensor, b0: torch.Tensor, b1: torch.Tensor):
     """Closest points of segments a0-a1 and b0-b1, (..., 3) each (broadcast) -> (distance (...),
-    s (...), t (...)) with the closest points a0 + s (a1 - a0), b0 + t (b1 - b0), s, t in [0, 1]
-    (Ericson, Real-Time Collision Detection, 5.1.9; degenerate segments handled)."""
-    d1, d2, r = a1 - a0, b1 - b0, a0 - b0
-    a = _dot(d1, d1)
-    e = _dot(d2, d2)
-    f = _dot(d2, r)
-    c = _dot(d1, r)
-    b = _dot(d1, d2)
-    eps = 1e-12
-    denom = a * e - b * b
-    # (nearly) parallel axes: start from s = 0; a relative threshold keeps s from cancellation noise
-    general = denom > 1e-9 * a * e + eps
-    s = torch.where(general, ((b * f - c * e) / torch.where(general, denom, torch.ones_like(denom))).clamp(0, 1),
-                    torch.zeros_like(denom))
-    es = torch.where(e > eps, e, torch.ones_like(e))
-    t = torch.where(e > eps, (b * s + f) / es, torch.zeros_like(e))
-    # t outside [0, 1]: clamp it and recompute s for the clamped t
-    as_ = torch.where(a > eps, a, torch.ones_like(a))
-    s = torch.where(t < 0, (-c / as_).clamp(0, 1), torch.where(t > 1, ((b - c) / as_).clamp(0, 1), s))
-    s = torch.where(e > eps, s, (-c / as_).clamp(0, 1))  # b is a point: closest point of a to it
-    s = torch.where(a > eps, s, torch.zeros_like(s))
-    t = t.clamp(0, 1)
-    p = a0 + s[..., None] * d1
-    q = b0 + t[..., None] * d2
-    diff = p - q
-    dist = torch.sqrt(_dot(diff, diff) + 1e-18)
+    s (...), t (...)) with the closest points a0 + s (a1 - a0), b0 + t (b1 - b0), s, t in [0, 1].
+    s, t come from the compiled kernel (no gradient: at the closest points the distance's
+    derivative along s and t is zero or they sit at a bound), the distance from them in torch, so
+    it is differentiable in the end points."""
+    a0, a1, b0, b1 = torch.broadcast_tensors(a0, a1, b0, b1)
+    shape = a0.shape[:-1]
+    flat = [np.ascontiguousarray(x.detach().reshape(-1, 3).numpy(), dtype=np.float64) for x in (a0, a1, b0, b1)]
+    s_np = np.empty(flat[0].shape[0])
+    t_np = np.empty(flat[0].shape[0])
+    _closest_parameters(*flat, s_np, t_np)
+    s = torch.from_numpy(s_np).to(a0.dtype).reshape(shape)
+    t = torch.from_numpy(t_np).to(a0.dtype).reshape(shape)
+    diff = a0 + s[..., None] * (a1 - a0) - b0 - t[..., None] * (b1 - b0)
+    dist = torch.sqrt((diff * diff).sum(-1) + 1e-18)
     return dist, s, t
 
 
@@ -193,22 +256,23 @@ def pairwise_penetration(ends: torch.Tensor, capsules: list[Capsules], obstacles
         zero = ends.new_zeros(1, 1, N, N)
         return zero, zero, zero
     other = ends if obstacles is None else obstacles
-    radius = torch.stack([c.radius.to(ends.dtype) for c in capsules])  # (B, N)
-    d, s, t = segment_distance(ends[:, None, :, None, 0], ends[:, None, :, None, 1],
-                               other[None, :, None, :, 0], other[None, :, None, :, 1])
-    eye = torch.eye(B, dtype=torch.bool)[:, :, None, None]
-    if self_collision:
-        # self pairs always use the person's own (moving) capsules
-        ds, ss, ts = segment_distance(ends[:, :, None, 0], ends[:, :, None, 1], ends[:, None, :, 0], ends[:, None, :, 1])
-        d = torch.where(eye, ds[:, None], d)
-        s = torch.where(eye, ss[:, None], s)
-        t = torch.where(eye, ts[:, None], t)
-        self_mask = torch.stack([c.self_pairs for c in capsules])
-    else:
-        self_mask = torch.zeros(B, N, N, dtype=torch.bool)
-    mask = torch.where(eye, self_mask[:, None], torch.ones_like(self_mask[:, None]))
-    pen = torch.relu(radius[:, None, :, None] + radius[None, :, None, :] - d) * mask
-    return pen, s, t
+    _, _, radius, radius_np, self_pairs = _stacked(capsules)
+    radius = radius.to(ends.dtype)  # (B, N)
+    s_np, t_np, depth_np = np.zeros((B, B, N, N)), np.zeros((B, B, N, N)), np.zeros((B, B, N, N))
+    f64 = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)  # noqa: E731
+    _capsule_contacts(f64(ends), f64(other), radius_np, self_pairs, self_collision, s_np, t_np, depth_np)
+    s, t = torch.from_numpy(s_np).to(ends.dtype), torch.from_numpy(t_np).to(ends.dtype)
+    if not (torch.is_grad_enabled() and (ends.requires_grad or other.requires_grad or radius.requires_grad)):
+        return torch.from_numpy(depth_np).to(ends.dtype), s, t
+    # differentiable in the end points: the overlapping pairs' depth again in torch with s, t held
+    # (at the closest points the distance's derivative along them is zero or they sit at a bound)
+    idx = tuple(torch.from_numpy(x) for x in np.nonzero(depth_np > 0))
+    a_, b_, i, j = idx
+    sa, tb = s[idx][:, None], t[idx][:, None]
+    ob = torch.where((a_ == b_)[:, None, None], ends[a_, j], other[b_, j])
+    diff = ends[a_, i, 0] + sa * (ends[a_, i, 1] - ends[a_, i, 0]) - ob[:, 0] - tb * (ob[:, 1] - ob[:, 0])
+    depth = torch.relu(radius[a_, i] + radius[b_, j] - torch.sqrt((diff * diff).sum(-1) + 1e-18))
+    return ends.new_zeros(B, B, N, N).index_put(idx, depth), s, t
 
 
 def collision_term(ends: torch.Tensor, capsules: list[Capsules] | Capsules, self_collision: bool = True,

@@ -111,10 +111,12 @@ def temporal_shape_term(betas: torch.Tensor, reference: torch.Tensor | None, mu:
 
 
 def pose_smoothness_term(pose: torch.Tensor, transl: torch.Tensor, ref_pose: torch.Tensor | None,
-                         ref_transl: torch.Tensor | None, weight: float, transl_weight: float) -> torch.Tensor:
+                         ref_transl: torch.Tensor | None, weight: float | torch.Tensor,
+                         transl_weight: float | torch.Tensor) -> torch.Tensor:
     """Ours (not in the paper): pose (B, 55, 3), transl (B, 3) vs a predicted reference ->
-    (B,) weight |pose - ref_pose|^2 + transl_weight |transl - ref_transl|^2; zero without reference."""
-    if ref_pose is None or (weight == 0 and transl_weight == 0):
+    (B,) weight |pose - ref_pose|^2 + transl_weight |transl - ref_transl|^2 (weights: floats or (B,)
+    per person); zero without reference."""
+    if ref_pose is None:
         return pose.new_zeros(pose.shape[0])
     dp = (pose - ref_pose).flatten(1)
     dt = transl - ref_transl

@@ -32,13 +32,13 @@ import torch
 from streamcap.body.collision import Capsules, build_capsules
 from streamcap.body.model import BodyModel
 from streamcap.body.priors import load_pose_prior
-from streamcap.body.rotations import matrix_to_axis_angle, matrix_to_quaternion
+from streamcap.body.rotations import axis_angle_to_quaternion, matrix_to_axis_angle
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.energy import PriorWeights, part_weights
 from streamcap.fitting.kinematics import KeypointKinematics
 from streamcap.fitting.projection import RigTensors, project
-from streamcap.fitting.solver import FitParams, FitProblem, solve_lbfgs, solve_lm, with_stage
+from streamcap.fitting.solver import FitParams, FitProblem, gauss_newton_system, solve_lbfgs, solve_lm, with_stage
 from streamcap.keypoints import wholebody135 as wb
 
 FITTED, PREDICTED, ROLLED_BACK = "fitted", "predicted", "rolled_back"
@@ -65,6 +65,10 @@ class FitterConfig:
     self_collision: bool = False
     smooth_pose: float = 1.0  # streaming only (the paper has no pose smoothness term)
     smooth_transl: float = 20.0
+    # the smoothness weights hold for a person seen in up to this many views and grow in proportion
+    # beyond: the data term sums over views, and the balance between the two should not depend on
+    # how many cameras the studio has
+    smooth_views: int = 6
     pose_velocity: float = 0.5  # streaming: fraction of the track's pose rate carried into the prediction
     iterations: int = 2  # streaming: LM iterations per frame
     stage_iterations: int = 6  # streaming: LM iterations per annealing stage at a track's birth
@@ -138,6 +142,20 @@ class MultiPersonFitter:
         self.rest_keypoints = st.keypoints[0].numpy()
         self._keypoint_valid = self.kin.keypoint_valid.numpy()
         self.rest_pelvis = st.joints[0, 0].numpy()
+        self._compile_kernels()
+
+    def _compile_kernels(self) -> None:
+        """One tiny Gauss-Newton system (two overlapping people at rest, so the collision kernels run
+        too) compiles the solver's numba kernels (seconds, once per machine: cached on disk after) or
+        loads them from the cache here, so that a live session's first frame is not late."""
+        d = torch.float64
+        rest = FitParams(torch.zeros(2, NUM_JOINTS, 3, dtype=d), torch.zeros(2, 3, dtype=d), torch.zeros(2, self.num_coeffs, dtype=d))
+        caps = build_capsules(self.model.data)
+        prob = self._problem(observed=torch.zeros(2, len(self.rig_t), wb.NUM_KEYPOINTS, 3, dtype=d),
+                             keypoint_weight=part_weights(1.0, 1.0, 1.0), capsules=[caps, caps], collision_weight=1.0)
+        with torch.inference_mode():
+            gauss_newton_system(prob, rest)
+            gauss_newton_system(prob, rest, energy_only=True)
 
     def reset(self) -> None:
         self.tracks = {}
@@ -224,24 +242,27 @@ class MultiPersonFitter:
             prob = self._problem(observed=obs_all, keypoint_weight=part_weights(*gam), betas_ref=betas_ref,
                                  capsules=capsules, collision_weight=c.collision_weight, shape_free=shape_free,
                                  pose_ref=pose_ref, transl_ref=x0.transl.clone() if pose_ref is not None else None)
+            view_scale = torch.tensor([max(1.0, e[2] / c.smooth_views) for e in entries], dtype=torch.float64)
+            prob.smooth_pose, prob.smooth_transl = c.smooth_pose * view_scale, c.smooth_transl * view_scale
             out, info = solve_lm(prob, x0, iterations=c.iterations)
             conv = info.converged
             it_all = [i + int(n) for i, n in zip(iters, info.iterations.tolist())]
             posed = info.posed
         solve_ms = (time.perf_counter() - t0) * 1000.0
 
-        keypoints, joints, rot_local = posed
+        keypoints, joints, _ = posed
         with torch.no_grad():
-            uv, valid, _ = project(keypoints, self.rig_t)
+            uv, valid = project(keypoints, self.rig_t)
         uv, valid = uv.numpy(), valid.numpy()
         keypoints_np, joints_np = keypoints.numpy(), joints.numpy()
-        quats = matrix_to_quaternion(rot_local).numpy()
+        quats = _local_quaternions(out.pose).numpy()
         finite_all = (torch.isfinite(out.vector()).all(1).numpy() & np.isfinite(keypoints_np).all((1, 2)))
+        qualities = _reprojection(uv, valid, obs_all.numpy(), c.min_confidence)
         for b, e in enumerate(entries):
             p, obs, views = e[0], e[1], e[2]
             tr = e[3] if isinstance(e[3], _Track) else None
             params_b = out.index(slice(b, b + 1))
-            quality = _reprojection(uv[b], valid[b], obs, c.min_confidence)
+            quality = qualities[b]
             finite = bool(finite_all[b])
             jump = 0.0 if pred_params[b] is None else float((params_b.transl - pred_params[b].transl).norm())
             bad = (not finite) or not (quality["reprojection_body_px"] <= c.rollback_px) or jump > c.rollback_jump_m
@@ -372,7 +393,7 @@ class MultiPersonFitter:
         if posed is None:
             with torch.no_grad():
                 st = self.kin.forward(params.pose, params.transl, params.coeffs)
-                posed = (st.keypoints[0].numpy(), st.joints[0].numpy(), matrix_to_quaternion(st.rot_local[0]).numpy())
+                posed = (st.keypoints[0].numpy(), st.joints[0].numpy(), _local_quaternions(params.pose)[0].numpy())
         kv = self._keypoint_valid
         kp = np.concatenate([posed[0], kv[:, None].astype(np.float64)], 1)
         kp[~kv, :3] = 0.0
@@ -386,6 +407,13 @@ class MultiPersonFitter:
         # reprojection of a part nobody observed is NaN (the wire schema's convention); all else finite
         quality = {k: float(v) if np.isfinite(v) or k.startswith("reprojection") else 0.0 for k, v in quality.items()}
         return PersonResult(track_id, status, named, kp, np.array(posed[1]), np.array(posed[2]), quality)
+
+
+def _local_quaternions(pose: torch.Tensor) -> torch.Tensor:
+    """(B, 55, 3) axis-angle -> (B, 55, 4) unit quaternions xyzw with w >= 0 (as matrix_to_quaternion of
+    the local rotations, from the pose directly: a few ops instead of ~40)."""
+    q = axis_angle_to_quaternion(pose)
+    return torch.where(q[..., 3:] < 0, -q, q)
 
 
 def _sanitize(kp2d: np.ndarray) -> np.ndarray:
@@ -417,12 +445,17 @@ def _cat(params: list[FitParams]) -> FitParams:
                      torch.cat([p.coeffs for p in params]))
 
 
-def _reprojection(uv: np.ndarray, valid: np.ndarray, obs: np.ndarray, min_conf: float) -> dict[str, float]:
-    """uv (V, 135, 2), valid (V, 135), obs (V, 135, 3) -> mean reprojection px per part (NaN if none)."""
-    err = np.linalg.norm(uv - obs[..., :2], axis=-1)
+def _reprojection(uv: np.ndarray, valid: np.ndarray, obs: np.ndarray, min_conf: float) -> list[dict[str, float]]:
+    """uv (B, V, 135, 2), valid (B, V, 135), obs (B, V, 135, 3) -> per person the mean reprojection
+    px per part (NaN if none)."""
+    diff = uv - obs[..., :2]
+    err = np.sqrt((diff * diff).sum(-1))
     ok = valid & (obs[..., 2] > min_conf)
-    out = {}
+    out = [{} for _ in range(uv.shape[0])]
     for name, part in (("body", wb.BODY), ("hands", slice(wb.LEFT_HAND.start, wb.RIGHT_HAND.stop)), ("face", wb.FACE)):
-        m = ok[:, part]
-        out[f"reprojection_{name}_px"] = float(err[:, part][m].mean()) if m.any() else float("nan")
+        m = ok[:, :, part]
+        count = m.sum((1, 2))
+        total = np.where(m, err[:, :, part], 0.0).sum((1, 2))
+        for b, (c, t) in enumerate(zip(count.tolist(), total.tolist())):
+            out[b][f"reprojection_{name}_px"] = t / c if c else float("nan")
     return out

@@ -16,6 +16,10 @@ in closed form, how a keypoint moves when an ancestor's rotation or the shape co
 blend and the joints' rest positions (keypoints are linear in [betas, expression] at fixed pose).
 The Jacobian ignores the pose-blend shapes' own derivative (a Gauss-Newton approximation; the
 residuals themselves include them).
+
+`forward` runs torch ops when autograd records (the paper solver differentiates through it) and
+otherwise one compiled kernel with the same numbers; the Jacobians are one compiled kernel
+(`streamcap.fitting.kernels`).
 """
 
 from __future__ import annotations
@@ -26,26 +30,13 @@ import numpy as np
 import torch
 
 from streamcap.body.model import BodyModel, pointer_jumping_ancestors
-from streamcap.body.rotations import axis_angle_to_matrix, skew
+from streamcap.body.rotations import axis_angle_to_matrix
 from streamcap.body.skeleton import NUM_JOINTS
+from streamcap.fitting.kernels import as_array, keypoint_forward, kinematic_jacobians
 from streamcap.keypoints import wholebody135
 
 _NECK = 12
 _CONTOUR = wholebody135.FACE.start  # the 17 dynamic contour points are face points 0..16
-_SMALL_ANGLE_SQ = 1e-6
-
-
-def so3_right_jacobian(theta: torch.Tensor) -> torch.Tensor:
-    """(..., 3) axis-angle -> (..., 3, 3) right Jacobian Jr: exp(theta + d) ~= exp(theta) exp(Jr d)."""
-    t2 = (theta * theta).sum(-1, keepdim=True).unsqueeze(-1)
-    small = t2 < _SMALL_ANGLE_SQ
-    t2s = torch.where(small, torch.ones_like(t2), t2)
-    t = torch.sqrt(t2s)
-    a = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
-    b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t))
-    # [theta]_x^2 = theta theta^T - |theta|^2 I: elementwise, no tiny batched matmul
-    eye = torch.eye(3, dtype=theta.dtype, device=theta.device)
-    return (1.0 - b * t2) * eye - a * skew(theta) + b * (theta.unsqueeze(-1) * theta.unsqueeze(-2))
 
 
 @dataclass
@@ -62,15 +53,29 @@ class KinematicState:
     a: torch.Tensor
     contour_coef: torch.Tensor | None
     contour_vid: torch.Tensor | None
-    world_axes: torch.Tensor | None = None  # G_j Jr(theta_j), filled by KeypointKinematics.world_axes
+    pose: torch.Tensor | None = None  # (B, J, 3) the axis-angle pose it was posed with
+    jacobians: "KinematicJacobians | None" = None  # filled by KeypointKinematics.jacobians
+
+
+@dataclass
+class KinematicJacobians:
+    """Analytic Jacobians at one KinematicState, float64 numpy (not differentiable): axes (B, J, 3, 3)
+    G_j Jr(theta_j), the world rotation axes per unit axis-angle change; pose_blocks (B, Nb, 3, 3)
+    d keypoint_{block_k} / d theta_{block_j}; joint_coeff (B, J, 3, L) d joints / d coeffs;
+    keypoint_coeff (B, 135, 3, L) d keypoints / d coeffs."""
+
+    axes: np.ndarray
+    pose_blocks: np.ndarray
+    joint_coeff: np.ndarray
+    keypoint_coeff: np.ndarray
 
 
 class KeypointKinematics:
     """Pairs representation of a `BodyModel`'s keypoints (see module docstring), in `dtype`.
 
     forward(pose (B,J,3), transl (B,3), coeffs (B,L)) -> KinematicState;
-    pose_jacobian(state, pose) -> (B, 135, 3, J, 3); coeff_jacobian(state) -> (B, 135, 3, L);
-    joint_pose_jacobian(state, pose, points (B,N,3), joint_idx (N,)) for points attached to joints."""
+    jacobians(state) -> KinematicJacobians (one compiled kernel); pose_jacobian(state) -> (B, 135, 3, J, 3)
+    and coeff_jacobian(state) -> (B, 135, 3, L) as dense tensors."""
 
     def __init__(self, model: BodyModel, dtype: torch.dtype = torch.float64):
         self.dtype = dtype
@@ -88,8 +93,8 @@ class KeypointKinematics:
             while j >= 0:
                 anc[i, j] = 1.0
                 j = parents[j]
-        self.ancestors = anc
-        self.anc_t = t(anc)
+        self.ancestors = anc > 0
+        self.parents = parents
 
         dirs = np.concatenate([data.shapedirs, data.exprdirs], axis=2)  # (V, 3, L)
         L = dirs.shape[2]
@@ -110,7 +115,6 @@ class KeypointKinematics:
         pos_in_sub[sub] = np.arange(len(sub))
         n_sub = len(sub)
         self.sub_v_template = t(data.v_template[sub])
-        self.sub_dirs = t(dirs[sub])  # (Nsub, 3, L)
         self.sub_dirs_t = t(dirs[sub].reshape(n_sub * 3, L).T)  # (L, Nsub*3)
         self.has_posedirs = data.posedirs is not None
         if self.has_posedirs:
@@ -135,6 +139,9 @@ class KeypointKinematics:
                     jw.append(kjw[k, i])
         M = np.array(rows).reshape(len(rows), n_sub)
         self.static_M = t(M)
+        nz = M != 0
+        self.static_M_csr = (np.concatenate([[0], np.cumsum(nz.sum(1))]).astype(np.int64), np.nonzero(nz)[1].astype(np.int64),
+                             M[nz].astype(np.float64))
         self.static_m = t(M.sum(1))
         self.static_a = t(M.sum(1) + np.array(jw))
         n_static = len(pk)
@@ -165,19 +172,40 @@ class KeypointKinematics:
         ent_p, ent_j = np.nonzero(anc[np.array(pi)])  # (Ne,)
         blocks = np.array(pk)[ent_p] * J + ent_j
         uniq, inv = np.unique(blocks, return_inverse=True)
-        self.ent_p = torch.as_tensor(ent_p)
-        self.ent_j = torch.as_tensor(ent_j)
-        self.ent_block = torch.as_tensor(inv)
         self.block_k = torch.as_tensor(uniq // J)
         self.block_j = torch.as_tensor(uniq % J)
+        # the same as numpy arrays for the compiled kernels; keypoint k's blocks (sorted by k, then
+        # joint) are block_ptr[k]:block_ptr[k + 1]
+        self.kernel_entries = (ent_p.astype(np.int64), ent_j.astype(np.int64), inv.astype(np.int64).ravel(),
+                               (uniq % J).astype(np.int64))
+        self.block_ptr = np.searchsorted(uniq // J, np.arange(K + 1)).astype(np.int64)
         # local joint offsets' shape derivative: d(J_i^rest - J_parent^rest)/d coeffs (J, 3, L)
-        jd = t(jd)
-        self.joint_offset_dirs = jd - jd[self.parent_or_self] * (1.0 - self.root_mask[0, :, :, None])
-        self.joint_dirs = jd
+        self.joint_offset_dirs = np.ascontiguousarray(jd - jd[np.where(parents < 0, 0, parents)] * (parents >= 0)[:, None, None])
+        self.joint_dirs = np.ascontiguousarray(jd)
         # static pairs' c_p shape derivative: M_p @ sub_dirs - m_p * jd_i  (Np_s, 3, L)
-        self.static_c_dirs = torch.einsum("pv,vcl->pcl", self.static_M, self.sub_dirs) - self.static_m[:, None, None] * jd[self.pair_i[:n_static]]
+        self.static_c_dirs = np.ascontiguousarray(np.einsum("pv,vcl->pcl", M, dirs[sub]) - M.sum(1)[:, None, None] * jd[np.array(pi[:n_static], dtype=np.int64)])
+        self.sub_dirs = np.ascontiguousarray(dirs[sub], dtype=np.float64)  # (Nsub, 3, L)
+        self.pair_i_np = np.array(pi, dtype=np.int64)
+        self.pair_k_np = np.array(pk, dtype=np.int64)
         self.keypoint_valid = torch.as_tensor(np.asarray(data.keypoint_valid, dtype=bool))
-        self._entries_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+        # the compiled forward pass's constants (float64 numpy)
+        order, seen = [], set()
+        while len(order) < J:  # parents before children
+            for j in range(J):
+                if j not in seen and (parents[j] < 0 or parents[j] in seen):
+                    order.append(j)
+                    seen.add(j)
+        f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+        no_contour = np.zeros((0, len(pk) - n_static, 3))
+        self._kernel_forward_args = (
+            np.array(order, dtype=np.int64), parents, f64(j_reg @ data.v_template), f64(jd.reshape(J * 3, L).T),
+            f64(data.v_template[sub]), f64(dirs[sub].reshape(n_sub * 3, L).T))
+        self._kernel_posedirs = f64(self.sub_posedirs_t.numpy()) if self.has_posedirs else np.zeros((0, n_sub * 3))
+        self._kernel_pair_args = (
+            *self.static_M_csr, f64(M.sum(1)), f64(M.sum(1) + np.array(jw)), self.pair_i_np, self.pair_k_np,
+            wholebody135.NUM_KEYPOINTS,
+            self.contour_vid_table.numpy().astype(np.int64) if self.has_contour else no_contour.astype(np.int64),
+            f64(self.contour_coef_table.numpy()) if self.has_contour else no_contour, _NECK)
 
     # ------------------------------------------------------------------ forward
     def rest_joints(self, coeffs: torch.Tensor) -> torch.Tensor:
@@ -198,7 +226,11 @@ class KeypointKinematics:
         return r_w[:, :NUM_JOINTS], t_w[:, :NUM_JOINTS] + transl[:, None]
 
     def forward(self, pose: torch.Tensor, transl: torch.Tensor, coeffs: torch.Tensor) -> KinematicState:
-        """pose (B, J, 3) axis-angle, transl (B, 3), coeffs (B, L) [betas, expression] -> KinematicState."""
+        """pose (B, J, 3) axis-angle, transl (B, 3), coeffs (B, L) [betas, expression] -> KinematicState.
+        Differentiable (torch ops) when autograd records and an input requires grad; else the
+        compiled kernel (same numbers, a fraction of the time: the streaming solver's path)."""
+        if not (torch.is_grad_enabled() and (pose.requires_grad or transl.requires_grad or coeffs.requires_grad)):
+            return self._forward_compiled(pose, transl, coeffs)
         B = pose.shape[0]
         rot = axis_angle_to_matrix(pose)
         j_rest = self.rest_joints(coeffs)
@@ -225,7 +257,18 @@ class KeypointKinematics:
             c = c_static
         q = (r_w[:, pi] @ c.unsqueeze(-1)).squeeze(-1) + a.unsqueeze(-1) * joints[:, pi]
         kp = torch.zeros(B, 135, 3, dtype=q.dtype).index_add_(1, self.pair_k, q)
-        return KinematicState(kp, joints, r_w, rot, q, a, coef, vid)
+        return KinematicState(kp, joints, r_w, rot, q, a, coef, vid, pose)
+
+    def _forward_compiled(self, pose: torch.Tensor, transl: torch.Tensor, coeffs: torch.Tensor) -> KinematicState:
+        kp, joints, r_w, rot, q, a, bins = (torch.from_numpy(x) for x in keypoint_forward(
+            as_array(pose), as_array(transl), as_array(coeffs), *self._kernel_forward_args,
+            self._kernel_posedirs if self.has_posedirs else self._kernel_posedirs[:0], *self._kernel_pair_args))
+        if self.dtype != torch.float64:
+            kp, joints, r_w, rot, q, a = (x.to(self.dtype) for x in (kp, joints, r_w, rot, q, a))
+        coef = vid = None
+        if self.has_contour:
+            vid, coef = self.contour_vid_table[bins], self.contour_coef_table[bins]
+        return KinematicState(kp, joints, r_w, rot, q, a, coef, vid, pose)
 
     def _contour_pairs(self, r_world: torch.Tensor):
         """The dynamic contour bin from the neck's yaw (as BodyModel._contour) -> (vid, coef) (B, Npc, 3)."""
@@ -237,67 +280,28 @@ class KeypointKinematics:
         return self.contour_vid_table[bins], self.contour_coef_table[bins]
 
     # ------------------------------------------------------------------ Jacobians
-    def pose_jacobian_blocks(self, s: KinematicState, pose: torch.Tensor) -> torch.Tensor:
-        """-> (B, Nb, 3, 3): the nonzero blocks d keypoint_{block_k} / d theta_{block_j}."""
-        B = pose.shape[0]
-        y = s.q[:, self.ent_p] - s.a[:, self.ent_p].unsqueeze(-1) * s.joints[:, self.ent_j]
-        Y = torch.zeros(B, len(self.block_k), 3, dtype=y.dtype).index_add_(1, self.ent_block, y)
-        return -skew(Y) @ self.world_axes(s, pose)[:, self.block_j]
+    def jacobians(self, s: KinematicState) -> KinematicJacobians:
+        """The analytic Jacobians at s (one compiled kernel; cached on s)."""
+        if s.jacobians is None:
+            B = s.joints.shape[0]
+            if self.has_contour:
+                vid, coef = s.contour_vid.numpy().astype(np.int64), as_array(s.contour_coef)
+            else:
+                vid, coef = np.zeros((B, 0, 3), dtype=np.int64), np.zeros((B, 0, 3))
+            s.jacobians = KinematicJacobians(*kinematic_jacobians(
+                as_array(s.pose), as_array(s.rot_world), as_array(s.joints), as_array(s.q), as_array(s.a), self.parents,
+                self.joint_offset_dirs, self.ancestors, *self.kernel_entries, self.static_c_dirs, self.pair_i_np,
+                self.pair_k_np, wholebody135.NUM_KEYPOINTS, vid, coef, self.sub_dirs, self.joint_dirs))
+        return s.jacobians
 
-    @staticmethod
-    def world_axes(s: KinematicState, pose: torch.Tensor) -> torch.Tensor:
-        """-> (B, J, 3, 3) G_j Jr(theta_j): world rotation axis per unit axis-angle change (cached on s)."""
-        if s.world_axes is None:
-            s.world_axes = s.rot_world @ so3_right_jacobian(pose)
-        return s.world_axes
-
-    def pose_jacobian(self, s: KinematicState, pose: torch.Tensor) -> torch.Tensor:
+    def pose_jacobian(self, s: KinematicState) -> torch.Tensor:
         """-> (B, 135, 3, J, 3): d keypoints / d axis-angle pose (dense)."""
-        B = pose.shape[0]
-        blocks = self.pose_jacobian_blocks(s, pose)
+        B = s.joints.shape[0]
+        blocks = torch.from_numpy(self.jacobians(s).pose_blocks)
         out = torch.zeros(B, 135, NUM_JOINTS, 3, 3, dtype=blocks.dtype)
         out[:, self.block_k, self.block_j] = blocks
         return out.permute(0, 1, 3, 2, 4)
 
     def coeff_jacobian(self, s: KinematicState) -> torch.Tensor:
         """-> (B, 135, 3, L): d keypoints / d [betas, expression] (exact: keypoints are linear in them)."""
-        B = s.joints.shape[0]
-        pi = self.pair_i
-        ns = self.n_static
-        d_joints = self.joint_coeff_jacobian(s)
-        c_dirs = self.static_c_dirs.expand(B, -1, -1, -1)
-        if self.has_contour:
-            vd = self.sub_dirs[s.contour_vid]  # (B, Npc, 3, 3, L)
-            cd = (s.contour_coef[..., None, None] * vd).sum(2) - s.contour_coef.sum(-1)[..., None, None] * self.joint_dirs[pi[ns:]]
-            c_dirs = torch.cat([c_dirs, cd], dim=1)
-        dq = s.rot_world[:, pi] @ c_dirs + s.a[..., None, None] * d_joints[:, pi]
-        return torch.zeros(B, 135, 3, self.num_coeffs, dtype=dq.dtype).index_add_(1, self.pair_k, dq)
-
-    def joint_coeff_jacobian(self, s: KinematicState) -> torch.Tensor:
-        """-> (B, J, 3, L): d joint positions / d coeffs (each local offset's derivative rotated by
-        the parent's world rotation, summed down the chain)."""
-        r_par = torch.where(self.root_mask[..., None].bool(), torch.eye(3, dtype=s.rot_world.dtype),
-                            s.rot_world[:, self.parent_or_self])
-        return torch.einsum("ij,bjcl->bicl", self.anc_t, r_par @ self.joint_offset_dirs)
-
-    def joint_pose_jacobian(self, s: KinematicState, pose: torch.Tensor, points: torch.Tensor,
-                            joint_idx: torch.Tensor) -> torch.Tensor:
-        """points (B, N, 3) rigidly attached to joints joint_idx (N,) -> (B, N, 3, J, 3) d points / d pose."""
-        B, N = points.shape[:2]
-        ent_n, ent_j = self._ancestor_entries(joint_idx)
-        # only (point, ancestor joint) entries are nonzero: compute those, scatter into the dense layout
-        rel = points[:, ent_n] - s.joints[:, ent_j]  # (B, Ne, 3)
-        gj = self.world_axes(s, pose)
-        jac = points.new_zeros(B, N, NUM_JOINTS, 3, 3)
-        jac[:, ent_n, ent_j] = -skew(rel) @ gj[:, ent_j]
-        return jac.permute(0, 1, 3, 2, 4)
-
-    def _ancestor_entries(self, joint_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N,) joints -> (point index, ancestor-or-self joint) pairs (Ne,) each, cached per index set."""
-        key = tuple(joint_idx.tolist())
-        hit = self._entries_cache.get(key)
-        if hit is None:
-            with torch.inference_mode(False):  # plain tensors: autograd may save them later
-                hit = tuple(torch.nonzero(self.anc_t[joint_idx] > 0).unbind(1))
-            self._entries_cache[key] = hit
-        return hit
+        return torch.from_numpy(self.jacobians(s).keypoint_coeff)

@@ -47,26 +47,20 @@ class RigTensors:
         return self.K.shape[0]
 
 
-def project(X: torch.Tensor, rig: RigTensors, with_jacobian: bool = False):
-    """X (B, N, 3) world -> uv (B, V, N, 2) pixels, valid (B, V, N) bool (in front of the camera),
-    and with_jacobian: d uv / d X (B, V, N, 2, 3) (else None). A rig without distortion takes the
-    pinhole path (a few ops instead of ~150; same numbers)."""
+def project(X: torch.Tensor, rig: RigTensors):
+    """X (B, N, 3) world -> uv (B, V, N, 2) pixels, valid (B, V, N) bool (in front of the camera)
+    (differentiable; the streaming solver's Jacobian is `streamcap.fitting.kernels`' own). A rig
+    without distortion takes the pinhole path (a few ops instead of ~150; same numbers)."""
     if rig.distorted:
-        return project_distorted(X, rig, with_jacobian)
+        return project_distorted(X, rig)
     uvw = torch.einsum("vij,bnj->bvni", rig.KR, X) + rig.Kt[None, :, None, :]
     z = uvw[..., 2]
     valid = z > MIN_DEPTH
     iz = (1.0 / torch.where(valid, z, torch.ones_like(z))).unsqueeze(-1)
-    uv = uvw[..., :2] * iz
-    if not with_jacobian:
-        return uv, valid, None
-    # d (u, v) / d X = (KR_row0,1 - (u, v) KR_row2) / z
-    KR = rig.KR[None, :, None]  # (1, V, 1, 3, 3)
-    jac = (KR[..., :2, :] - uv.unsqueeze(-1) * KR[..., 2:, :]) * iz.unsqueeze(-1)
-    return uv, valid, jac
+    return uvw[..., :2] * iz, valid
 
 
-def project_distorted(X: torch.Tensor, rig: RigTensors, with_jacobian: bool = False):
+def project_distorted(X: torch.Tensor, rig: RigTensors):
     """`project` with the full OpenCV distortion model (any rig)."""
     xc = torch.einsum("vij,bnj->bvni", rig.R, X) + rig.t[None, :, None, :]
     z = xc[..., 2]
@@ -81,22 +75,4 @@ def project_distorted(X: torch.Tensor, rig: RigTensors, with_jacobian: bool = Fa
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
     K = rig.K[None, :, None]
     fx, fy, sk, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 1], K[..., 0, 2], K[..., 1, 2]
-    uv = torch.stack((fx * xd + sk * yd + cx, fy * yd + cy), dim=-1)
-    if not with_jacobian:
-        return uv, valid, None
-    dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
-    j00 = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
-    j01 = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
-    j11 = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
-    # d pixel / d (x, y) normalized: K[:2,:2] @ d(xd, yd)/d(x, y)
-    a00 = fx * j00 + sk * j01
-    a01 = fx * j01 + sk * j11
-    a10 = fy * j01
-    a11 = fy * j11
-    # d (x, y) / d X = (R_row0,1 - (x, y) R_row2) / z, then the 2x2 above: elementwise, no tiny matmuls
-    iz = (1.0 / zs).unsqueeze(-1)
-    R = rig.R[None, :, None]  # (1, V, 1, 3, 3)
-    dx = (R[..., 0, :] - x.unsqueeze(-1) * R[..., 2, :]) * iz
-    dy = (R[..., 1, :] - y.unsqueeze(-1) * R[..., 2, :]) * iz
-    jac = torch.stack((a00.unsqueeze(-1) * dx + a01.unsqueeze(-1) * dy, a10.unsqueeze(-1) * dx + a11.unsqueeze(-1) * dy), -2)
-    return uv, valid, jac
+    return torch.stack((fx * xd + sk * yd + cx, fy * yd + cy), dim=-1), valid

@@ -1,29 +1,34 @@
 """The fitting problem of one frame (all persons in one batch) and its two solvers.
 
 `FitProblem` holds what the energy needs (observations, weights, priors, references, collision
-proxies); `energy(problem, params)` evaluates Eq. 8 per person from the pure terms of
+proxies); `evaluate(problem, params)` evaluates Eq. 8 per person from the pure terms of
 `streamcap.fitting.energy` and `streamcap.body.collision` (autograd-differentiable: the paper
-solver's L-BFGS uses it). `gauss_newton_system` builds, from the same quantities, the Gauss-Newton
+solver's L-BFGS uses it). `gauss_newton_system` computes the same energy and the Gauss-Newton
 normal equations with analytic Jacobians (robust terms by IRLS weights, collision by its active
-pairs); `solve_lm` is the streaming solver's damped Gauss-Newton (Levenberg-Marquardt) over all
-persons at once, and `solve_lbfgs` the paper's optimiser (torch.optim.LBFGS, lr 1, strong Wolfe).
+pairs) in compiled kernels (`streamcap.fitting.kernels`; tests check them against `evaluate` and
+its autograd gradient); `solve_lm` is the streaming solver's damped Gauss-Newton
+(Levenberg-Marquardt) over all persons at once, and `solve_lbfgs` the paper's optimiser
+(torch.optim.LBFGS, lr 1, strong Wolfe).
 
 Persons interact only through collision; inside one LM iteration each person sees the others'
 capsules where they were at the start of the iteration (a Jacobi sweep), so every person's normal
-equations stay independent and are solved as one batched Cholesky.
+equations stay independent and are solved by one Cholesky each.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
+import numpy as np
 import torch
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 from streamcap.body.collision import Capsules, pairwise_penetration, pose_capsules_batch
-from streamcap.body.priors import GaussianMixturePrior
+from streamcap.body.priors import JOINT_LIMITS, GaussianMixturePrior
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.fitting.energy import (BODY_POSE, HANDS, JAW_EYES, SHAPE_NORM_EPS, PriorWeights, data_term, geman_mcclure,
-                                      joint_limits, pose_smoothness_term, prior_term, squared_norm, temporal_shape_term)
+                                      pose_smoothness_term, prior_term, squared_norm, temporal_shape_term)
+from streamcap.fitting.kernels import as_array, collision_system, data_system, prior_system
 from streamcap.fitting.kinematics import KeypointKinematics, KinematicState
 from streamcap.fitting.projection import RigTensors, project
 
@@ -83,12 +88,15 @@ class FitProblem:
     shape_mu: float | torch.Tensor = 50.0  # or (B,) per person
     pose_ref: torch.Tensor | None = None
     transl_ref: torch.Tensor | None = None
-    smooth_pose: float = 0.0
-    smooth_transl: float = 0.0
+    smooth_pose: float | torch.Tensor = 0.0  # or (B,) per person
+    smooth_transl: float | torch.Tensor = 0.0
     capsules: list[Capsules] | None = None
     collision_weight: float = 0.0
     self_collision: bool = True
     shape_free: torch.Tensor | None = None
+    # the kernels' inputs derived from the fields above, made at the first Gauss-Newton system (the
+    # solvers never change a problem; a changed copy comes from dataclasses.replace)
+    _kernel_inputs: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def num_betas(self) -> int:
@@ -97,16 +105,14 @@ class FitProblem:
 
 @dataclass
 class Evaluation:
-    """energy (B,) and its terms (name -> (B,)), the kinematic state and projections it came from."""
+    """energy (B,) and its terms (name -> (B,)), the kinematic state it came from, the posed capsules
+    (B, N, 2, 3) and pairwise_penetration's (pen, s, t) when collision is on."""
 
     energy: torch.Tensor
     terms: dict[str, torch.Tensor]
     state: KinematicState
-    uv: torch.Tensor | None
-    valid: torch.Tensor | None
-    jac_uv: torch.Tensor | None
     ends: torch.Tensor | None
-    contacts: tuple | None = None  # pairwise_penetration's (pen, s, t) for the Gauss-Newton system
+    contacts: tuple | None = None
 
 
 def _collision(problem: FitProblem, ends: torch.Tensor, obstacles: torch.Tensor | None):
@@ -115,253 +121,156 @@ def _collision(problem: FitProblem, ends: torch.Tensor, obstacles: torch.Tensor 
     return problem.collision_weight * (pen * pen).flatten(1).sum(1), pen, s, t
 
 
-def evaluate(problem: FitProblem, params: FitParams, with_jacobian: bool = False,
-             obstacles: torch.Tensor | None = None) -> Evaluation:
-    """Eq. 8 per person (B,) at params; obstacles: see `_collision`."""
+def evaluate(problem: FitProblem, params: FitParams, obstacles: torch.Tensor | None = None) -> Evaluation:
+    """Eq. 8 per person (B,) at params, differentiable (torch); obstacles: see `_collision`."""
     kin = problem.kinematics
     st = kin.forward(params.pose, params.transl, params.coeffs)
-    S = problem.num_betas
-    betas, expr = params.coeffs[:, :S], params.coeffs[:, S:]
-    terms: dict[str, torch.Tensor] = {}
-    uv = valid = jac = None
     kv = kin.keypoint_valid
     if problem.target3d is not None:
         w = problem.target3d[..., 3] * problem.keypoint_weight * kv
         r = st.keypoints - problem.target3d[..., :3].nan_to_num()
-        terms["data"] = (w * geman_mcclure(squared_norm(r), problem.sigma3d)).sum(1)
+        data = (w * geman_mcclure(squared_norm(r), problem.sigma3d)).sum(1)
     else:
-        uv, valid, jac = project(st.keypoints, problem.rig, with_jacobian)
-        valid = valid & kv
-        terms["data"] = data_term(uv, valid, problem.observed, problem.keypoint_weight, problem.sigma)
-    terms["prior"] = prior_term(params.pose, betas, expr, problem.priors, problem.pose_prior)
-    terms["shape"] = temporal_shape_term(betas, problem.betas_ref, problem.shape_mu)
-    terms["smooth"] = pose_smoothness_term(params.pose, params.transl, problem.pose_ref, problem.transl_ref,
-                                           problem.smooth_pose, problem.smooth_transl)
+        uv, valid = project(st.keypoints, problem.rig)
+        data = data_term(uv, valid & kv, problem.observed, problem.keypoint_weight, problem.sigma)
+    S = problem.num_betas
+    betas, expr = params.coeffs[:, :S], params.coeffs[:, S:]
+    terms = {"data": data,
+             "prior": prior_term(params.pose, betas, expr, problem.priors, problem.pose_prior),
+             "shape": temporal_shape_term(betas, problem.betas_ref, problem.shape_mu),
+             "smooth": pose_smoothness_term(params.pose, params.transl, problem.pose_ref, problem.transl_ref,
+                                            problem.smooth_pose, problem.smooth_transl)}
     ends = contacts = None
     if problem.capsules is not None and problem.collision_weight > 0:
         ends = pose_capsules_batch(problem.capsules, st.rot_world, st.joints)
         terms["collision"], *contacts = _collision(problem, ends, obstacles)
-    energy = sum(terms.values())
-    return Evaluation(energy, terms, st, uv, valid, jac, ends, contacts)
+    return Evaluation(sum(terms.values()), terms, st, ends, contacts)
 
 
-def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch.Tensor | None = None):
-    """-> (Evaluation, A (B, n, n), g (B, n)): Gauss-Newton approximation of the Hessian and the exact
-    gradient of `evaluate`'s energy (pose-blend-shape derivatives aside)."""
+def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch.Tensor | None = None,
+                        energy_only: bool = False):
+    """-> (Evaluation, A (B, n, n), g (B, n)): `evaluate`'s energy (same terms, same numbers to
+    rounding), its Gauss-Newton approximation of the Hessian and its exact gradient (pose-blend-shape
+    derivatives aside), not differentiable: the data term and collision by the compiled kernels,
+    the other terms in closed form. energy_only: the Evaluation only (A, g None)."""
     kin = problem.kinematics
-    ev = evaluate(problem, params, with_jacobian=True, obstacles=obstacles)
-    st = ev.state
+    st = kin.forward(params.pose, params.transl, params.coeffs)
     B = params.pose.shape[0]
     L = params.coeffs.shape[1]
     n = NP + 3 + L
-    dt = params.pose.dtype
-    # d keypoints / d x, per part with only the columns the part depends on
-    blocks = kin.pose_jacobian_blocks(st, params.pose)  # (B, Nb, 3, 3)
-    jcoef = kin.coeff_jacobian(st)  # (B, 135, 3, L)
-    eye3 = torch.eye(3, dtype=dt)
-    kv = kin.keypoint_valid
-    if problem.target3d is not None:
-        w = problem.target3d[..., 3] * problem.keypoint_weight * kv  # (B, K)
-        r = st.keypoints - problem.target3d[..., :3].nan_to_num()
-        s2 = problem.sigma3d ** 2
-        sq = squared_norm(r)
-        W = 2 * w * s2 / (s2 + sq) ** 2  # d(w rho)/d(sq) * 2
-        Hk = W[..., None, None] * torch.eye(3, dtype=dt)
-        gk = W[..., None] * r
+    k = _kernel_inputs(problem, B)
+    data = np.zeros(B)
+    A_np = g_np = None
+    if energy_only:
+        data_system(as_array(st.keypoints), np.zeros((0, 0, 3, 3)), np.zeros((0, 0, 3, L)), kin.block_ptr,
+                    kin.kernel_entries[3], *k["data"], False, data, np.zeros((0, 0, 0)), np.zeros((0, 0)))
     else:
-        w = problem.observed[..., 2] * problem.keypoint_weight * ev.valid  # (B, V, K)
-        r = torch.where(ev.valid[..., None], ev.uv - problem.observed[..., :2], torch.zeros_like(ev.uv))
-        s2 = problem.sigma ** 2
-        sq = squared_norm(r)
-        W = 2 * w * s2 / (s2 + sq) ** 2
-        ju = ev.jac_uv  # (B, V, K, 2, 3)
-        Hk = torch.einsum("bvk,bvkci,bvkcj->bkij", W, ju, ju)
-        gk = torch.einsum("bvk,bvkci,bvkc->bki", W, ju, r)
-    A = torch.zeros(B, n * n, dtype=dt)
-    g = torch.zeros(B, n, dtype=dt)
-    for grp in _keypoint_groups(kin, n):
-        kps, cols, flat = grp.kps, grp.cols, grp.flat
-        Kg, Jg = kps.numel(), grp.num_joints
-        jp = blocks.new_zeros(B, Kg, Jg, 3, 3)
-        jp[:, grp.block_row, grp.block_col] = blocks[:, grp.block_idx]
-        jg = torch.cat([jp.permute(0, 1, 3, 2, 4).reshape(B, Kg, 3, 3 * Jg), eye3.expand(B, Kg, 3, 3),
-                        jcoef[:, kps]], dim=-1)  # (B, Kg, 3, ng)
-        hj = Hk[:, kps] @ jg
-        ng = cols.numel()
-        ag = jg.reshape(B, -1, ng).transpose(1, 2) @ hj.reshape(B, -1, ng)
-        A.index_add_(1, flat, ag.reshape(B, -1))
-        g.index_add_(1, cols, torch.einsum("bkcn,bkc->bn", jg, gk[:, kps]))
-    A = A.reshape(B, n, n)
+        jac = kin.jacobians(st)
+        A_np, g_np = np.zeros((B, n, n)), np.zeros((B, n))
+        data_system(as_array(st.keypoints), jac.pose_blocks, jac.keypoint_coeff, kin.block_ptr, kin.kernel_entries[3],
+                    *k["data"], True, data, A_np, g_np)
+    terms = {"data": data, **_prior_system(params, k["prior"], A_np, g_np)}
+    ends = contacts = None
+    if problem.capsules is not None and problem.collision_weight > 0:
+        ends = pose_capsules_batch(problem.capsules, st.rot_world, st.joints)
+        collision, *contacts = _collision(problem, ends, obstacles)
+        terms["collision"] = as_array(collision)
+        if not energy_only and bool(contacts[0].gt(0).any()):
+            other = ends if obstacles is None else obstacles
+            collision_system(*(as_array(x) for x in contacts), as_array(ends), as_array(other),
+                             problem.capsules[0].joint.numpy(), as_array(st.joints), jac.axes, jac.joint_coeff,
+                             kin.ancestors, float(problem.collision_weight), A_np, g_np)
+    terms = {name: torch.from_numpy(v) for name, v in terms.items()}
+    ev = Evaluation(sum(terms.values()), terms, st, ends, contacts)
+    if energy_only:
+        return ev, None, None
+    _fix_shape(A_np, g_np, problem)
+    return ev, torch.from_numpy(A_np), torch.from_numpy(g_np)
 
-    # priors (their Hessians and gradients in closed form)
-    Hd = torch.zeros(B, n, dtype=dt)  # diagonal part
-    x = params.vector()
-    pr = problem.priors
-    pose = params.pose
-    # learned body-pose prior: max-mixture, the active component's quadratic
-    gp = problem.pose_prior.to(dt)
-    body = pose[:, BODY_POSE].reshape(B, 63)
-    diff = body[:, None] - gp.means[None]
-    z = torch.einsum("bkd,kde->bke", diff, gp.precisions_cholesky)
-    const = -torch.log(gp.weights) - 0.5 * gp.log_det_precision
-    k = (0.5 * (z * z).sum(-1) + const).argmin(1)
-    P = _precisions(gp)[k]  # (B, 63, 63)
-    sl = slice(3, 66)
-    A[:, sl, sl] += pr.body_pose * P
-    g[:, sl] += pr.body_pose * (P @ diff[torch.arange(B), k].unsqueeze(-1)).squeeze(-1)
-    # joint limits
-    lim = joint_limits(dt)
-    below = torch.relu(lim[..., 0] - pose)
-    above = torch.relu(pose - lim[..., 1])
-    g[:, :NP] += 2 * pr.joint_limits * (above - below).flatten(1)
-    Hd[:, :NP] += 2 * pr.joint_limits * ((above > 0) | (below > 0)).flatten(1).to(dt)
-    # L2 priors: hands, jaw/eyes, betas, expression
+
+def _kernel_inputs(problem: FitProblem, B: int) -> dict[str, tuple]:
+    """The data and prior kernels' arguments that depend on the problem only (cached on it)."""
+    if problem._kernel_inputs is not None:
+        return problem._kernel_inputs
+    kin = problem.kinematics
+    n = NP + 3 + kin.num_coeffs
     S = problem.num_betas
-    for sl_, lam in ((slice(HANDS.start * 3, HANDS.stop * 3), pr.hands), (slice(JAW_EYES.start * 3, JAW_EYES.stop * 3), pr.jaw_eyes),
-                     (slice(NP + 3, NP + 3 + S), pr.betas), (slice(NP + 3 + S, n), pr.expression)):
-        g[:, sl_] += 2 * lam * x[:, sl_]
-        Hd[:, sl_] += 2 * lam
-    # temporal shape term by IRLS: weight mu / sqrt(|d|^2 + eps^2) majorizes the smoothed norm
+    weight = as_array(problem.keypoint_weight * kin.keypoint_valid)
+    if problem.target3d is not None:
+        target, observed, sigma = as_array(problem.target3d.nan_to_num()), np.zeros((0, 0, 0, 3)), problem.sigma3d
+    else:
+        target, observed, sigma = np.zeros((0, 0, 4)), as_array(problem.observed), problem.sigma
+    rig = problem.rig
+    # persons whose betas are held fixed: no data rows for them (_fix_shape makes them identity)
+    coeff_start = np.zeros(B, dtype=np.int64)
+    if problem.shape_free is not None:
+        coeff_start[~problem.shape_free.numpy()] = S
+    pr = problem.priors
+    l2 = np.zeros(n)
+    l2[HANDS.start * 3:HANDS.stop * 3] = pr.hands
+    l2[JAW_EYES.start * 3:JAW_EYES.stop * 3] = pr.jaw_eyes
+    l2[NP + 3:NP + 3 + S] = pr.betas
+    l2[NP + 3 + S:] = pr.expression
+    # a writeable copy: numba compiles read-only arrays as another type
+    per_person = lambda w: np.array(np.broadcast_to(np.asarray(w, dtype=np.float64), (B,)))  # noqa: E731
     if problem.betas_ref is not None:
-        d = params.coeffs[:, :S] - problem.betas_ref
-        nd = torch.sqrt((d * d).sum(1, keepdim=True) + SHAPE_NORM_EPS ** 2)
-        mu = torch.as_tensor(problem.shape_mu, dtype=dt).reshape(-1, 1)
-        g[:, NP + 3:NP + 3 + S] += mu * d / nd
-        Hd[:, NP + 3:NP + 3 + S] += mu / nd
-    # smoothness
-    if problem.pose_ref is not None and (problem.smooth_pose or problem.smooth_transl):
-        g[:, :NP] += 2 * problem.smooth_pose * (pose - problem.pose_ref).flatten(1)
-        Hd[:, :NP] += 2 * problem.smooth_pose
-        g[:, NP:NP + 3] += 2 * problem.smooth_transl * (params.transl - problem.transl_ref)
-        Hd[:, NP:NP + 3] += 2 * problem.smooth_transl
-    # collision: rows of active pairs, d pen / d x = -n . (moving end points)
-    if ev.ends is not None:
-        _add_collision_system(problem, ev, params, obstacles, A, g)
-    torch.diagonal(A, dim1=1, dim2=2).add_(Hd)
-    return ev, A, g
+        betas_ref, mu = as_array(problem.betas_ref), per_person(problem.shape_mu)
+    else:
+        betas_ref, mu = np.zeros((0, S)), np.zeros(0)
+    if problem.pose_ref is not None:
+        pose_ref, transl_ref = as_array(problem.pose_ref).reshape(B, NP), as_array(problem.transl_ref)
+    else:
+        pose_ref, transl_ref = np.zeros((0, NP)), np.zeros((0, 3))
+    problem._kernel_inputs = {
+        "data": (*(as_array(x) for x in (rig.R, rig.t, rig.K, rig.dist)), observed, target, weight, float(sigma), coeff_start),
+        "prior": (BODY_POSE.start * 3, *_prior_arrays(problem.pose_prior), float(pr.body_pose), JOINT_LIMITS_ARRAY,
+                  float(pr.joint_limits), l2, betas_ref, mu, SHAPE_NORM_EPS, pose_ref, transl_ref,
+                  per_person(problem.smooth_pose), per_person(problem.smooth_transl))}
+    return problem._kernel_inputs
 
 
-_PRECISION_CACHE: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-
-
-def _precisions(prior: GaussianMixturePrior) -> torch.Tensor:
-    """(K, D, D) precision matrices L L^T of the prior's components (cached per prior tensors)."""
-    Lc = prior.precisions_cholesky
-    hit = _PRECISION_CACHE.get(id(Lc))
-    if hit is None or hit[0] is not Lc:
-        with torch.inference_mode(False):  # a plain tensor: autograd may save it later
-            hit = (Lc, Lc @ Lc.transpose(1, 2))
-        _PRECISION_CACHE[id(Lc)] = hit
-    return hit[1]
-
-
-@dataclass
-class _Group:
-    """A part's keypoints (Kg,), its joints (Jg,) and the parameter columns they move (ng,):
-    [the joints' pose (3 Jg), translation (3), coefficients (L)]; flat: (ng*ng,) indices into the
-    (n*n) normal matrix; block_idx / block_row / block_col: which kinematic Jacobian blocks fill the
-    part's (Kg, Jg) block grid."""
-
-    kps: torch.Tensor
-    num_joints: int
-    cols: torch.Tensor
-    flat: torch.Tensor
-    block_idx: torch.Tensor
-    block_row: torch.Tensor
-    block_col: torch.Tensor
-
-
-_GROUPS_CACHE: dict[tuple[int, int], list[_Group]] = {}
-
-
-def _keypoint_groups(kin: KeypointKinematics, n: int) -> list[_Group]:
-    """Body, each hand and the face with the parameters their keypoints depend on: the Jacobian's
-    block sparsity (a finger never moves a face point)."""
-    key = (id(kin), n)
-    if key not in _GROUPS_CACHE:
-        with torch.inference_mode(False):  # plain tensors: autograd may save them later
-            _GROUPS_CACHE[key] = _build_keypoint_groups(kin, n)
-    return _GROUPS_CACHE[key]
-
-
-def _build_keypoint_groups(kin: KeypointKinematics, n: int) -> list[_Group]:
-    from streamcap.keypoints import wholebody135 as wb
-
-    out = []
-    for part in (wb.BODY, wb.LEFT_HAND, wb.RIGHT_HAND, wb.FACE):
-        kps = torch.arange(part.start, part.stop)
-        in_part = torch.nonzero((kin.block_k >= part.start) & (kin.block_k < part.stop)).squeeze(1)
-        joints = torch.unique(kin.block_j[in_part])
-        pos = torch.full((NUM_JOINTS,), -1, dtype=torch.int64)
-        pos[joints] = torch.arange(len(joints))
-        pose_cols = (joints[:, None] * 3 + torch.arange(3)).flatten()
-        cols = torch.cat([pose_cols, torch.arange(NP, n)])
-        out.append(_Group(kps, len(joints), cols, (cols[:, None] * n + cols[None, :]).flatten(), in_part,
-                          kin.block_k[in_part] - part.start, pos[kin.block_j[in_part]]))
+def _prior_system(params: FitParams, inputs: tuple, A: np.ndarray | None, g: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The priors (Eq. 11), temporal shape (Eq. 13) and smoothness terms -> {"prior", "shape",
+    "smooth"}: (B,) energies as `prior_term`, `temporal_shape_term` and `pose_smoothness_term`;
+    with A (B, n, n) and g (B, n), adds their Hessians and gradients (compiled kernel; inputs:
+    `_kernel_inputs`' "prior")."""
+    B = params.pose.shape[0]
+    out = {name: np.zeros(B) for name in ("prior", "shape", "smooth")}
+    prior_system(as_array(params.vector()), *inputs, out["prior"], out["shape"], out["smooth"],
+                 np.zeros((0, 0, 0)) if A is None else A, np.zeros((0, 0)) if g is None else g)
     return out
 
 
-def _add_collision_system(problem, ev, params, obstacles, A, g) -> None:
-    pen, s, t = ev.contacts
-    B = pen.shape[0]
-    active = pen > 0
-    if not active.any():
-        return
-    kin = problem.kinematics
-    caps = problem.capsules[0]
-    N = len(caps)
-    n = A.shape[1]
-    dt = A.dtype
-    ends = ev.ends
-    other = ends if obstacles is None else obstacles
-    pts = ends.reshape(B, 2 * N, 3)
-    owner = caps.joint.repeat_interleave(2)
-    je = kin.joint_pose_jacobian(ev.state, params.pose, pts, owner).reshape(B, 2 * N, 3, NP)
-    # end points are fixed in their joint's frame: they follow the joint's position when the shape changes
-    jc = kin.joint_coeff_jacobian(ev.state)[:, owner]
-    je = torch.cat([je, torch.eye(3, dtype=dt).expand(B, 2 * N, 3, 3), jc], -1)
-    je = je.reshape(B, N, 2, 3, n)
-    lam = problem.collision_weight
-    # all active pairs of all persons at once: (R, 4) rows of (person a, other b, capsule i of a, j of b)
-    idx = torch.nonzero(active)
-    a_, b_, i, j = idx.unbind(1)
-    sa, tb = s[a_, b_, i, j], t[a_, b_, i, j]
-    is_self = b_ == a_
-    pa = ends[a_, i, 0] + sa[:, None] * (ends[a_, i, 1] - ends[a_, i, 0])
-    ob = torch.where(is_self[:, None, None], ends[a_, j], other[b_, j])
-    pb = ob[:, 0] + tb[:, None] * (ob[:, 1] - ob[:, 0])
-    nrm = (pa - pb) / (pa - pb).norm(dim=1, keepdim=True).clamp(min=1e-9)
-    # d dist / d x for a's own moving capsule(s); the other person's capsule is an obstacle
-    moving = (1 - sa)[:, None, None] * je[a_, i, 0] + sa[:, None, None] * je[a_, i, 1]
-    if bool(is_self.any()):
-        own_j = (1 - tb)[:, None, None] * je[a_, j, 0] + tb[:, None, None] * je[a_, j, 1]
-        moving = moving - torch.where(is_self[:, None, None], own_j, torch.zeros_like(own_j))
-    jp = -(nrm[:, :, None] * moving).sum(1)  # (R, n) d pen / d x
-    p = pen[a_, b_, i, j]
-    # rows padded per person (nonzero lists them sorted by a): one batched J^T J
-    counts = torch.bincount(a_, minlength=B)
-    rank = torch.arange(len(a_)) - (torch.cumsum(counts, 0) - counts)[a_]
-    rows = jp.new_zeros(B, int(counts.max()), n)
-    rows[a_, rank] = jp
-    vals = jp.new_zeros(B, rows.shape[1])
-    vals[a_, rank] = p
-    A += (2 * lam) * (rows.transpose(1, 2) @ rows)
-    g += (2 * lam) * (rows.transpose(1, 2) @ vals.unsqueeze(-1)).squeeze(-1)
+JOINT_LIMITS_ARRAY = np.ascontiguousarray(np.asarray(JOINT_LIMITS, dtype=np.float64).reshape(NP, 2))  # per pose column
+_PRIOR_CACHE: dict[int, tuple] = {}
 
 
-def _fix_shape(A: torch.Tensor, g: torch.Tensor, problem: FitProblem) -> None:
-    """Hold betas of persons with shape_free False: their rows/columns become identity, gradient 0."""
+def _prior_arrays(prior: GaussianMixturePrior) -> tuple[np.ndarray, ...]:
+    """The pose prior as float64 numpy: means (K, D), precision Cholesky factors (K, D, D), each
+    component's constant -log w - 0.5 log det P (K,) and precisions L L^T (K, D, D) (cached), in
+    prior_system's argument order."""
+    Lc = prior.precisions_cholesky
+    hit = _PRIOR_CACHE.get(id(Lc))
+    if hit is None or hit[0] is not Lc:
+        chol = as_array(Lc)
+        const = as_array(-torch.log(prior.weights.double()) - 0.5 * prior.log_det_precision.double())
+        hit = (Lc, (as_array(prior.means), chol, const, np.ascontiguousarray(chol @ chol.transpose(0, 2, 1))))
+        _PRIOR_CACHE[id(Lc)] = hit
+    return hit[1]
+
+
+def _fix_shape(A: np.ndarray, g: np.ndarray, problem: FitProblem) -> None:
+    """Hold betas of persons with shape_free False: their rows/columns of A (B, n, n) become
+    identity, their gradient entries in g (B, n) 0."""
     if problem.shape_free is None:
-        return
-    fixed = ~problem.shape_free
-    if not fixed.any():
         return
     S = problem.num_betas
     sl = slice(NP + 3, NP + 3 + S)
-    A[fixed, sl, :] = 0
-    A[fixed, :, sl] = 0
-    A[fixed, sl, sl] = torch.eye(S, dtype=A.dtype)
-    g[fixed, sl] = 0
+    for b in np.flatnonzero(~problem.shape_free.numpy()):
+        A[b, sl, :] = 0.0
+        A[b, :, sl] = 0.0
+        A[b, sl, sl] = np.eye(S)
+        g[b, sl] = 0.0
 
 
 @dataclass
@@ -391,61 +300,63 @@ def solve_lm(problem: FitProblem, params: FitParams, iterations: int = 4, dampin
 
 
 def _solve_lm(problem, params, iterations, damping, rel_tol):
+    # the bookkeeping in numpy on the systems' arrays (a few dozen small ops per iteration; the
+    # torch equivalents cost several times more), one LAPACK Cholesky per person
     B = params.pose.shape[0]
-    dt = params.pose.dtype
     # at the start point the others' capsules are where they are: no separate obstacle pass needed
-    ev, A, g = gauss_newton_system(problem, params)
+    ev, A_t, g_t = gauss_newton_system(problem, params)
+    A, g = A_t.numpy(), g_t.numpy()
     # the others' capsules where they are at the current accepted point (a Jacobi sweep)
     cur_ends = None if ev.ends is None or B < 2 else ev.ends
-    _fix_shape(A, g, problem)
-    e0 = ev.energy
-    cur = params
+    e0 = ev.energy.numpy()
+    cur_x = as_array(params.vector())
     cur_e = e0
-    posed = (ev.state.keypoints, ev.state.joints, ev.state.rot_local)
-    lam = torch.full((B,), damping, dtype=dt)
-    done = torch.zeros(B, dtype=torch.bool)
-    iters = torch.zeros(B, dtype=torch.int64)
+    posed = tuple(x.numpy() for x in (ev.state.keypoints, ev.state.joints, ev.state.rot_local))
+    lam = np.full(B, damping)
+    done = np.zeros(B, dtype=bool)
+    iters = np.zeros(B, dtype=np.int64)
     n = A.shape[1]
-    eye = torch.eye(n, dtype=dt)
+    dx = np.zeros((B, n))
     for it in range(iterations):
         last = it == iterations - 1
-        M = A.clone()
-        d = torch.diagonal(M, dim1=1, dim2=2)
-        d.add_(lam[:, None] * (d + 1e-6) + 1e-9)
-        Lc, info = torch.linalg.cholesky_ex(M)
-        ok = info == 0
-        if not bool(ok.all()):
-            Lc = torch.where(ok[:, None, None], Lc, eye)
-        dx = torch.cholesky_solve(-g.unsqueeze(-1), Lc).squeeze(-1)
-        dx = torch.where(ok[:, None] & ~done[:, None], dx, torch.zeros_like(dx))
-        trial = FitParams.from_vector(cur.vector() + dx)
+        dx[:] = 0.0
+        for b in np.flatnonzero(~done):
+            M = A[b].copy()
+            M.flat[::n + 1] += lam[b] * (M.flat[::n + 1] + 1e-6) + 1e-9
+            # M is symmetric: its transpose is the Fortran-ordered matrix LAPACK wants, no copy
+            chol, info = dpotrf(M.T, lower=1, clean=0, overwrite_a=1)
+            if info == 0:
+                dx[b] = -dpotrs(chol, g[b], lower=1)[0]
+        trial_x = cur_x + dx
+        trial = FitParams.from_vector(torch.from_numpy(trial_x))
         obstacles = cur_ends
         if last:  # the final trial needs its energy only
-            ev_t = evaluate(problem, trial, obstacles=obstacles)
-            A_t, g_t = A, g
+            ev_t, _, _ = gauss_newton_system(problem, trial, obstacles=obstacles, energy_only=True)
+            finite_g = np.ones(B, dtype=bool)
         else:
             ev_t, A_t, g_t = gauss_newton_system(problem, trial, obstacles=obstacles)
-            _fix_shape(A_t, g_t, problem)
-        finite = torch.isfinite(ev_t.energy) & torch.isfinite(g_t).all(1)
-        better = finite & (ev_t.energy < cur_e) & ~done
-        rel = (cur_e - ev_t.energy) / cur_e.abs().clamp(min=1e-12)
-        iters = iters + (~done).long()
-        cur = trial.select(better, cur)
+            finite_g = np.isfinite(g_t.numpy()).all(1)
+        e_t = ev_t.energy.numpy()
+        better = np.isfinite(e_t) & finite_g & (e_t < cur_e) & ~done
+        rel = (cur_e - e_t) / np.maximum(np.abs(cur_e), 1e-12)
+        iters += ~done
+        cur_x = np.where(better[:, None], trial_x, cur_x)
         st = ev_t.state
-        posed = tuple(torch.where(better.reshape((B,) + (1,) * (new.dim() - 1)), new, old)
+        posed = tuple(np.where(better.reshape((B,) + (1,) * (old.ndim - 1)), new.numpy(), old)
                       for new, old in zip((st.keypoints, st.joints, st.rot_local), posed))
         if cur_ends is not None:
-            cur_ends = torch.where(better[:, None, None, None], ev_t.ends, cur_ends)
+            cur_ends = torch.where(torch.from_numpy(better)[:, None, None, None], ev_t.ends, cur_ends)
         if not last:
-            A = torch.where(better[:, None, None], A_t, A)
-            g = torch.where(better[:, None], g_t, g)
+            A[better] = A_t.numpy()[better]
+            g[better] = g_t.numpy()[better]
         newly = better & (rel < rel_tol)
-        cur_e = torch.where(better, ev_t.energy, cur_e)
-        lam = torch.where(better, lam / 3, lam * 5).clamp(1e-7, 1e7)
+        cur_e = np.where(better, e_t, cur_e)
+        lam = np.clip(np.where(better, lam / 3, lam * 5), 1e-7, 1e7)
         done = done | newly | (lam >= 1e7)
-        if bool(done.all()):
+        if done.all():
             break
-    return cur, SolveInfo(iters, done, cur_e, e0, posed=posed)
+    t = torch.from_numpy
+    return FitParams.from_vector(t(cur_x)), SolveInfo(t(iters), t(done), t(cur_e), t(e0), posed=tuple(t(x) for x in posed))
 
 
 def solve_lbfgs(problem: FitProblem, params: FitParams, max_iter: int = 30) -> tuple[FitParams, SolveInfo]:

@@ -31,9 +31,11 @@ class EngineFitter:
         self.rig = rig
 
     def set_rig(self, rig: Rig) -> None:
-        """The session's camera rig (must be called before the first frame)."""
+        """The session's camera rig (must be called before the first frame). Builds the fitter now
+        (model load, kernel compilation or cache load) so that the first frame is not late."""
         self.rig = rig
         self._fitter = None
+        self._get()
 
     def _get(self) -> MultiPersonFitter:
         if self._fitter is None:
@@ -81,7 +83,7 @@ def _wire_quality(q: dict) -> dict:
 
 def create_fitter(solver: str = "streaming", body_model: str = "default") -> EngineFitter:
     """What streamcap.engine.stages.create_fitter calls: a fitter for `solver` ("streaming" | "paper")
-    and `body_model` ("default" | SMPL-X path). The model loads at the first frame."""
+    and `body_model` ("default" | SMPL-X path). The model loads when the session sets the rig."""
     if solver not in ("streaming", "paper"):
         raise ValueError(f"fit.solver: expected 'streaming' or 'paper', got {solver!r}")
     return EngineFitter(solver, body_model)
