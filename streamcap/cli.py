@@ -24,6 +24,7 @@ import asyncio
 import json
 import logging
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -157,15 +158,22 @@ def _run_with_progress(config: dict, quiet: bool, step=None):
     live = config["source"]["kind"] == "zenoh"
     bar = None
     callbacks = {}
+    # the only slow part of start-up is a first run's kernel compilation: say so if the wait is long
+    slow_start = threading.Timer(2.0, lambda: sys.stderr.write(
+        "streamcap: preparing: a first run on this machine compiles the tracker's and fitter's kernels "
+        "(about 40 s, cached for later runs)\n"))
     if not quiet:
+        slow_start.start()
         if live:
             callbacks["on_frame"] = print_status()
+            callbacks["on_start"] = lambda outcome, pipeline: slow_start.cancel()
         else:
             from tqdm import tqdm
 
             state = {}
 
             def on_start(outcome, pipeline):
+                slow_start.cancel()
                 total = getattr(pipeline.source, "total", None)
                 if pipeline.max_frames:
                     total = min(total or pipeline.max_frames, pipeline.max_frames)
@@ -181,6 +189,7 @@ def _run_with_progress(config: dict, quiet: bool, step=None):
     try:
         outcome = asyncio.run(run_session_async(config, step=step, **callbacks))
     finally:
+        slow_start.cancel()
         if bar and "bar" in bar:
             bar["bar"].close()
         if live and not quiet:
