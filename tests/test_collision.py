@@ -9,7 +9,7 @@ import torch
 
 from streamcap.body import load_model
 from streamcap.body.collision import (build_capsules, capsule_penetration, collision_term, mesh_penetration,
-                                      pose_capsules, pose_capsules_batch, segment_distance)
+                                      pairwise_penetration, pose_capsules, pose_capsules_batch, segment_distance)
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.fitting.kinematics import KeypointKinematics
 from conftest import load_tool
@@ -115,6 +115,30 @@ def test_collision_term_between_and_within_people(model):
     bent[0, JOINT_NAMES.index("left_elbow")] = torch.tensor([0.0, 0.0, -2.0], dtype=torch.float64)  # hand into the belly
     e_self = collision_term(pose_capsules(caps, *_fk(kin, bent, far[:1], coeffs[:1])), caps)
     assert float(e_self[0]) > 0
+
+
+def test_pairwise_penetration_is_every_capsule_pair(model):
+    """The compiled contacts (bounding-sphere culling) give every pair's depth as capsule_penetration
+    does, between three people in contact and against obstacles."""
+    caps = [build_capsules(model.data) for _ in range(3)]
+    kin = KeypointKinematics(model)
+    g = torch.Generator().manual_seed(2)
+    pose = 0.4 * torch.randn(3, 55, 3, generator=g, dtype=torch.float64)
+    transl = torch.tensor([[0.0, 0, 0], [0.12, 0.05, 0], [0.0, 0.2, 0.05]], dtype=torch.float64)
+    st = kin.forward(pose, transl, torch.zeros(3, kin.num_coeffs, dtype=torch.float64))
+    ends = pose_capsules_batch(caps, st.rot_world, st.joints)
+    obstacles = ends + 0.03
+    radius = caps[0].radius
+    for other in (None, obstacles):
+        pen, _, _ = pairwise_penetration(ends, caps, other, self_collision=False)
+        ref_other = ends if other is None else other
+        for a in range(3):
+            for b in range(3):
+                ref = torch.zeros(len(radius), len(radius), dtype=torch.float64) if a == b else \
+                    capsule_penetration(ends[a:a + 1], radius, ref_other[b:b + 1], radius)[0]
+                assert torch.allclose(pen[a, b], ref, atol=1e-12)
+        assert float(pen.gt(0).sum()) > 5, "the test needs contacts"
+        assert float(pen.eq(0).sum()) > 0.5 * pen.numel(), "and pairs apart"
 
 
 def _fk(kin, pose, transl, coeffs):

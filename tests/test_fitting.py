@@ -19,6 +19,7 @@ from streamcap.fitting import (FITTED, PREDICTED, ROLLED_BACK, EngineFitter, Fit
                                evaluate, gauss_newton_system, geman_mcclure, part_weights, pose_smoothness_term,
                                prior_term, solve_lbfgs, solve_lm, temporal_shape_term)
 from streamcap.fitting.kernels import _project_point
+from streamcap.fitting.solver import core_columns, damped_step
 from streamcap.fitting.projection import RigTensors, project
 from streamcap.studio import make_rig, render_scene
 
@@ -190,6 +191,64 @@ def test_gauss_newton_gradient_is_the_energy_gradient(mode, kin, model, capture)
         assert float(value.detach().abs().max()) > 0, f"the test must exercise the {name} term"
         assert torch.allclose(ev.terms[name], value.detach(), rtol=1e-9, atol=1e-12), name
         assert torch.allclose(only.terms[name], value.detach(), rtol=1e-9, atol=1e-12), name
+
+
+def test_damped_step_is_the_dense_solution(kin, model, capture):
+    """The LM step's block elimination (fingers into the core) solves the same damped system as one
+    dense solve, with free or held betas; coupled fingers take the dense path; a system that is not
+    positive definite gives no step."""
+    obs = torch.as_tensor(np.stack([o.keypoints2d for o in _observations(capture, 30)]))
+    p0 = _params_from_truth([capture.truth[30].people[i].params for i in (0, 1)], kin)
+    g = torch.Generator().manual_seed(5)
+    p0 = FitParams(p0.pose + 0.05 * torch.randn(p0.pose.shape, generator=g, dtype=D), p0.transl + 0.02, p0.coeffs)
+    caps = [build_capsules(model.data, np.zeros(10)) for _ in range(2)]
+    prob = FitProblem(kin, RigTensors.from_rig(capture.rig), obs, part_weights(1, 2, 2), PriorWeights(), load_pose_prior(),
+                      betas_ref=p0.coeffs[:, :10], capsules=caps, collision_weight=100.0,
+                      shape_free=torch.tensor([True, False]))
+    _, A, grad = gauss_newton_system(prob, p0)
+    A, grad = A.numpy(), grad.numpy()
+    n = A.shape[1]
+    cores = core_columns(prob, 2, n)
+    assert len(cores[1]) < len(cores[0])  # held betas leave the system
+    lam = 1e-3
+    for b in range(2):
+        for system in ("as built", "fingers coupled"):
+            Ab = A[b].copy()
+            if system == "fingers coupled":  # left index finger with the right thumb: elimination must not apply
+                Ab[80, 160] = Ab[160, 80] = 0.01 * Ab[80, 80]
+            M = Ab + np.diag(lam * (np.diag(Ab) + 1e-6) + 1e-9)
+            ref = -np.linalg.solve(M, grad[b])
+            dx = np.zeros(n)
+            damped_step(Ab, grad[b], lam, cores[b], dx)
+            assert np.abs(ref).max() > 0
+            np.testing.assert_allclose(dx, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    dx = np.zeros(n)
+    damped_step(-np.eye(n), grad[0], lam, cores[0], dx)
+    assert not dx.any()
+
+
+def test_reprojection_quality_is_the_projected_error(model, capture):
+    """The fitter's per-part reprojection error (compiled) is the mean pixel distance of the
+    projected keypoints to the confident detections, as `project` gives it."""
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig())
+    obs = np.stack([o.keypoints2d for o in _observations(capture, 12)])
+    obs[0, 2, :30, 2] = 0.05  # under min_confidence: not counted
+    obs[1, :, 67:, 2] = 0.0  # no face seen
+    kp = np.stack([capture.truth[12].people[i].keypoints3d[:, :3] for i in (0, 1)])
+    kp = kp + np.random.default_rng(7).normal(0, 0.01, kp.shape)
+    uv, valid = project(torch.as_tensor(kp), fitter.rig_t)
+    err = np.linalg.norm(uv.numpy() - obs[..., :2], axis=-1)
+    ok = valid.numpy() & (obs[..., 2] > fitter.config.min_confidence)
+    got = fitter._reprojection(kp, obs)
+    for b in range(2):
+        for name, part in (("body", slice(0, 25)), ("hands", slice(25, 67)), ("face", slice(67, 135))):
+            m = ok[b, :, part]
+            value = got[b][f"reprojection_{name}_px"]
+            if m.any():
+                assert value == pytest.approx(err[b, :, part][m].mean(), rel=1e-9)
+            else:
+                assert np.isnan(value)
+    assert np.isnan(got[1]["reprojection_face_px"]) and np.isfinite(got[0]["reprojection_body_px"])
 
 
 def _fk(kin, p, b):

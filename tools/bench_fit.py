@@ -19,6 +19,7 @@ via the real tracker) and reports PCP next to the triangulated skeletons' PCP (t
 scorer); `--pose2sim` fits the Pose2Sim demo subject and reports reprojection error per view.
 
     python tools/bench_fit.py [--quick] [--json out.json] [--shelf] [--pose2sim]
+    python tools/bench_fit.py --split 4 8     # the streaming fitter's per-frame time split
 """
 
 from __future__ import annotations
@@ -281,6 +282,58 @@ def _mesh_check(model, pa: dict, pb: dict) -> dict:
     return mesh_penetration(vs[0], vs[1], model.faces.numpy())
 
 
+def time_split(model, scene: str, people: int, views: int, frames: int) -> dict:
+    """The streaming fitter's per-frame CPU time split over frames 2..frames of a take: each
+    compiled kernel (and the LM step) timed where the solver calls it, `solve_lm` as a whole, the
+    rest of fit_frame. -> {part: ms per frame}, plus "median_ms" (whole frame)."""
+    import streamcap.fitting.fitter as fitter_mod
+    import streamcap.fitting.kinematics as kin_mod
+    import streamcap.fitting.solver as solver_mod
+    capture = render_scene(scene, num_people=people, num_views=views, num_frames=frames, seed=0, model=model)
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig(solver="streaming"))
+    spent: dict[str, float] = {}
+    saved = []
+
+    def timed(module, name, label):
+        fn = getattr(module, name)
+        saved.append((module, name, fn))
+
+        def wrapper(*a, **k):
+            t0 = time.process_time()
+            out = fn(*a, **k)
+            key = label(a) if callable(label) else label
+            spent[key] = spent.get(key, 0.0) + time.process_time() - t0
+            return out
+        setattr(module, name, wrapper)
+
+    kernels = {"LM steps (damped_step)": (solver_mod, "damped_step"),
+               "kinematic Jacobians": (kin_mod, "kinematic_jacobians"), "forward passes": (kin_mod, "keypoint_forward"),
+               "collision contacts": (solver_mod, "pairwise_penetration"), "posed capsules": (solver_mod, "pose_capsules_batch"),
+               "collision rows": (solver_mod, "collision_system"), "priors, shape, smoothness": (solver_mod, "prior_system")}
+    timed(solver_mod, "data_system", lambda a: "data term J^T H J (data_system)" if a[14] else "last trial's data energy")
+    for label, where in kernels.items():
+        timed(*where, label)
+    timed(fitter_mod, "solve_lm", "solve_lm")
+    obs = [oracle_observations(capture, f) for f in range(frames)]
+    total = []
+    try:
+        fitter.fit_frame(obs[0], capture.frames[0].timestamp_ns)
+        spent.clear()
+        for f in range(1, frames):
+            t0 = time.process_time()
+            fitter.fit_frame(obs[f], capture.frames[f].timestamp_ns)
+            total.append(time.process_time() - t0)
+    finally:
+        for module, name, fn in saved:
+            setattr(module, name, fn)
+    n = len(total)
+    out = {k: 1000 * v / n for k, v in spent.items() if k != "solve_lm"}
+    out["glue inside solve_lm"] = 1000 * spent["solve_lm"] / n - sum(out.values())
+    out["fitter outside solve_lm"] = 1000 * (sum(total) - spent["solve_lm"]) / n
+    out["median_ms"] = 1000 * float(np.median(total))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="few cases, few frames")
@@ -300,9 +353,18 @@ def main(argv=None) -> int:
                     metavar=("POSE", "TRANSL"), help="streaming pose smoothness weights")
     ap.add_argument("--pose-velocity", type=float, default=FitterConfig.pose_velocity,
                     help="streaming: fraction of the pose rate carried into the prediction")
+    ap.add_argument("--split", type=int, nargs=2, metavar=("PEOPLE", "VIEWS"),
+                    help="only the streaming fitter's per-frame time split on one case")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     model = load_model(args.model, num_betas=10, num_expression=10)
+    if args.split:
+        split = time_split(model, args.scene, *args.split, args.frames)
+        print(f"{args.scene} {args.split[0]}p x {args.split[1]}v streaming, frames 2-{args.frames}: "
+              f"median {split.pop('median_ms'):.2f} ms/frame; mean ms/frame per part:")
+        for part, ms in sorted(split.items(), key=lambda kv: -kv[1]):
+            print(f"  {part:36s} {ms:6.2f}")
+        return 0
     if args.cases == "none":
         cases, frames = [], 0
     elif args.quick or args.cases == "quick":

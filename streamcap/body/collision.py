@@ -129,15 +129,17 @@ _STACKED: dict[tuple[int, ...], tuple] = {}
 
 def _stacked(capsules: list[Capsules]) -> tuple:
     """B persons' capsules (same parts) stacked: (capsules, ends (B, N, 2, 3), radius (B, N),
-    radius float64 numpy, self_pairs (B, N, N) numpy), cached (a fitter's tracks keep their
+    radius float64 numpy, self_pairs (B, N, N) numpy, joint (N,) int64 numpy, ends float64 numpy), cached (a fitter's tracks keep their
     Capsules across frames; the last few lists are kept)."""
     key = tuple(id(c) for c in capsules)
     hit = _STACKED.get(key)
     if hit is None or any(a is not b for a, b in zip(hit[0], capsules)):
         with torch.inference_mode(False):  # plain tensors: autograd may save them later
             radius = torch.stack([c.radius for c in capsules])
-            hit = (list(capsules), torch.stack([c.ends for c in capsules]), radius,
-                   np.ascontiguousarray(radius.numpy(), dtype=np.float64), np.stack([c.self_pairs.numpy() for c in capsules]))
+            ends = torch.stack([c.ends for c in capsules])
+            hit = (list(capsules), ends, radius, np.ascontiguousarray(radius.numpy(), dtype=np.float64),
+                   np.stack([c.self_pairs.numpy() for c in capsules]), capsules[0].joint.numpy().astype(np.int64),
+                   np.ascontiguousarray(ends.numpy(), dtype=np.float64))
         if len(_STACKED) >= 16:
             _STACKED.pop(next(iter(_STACKED)))
         _STACKED[key] = hit
@@ -145,13 +147,35 @@ def _stacked(capsules: list[Capsules]) -> tuple:
 
 
 def pose_capsules_batch(capsules: list[Capsules], rot_world: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
-    """One `Capsules` per person (same parts), rot_world (B, J, 3, 3), joints (B, J, 3) -> (B, N, 2, 3)."""
+    """One `Capsules` per person (same parts), rot_world (B, J, 3, 3), joints (B, J, 3) -> (B, N, 2, 3).
+    Differentiable (torch) when autograd records and an input requires grad; else one compiled
+    kernel (same numbers; the streaming solver's path)."""
     joint = capsules[0].joint
-    ends = _stacked(capsules)[1].to(rot_world.dtype)  # (B, N, 2, 3)
+    stacked = _stacked(capsules)
+    if not (torch.is_grad_enabled() and (rot_world.requires_grad or joints.requires_grad)) and rot_world.dtype == torch.float64:
+        f64 = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)  # noqa: E731
+        return torch.from_numpy(_pose_ends(f64(rot_world), f64(joints), stacked[5], stacked[6]))
+    ends = stacked[1].to(rot_world.dtype)  # (B, N, 2, 3)
     return torch.einsum("bnij,bnej->bnei", rot_world[:, joint], ends) + joints[:, joint, None]
 
 
 @numba.njit(cache=True)
+def _pose_ends(rot_world, joints, joint, ends):
+    """rot_world (B, J, 3, 3), joints (B, J, 3) m, joint (N,) owning joints, ends (B, N, 2, 3) rest-frame
+    end points m -> (B, N, 2, 3) posed end points G_j end + P_j."""
+    B, N = ends.shape[0], ends.shape[1]
+    out = np.empty((B, N, 2, 3))
+    for b in range(B):
+        for i in range(N):
+            j = joint[i]
+            for e in range(2):
+                for r in range(3):
+                    out[b, i, e, r] = (joints[b, j, r] + rot_world[b, j, r, 0] * ends[b, i, e, 0]
+                                       + rot_world[b, j, r, 1] * ends[b, i, e, 1] + rot_world[b, j, r, 2] * ends[b, i, e, 2])
+    return out
+
+
+@numba.njit(cache=True, inline="always")  # inlined into the pair loops (a call there costs more than it)
 def _closest(a0, a1, b0, b1):
     """End points (3,) of segments a0-a1, b0-b1 -> (s, t) in [0, 1]: the closest points' parameters
     a0 + s (a1 - a0), b0 + t (b1 - b0) (Ericson, Real-Time Collision Detection, 5.1.9; degenerate
@@ -195,14 +219,35 @@ def _closest_parameters(a0, a1, b0, b1, s, t):
 def _capsule_contacts(ends, other, radius, self_pairs, self_collision, s, t, depth):
     """ends (B, N, 2, 3) m own capsules, other (B, N, 2, 3) the others', radius (B, N) m, self_pairs
     (B, N, N) -> fills, per [a, b, i, j] (b == a: a's own pairs, only if self_collision and
-    self_pairs), the closest points' parameters s, t (B, B, N, N) and the penetration depth
-    max(0, r_a + r_b - axis distance) (B, B, N, N) m."""
+    self_pairs), the penetration depth max(0, r_a + r_b - axis distance) (B, B, N, N) m and the
+    closest points' parameters s, t (B, B, N, N) (left as given where the bounding spheres are apart:
+    depth 0 there)."""
     B, N = ends.shape[0], ends.shape[1]
+    # bounding spheres (centre, half length + radius) of every capsule: a pair whose spheres are
+    # apart has axis distance >= centre distance - half lengths >= r_a + r_b, i.e. depth 0 exactly
+    centre = np.empty((2, B, N, 3))
+    reach = np.empty((2, B, N))
+    for side in range(2):
+        src = ends if side == 0 else other
+        for b in range(B):
+            for i in range(N):
+                h2 = 0.0
+                for c in range(3):
+                    centre[side, b, i, c] = 0.5 * (src[b, i, 0, c] + src[b, i, 1, c])
+                    h2 += (src[b, i, 1, c] - src[b, i, 0, c]) ** 2
+                reach[side, b, i] = 0.5 * np.sqrt(h2) + radius[b, i]
     for a_ in range(B):
         for b_ in range(B):
+            side = 0 if a_ == b_ else 1
             for i in range(N):
                 for j in range(N):
                     if a_ == b_ and not (self_collision and self_pairs[a_, i, j]):
+                        continue
+                    d2c = 0.0
+                    for c in range(3):
+                        d2c += (centre[0, a_, i, c] - centre[side, b_, j, c]) ** 2
+                    rr = reach[0, a_, i] + reach[side, b_, j]
+                    if d2c >= rr * rr:
                         continue
                     e0, e1 = ends[a_, i, 0], ends[a_, i, 1]
                     o0 = ends[a_, j, 0] if a_ == b_ else other[b_, j, 0]
@@ -250,13 +295,13 @@ def pairwise_penetration(ends: torch.Tensor, capsules: list[Capsules], obstacles
     `ends`; a solver passes the others' capsules frozen at the start of an iteration).
     -> (pen, s, t), each (B, B, N, N): [a, b, i, j] = penetration depth of a's capsule i into b's
     capsule j (b == a: a's own non-neighbouring pairs, zero unless self_collision) and the closest
-    points' parameters along i and j."""
+    points' parameters along i and j (0 where two capsules' bounding spheres are apart)."""
     B, N = ends.shape[:2]
     if B == 1 and not self_collision:  # nobody to collide with
         zero = ends.new_zeros(1, 1, N, N)
         return zero, zero, zero
     other = ends if obstacles is None else obstacles
-    _, _, radius, radius_np, self_pairs = _stacked(capsules)
+    _, _, radius, radius_np, self_pairs, _, _ = _stacked(capsules)
     radius = radius.to(ends.dtype)  # (B, N)
     s_np, t_np, depth_np = np.zeros((B, B, N, N)), np.zeros((B, B, N, N)), np.zeros((B, B, N, N))
     f64 = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)  # noqa: E731

@@ -37,8 +37,10 @@ from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.energy import PriorWeights, part_weights
 from streamcap.fitting.kinematics import KeypointKinematics
-from streamcap.fitting.projection import RigTensors, project
-from streamcap.fitting.solver import FitParams, FitProblem, gauss_newton_system, solve_lbfgs, solve_lm, with_stage
+from streamcap.fitting.kernels import as_array, reprojection_error
+from streamcap.fitting.projection import RigTensors
+from streamcap.fitting.solver import (FitParams, FitProblem, core_columns, damped_step, gauss_newton_system, solve_lbfgs,
+                                      solve_lm, with_stage)
 from streamcap.keypoints import wholebody135 as wb
 
 FITTED, PREDICTED, ROLLED_BACK = "fitted", "predicted", "rolled_back"
@@ -118,7 +120,7 @@ class _Track:
     capsules: Capsules
     time_s: float
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    pose_rate: torch.Tensor | None = None  # (1, 55, 3) axis-angle change per second, smoothed
+    pose_rate: np.ndarray | None = None  # (1, 55, 3) axis-angle change per second, smoothed
 
 
 class MultiPersonFitter:
@@ -132,6 +134,7 @@ class MultiPersonFitter:
         self.kin = KeypointKinematics(model, dtype=torch.float64)
         self.rig = rig
         self.rig_t = RigTensors.from_rig(rig)
+        self._cameras = tuple(as_array(x) for x in (self.rig_t.R, self.rig_t.t, self.rig_t.K, self.rig_t.dist))
         self.pose_prior = load_pose_prior().to(torch.float64)
         self.tracks: dict[int, _Track] = {}
         self.num_betas = self.kin.num_betas
@@ -146,16 +149,19 @@ class MultiPersonFitter:
 
     def _compile_kernels(self) -> None:
         """One tiny Gauss-Newton system (two overlapping people at rest, so the collision kernels run
-        too) compiles the solver's numba kernels (seconds, once per machine: cached on disk after) or
-        loads them from the cache here, so that a live session's first frame is not late."""
+        too), its damped step and a reprojection error compile the fitter's numba kernels (seconds,
+        once per machine: cached on disk after) or load them from the cache here, so that a live
+        session's first frame is not late."""
         d = torch.float64
         rest = FitParams(torch.zeros(2, NUM_JOINTS, 3, dtype=d), torch.zeros(2, 3, dtype=d), torch.zeros(2, self.num_coeffs, dtype=d))
         caps = build_capsules(self.model.data)
         prob = self._problem(observed=torch.zeros(2, len(self.rig_t), wb.NUM_KEYPOINTS, 3, dtype=d),
                              keypoint_weight=part_weights(1.0, 1.0, 1.0), capsules=[caps, caps], collision_weight=1.0)
         with torch.inference_mode():
-            gauss_newton_system(prob, rest)
+            _, A, g = gauss_newton_system(prob, rest)
             gauss_newton_system(prob, rest, energy_only=True)
+            damped_step(A[0].numpy(), g[0].numpy(), 1e-3, core_columns(prob, 2, A.shape[1])[0], np.zeros(A.shape[1]))
+            self._reprojection(self.rest_keypoints[None], np.zeros((1, len(self.rig_t), wb.NUM_KEYPOINTS, 3)))
 
     def reset(self) -> None:
         self.tracks = {}
@@ -251,13 +257,10 @@ class MultiPersonFitter:
         solve_ms = (time.perf_counter() - t0) * 1000.0
 
         keypoints, joints, _ = posed
-        with torch.no_grad():
-            uv, valid = project(keypoints, self.rig_t)
-        uv, valid = uv.numpy(), valid.numpy()
-        keypoints_np, joints_np = keypoints.numpy(), joints.numpy()
+        keypoints_np, joints_np = as_array(keypoints), joints.numpy()
         quats = _local_quaternions(out.pose).numpy()
         finite_all = (torch.isfinite(out.vector()).all(1).numpy() & np.isfinite(keypoints_np).all((1, 2)))
-        qualities = _reprojection(uv, valid, obs_all.numpy(), c.min_confidence)
+        qualities = self._reprojection(keypoints_np, obs_all.numpy())
         for b, e in enumerate(entries):
             p, obs, views = e[0], e[1], e[2]
             tr = e[3] if isinstance(e[3], _Track) else None
@@ -309,6 +312,15 @@ class MultiPersonFitter:
             total += int(info.iterations.max())
         return params, total
 
+    def _reprojection(self, keypoints: np.ndarray, obs: np.ndarray) -> list[dict[str, float]]:
+        """keypoints (B, 135, 3) m, obs (B, V, 135, 3) -> per person the mean reprojection error px
+        per part over the detections with confidence over min_confidence (NaN if none)."""
+        B = keypoints.shape[0]
+        total, count = np.zeros((B, len(_PARTS))), np.zeros((B, len(_PARTS)), dtype=np.int64)
+        reprojection_error(keypoints, *self._cameras, obs, float(self.config.min_confidence), _KEYPOINT_PART, total, count)
+        return [{f"reprojection_{name}_px": t / c if c else float("nan") for name, t, c in zip(_PARTS, tb, cb)}
+                for tb, cb in zip(total.tolist(), count.tolist())]
+
     def _views_used(self, obs: np.ndarray) -> int:
         conf = obs[:, wb.BODY, 2] > self.config.min_confidence
         return int((conf.sum(1) >= self.config.min_view_keypoints).sum())
@@ -336,15 +348,19 @@ class MultiPersonFitter:
     def _predict(self, tr: _Track, root_velocity: np.ndarray | None, t_s: float) -> FitParams:
         dt = max(0.0, min(t_s - tr.time_s, self.config.reinit_after_s))
         v = tr.velocity if root_velocity is None or not np.all(np.isfinite(root_velocity)) else np.asarray(root_velocity, dtype=np.float64)
-        p = tr.params.clone()
-        p.transl = p.transl + torch.as_tensor(v * dt, dtype=torch.float64)[None]
+        # in numpy on the track's tensors' memory (a handful of small torch ops cost several times more)
+        transl = tr.params.transl.numpy() + v * dt
+        pose = tr.params.pose.numpy()
+        coeffs = tr.params.coeffs.numpy().copy()
         streaming = self.config.solver != "paper"  # the paper's frame t starts from frame t-1 as it is
         if streaming and tr.pose_rate is not None and self.config.pose_velocity > 0:
             # a short extrapolation only: a track predicted for long keeps its last pose
-            p.pose = p.pose + (self.config.pose_velocity * min(dt, _MAX_POSE_EXTRAPOLATION_S)) * tr.pose_rate
+            pose = pose + (self.config.pose_velocity * min(dt, _MAX_POSE_EXTRAPOLATION_S)) * tr.pose_rate
+        else:
+            pose = pose.copy()
         if streaming and tr.shape_count >= self.config.shape_frames:
-            p.coeffs[0, :self.num_betas] = torch.as_tensor(tr.consensus)
-        return p
+            coeffs[0, :self.num_betas] = tr.consensus
+        return FitParams(torch.from_numpy(pose), torch.from_numpy(transl), torch.from_numpy(coeffs))
 
     def _capsules_for(self, entry) -> Capsules:
         tr = entry[3] if isinstance(entry[3], _Track) else None
@@ -359,12 +375,12 @@ class MultiPersonFitter:
             return
         dt = t_s - tr.time_s
         if dt > 0:
-            v = (params.transl[0] - tr.params.transl[0]).numpy() / dt
+            v = (params.transl[0].numpy() - tr.params.transl[0].numpy()) / dt
             tr.velocity = 0.5 * tr.velocity + 0.5 * v
             # per-joint pose rate; a jump over _MAX_POSE_STEP (an axis-angle wrap near pi, a
             # re-fit) carries no rate
-            step = params.pose - tr.params.pose
-            step = torch.where(step.abs() < _MAX_POSE_STEP, step, torch.zeros_like(step))
+            step = params.pose.numpy() - tr.params.pose.numpy()
+            step[~(np.abs(step) < _MAX_POSE_STEP)] = 0.0
             rate = step / dt
             tr.pose_rate = rate if tr.pose_rate is None else 0.5 * tr.pose_rate + 0.5 * rate
         if tr.shape_count < self.config.shape_frames:
@@ -397,13 +413,13 @@ class MultiPersonFitter:
         kv = self._keypoint_valid
         kp = np.concatenate([posed[0], kv[:, None].astype(np.float64)], 1)
         kp[~kv, :3] = 0.0
-        pose = params.pose[0].numpy()
+        # views into private float64 copies (disjoint slices: one array per name)
+        pose = np.array(params.pose[0].numpy(), dtype=np.float64)
+        coeffs = np.array(params.coeffs[0].numpy(), dtype=np.float64)
         S = self.num_betas
-        named = {"global_orient": pose[0], "body_pose": pose[1:22].ravel(), "jaw_pose": pose[22], "leye_pose": pose[23],
-                 "reye_pose": pose[24], "left_hand_pose": pose[25:40].ravel(), "right_hand_pose": pose[40:55].ravel(),
-                 "betas": params.coeffs[0, :S].numpy(), "expression": params.coeffs[0, S:].numpy(),
-                 "transl": params.transl[0].numpy()}
-        named = {k: np.array(v, dtype=np.float64) for k, v in named.items()}
+        named = {"global_orient": pose[0], "body_pose": pose[1:22].reshape(-1), "jaw_pose": pose[22], "leye_pose": pose[23],
+                 "reye_pose": pose[24], "left_hand_pose": pose[25:40].reshape(-1), "right_hand_pose": pose[40:55].reshape(-1),
+                 "betas": coeffs[:S], "expression": coeffs[S:], "transl": np.array(params.transl[0].numpy(), dtype=np.float64)}
         # reprojection of a part nobody observed is NaN (the wire schema's convention); all else finite
         quality = {k: float(v) if np.isfinite(v) or k.startswith("reprojection") else 0.0 for k, v in quality.items()}
         return PersonResult(track_id, status, named, kp, np.array(posed[1]), np.array(posed[2]), quality)
@@ -445,17 +461,7 @@ def _cat(params: list[FitParams]) -> FitParams:
                      torch.cat([p.coeffs for p in params]))
 
 
-def _reprojection(uv: np.ndarray, valid: np.ndarray, obs: np.ndarray, min_conf: float) -> list[dict[str, float]]:
-    """uv (B, V, 135, 2), valid (B, V, 135), obs (B, V, 135, 3) -> per person the mean reprojection
-    px per part (NaN if none)."""
-    diff = uv - obs[..., :2]
-    err = np.sqrt((diff * diff).sum(-1))
-    ok = valid & (obs[..., 2] > min_conf)
-    out = [{} for _ in range(uv.shape[0])]
-    for name, part in (("body", wb.BODY), ("hands", slice(wb.LEFT_HAND.start, wb.RIGHT_HAND.stop)), ("face", wb.FACE)):
-        m = ok[:, :, part]
-        count = m.sum((1, 2))
-        total = np.where(m, err[:, :, part], 0.0).sum((1, 2))
-        for b, (c, t) in enumerate(zip(count.tolist(), total.tolist())):
-            out[b][f"reprojection_{name}_px"] = t / c if c else float("nan")
-    return out
+_PARTS = ("body", "hands", "face")
+_KEYPOINT_PART = np.full(wb.NUM_KEYPOINTS, -1, dtype=np.int64)  # index into _PARTS per keypoint
+for _i, _part in enumerate((wb.BODY, slice(wb.LEFT_HAND.start, wb.RIGHT_HAND.stop), wb.FACE)):
+    _KEYPOINT_PART[_part] = _i

@@ -22,6 +22,8 @@ NP = 165  # pose parameters per person (55 joints x 3)
 
 def as_array(x: torch.Tensor) -> np.ndarray:
     """A tensor as the kernels take it: C-contiguous float64 numpy (no copy when it already is)."""
+    if x.dtype == torch.float64 and not x.requires_grad and x.is_contiguous():
+        return x.numpy()  # the common case, without the detach / conversion calls
     return np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
 
 
@@ -52,7 +54,7 @@ def pose_blocks(q, a, joints, axes, ent_p, ent_j, ent_block, block_joint):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")  # inlined into the per-view loops: ~3x faster than a call there
 def _project_point(X, R, t, K, dist, jac):
     """X (3,) world m, one camera R (3,3) t (3,) K (3,3) dist (5,) OpenCV -> (u, v, ok); fills jac
     (2, 3) d (u, v) / d X px/m when ok (in front of the camera)."""
@@ -499,7 +501,14 @@ def prior_system(x, body_start, means, chol, const, prec, body_weight, limits, l
     with_system = A.shape[0] > 0
     S = betas_ref.shape[1]
     diff = np.empty(D)
+    proj = np.empty(D)
     cmin = const.min()
+    lower = True  # lower-triangular factors (the usual Cholesky): half the products
+    for k in range(K):
+        for d in range(D):
+            for e in range(d + 1, D):
+                if chol[k, d, e] != 0.0:
+                    lower = False
     for b in range(B):
         # the active (lowest-cost) mixture component
         best = 0
@@ -507,12 +516,15 @@ def prior_system(x, body_start, means, chol, const, prec, body_weight, limits, l
         for k in range(K):
             for d in range(D):
                 diff[d] = x[b, body_start + d] - means[k, d]
+            # proj = chol^T diff, accumulated row by row of chol (contiguous)
+            proj[:] = 0.0
+            for d in range(D):
+                dd = diff[d]
+                for e in range(d + 1 if lower else D):
+                    proj[e] += dd * chol[k, d, e]
             cost = 0.0
             for e in range(D):
-                acc = 0.0
-                for d in range(D):
-                    acc += diff[d] * chol[k, d, e]
-                cost += acc * acc
+                cost += proj[e] * proj[e]
             cost = 0.5 * cost + const[k]
             if cost < best_cost:
                 best_cost = cost
@@ -561,3 +573,134 @@ def prior_system(x, body_start, means, chol, const, prec, body_weight, limits, l
                     g[b, c] += 2.0 * w * dc
                     A[b, c, c] += 2.0 * w
             smooth[b] = e_s
+
+
+@numba.njit(cache=True)
+def eliminate_blocks(A, g, damp, core, block_start, block_size, group_blocks, S, rhs, chol, X, w, cols, count):
+    """Block elimination of one person's damped system (A (n, n) + diag(damp (n,))) x = g (n,):
+    the small diagonal blocks of block_size columns from block_start (Nb,) (the fingers) are
+    factored (Cholesky, chol (Nb, bs, bs) lower) and eliminated into the Schur complement on the
+    core columns core (nc,): S (nc, nc), rhs (nc,). The blocks come in groups of group_blocks
+    (a hand) that share the core columns they couple with: per group, count (Ng,) such columns at
+    positions cols (Ng, nc) in core, X (Ng, group_blocks * bs, nc) = L^-1 C on them; per block
+    w (Nb, bs) = L^-1 g_block. -> 1 done, 0 a block is not positive definite, -1 two blocks are
+    coupled (no elimination)."""
+    nc = core.shape[0]
+    nb = block_start.shape[0]
+    lo = block_start[0]
+    hi = block_start[nb - 1] + block_size
+    coupling = 0.0  # the blocks must not couple with one another
+    for r in range(lo, hi):
+        r0 = lo + ((r - lo) // block_size) * block_size
+        for c in range(lo, r0):
+            coupling += abs(A[r, c])
+        for c in range(r0 + block_size, hi):
+            coupling += abs(A[r, c])
+    if coupling != 0.0:
+        return -1
+    for i in range(nc):
+        ci = core[i]
+        rhs[i] = g[ci]
+        for j in range(nc):
+            S[i, j] = A[ci, core[j]]
+        S[i, i] += damp[ci]
+    touched = np.zeros(nc, dtype=np.bool_)
+    rows = group_blocks * block_size
+    for grp in range(nb // group_blocks):
+        touched[:] = False
+        for f in range(grp * group_blocks, (grp + 1) * group_blocks):
+            for i in range(block_size):
+                for j in range(nc):
+                    if A[block_start[f] + i, core[j]] != 0.0:
+                        touched[j] = True
+        m = 0
+        for j in range(nc):
+            if touched[j]:
+                cols[grp, m] = j
+                m += 1
+        count[grp] = m
+        Xg = np.empty((rows, m))  # contiguous for the product below
+        wg = np.empty(rows)
+        for fb in range(group_blocks):
+            f = grp * group_blocks + fb
+            s0 = block_start[f]
+            L = chol[f]
+            for i in range(block_size):  # Cholesky, row by row
+                for j in range(i + 1):
+                    acc = A[s0 + i, s0 + j] + (damp[s0 + i] if i == j else 0.0)
+                    for k in range(j):
+                        acc -= L[i, k] * L[j, k]
+                    if i == j:
+                        if not acc > 0.0:
+                            return 0
+                        L[i, i] = np.sqrt(acc)
+                    else:
+                        L[i, j] = acc / L[j, j]
+            r0 = fb * block_size
+            for i in range(block_size):  # forward substitution: X = L^-1 C, w = L^-1 g
+                wi = g[s0 + i]
+                for k in range(i):
+                    wi -= L[i, k] * wg[r0 + k]
+                wg[r0 + i] = wi / L[i, i]
+                w[f, i] = wg[r0 + i]
+                for u in range(m):
+                    acc = A[s0 + i, core[cols[grp, u]]]
+                    for k in range(i):
+                        acc -= L[i, k] * Xg[r0 + k, u]
+                    Xg[r0 + i, u] = acc / L[i, i]
+        for i in range(rows):
+            for u in range(m):
+                X[grp, i, u] = Xg[i, u]
+        # Schur complement: S -= X^T X, rhs -= X^T w
+        U = np.dot(Xg.T, Xg)
+        t = np.dot(Xg.T, wg)
+        for u in range(m):
+            cu = cols[grp, u]
+            rhs[cu] -= t[u]
+            for v in range(m):
+                S[cu, cols[grp, v]] -= U[u, v]
+    return 1
+
+
+@numba.njit(cache=True)
+def back_substitute_blocks(x_core, block_start, block_size, group_blocks, chol, X, w, cols, count, x):
+    """The eliminated blocks' part of the solution (see eliminate_blocks): per block,
+    x_block = L^-T (w - X x_core[cols]), written into x (n,)."""
+    y = np.empty(block_size)
+    for f in range(block_start.shape[0]):
+        grp = f // group_blocks
+        r0 = (f % group_blocks) * block_size
+        s0 = block_start[f]
+        L = chol[f]
+        for i in range(block_size):
+            acc = w[f, i]
+            for u in range(count[grp]):
+                acc -= X[grp, r0 + i, u] * x_core[cols[grp, u]]
+            y[i] = acc
+        for i in range(block_size - 1, -1, -1):
+            acc = y[i]
+            for k in range(i + 1, block_size):
+                acc -= L[k, i] * x[s0 + k]
+            x[s0 + i] = acc / L[i, i]
+
+
+@numba.njit(cache=True)
+def reprojection_error(keypoints, cam_R, cam_t, cam_K, cam_dist, observed, min_conf, part, total, count):
+    """keypoints (B, K, 3) m, cameras as data_system's, observed (B, V, K, 3) px + confidence; part
+    (K,) the keypoint's part (0..P-1; -1 none) -> adds, per person and part, the reprojection error
+    px of the detections with confidence over min_conf in front of the camera to total (B, P) and
+    their number to count (B, P)."""
+    B, K = keypoints.shape[0], keypoints.shape[1]
+    V = cam_R.shape[0]
+    ju = np.zeros((2, 3))
+    for b in range(B):
+        for v in range(V):
+            for k in range(K):
+                if part[k] < 0 or not observed[b, v, k, 2] > min_conf:
+                    continue
+                u_, v_, ok = _project_point(keypoints[b, k], cam_R[v], cam_t[v], cam_K[v], cam_dist[v], ju)
+                if ok:
+                    du = u_ - observed[b, v, k, 0]
+                    dv = v_ - observed[b, v, k, 1]
+                    total[b, part[k]] += np.sqrt(du * du + dv * dv)
+                    count[b, part[k]] += 1

@@ -260,14 +260,16 @@ class KeypointKinematics:
         return KinematicState(kp, joints, r_w, rot, q, a, coef, vid, pose)
 
     def _forward_compiled(self, pose: torch.Tensor, transl: torch.Tensor, coeffs: torch.Tensor) -> KinematicState:
-        kp, joints, r_w, rot, q, a, bins = (torch.from_numpy(x) for x in keypoint_forward(
+        kp, joints, r_w, rot, q, a, bins = (keypoint_forward(
             as_array(pose), as_array(transl), as_array(coeffs), *self._kernel_forward_args,
             self._kernel_posedirs if self.has_posedirs else self._kernel_posedirs[:0], *self._kernel_pair_args))
+        kp, joints, r_w, rot, q, a = (torch.from_numpy(x) for x in (kp, joints, r_w, rot, q, a))
         if self.dtype != torch.float64:
             kp, joints, r_w, rot, q, a = (x.to(self.dtype) for x in (kp, joints, r_w, rot, q, a))
         coef = vid = None
-        if self.has_contour:
-            vid, coef = self.contour_vid_table[bins], self.contour_coef_table[bins]
+        if self.has_contour:  # the tables indexed in numpy (a torch gather costs several times more)
+            vid = torch.from_numpy(self._kernel_pair_args[-3][bins])
+            coef = torch.from_numpy(self._kernel_pair_args[-2][bins]).to(self.dtype)
         return KinematicState(kp, joints, r_w, rot, q, a, coef, vid, pose)
 
     def _contour_pairs(self, r_world: torch.Tensor):
@@ -285,7 +287,7 @@ class KeypointKinematics:
         if s.jacobians is None:
             B = s.joints.shape[0]
             if self.has_contour:
-                vid, coef = s.contour_vid.numpy().astype(np.int64), as_array(s.contour_coef)
+                vid, coef = np.ascontiguousarray(s.contour_vid.numpy(), dtype=np.int64), as_array(s.contour_coef)
             else:
                 vid, coef = np.zeros((B, 0, 3), dtype=np.int64), np.zeros((B, 0, 3))
             s.jacobians = KinematicJacobians(*kinematic_jacobians(

@@ -12,7 +12,8 @@ its autograd gradient); `solve_lm` is the streaming solver's damped Gauss-Newton
 
 Persons interact only through collision; inside one LM iteration each person sees the others'
 capsules where they were at the start of the iteration (a Jacobi sweep), so every person's normal
-equations stay independent and are solved by one Cholesky each.
+equations stay independent; each is solved by eliminating the fingers' small blocks into the rest
+and one Cholesky of that (`damped_step`).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from streamcap.body.priors import JOINT_LIMITS, GaussianMixturePrior
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.fitting.energy import (BODY_POSE, HANDS, JAW_EYES, SHAPE_NORM_EPS, PriorWeights, data_term, geman_mcclure,
                                       pose_smoothness_term, prior_term, squared_norm, temporal_shape_term)
-from streamcap.fitting.kernels import as_array, collision_system, data_system, prior_system
+from streamcap.fitting.kernels import (as_array, back_substitute_blocks, collision_system, data_system, eliminate_blocks,
+                                       prior_system)
 from streamcap.fitting.kinematics import KeypointKinematics, KinematicState
 from streamcap.fitting.projection import RigTensors, project
 
@@ -180,8 +182,8 @@ def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch
             collision_system(*(as_array(x) for x in contacts), as_array(ends), as_array(other),
                              problem.capsules[0].joint.numpy(), as_array(st.joints), jac.axes, jac.joint_coeff,
                              kin.ancestors, float(problem.collision_weight), A_np, g_np)
-    terms = {name: torch.from_numpy(v) for name, v in terms.items()}
-    ev = Evaluation(sum(terms.values()), terms, st, ends, contacts)
+    energy = torch.from_numpy(sum(terms.values()))  # summed in numpy (the same order as evaluate)
+    ev = Evaluation(energy, {name: torch.from_numpy(v) for name, v in terms.items()}, st, ends, contacts)
     if energy_only:
         return ev, None, None
     _fix_shape(A_np, g_np, problem)
@@ -266,11 +268,12 @@ def _fix_shape(A: np.ndarray, g: np.ndarray, problem: FitProblem) -> None:
         return
     S = problem.num_betas
     sl = slice(NP + 3, NP + 3 + S)
-    for b in np.flatnonzero(~problem.shape_free.numpy()):
-        A[b, sl, :] = 0.0
-        A[b, :, sl] = 0.0
-        A[b, sl, sl] = np.eye(S)
-        g[b, sl] = 0.0
+    held = np.flatnonzero(~problem.shape_free.numpy())
+    if len(held):
+        A[held, sl, :] = 0.0
+        A[held, :, sl] = 0.0
+        A[held, sl, sl] = np.eye(S)
+        g[held, sl] = 0.0
 
 
 @dataclass
@@ -316,17 +319,13 @@ def _solve_lm(problem, params, iterations, damping, rel_tol):
     done = np.zeros(B, dtype=bool)
     iters = np.zeros(B, dtype=np.int64)
     n = A.shape[1]
+    cores = core_columns(problem, B, n)
     dx = np.zeros((B, n))
     for it in range(iterations):
         last = it == iterations - 1
         dx[:] = 0.0
         for b in np.flatnonzero(~done):
-            M = A[b].copy()
-            M.flat[::n + 1] += lam[b] * (M.flat[::n + 1] + 1e-6) + 1e-9
-            # M is symmetric: its transpose is the Fortran-ordered matrix LAPACK wants, no copy
-            chol, info = dpotrf(M.T, lower=1, clean=0, overwrite_a=1)
-            if info == 0:
-                dx[b] = -dpotrs(chol, g[b], lower=1)[0]
+            damped_step(A[b], g[b], lam[b], cores[b], dx[b])
         trial_x = cur_x + dx
         trial = FitParams.from_vector(torch.from_numpy(trial_x))
         obstacles = cur_ends
@@ -347,8 +346,11 @@ def _solve_lm(problem, params, iterations, damping, rel_tol):
         if cur_ends is not None:
             cur_ends = torch.where(torch.from_numpy(better)[:, None, None, None], ev_t.ends, cur_ends)
         if not last:
-            A[better] = A_t.numpy()[better]
-            g[better] = g_t.numpy()[better]
+            if better.all():  # the new systems as they are (no copy)
+                A, g = A_t.numpy(), g_t.numpy()
+            else:
+                A[better] = A_t.numpy()[better]
+                g[better] = g_t.numpy()[better]
         newly = better & (rel < rel_tol)
         cur_e = np.where(better, e_t, cur_e)
         lam = np.clip(np.where(better, lam / 3, lam * 5), 1e-7, 1e7)
@@ -357,6 +359,55 @@ def _solve_lm(problem, params, iterations, damping, rel_tol):
             break
     t = torch.from_numpy
     return FitParams.from_vector(t(cur_x)), SolveInfo(t(iters), t(done), t(cur_e), t(e0), posed=tuple(t(x) for x in posed))
+
+
+# the fingers' pose columns (3 joints each, contiguous): no term couples two fingers (data: no
+# keypoint hangs below two of them; priors and smoothness: per column; collision proxies: body parts)
+_FINGER_SIZE = 9
+_HAND_FINGERS = 5  # a hand's fingers couple with the same core columns (its arm chain, translation, shape)
+_FINGER_STARTS = np.arange(HANDS.start * 3, HANDS.stop * 3, _FINGER_SIZE, dtype=np.int64)
+
+
+def core_columns(problem: FitProblem, B: int, n: int) -> list[np.ndarray]:
+    """Per person the columns of its system other than the hands' (betas held fixed left out too:
+    `_fix_shape` made them identity rows with zero gradient, their step is 0)."""
+    core = np.r_[0:HANDS.start * 3, HANDS.stop * 3:n].astype(np.int64)
+    if problem.shape_free is None:
+        return [core] * B
+    betas = np.arange(NP + 3, NP + 3 + problem.num_betas)
+    fixed = np.setdiff1d(core, betas)
+    return [core if free else fixed for free in problem.shape_free.tolist()]
+
+
+def damped_step(A: np.ndarray, g: np.ndarray, lam: float, core: np.ndarray, dx: np.ndarray) -> None:
+    """Writes into dx (n,) the solution of (A + lam (diag A + 1e-6) + 1e-9) dx = -g (A (n, n)
+    symmetric; dx left 0 where that is not positive definite). Block elimination: each finger's
+    pose block (9 columns, coupled only with its arm chain, the translation and the shape) is
+    factored on its own and eliminated into the core columns' Schur complement (compiled), which
+    one LAPACK Cholesky solves: the solution of one Cholesky of the whole (permuted) system with
+    about a seventh of its flops. Falls back to the whole system if two fingers' block is not zero."""
+    damp = lam * (A.diagonal() + 1e-6) + 1e-9
+    nc, nf, nh = len(core), len(_FINGER_STARTS), len(_FINGER_STARTS) // _HAND_FINGERS
+    S, rhs = np.empty((nc, nc)), np.empty(nc)
+    chol, X = np.zeros((nf, _FINGER_SIZE, _FINGER_SIZE)), np.empty((nh, _HAND_FINGERS * _FINGER_SIZE, nc))
+    w, cols, count = np.empty((nf, _FINGER_SIZE)), np.empty((nh, nc), dtype=np.int64), np.empty(nh, dtype=np.int64)
+    state = eliminate_blocks(A, g, damp, core, _FINGER_STARTS, _FINGER_SIZE, _HAND_FINGERS, S, rhs, chol, X, w, cols, count)
+    if state < 0:
+        M = A + np.diag(damp)
+        factor, info = dpotrf(M.T, lower=1, clean=0, overwrite_a=1)  # symmetric: M.T is Fortran-ordered
+        if info == 0:
+            dx[:] = -dpotrs(factor, g, lower=1)[0]
+        return
+    if state == 0:
+        return
+    factor, info = dpotrf(S.T, lower=1, clean=0, overwrite_a=1)
+    if info != 0:
+        return
+    x_core = dpotrs(factor, rhs, lower=1)[0]
+    x = np.zeros(A.shape[0])
+    x[core] = x_core
+    back_substitute_blocks(x_core, _FINGER_STARTS, _FINGER_SIZE, _HAND_FINGERS, chol, X, w, cols, count, x)
+    dx[:] = -x
 
 
 def solve_lbfgs(problem: FitProblem, params: FitParams, max_iter: int = 30) -> tuple[FitParams, SolveInfo]:
