@@ -107,7 +107,10 @@ def test_stop_request_finishes_inflight_frames_and_closes_sinks():
     async def main():
         p = Pipeline(ListSource(10_000, interval_s=0.001), CountingTracker(), TriangulatedPassThrough(), [sink], policy="replay")
         task = asyncio.create_task(p.run())
-        await asyncio.sleep(0.2)
+        for _ in range(500):  # stop once frames flow (a fixed sleep races a slow start on a loaded machine)
+            await asyncio.sleep(0.01)
+            if p.metrics.frames_out:
+                break
         p.request_stop()
         return await asyncio.wait_for(task, 5)
 

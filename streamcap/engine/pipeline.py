@@ -167,8 +167,7 @@ class Pipeline:
         stage_fns = {"track": self._track, "fit": self._fit, "publish": self._publish}
         # What exists now (modules, models, compiled kernels: ~200k objects) lives as long as the run;
         # frozen, the cyclic collector's full passes skip it instead of stalling a frame for ~0.1 s
-        # about once a minute.
-        gc.collect()
+        # about once a minute. (No gc.collect() first: it would stall the start by as much.)
         gc.freeze()
         try:
             workers = [
