@@ -225,6 +225,19 @@ def test_damped_step_is_the_dense_solution(kin, model, capture):
     dx = np.zeros(n)
     damped_step(-np.eye(n), grad[0], lam, cores[0], dx)
     assert not dx.any()
+    # fingers positive definite but the core's Schur complement not (the Cholesky's failure path),
+    # with the fingers apart and coupled (the whole system's Cholesky)
+    for coupled in (False, True):
+        M = np.eye(n)
+        M[0, 0] = -1.0
+        if coupled:
+            M[80, 160] = M[160, 80] = 0.01
+        damped_step(M, grad[0], lam, cores[0], dx)
+        assert not dx.any()
+        M[0, 0] = 1.0  # the same system positive definite: a step
+        damped_step(M, grad[0], lam, cores[0], dx)
+        assert dx.any()
+        dx[:] = 0.0
 
 
 def test_reprojection_quality_is_the_projected_error(model, capture):

@@ -435,7 +435,9 @@ def _local_quaternions(pose: torch.Tensor) -> torch.Tensor:
 def _sanitize(kp2d: np.ndarray) -> np.ndarray:
     """(V, 135, 3) with NaN/inf or non-positive confidence -> zeros there (missing)."""
     kp = np.array(kp2d, dtype=np.float64)
-    bad = ~np.isfinite(kp).all(-1) | ~(kp[..., 2] > 0)
+    bad = ~(kp[..., 2] > 0)
+    if not np.isfinite(kp).all():  # the per-point test only when needed (half the time per frame)
+        bad |= ~np.isfinite(kp).all(-1)
     kp[bad] = 0.0
     return kp
 

@@ -685,6 +685,68 @@ def back_substitute_blocks(x_core, block_start, block_size, group_blocks, chol, 
 
 
 @numba.njit(cache=True)
+def _cholesky_solve(M, b, x):
+    """M (n, n) symmetric, b (n,) -> x (n,) = M^-1 b and True; False (x untouched) where M is not
+    positive definite. LAPACK's Cholesky (numba's np.linalg.cholesky, ~4x a plain-loop one here),
+    then the two triangular solves."""
+    try:
+        L = np.linalg.cholesky(M)  # C-ordered lower factor
+    except Exception:  # numba raises LinAlgError where potrf reports a non-positive pivot
+        return False
+    n = M.shape[0]
+    y = b.copy()
+    for i in range(n):  # L y = b
+        acc = y[i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+    for k in range(n - 1, -1, -1):  # L^T x = y, along L's rows
+        y[k] /= L[k, k]
+        yk = y[k]
+        for i in range(k):
+            y[i] -= L[k, i] * yk
+    x[:] = y
+    return True
+
+
+@numba.njit(cache=True)
+def damped_solve(A, g, lam, core, block_start, block_size, group_blocks, dx):
+    """One person's LM step: dx (n,) = -(A + lam (diag A + 1e-6) + 1e-9)^-1 g for A (n, n) symmetric,
+    g (n,); dx untouched if that is not positive definite. The blocks of block_size columns from
+    block_start (the fingers, in groups of group_blocks) are eliminated into the core columns core
+    (nc,) (`eliminate_blocks`), whose Schur complement one Cholesky solves; if two blocks couple,
+    one Cholesky of the whole system."""
+    n = A.shape[0]
+    damp = np.empty(n)
+    for i in range(n):
+        damp[i] = lam * (A[i, i] + 1e-6) + 1e-9
+    nc, nb = core.shape[0], block_start.shape[0]
+    ng = nb // group_blocks
+    S, rhs = np.empty((nc, nc)), np.empty(nc)
+    chol, X = np.zeros((nb, block_size, block_size)), np.empty((ng, group_blocks * block_size, nc))
+    w, cols, count = np.empty((nb, block_size)), np.empty((ng, nc), dtype=np.int64), np.empty(ng, dtype=np.int64)
+    state = eliminate_blocks(A, g, damp, core, block_start, block_size, group_blocks, S, rhs, chol, X, w, cols, count)
+    if state == 0:
+        return
+    x = np.zeros(n)
+    if state < 0:
+        M = A.copy()
+        for i in range(n):
+            M[i, i] += damp[i]
+        if not _cholesky_solve(M, g, x):
+            return
+    else:
+        x_core = np.empty(nc)
+        if not _cholesky_solve(S, rhs, x_core):
+            return
+        for i in range(nc):
+            x[core[i]] = x_core[i]
+        back_substitute_blocks(x_core, block_start, block_size, group_blocks, chol, X, w, cols, count, x)
+    for i in range(n):
+        dx[i] = -x[i]
+
+
+@numba.njit(cache=True)
 def reprojection_error(keypoints, cam_R, cam_t, cam_K, cam_dist, observed, min_conf, part, total, count):
     """keypoints (B, K, 3) m, cameras as data_system's, observed (B, V, K, 3) px + confidence; part
     (K,) the keypoint's part (0..P-1; -1 none) -> adds, per person and part, the reprojection error

@@ -22,15 +22,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
-from scipy.linalg.lapack import dpotrf, dpotrs
 
 from streamcap.body.collision import Capsules, pairwise_penetration, pose_capsules_batch
 from streamcap.body.priors import JOINT_LIMITS, GaussianMixturePrior
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.fitting.energy import (BODY_POSE, HANDS, JAW_EYES, SHAPE_NORM_EPS, PriorWeights, data_term, geman_mcclure,
                                       pose_smoothness_term, prior_term, squared_norm, temporal_shape_term)
-from streamcap.fitting.kernels import (as_array, back_substitute_blocks, collision_system, data_system, eliminate_blocks,
-                                       prior_system)
+from streamcap.fitting.kernels import as_array, collision_system, damped_solve, data_system, prior_system
 from streamcap.fitting.kinematics import KeypointKinematics, KinematicState
 from streamcap.fitting.projection import RigTensors, project
 
@@ -345,16 +343,18 @@ def _solve_lm(problem, params, iterations, damping, rel_tol):
                       for new, old in zip((st.keypoints, st.joints, st.rot_local), posed))
         if cur_ends is not None:
             cur_ends = torch.where(torch.from_numpy(better)[:, None, None, None], ev_t.ends, cur_ends)
-        if not last:
-            if better.all():  # the new systems as they are (no copy)
-                A, g = A_t.numpy(), g_t.numpy()
-            else:
-                A[better] = A_t.numpy()[better]
-                g[better] = g_t.numpy()[better]
         newly = better & (rel < rel_tol)
         cur_e = np.where(better, e_t, cur_e)
         lam = np.clip(np.where(better, lam / 3, lam * 5), 1e-7, 1e7)
         done = done | newly | (lam >= 1e7)
+        if not last:
+            # the new systems, but the previous ones of persons rejected and still iterating (those
+            # done need none): the fewest rows to copy
+            keep = ~better & ~done
+            if keep.any():
+                A_t.numpy()[keep] = A[keep]
+                g_t.numpy()[keep] = g[keep]
+            A, g = A_t.numpy(), g_t.numpy()
         if done.all():
             break
     t = torch.from_numpy
@@ -371,43 +371,34 @@ _FINGER_STARTS = np.arange(HANDS.start * 3, HANDS.stop * 3, _FINGER_SIZE, dtype=
 def core_columns(problem: FitProblem, B: int, n: int) -> list[np.ndarray]:
     """Per person the columns of its system other than the hands' (betas held fixed left out too:
     `_fix_shape` made them identity rows with zero gradient, their step is 0)."""
-    core = np.r_[0:HANDS.start * 3, HANDS.stop * 3:n].astype(np.int64)
+    free, fixed = _core_columns(n, problem.num_betas)
     if problem.shape_free is None:
-        return [core] * B
-    betas = np.arange(NP + 3, NP + 3 + problem.num_betas)
-    fixed = np.setdiff1d(core, betas)
-    return [core if free else fixed for free in problem.shape_free.tolist()]
+        return [free] * B
+    return [free if f else fixed for f in problem.shape_free.tolist()]
+
+
+_CORE_CACHE: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _core_columns(n: int, num_betas: int) -> tuple[np.ndarray, np.ndarray]:
+    """The core columns of an n-column system with free betas and with them held (cached)."""
+    hit = _CORE_CACHE.get((n, num_betas))
+    if hit is None:
+        free = np.r_[0:HANDS.start * 3, HANDS.stop * 3:n].astype(np.int64)
+        fixed = np.r_[0:HANDS.start * 3, HANDS.stop * 3:NP + 3, NP + 3 + num_betas:n].astype(np.int64)
+        hit = _CORE_CACHE[(n, num_betas)] = (free, fixed)
+    return hit
 
 
 def damped_step(A: np.ndarray, g: np.ndarray, lam: float, core: np.ndarray, dx: np.ndarray) -> None:
     """Writes into dx (n,) the solution of (A + lam (diag A + 1e-6) + 1e-9) dx = -g (A (n, n)
     symmetric; dx left 0 where that is not positive definite). Block elimination: each finger's
     pose block (9 columns, coupled only with its arm chain, the translation and the shape) is
-    factored on its own and eliminated into the core columns' Schur complement (compiled), which
-    one LAPACK Cholesky solves: the solution of one Cholesky of the whole (permuted) system with
-    about a seventh of its flops. Falls back to the whole system if two fingers' block is not zero."""
-    damp = lam * (A.diagonal() + 1e-6) + 1e-9
-    nc, nf, nh = len(core), len(_FINGER_STARTS), len(_FINGER_STARTS) // _HAND_FINGERS
-    S, rhs = np.empty((nc, nc)), np.empty(nc)
-    chol, X = np.zeros((nf, _FINGER_SIZE, _FINGER_SIZE)), np.empty((nh, _HAND_FINGERS * _FINGER_SIZE, nc))
-    w, cols, count = np.empty((nf, _FINGER_SIZE)), np.empty((nh, nc), dtype=np.int64), np.empty(nh, dtype=np.int64)
-    state = eliminate_blocks(A, g, damp, core, _FINGER_STARTS, _FINGER_SIZE, _HAND_FINGERS, S, rhs, chol, X, w, cols, count)
-    if state < 0:
-        M = A + np.diag(damp)
-        factor, info = dpotrf(M.T, lower=1, clean=0, overwrite_a=1)  # symmetric: M.T is Fortran-ordered
-        if info == 0:
-            dx[:] = -dpotrs(factor, g, lower=1)[0]
-        return
-    if state == 0:
-        return
-    factor, info = dpotrf(S.T, lower=1, clean=0, overwrite_a=1)
-    if info != 0:
-        return
-    x_core = dpotrs(factor, rhs, lower=1)[0]
-    x = np.zeros(A.shape[0])
-    x[core] = x_core
-    back_substitute_blocks(x_core, _FINGER_STARTS, _FINGER_SIZE, _HAND_FINGERS, chol, X, w, cols, count, x)
-    dx[:] = -x
+    factored on its own and eliminated into the core columns' Schur complement, which one Cholesky
+    solves: the solution of one Cholesky of the whole (permuted) system with about a seventh of its
+    flops, all in one compiled call (`damped_solve`). Falls back to the whole system if two fingers'
+    block is not zero."""
+    damped_solve(A, g, float(lam), core, _FINGER_STARTS, _FINGER_SIZE, _HAND_FINGERS, dx)
 
 
 def solve_lbfgs(problem: FitProblem, params: FitParams, max_iter: int = 30) -> tuple[FitParams, SolveInfo]:
