@@ -161,7 +161,7 @@ def _run_with_progress(config: dict, quiet: bool, step=None):
     # the only slow part of start-up is a first run's kernel compilation: say so if the wait is long
     slow_start = threading.Timer(2.0, lambda: sys.stderr.write(
         "streamcap: preparing: a first run on this machine compiles the tracker's and fitter's kernels "
-        "(about 40 s, cached for later runs)\n"))
+        "(under a minute, cached for later runs)\n"))
     if not quiet:
         slow_start.start()
         if live:
