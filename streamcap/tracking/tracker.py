@@ -285,9 +285,9 @@ def _absorb_observation(points, seen, joint_valid, predicted, joint_seen, bones,
 
 @numba.njit(cache=True)
 def _solvable_joints(kp: np.ndarray, min_confidence: float, min_views: int) -> np.ndarray:
-    """In place: kp (V, P, 135, 3) px NaN -> 0 (unseen). Returns (C,) flat indices p * 135 + joint of the
-    joints seen (conf > min_confidence) by >= min_views views: only those are worth solving (hands
-    and face are often absent)."""
+    """kp (V, P, 135, 3) px (finite: Detection2D guarantees it; zeros where unseen) -> (C,) flat indices
+    p * 135 + joint of the joints seen (conf > min_confidence) by >= min_views views: only those are
+    worth solving (hands and face are often absent)."""
     V, P, J = kp.shape[0], kp.shape[1], kp.shape[2]
     cols = np.empty(P * J, dtype=np.int64)
     n = 0
@@ -295,9 +295,6 @@ def _solvable_joints(kp: np.ndarray, min_confidence: float, min_views: int) -> n
         for j in range(J):
             views = 0
             for v in range(V):
-                for k in range(3):
-                    if np.isnan(kp[v, p, j, k]):
-                        kp[v, p, j, k] = 0.0
                 views += kp[v, p, j, 2] > min_confidence
             if views >= min_views:
                 cols[n] = p * J + j
