@@ -1,7 +1,7 @@
 """The `streamcap` command line.
 
-    streamcap run --source openpose:<DIR> --calibration <FILE|DIR> [options]
-    streamcap run --source 4da:<DIR> [options]
+    streamcap run --source openpose:<DIR> --calibration <FILE|DIR> [--cameras A,B,C] [options]
+    streamcap run --source 4da:<DIR> [--cameras A,B,C] [--independent-frames] [options]
     streamcap run <pipelines/NAME.toml> [--set key=value ...] [options]
     streamcap demo [options]
     streamcap replay <REC.mcap> [--speed X | --step] [--from T] [--zenoh] [--zenoh-listen EP]
@@ -50,6 +50,8 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
                    help="connect to a Zenoh peer/router there; implies --zenoh")
     p.add_argument("--session", metavar="ID", help="session id (Zenoh keys streamcap/<ID>/...)")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    p.add_argument("--independent-frames", action="store_true",
+                   help="snapshot data (frames unrelated in time): the tracker and the fitter keep no state across frames")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a pipeline option")
     p.add_argument("--quiet", action="store_true", help="no progress bar or status line")
 
@@ -68,6 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--source", help="openpose:<DIR> | 4da:<DIR> | mcap:<REC> | studio[:<SCENE>] | zenoh")
     run.add_argument("--calibration", metavar="FILE|DIR")
     run.add_argument("--layout", choices=("body25", "body25b"), help="OpenPose keypoint layout")
+    run.add_argument("--cameras", metavar="A,B,C",
+                     help="use only these calibration cameras (comma-separated names; the rig keeps calibration order)")
     _add_engine_options(run)
 
     demo = sub.add_parser("demo", help="run the built-in synthetic scene end to end (no files needed)")
@@ -84,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     pace.add_argument("--speed", type=float, help="x recorded pace (default: as fast as possible)")
     pace.add_argument("--step", action="store_true", help="one frame per Enter (q + Enter quits)")
     replay.add_argument("--from", dest="start_s", type=float, default=0.0, metavar="T", help="start T seconds in")
+    replay.add_argument("--cameras", metavar="A,B,C", help="replay only these cameras of the recorded rig")
     _add_engine_options(replay)
 
     inspect = sub.add_parser("inspect", help="summarise a recording: sessions, people, frames, drops, latency")
@@ -104,7 +109,7 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
     """Command-line flags on top of a configuration (flags win over the TOML)."""
     from streamcap.engine.config import apply_set, merge
 
-    over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}}
+    over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}, "source": {}}
     if getattr(args, "body_model", None):
         over["fit"]["body_model"] = args.body_model
     if getattr(args, "no_fit", False):
@@ -125,10 +130,24 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
         over["session"]["id"] = args.session
     if getattr(args, "max_frames", None) is not None:
         over["engine"]["max_frames"] = args.max_frames
+    if getattr(args, "independent_frames", False):
+        over["engine"]["independent_frames"] = True
+    if getattr(args, "cameras", None) is not None:
+        over["source"]["cameras"] = _camera_names(args.cameras)
     config = merge(base, over)
     for a in getattr(args, "set", []):
         config = apply_set(config, a)
     return config
+
+
+def _camera_names(text: str) -> list[str]:
+    """--cameras A,B,C -> ["A", "B", "C"] (ConfigError on an empty name)."""
+    from streamcap.engine.config import ConfigError
+
+    names = [n.strip() for n in text.split(",")]
+    if not names or not all(names):
+        raise ConfigError(f"--cameras {text!r}: expected comma-separated camera names, e.g. --cameras cam_01,cam_03")
+    return names
 
 
 def _source_config(spec: str, args: argparse.Namespace) -> dict:
@@ -222,8 +241,10 @@ def _report(outcome) -> None:
         print("  stopped by signal; recordings closed")
 
 
-def cmd_run(args) -> int:
-    from streamcap.engine.config import DEFAULTS, ConfigError, load_pipeline, merge
+def run_config(args: argparse.Namespace) -> dict:
+    """The validated configuration `streamcap run` builds from its parsed arguments (what
+    tools/bench_realdata.py runs too, so that a benchmark and the command line cannot differ)."""
+    from streamcap.engine.config import DEFAULTS, ConfigError, load_pipeline, merge, validate
 
     if args.pipeline and args.source:
         raise ConfigError("give either a pipeline TOML or --source, not both")
@@ -233,7 +254,16 @@ def cmd_run(args) -> int:
         base = merge(DEFAULTS, {"source": _source_config(args.source, args)})
     else:
         raise ConfigError("run: expected a pipeline TOML or --source openpose:<DIR> | 4da:<DIR> | mcap:<REC> | studio | zenoh")
-    config = _config_from_args(args, base)
+    return validate(_config_from_args(args, base), args.pipeline or "command line")
+
+
+def config_for_run(argv: list[str]) -> dict:
+    """`streamcap run ARGV...` -> the configuration it runs (parses like the command line)."""
+    return run_config(build_parser().parse_args(["run", *argv]))
+
+
+def cmd_run(args) -> int:
+    config = run_config(args)
     step = _stdin_step() if config["source"].get("step") else None
     _report(_run_with_progress(config, args.quiet, step))
     return 0

@@ -80,9 +80,9 @@ def reference_smplx(raw, betas, expression, full_pose, transl, n_shape_file=10):
 
 
 # OpenPose BODY_25 / hand sources in SMPL-X terms, by name (SMPLify-X's correspondence).
-_BODY = {"neck": "neck", "right_shoulder": "right_shoulder", "right_elbow": "right_elbow",
+_BODY = {"right_shoulder": "right_shoulder", "right_elbow": "right_elbow",
          "right_wrist": "right_wrist", "left_shoulder": "left_shoulder", "left_elbow": "left_elbow",
-         "left_wrist": "left_wrist", "mid_hip": "pelvis", "right_hip": "right_hip", "right_knee": "right_knee",
+         "left_wrist": "left_wrist", "right_hip": "right_hip", "right_knee": "right_knee",
          "right_ankle": "right_ankle", "left_hip": "left_hip", "left_knee": "left_knee", "left_ankle": "left_ankle"}
 _BODY_VERTS = {"nose": 9120, "right_eye": 9929, "left_eye": 9448, "right_ear": 616, "left_ear": 6,
                "left_big_toe": 5770, "left_small_toe": 5780, "left_heel": 8846, "right_big_toe": 8463,
@@ -98,6 +98,9 @@ def reference_keypoints(raw, verts, joints, world):
         kp[wholebody135.index(name)] = joints[JOINT_NAMES.index(joint)]
     for name, vid in _BODY_VERTS.items():
         kp[wholebody135.index(name)] = verts[vid]
+    # OpenPose's neck and mid hip: midpoints of the shoulders and of the hips (not SMPL-X's neck and pelvis joints)
+    kp[wholebody135.index("neck")] = (joints[JOINT_NAMES.index("left_shoulder")] + joints[JOINT_NAMES.index("right_shoulder")]) / 2
+    kp[wholebody135.index("mid_hip")] = (joints[JOINT_NAMES.index("left_hip")] + joints[JOINT_NAMES.index("right_hip")]) / 2
     for side in ("left", "right"):
         kp[wholebody135.index(f"{side}_hand_wrist")] = joints[JOINT_NAMES.index(f"{side}_wrist")]
         for finger in ("thumb", "index", "middle", "ring", "pinky"):

@@ -34,7 +34,7 @@ def test_demo_runs_end_to_end_and_says_where_to_look(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "npz").iterdir()) == [f"track_{t}.npz" for t in info["people"]]
     assert len(info["people"]) == 2
     assert info["frames"] == 12 and info["sessions"][0]["id"] == "demo"
-    assert set(info["body_frames_by_status"]) <= {"fitted", "predicted", "rolled_back"}  # the fit stage ran
+    assert set(info["body_frames_by_status"]) <= {"fitted", "predicted", "rolled_back", "inconsistent"}  # the fit stage ran
     assert len(info["sessions"][0]["cameras"]) == 4
     assert info["topics"]["/streamcap/scene"]["messages"] == 12
 

@@ -329,11 +329,12 @@ def test_boxes_descriptors_and_images(body):
             sim = cap.signatures @ d.descriptor / np.linalg.norm(cap.signatures, axis=1)
             same.append(sim[p])
             other.append(sim[1 - p])
-        # the person's clothing colour is painted at its visible pelvis (mid-hip) pixel
+        # the person's clothing colour is painted at its visible pelvis pixel (the pelvis joint; the
+        # mid-hip keypoint is the hips' midpoint, where a hanging hand may be in front)
         for p, pt in t.people.items():
             v = cap.rig.index(cam.name)
             if pt.visibility[v, wb.index("mid_hip")]:
-                x, y = cam.project(pt.keypoints3d[wb.index("mid_hip"), :3]).astype(int)
+                x, y = cam.project(cap.people.joints[p, 2, 0]).astype(int)
                 assert np.abs(img[y, x].astype(int) - cap.colors[p].astype(int)).sum(axis=1).min() < 30
     assert np.mean(same) > np.mean(other) + 0.5
 

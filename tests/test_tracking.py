@@ -9,7 +9,8 @@ from conftest import ring_rig
 from streamcap.cameras import Rig
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
-from streamcap.tracking import CONFIRMED, Tracker, bone_lengths
+from streamcap.keypoints import evidence as ev
+from streamcap.tracking import CONFIRMED, Tracker, TrackerConfig, bone_lengths
 
 # A standing BODY_25 skeleton (m), facing +x, feet at z = 0, for a 1.75 m person.
 TEMPLATE = np.array([
@@ -185,3 +186,69 @@ def test_config_rejects_unknown_matching():
     from streamcap.association import AssociationConfig
     with pytest.raises(ValueError, match="matching"):
         AssociationConfig(matching="greedy")
+
+
+def test_a_person_three_cameras_see_is_output_from_its_first_frame_two_cameras_from_its_second(rng):
+    rig = ring_rig(4)
+    tracker = Tracker(rig)
+    seen_by_two = {0: {"cam2", "cam3"}}
+    first = tracker.step(render(rig, 0, [person((0.5, 0.0)), person((-0.8, 0.4))], rng, hidden=seen_by_two))
+    status = {len(p.detections): p.status for p in first.people}
+    assert status == {2: "tentative", 4: CONFIRMED}
+    second = tracker.step(render(rig, 1, [person((0.5, 0.0)), person((-0.8, 0.4))], rng, hidden=seen_by_two))
+    assert [p.status for p in second.people] == [CONFIRMED, CONFIRMED]
+
+
+def test_evidence_and_inlier_views_of_a_tracked_person(rng):
+    rig = ring_rig(4)
+    tracker = Tracker(rig)
+    walker = [person((0.01 * f, 0.0)) for f in range(4)]
+    for f in range(3):
+        res = tracker.step(render(rig, f, [walker[f]], rng))
+    p = res.people[0]
+    assert (p.keypoint_evidence[:25] == ev.MEASURED).all() and (p.keypoint_evidence[25:] == ev.MISSING).all()
+    assert p.inlier_views.shape == (4, NUM_KEYPOINTS) and p.inlier_views[:, :25].all() and not p.inlier_views[:, 25:].any()
+    # the left wrist vanishes from every view: filled from the track, and it says so
+    frame = render(rig, 3, [walker[3]], rng)
+    for dets in frame.views.values():
+        dets[0].keypoints[7] = 0.0
+    p = tracker.step(frame).people[0]
+    assert p.keypoint_evidence[7] == ev.PREDICTED and np.isfinite(p.keypoints3d[7, :3]).all()
+    assert p.keypoints3d[7, 3] == pytest.approx(0.5 * 0.9 * 1.0, abs=0.05) and not p.inlier_views[:, 7].any()
+
+
+def test_a_joint_of_two_views_taken_from_another_limb_is_dropped(rng):
+    """Two views only: a wrong right ankle in one of them cannot be outvoted. Off its epipolar line,
+    the two-view gate drops it; on it (a consistent but wrong point along the other camera's ray),
+    its shin, far longer than the left one, gives it away."""
+    rig = ring_rig(2)
+    body = person((0.0, 0.0))
+    centre1 = -rig["cam1"].R.T @ rig["cam1"].t
+    along_ray = body[11] + 0.6 * (body[11] - centre1) / np.linalg.norm(body[11] - centre1)
+    for wrong, rule in ((body[11] + np.array([0.0, -0.1, 0.45]), "two_view_outlier_px"), (along_ray, "max_limb_asymmetry")):
+        for config in (TrackerConfig(), TrackerConfig(**{rule: 1e9})):
+            frame = render(rig, 0, [body], rng, noise_px=0.3)
+            frame.views["cam0"][0].keypoints[11, :2] = rig["cam0"].project(wrong[None])[0]
+            p = Tracker(rig, config).step(frame).people[0]
+            dropped = not np.isfinite(p.keypoints3d[11, 0])
+            assert dropped == (config == TrackerConfig()), (rule, config)
+            assert np.isfinite(p.keypoints3d[14, 0])  # the other ankle stays
+            if dropped:
+                assert p.keypoint_evidence[11] == ev.MISSING
+
+
+def test_independent_frames_keep_no_state(rng):
+    rig = ring_rig(4)
+    tracker = Tracker(rig, TrackerConfig(independent_frames=True))
+    for f in range(3):
+        # two people who swap places every frame: snapshots, not a video
+        people = [person((0.6, 0.0)), person((-0.6, 0.3))][:: 1 if f % 2 == 0 else -1]
+        res = tracker.step(render(rig, f, people, rng))
+        assert sorted(p.track_id for p in res.people) == [0, 1]
+        assert all(p.status == CONFIRMED for p in res.people)
+    # a missing joint is never filled from another frame
+    frame = render(rig, 3, [person((0.6, 0.0))], rng)
+    for dets in frame.views.values():
+        dets[0].keypoints[7] = 0.0
+    p = tracker.step(frame).people[0]
+    assert p.keypoint_evidence[7] == ev.MISSING and not np.isfinite(p.keypoints3d[7, 0])

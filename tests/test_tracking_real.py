@@ -38,32 +38,37 @@ def _frames_with_images(root):
             cap.release()
 
 
-def test_pose2sim_bystander_never_confirmed_and_subject_stays_one_person(pose2sim_dir):
+def test_pose2sim_subject_and_bystander_are_two_people(pose2sim_dir):
+    """The subject (all four views) keeps one id; the real bystander, consistently seen by cam_01 and
+    cam_02 only, is a person too (two views with consistent geometry are enough) and never owns a
+    detection of the subject."""
     tracker = None
-    subject_ids, confirmed_ids, frames = [], set(), 0
+    subject_ids, bystander_ids, frames = [], [], 0
     extractor = PartColorHistogram()
     separation = []
     for rig, frame in _frames_with_images(pose2sim_dir):
         tracker = tracker or Tracker(rig)
         result = tracker.step(frame)
         frames += 1
-        confirmed_ids |= {p.track_id for p in result.confirmed}
-        observed = result.observed
-        assert len(observed) == 1, f"frame {frame.index}: {len(observed)} people observed"
+        observed = sorted(result.observed, key=lambda p: -p.num_views)
+        assert 1 <= len(observed) <= 2, f"frame {frame.index}: {len(observed)} people observed"
         subject = observed[0]
         subject_ids.append(subject.track_id)
         assert subject.num_views == 4  # the subject is seen, and owned, in all four views
-        # the bystander's detections (cam_01, cam_02) are never given to the subject
-        assert {(c, i) for c, i in result.unassigned} == {
-            (c, i) for c in ("cam_01", "cam_02") for i in range(len(frame.views[c])) if i != subject.detections[c]
-        }
-        if frame.index % 20 == 0:  # appearance: the subject resembles itself across views more than the bystander
+        others = [(c, i) for c in ("cam_01", "cam_02") for i in range(len(frame.views[c])) if i != subject.detections[c]]
+        if len(observed) == 2:
+            bystander = observed[1]
+            bystander_ids.append(bystander.track_id)
+            assert set(bystander.detections) == {"cam_01", "cam_02"}
+            assert {(c, i) for c, i in bystander.detections.items()} <= set(others)
+        if frame.index % 20 == 0 and others:  # appearance: the subject resembles itself across views more than the bystander
             subj = np.stack([extractor(frame.images[c], frame.views[c][i].keypoints[None])[0] for c, i in subject.detections.items()])
-            others = np.stack([extractor(frame.images[c], frame.views[c][i].keypoints[None])[0] for c, i in result.unassigned])
+            other = np.stack([extractor(frame.images[c], frame.views[c][i].keypoints[None])[0] for c, i in others])
             d_self = part_distance(subj, subj, extractor.part_size)[np.triu_indices(len(subj), 1)]
-            d_other = part_distance(subj, others, extractor.part_size)
+            d_other = part_distance(subj, other, extractor.part_size)
             separation.append(np.nanmax(d_self) < np.nanmin(d_other))
     assert frames == 100
-    assert len(set(subject_ids)) == 1 and subject_ids[2:] and tracker.tracks[0].status == CONFIRMED
-    assert confirmed_ids == {subject_ids[0]}
+    assert len(set(subject_ids)) == 1 and tracker.tracks[0].status == CONFIRMED
+    assert len(bystander_ids) >= 80, f"bystander observed in {len(bystander_ids)} of 100 frames"
+    assert subject_ids[0] not in bystander_ids and len(set(bystander_ids)) <= 2
     assert np.mean(separation) >= 0.8, separation

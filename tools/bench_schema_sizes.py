@@ -3,7 +3,8 @@
     .venv/bin/python tools/bench_schema_sizes.py [--frames 300] [--people 2] [--views 8] [--json OUT]
 
 Data: people walking smoothly (random walk, seeded) in a ring of cameras, keypoints projected with
-1 px noise, hands/face partly missing, body-model parameters drifting smoothly; the float values
+1 px noise, hands/face partly missing (in the body frames: placed by the model, evidence MODEL),
+body-model parameters drifting smoothly; the float values
 have realistic, noisy mantissas, so compression here is what real sessions get. MCAP figures are
 the recording's whole file size over the frame count (zstd chunks of the default size, schemas,
 indexes and summary included).
@@ -73,6 +74,7 @@ def session(frames: int, people: int, views: int, seed: int = 0):
                 jaw_pose=pr[156:159], leye_pose=pr[159:162], reye_pose=pr[162:165], betas=betas[p],
                 expression=np.zeros(10), transl=pos[p], keypoints3d=np.column_stack([X[p], conf[p]]),
                 local_rotations=q / np.linalg.norm(q, axis=1, keepdims=True), root_translation=X[p, 8],
+                keypoint_evidence=np.where(missing[p], 1, 3).astype(np.uint8),  # unseen: MODEL, seen: MEASURED
                 quality={"reprojection_body_px": 2.0, "reprojection_hands_px": 3.0, "reprojection_face_px": 2.5,
                          "views_used": views, "iterations": 4, "converged": True, "status": "fitted"},
                 latency_ns={"sync": 50_000, "associate": 400_000, "track": 200_000, "fit": 6_000_000, "publish": 300_000, "total": 8_000_000},

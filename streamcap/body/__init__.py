@@ -10,6 +10,8 @@ import dataclasses
 import importlib
 import os
 
+import numpy as np
+
 _LAZY = {
     "BodyModel": "streamcap.body.model", "BodyOutput": "streamcap.body.model",
     "hand_pca_to_pose": "streamcap.body.model", "BodyModelData": "streamcap.body.model_data",
@@ -35,10 +37,29 @@ def load_model_data(spec: str | os.PathLike = "default", num_betas: int | None =
         data = load_default_model_data()
         if num_betas is not None or num_expression is not None:
             data = _truncate(data, num_betas, num_expression)
-        return data
+        return openpose_torso_keypoints(data)
     from streamcap.body.smplx_file import load_smplx_data
 
-    return load_smplx_data(spec, gender=gender, num_betas=num_betas, num_expression=num_expression)
+    return openpose_torso_keypoints(load_smplx_data(spec, gender=gender, num_betas=num_betas, num_expression=num_expression))
+
+
+# BODY_25 indices: neck, right/left shoulder, mid hip, right/left hip
+_NECK, _RSHOULDER, _LSHOULDER, _MIDHIP, _RHIP, _LHIP = 1, 2, 5, 8, 9, 12
+
+
+def openpose_torso_keypoints(data):
+    """BodyModelData with OpenPose's definitions of the neck and mid-hip keypoints: the midpoint
+    of the two shoulder keypoints and of the two hip keypoints (how OpenPose's training data
+    defines them, and Panoptic's ground truth too). The model's neck and pelvis joints sit 5 cm
+    and 8 cm higher (docs/FITTING.md, "Keypoint definitions"), a bias a fit to OpenPose cannot
+    remove."""
+    kvw = np.array(data.keypoint_vertex_weights, dtype=np.float64)
+    kjw = np.array(data.keypoint_joint_weights, dtype=np.float64)
+    for target, (a, b) in ((_NECK, (_RSHOULDER, _LSHOULDER)), (_MIDHIP, (_RHIP, _LHIP))):
+        kvw[target] = 0.5 * (kvw[a] + kvw[b])
+        kjw[target] = 0.5 * (kjw[a] + kjw[b])
+    return dataclasses.replace(data, keypoint_vertex_weights=kvw.astype(data.keypoint_vertex_weights.dtype),
+                               keypoint_joint_weights=kjw.astype(data.keypoint_joint_weights.dtype))
 
 
 def _truncate(data, num_betas: int | None, num_expression: int | None):

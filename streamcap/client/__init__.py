@@ -6,6 +6,7 @@
         for body in stream:                     # BodySample per person per frame, in order
             body.keypoints3d                    # (135, 4) x, y, z, conf (metres, world)
             body.local_rotations                # (55, 4) quaternions x, y, z, w, or None
+            body.keypoint_evidence              # (135,) uint8 MISSING 0 / MODEL 1 / PREDICTED 2 / MEASURED 3, or None
 
 Live streams: the subscriber is declared first, then the engine's history queryable is asked for
 what was published since `since` (frame index), and the two are merged without duplicates, so a
@@ -36,18 +37,24 @@ __all__ = ["BodySample", "BodyStream", "open_recording", "open_stream", "subscri
 @dataclass
 class BodySample:
     """One tracked person at one frame. Arrays are float32 numpy; absent ones are None / missing
-    from `params` (e.g. no SMPL-X parameters when the engine passed triangulated keypoints)."""
+    from `params` (e.g. no SMPL-X parameters when the engine passed triangulated keypoints).
+
+    keypoint_evidence: (135,) uint8, what each keypoint rests on (streamcap.keypoints.evidence:
+    MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3; docs/CONVENTIONS.md), None when the frame carries
+    none (older engines/recordings: then confidence 0 means missing). keypoints3d is as on the
+    wire: a MISSING keypoint is (0, 0, 0, 0), a MODEL one has its position and confidence 0."""
 
     track_id: int
     frame_index: int
     timestamp_ns: int
-    status: str  # "fitted" | "triangulated" | "predicted" | "rolled_back"
+    status: str  # "fitted" | "triangulated" | "predicted" | "rolled_back" | "inconsistent"
     keypoints3d: np.ndarray | None
     local_rotations: np.ndarray | None
     root_translation: np.ndarray | None
     params: dict[str, np.ndarray] = field(default_factory=dict)
     latency_ns: dict[str, int] = field(default_factory=dict)
     skeleton_revision: int = 0
+    keypoint_evidence: np.ndarray | None = None
     message: pb.BodyFrame | None = None
 
     @classmethod
@@ -58,7 +65,7 @@ class BodySample:
         return cls(track_id=a["track_id"], frame_index=a["frame_index"], timestamp_ns=a["timestamp_ns"], status=a["status"],
                    keypoints3d=a.get("keypoints3d"), local_rotations=a.get("local_rotations"),
                    root_translation=a.get("root_translation"), params=params, latency_ns=a["latency_ns"],
-                   skeleton_revision=a["skeleton_revision"], message=msg)
+                   skeleton_revision=a["skeleton_revision"], keypoint_evidence=a.get("keypoint_evidence"), message=msg)
 
 
 class BodyStream:
@@ -100,7 +107,8 @@ class BodyStream:
     def frame_arrays(self) -> Iterator[dict[str, Any]]:
         """Per frame, the people stacked: frame_index, timestamp_ns, track_ids (P,) int64,
         keypoints3d (P, 135, 4), local_rotations (P, 55, 4) or None (when any person lacks them),
-        root_translation (P, 3) or None, status (P,) str."""
+        root_translation (P, 3) or None, keypoint_evidence (P, 135) uint8 or None (when any person
+        lacks it), status (P,) str."""
         for frame_index, timestamp_ns, bodies in self.frames():
             def stack(name):
                 values = [getattr(b, name) for b in bodies]
@@ -112,6 +120,7 @@ class BodyStream:
                 "keypoints3d": stack("keypoints3d"),
                 "local_rotations": stack("local_rotations"),
                 "root_translation": stack("root_translation"),
+                "keypoint_evidence": stack("keypoint_evidence"),
                 "status": np.array([b.status for b in bodies]),
             }
 

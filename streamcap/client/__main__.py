@@ -1,8 +1,10 @@
 """Print a session's body frames, one JSON line each: `python -m streamcap.client <URI> [--since N]`.
 
 URI: zenoh://<session>@<endpoint>[,<endpoint>] or a recording path. Lines:
-{"frame": int, "track": int, "timestamp_ns": int, "status": str, "keypoints3d": [[x, y, z, c] x 135]}
+{"frame": int, "track": int, "timestamp_ns": int, "status": str, "keypoints3d": [[x, y, z, c] x 135], "evidence": str}
 preceded by one {"skeleton": {...}} line (model name, joint count) when the engine published one.
+"evidence" (only when the frame carries it): one letter per keypoint as in JSON Lines files,
+m measured, p predicted, i placed by the body model only, - missing.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import sys
 import numpy as np
 
 from streamcap.client import open_stream
+from streamcap.keypoints.evidence import to_letters
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
             line = {"frame": b.frame_index, "track": b.track_id, "timestamp_ns": b.timestamp_ns, "status": b.status}
             if not args.no_keypoints and b.keypoints3d is not None:
                 line["keypoints3d"] = np.round(b.keypoints3d.astype(np.float64), 6).tolist()
+            if b.keypoint_evidence is not None:
+                line["evidence"] = to_letters(b.keypoint_evidence)
             print(json.dumps(line), flush=True)
     return 0
 

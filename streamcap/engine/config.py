@@ -4,13 +4,17 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
 
     [session]  id, name
     [source]   kind = "studio" | "openpose" | "4da" | "mcap" | "zenoh", plus per-kind keys:
+               cameras = ["A", "B"]: only these cameras of the rig (any kind; [] = all; the rig
+                 keeps its calibration order; an unknown name is an error listing the cameras)
                openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
                studio: scene, views, people, frames, seed, detector (realistic | clean)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s
     [engine]   policy = "replay" | "live" (default: live for zenoh, replay otherwise), queue_size,
-               max_frames (0 = all), stats_every
-    [tracking] options of streamcap.tracking.TrackerConfig
+               max_frames (0 = all), stats_every,
+               independent_frames (snapshot data: frames unrelated in time; the tracker and the
+               fitter keep no state across frames; CLI --independent-frames)
+    [tracking] options of streamcap.tracking.TrackerConfig (independent_frames is engine.independent_frames)
     [fit]      enabled, solver = "streaming" | "paper", body_model = "default" | path
     [sinks.mcap]  path ("" = off), scene
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
@@ -32,8 +36,8 @@ class ConfigError(ValueError):
 DEFAULTS: dict[str, Any] = {
     "session": {"id": ""},
     "source": {"kind": "studio", "scene": "hug", "views": 8, "people": 2, "frames": 120, "seed": 0, "detector": "realistic",
-               "layout": "body25", "fps": 0.0, "speed": 0.0, "step": False, "start_s": 0.0},
-    "engine": {"policy": "", "queue_size": 4, "max_frames": 0, "stats_every": 30},
+               "layout": "body25", "fps": 0.0, "speed": 0.0, "step": False, "start_s": 0.0, "cameras": []},
+    "engine": {"policy": "", "queue_size": 4, "max_frames": 0, "stats_every": 30, "independent_frames": False},
     "tracking": {},
     "fit": {"enabled": True, "solver": "streaming", "body_model": "default"},
     "sinks": {
@@ -114,7 +118,17 @@ def validate(config: dict, where: str = "configuration") -> dict:
         raise ConfigError(f"{where}: source.path: a {src['kind']} source needs a path")
     if src["kind"] in ("openpose", "zenoh") and not src.get("calibration"):
         raise ConfigError(f"{where}: source.calibration: a {src['kind']} source needs a calibration file or folder")
+    src["cameras"] = _camera_list(src.get("cameras"), where)
     eng = config["engine"]
+    if not isinstance(eng.get("independent_frames", False), bool):
+        raise ConfigError(f"{where}: engine.independent_frames: expected true or false, got {eng.get('independent_frames')!r}")
+    eng.setdefault("independent_frames", False)
+    tracking = config["tracking"] = config.get("tracking") or {}
+    if not isinstance(tracking, dict):
+        raise ConfigError(f"{where}: tracking: expected a table of streamcap.tracking.TrackerConfig options, got {tracking!r}")
+    if "independent_frames" in tracking:
+        raise ConfigError(f"{where}: tracking.independent_frames: set engine.independent_frames instead "
+                          "(it switches the tracker and the fitter together)")
     if not eng.get("policy"):
         eng["policy"] = "live" if src["kind"] == "zenoh" else "replay"
     if eng["policy"] not in ("live", "replay"):
@@ -134,3 +148,18 @@ def validate(config: dict, where: str = "configuration") -> dict:
     if z.get("congestion") not in ("", "block", "drop"):
         raise ConfigError(f"{where}: sinks.zenoh.congestion: expected 'block' or 'drop', got {z.get('congestion')!r}")
     return config
+
+
+def _camera_list(value: Any, where: str) -> list[str]:
+    """source.cameras: a list of distinct non-empty names, or a comma-separated string ("A,B")."""
+    if value is None or value == "":
+        return []
+    if isinstance(value, str):
+        value = [v.strip() for v in value.split(",")]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v.strip() for v in value):
+        raise ConfigError(f"{where}: source.cameras: expected a list of camera names, e.g. [\"cam_01\", \"cam_02\"], got {value!r}")
+    names = [v.strip() for v in value]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError(f"{where}: source.cameras: camera(s) {dup} named more than once in {names}")
+    return names

@@ -89,28 +89,31 @@ def load_rig(path: str | Path):
 
 
 def build_source(config: dict, zenoh_session=None, step=None):
-    """The configured source (streamcap.io.sources / zenoh_transport)."""
+    """The configured source (streamcap.io.sources / zenoh_transport), restricted to
+    source.cameras when that is given (every kind; the rig keeps its calibration order)."""
     from streamcap.io import sources
 
     src = config["source"]
     kind = src["kind"]
     fps = float(src.get("fps") or 0)
+    cameras = list(src.get("cameras") or []) or None
     if kind == "studio":
         return sources.studio_source(scene=src["scene"], views=int(src["views"]), people=int(src["people"]),
                                      frames=int(src["frames"]), seed=int(src["seed"]), fps=fps or 30.0,
-                                     detector=src.get("detector", "realistic"))
+                                     detector=src.get("detector", "realistic"), cameras=cameras)
     if kind == "openpose":
         return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
-                                       fps=fps or 30.0, videos=src.get("videos") or None)
+                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras)
     if kind == "4da":
-        return sources.fourdassoc_source(src["path"], fps=fps or 25.0)
+        return sources.fourdassoc_source(src["path"], fps=fps or 25.0, cameras=cameras)
     if kind == "mcap":
         speed = float(src.get("speed") or 0)
-        return sources.mcap_source(src["path"], speed=speed or None, step=step, start_s=float(src.get("start_s") or 0))
+        return sources.mcap_source(src["path"], speed=speed or None, step=step, start_s=float(src.get("start_s") or 0),
+                                   cameras=cameras)
     if kind == "zenoh":
         from streamcap.io.zenoh_transport import ZenohCameraSource
 
-        rig = load_rig(src["calibration"])
+        rig = sources.select_cameras(load_rig(src["calibration"]), cameras, f"zenoh:{src['calibration']}: source.cameras")
         idle = src.get("idle_timeout_s")
         return ZenohCameraSource(rig, zenoh_session, config["session"]["id"], fps=fps or 30.0,
                                  tolerance_s=src.get("tolerance_s"), max_wait_s=src.get("max_wait_s"),
@@ -146,9 +149,10 @@ async def run_session_async(
         if use_zenoh:
             zsession = stack.enter_context(zenoh.open(zenoh_config(listen=zcfg["listen"], connect=zcfg["connect"])))
         source = build_source(config, zsession, step)
+        independent = bool(config["engine"]["independent_frames"])
         fitter, fitter_note = create_fitter(config["fit"]["solver"], config["fit"]["body_model"], bool(config["fit"]["enabled"]),
-                                          rig=source.rig)
-        tracker = create_tracker(source.rig, config.get("tracking") or None)
+                                          rig=source.rig, independent_frames=independent)
+        tracker = create_tracker(source.rig, config.get("tracking") or None, independent_frames=independent)
         # a fitter may fit fewer shape/expression coefficients than the model has
         skeleton, skeleton_note = skeleton_template(config["fit"]["body_model"], getattr(fitter, "num_betas", None),
                                                     getattr(fitter, "num_expression", None))

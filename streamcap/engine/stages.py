@@ -35,6 +35,9 @@ class FitStatus(str, enum.Enum):
     PREDICTED = "predicted"  # too few observations this frame: the track's prediction
     ROLLED_BACK = "rolled_back"  # the solve diverged; the previous good fit was kept
     TRIANGULATED = "triangulated"  # keypoints triangulated by the tracker, no body-model fit
+    # fitted, but a fitted body joint disagrees with a joint triangulated from >= 3 views by more
+    # than the fitter's stated bound even after a re-initialisation; the fit is published, flagged
+    INCONSISTENT = "inconsistent"
 
 
 @dataclass
@@ -51,6 +54,11 @@ class PersonFit:
     rest_joints: (55, 3) the track's rest joint positions (model frame) for its current betas —
     set it on the frames where the track's shape changed: the engine then publishes a new
     per-track SkeletonDefinition (revision + 1) and stamps later body frames with that revision.
+    keypoint_evidence: (135,) uint8, per keypoint what it rests on (`streamcap.keypoints.evidence`:
+    MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3), or None when the producer does not say (older
+    fitters, recordings); every sink carries it (BodyFrame.keypoint_evidence, JSON Lines "evidence",
+    npz keypoint_evidence). With it, keypoints3d's confidence follows docs/CONVENTIONS.md
+    ("Keypoint evidence and confidence"): MODEL keypoints have their xyz and confidence 0.
     """
 
     track_id: int
@@ -62,6 +70,7 @@ class PersonFit:
     detections: dict[str, int] = field(default_factory=dict)
     quality: dict[str, float] = field(default_factory=dict)
     rest_joints: np.ndarray | None = None
+    keypoint_evidence: np.ndarray | None = None
 
 
 @dataclass
@@ -120,32 +129,49 @@ class TriangulatedPassThrough:
                     status=FitStatus.TRIANGULATED,
                     detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
                     quality={"views_used": len(getattr(p, "detections", {}) or {})},
+                    keypoint_evidence=getattr(p, "keypoint_evidence", None),
                 )
             )
         return out
 
 
 def create_fitter(solver: str = "streaming", body_model: str = "default", enabled: bool = True,
-                  rig=None) -> tuple[Fitter, str]:
+                  rig=None, independent_frames: bool = False) -> tuple[Fitter, str]:
     """The configured fitter and a one-line description of it.
 
     `enabled=False` (CLI `--no-fit`) selects the pass-through explicitly. Otherwise the fitter
     comes from `streamcap.fitting.create_fitter(solver, body_model)` and gets the session's rig
-    through its `set_rig(rig)`. Imported here, not at module level, so a `--no-fit` session never
-    loads torch.
+    through its `set_rig(rig)`. `independent_frames` (engine.independent_frames, CLI
+    --independent-frames) builds it with `FitterConfig(independent_frames=True)`: every person is
+    fitted from scratch in every frame. Imported here, not at module level, so a `--no-fit` session
+    never loads torch.
     """
     if not enabled:
         return TriangulatedPassThrough(), "no fit (triangulated keypoints)"
     from streamcap.fitting import create_fitter as create_body_fitter
 
-    fitter = create_body_fitter(solver, body_model)
+    if independent_frames:
+        from streamcap.fitting import FitterConfig
+
+        fitter = create_body_fitter(solver, body_model, config=FitterConfig(solver=solver, independent_frames=True))
+    else:
+        fitter = create_body_fitter(solver, body_model)
     if rig is not None:
         fitter.set_rig(rig)
-    return fitter, f"{solver} solver, body model {body_model}"
+    return fitter, f"{solver} solver, body model {body_model}" + (", independent frames" if independent_frames else "")
 
 
-def create_tracker(rig, config: dict | None = None) -> Tracker:
-    """`streamcap.tracking.Tracker(rig, config)` with the pipeline's `[tracking]` options."""
+def create_tracker(rig, config: dict | None = None, independent_frames: bool = False) -> Tracker:
+    """`streamcap.tracking.Tracker(rig, config)` with the pipeline's `[tracking]` options (a nested
+    `association` table becomes an AssociationConfig); `independent_frames` (engine.independent_frames)
+    is merged into them as `TrackerConfig(independent_frames=True)`."""
     from streamcap.tracking import Tracker as _Tracker, TrackerConfig
 
-    return _Tracker(rig, TrackerConfig(**config)) if config else _Tracker(rig)
+    options = dict(config or {})
+    if isinstance(options.get("association"), dict):
+        from streamcap.association import AssociationConfig
+
+        options["association"] = AssociationConfig(**options["association"])
+    if independent_frames:
+        options["independent_frames"] = True
+    return _Tracker(rig, TrackerConfig(**options)) if options else _Tracker(rig)

@@ -32,20 +32,21 @@ import torch
 from streamcap.body.collision import Capsules, build_capsules
 from streamcap.body.model import BodyModel
 from streamcap.body.priors import load_pose_prior
-from streamcap.body.rotations import axis_angle_to_quaternion, matrix_to_axis_angle
+from streamcap.body.rotations import axis_angle_to_quaternion
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.energy import PriorWeights, part_weights
+from streamcap.fitting.initialise import pose_from_skeleton
 from streamcap.fitting.kinematics import KeypointKinematics
 from streamcap.fitting.kernels import as_array, reprojection_error
 from streamcap.fitting.projection import RigTensors
 from streamcap.fitting.solver import (FitParams, FitProblem, core_columns, damped_step, gauss_newton_system, solve_lbfgs,
                                       solve_lm, with_stage)
 from streamcap.keypoints import wholebody135 as wb
+from streamcap.keypoints import evidence as ev
 
-FITTED, PREDICTED, ROLLED_BACK = "fitted", "predicted", "rolled_back"
-# BODY_25 torso points used for the root alignment: neck, shoulders, mid hip, hips
-_TORSO = np.array([1, 2, 5, 8, 9, 12])
+FITTED, PREDICTED, ROLLED_BACK, INCONSISTENT = "fitted", "predicted", "rolled_back", "inconsistent"
+_PREDICTED_CONFIDENCE = 0.5  # a keypoint carried by the track: its last measured confidence times this
 _MAX_POSE_STEP = 0.5  # rad per frame and axis-angle component
 _MAX_POSE_EXTRAPOLATION_S = 0.1
 
@@ -83,25 +84,43 @@ class FitterConfig:
     rollback_px: float = 60.0
     rollback_jump_m: float = 0.5
     reinit_after_s: float = 1.0
+    # a fitted body keypoint farther than disagreement_m from its triangulation by >= disagreement_views
+    # views is refitted from the skeleton (warm tracks) and, if it still is, published INCONSISTENT
+    disagreement_m: float = 0.12
+    disagreement_views: int = 3
+    # a warm start whose predicted body keypoints lie (median) farther than this from the frame's
+    # skeleton is replaced by the skeleton's pose (fitted like a new track, keeping its shape)
+    restart_distance_m: float = 0.06
+    predicted_keypoint_s: float = 0.25  # a keypoint the track measured this recently is PREDICTED when unseen
+    # snapshot data: every person is fitted from scratch (the birth procedure) and forgotten after the frame
+    independent_frames: bool = False
 
 
 @dataclass
 class PersonObservation:
     """One person's input for a frame: track_id; keypoints2d (V, 135, 3) per rig view (zeros where
-    unseen); keypoints3d (135, 4) triangulated (NaN/conf 0 missing) or None; root_velocity (3,) m/s or None."""
+    unseen); keypoints3d (135, 4) triangulated (NaN/conf 0 missing) or None; root_velocity (3,) m/s or None;
+    keypoint_views (135,) the views supporting each triangulated keypoint (for the disagreement test) or None;
+    keypoint_evidence (135,) the triangulation's evidence codes, published when nothing is fitted, or None."""
 
     track_id: int
     keypoints2d: np.ndarray
     keypoints3d: np.ndarray | None = None
     root_velocity: np.ndarray | None = None
+    keypoint_views: np.ndarray | None = None
+    keypoint_evidence: np.ndarray | None = None
 
 
 @dataclass
 class PersonResult:
-    """One person's fit: status FITTED / PREDICTED / ROLLED_BACK; params SMPL-X-named (D,) arrays
-    (empty if never fitted); keypoints3d (135, 4); joints3d (55, 3) or None; local_rotations (55, 4)
-    xyzw or None (all finite); quality: reprojection_{body,hands,face}_px (NaN: part not observed or
-    not fitted), views_used, iterations, converged (0/1), solve_ms (this person's share)."""
+    """One person's fit: status FITTED / INCONSISTENT (fitted, but a body keypoint stays farther than
+    `disagreement_m` from a triangulation of >= `disagreement_views` views) / PREDICTED / ROLLED_BACK;
+    params SMPL-X-named (D,) arrays (empty if never fitted); keypoints3d (135, 4) with the confidence
+    its evidence gives (`streamcap.keypoints.evidence`: measured = mean detection confidence of its
+    >= 2 views, predicted = the track's last one x 0.5, model = 0); keypoint_evidence (135,) uint8;
+    joints3d (55, 3) or None; local_rotations (55, 4) xyzw or None (all finite); quality:
+    reprojection_{body,hands,face}_px (NaN: part not observed or not fitted), views_used,
+    iterations, converged (0/1), solve_ms (this person's share), disagreement_m (fitted only)."""
 
     track_id: int
     status: str
@@ -110,6 +129,7 @@ class PersonResult:
     joints3d: np.ndarray | None
     local_rotations: np.ndarray | None
     quality: dict[str, float]
+    keypoint_evidence: np.ndarray
 
 
 @dataclass
@@ -121,6 +141,39 @@ class _Track:
     time_s: float
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     pose_rate: np.ndarray | None = None  # (1, 55, 3) axis-angle change per second, smoothed
+    # per keypoint: when it was last measured (s) and its confidence then
+    measured_s: np.ndarray = field(default_factory=lambda: np.full(wb.NUM_KEYPOINTS, -np.inf))
+    measured_conf: np.ndarray = field(default_factory=lambda: np.zeros(wb.NUM_KEYPOINTS))
+
+
+@dataclass
+class _Entry:
+    """A person to solve this frame: observation, sanitised 2D (V, 135, 3), views used, its track
+    (None: new), init: the skeleton's pose when it is fitted from scratch (a birth or a restart),
+    None when it is warm-started from the track."""
+
+    person: PersonObservation
+    obs: np.ndarray
+    views: int
+    track: _Track | None
+    init: FitParams | None
+
+
+@dataclass
+class _Solved:
+    """One person's solve: ok (finite, within the rollback bounds), params (batch of 1), quality,
+    posed (keypoints (135, 3), joints (55, 3), local quaternions (55, 4)), capsules, iterations,
+    converged, disagreement (m, see FitterConfig.disagreement_m); refitted: from the skeleton anew."""
+
+    ok: bool
+    params: FitParams
+    quality: dict
+    posed: tuple
+    capsules: Capsules
+    iterations: int
+    converged: bool
+    disagreement: float
+    refitted: bool = False
 
 
 class MultiPersonFitter:
@@ -144,7 +197,8 @@ class MultiPersonFitter:
             st = self.kin.forward(zero, torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, self.num_coeffs, dtype=torch.float64))
         self.rest_keypoints = st.keypoints[0].numpy()
         self._keypoint_valid = self.kin.keypoint_valid.numpy()
-        self.rest_pelvis = st.joints[0, 0].numpy()
+        self.rest_joints = st.joints[0].numpy()
+        self.rest_pelvis = self.rest_joints[0]
         self._compile_kernels()
 
     def _compile_kernels(self) -> None:
@@ -170,6 +224,8 @@ class MultiPersonFitter:
     def fit_frame(self, people: list[PersonObservation], timestamp_ns: int) -> list[PersonResult]:
         c = self.config
         t_s = timestamp_ns * 1e-9
+        if c.independent_frames:
+            self.tracks = {}
         for tid in [k for k, tr in self.tracks.items() if t_s - tr.time_s > 30.0]:
             del self.tracks[tid]  # long gone: forget its state
         results: dict[int, PersonResult] = {}
@@ -188,44 +244,101 @@ class MultiPersonFitter:
                 if init is None:
                     results[p.track_id] = self._predicted(p, None, t_s, PREDICTED, views)
                     continue
-                births.append((p, obs, views, init))
+                births.append(_Entry(p, obs, views, None, init))
             else:
-                warm.append((p, obs, views, tr))
+                warm.append(_Entry(p, obs, views, tr, None))
         if not births and not warm:
             return [results[p.track_id] for p in people]
 
         t0 = time.perf_counter()
-        # births: 3D alignment + annealing stages (no other person involved yet)
-        start_params, pred_params, iters = [], [], []
+        if warm and c.solver != "paper":
+            self._restart_far_predictions(warm, t_s)
+        entries = births + warm
+        solved = self._solve(entries, t_s)
+        if c.solver != "paper":
+            # a warm start that diverged or settled away from a joint triangulated from >= 3 views (a
+            # fast move, a wrong local minimum, snapshot data fed as video) is fitted again from the skeleton
+            again = [e for e, sv in zip(entries, solved)
+                     if e.init is None and (not sv.ok or sv.disagreement > c.disagreement_m)]
+            again = [_Entry(e.person, e.obs, e.views, e.track, init) for e in again
+                     if (init := self._init_from_3d(e.person.keypoints3d)) is not None]
+            if again:
+                index = {id(e.person): i for i, e in enumerate(entries)}
+                for e, sv in zip(again, self._solve(again, t_s)):
+                    i = index[id(e.person)]
+                    if sv.ok and (not solved[i].ok or sv.disagreement < solved[i].disagreement):
+                        sv.refitted = True
+                        solved[i] = sv
+        share = (time.perf_counter() - t0) * 1000.0 / len(entries)
+
+        for e, sv in zip(entries, solved):
+            p = e.person
+            if not sv.ok:
+                res = self._predicted(p, e.track, t_s, ROLLED_BACK, e.views)
+                res.quality["solve_ms"] = share
+                results[p.track_id] = res
+                continue
+            evidence, confidence = _fit_evidence(e.obs, self._keypoint_valid, c.min_confidence)
+            if e.track is not None:  # what the track measured lately and this frame misses is carried by it
+                recent = (evidence == ev.MODEL) & (t_s - e.track.measured_s <= c.predicted_keypoint_s + 1e-9)
+                evidence[recent] = ev.PREDICTED
+                confidence[recent] = e.track.measured_conf[recent] * _PREDICTED_CONFIDENCE
+            restarted = sv.refitted or e.init is not None
+            self._update_track(p.track_id, None if restarted else e.track, sv.params, t_s, sv.capsules, evidence, confidence)
+            sv.quality.update(views_used=float(e.views), iterations=float(sv.iterations), converged=float(sv.converged),
+                              solve_ms=share, disagreement_m=sv.disagreement)
+            status = INCONSISTENT if sv.disagreement > c.disagreement_m else FITTED
+            results[p.track_id] = self._result(p.track_id, status, sv.params, sv.quality, sv.posed, evidence, confidence)
+        return [results[p.track_id] for p in people]
+
+    def _restart_far_predictions(self, warm: list[_Entry], t_s: float) -> None:
+        """Warm entries whose prediction is far from this frame's skeleton (median distance over its
+        body keypoints triangulated from >= 2 views beyond `restart_distance_m`: a motion no warm
+        start follows, or frames that are not a video) get the skeleton's pose as start instead."""
+        c = self.config
+        pred = _cat([self._predict(e.track, e.person.root_velocity, t_s) for e in warm])
+        with torch.inference_mode():
+            kp = as_array(self.kin.forward(pred.pose, pred.transl, pred.coeffs).keypoints)
+        for e, k in zip(warm, kp):
+            tri = e.person.keypoints3d
+            if tri is None:
+                continue
+            ok = (tri[:25, 3] > 0) & np.isfinite(tri[:25, :3]).all(1)
+            if ok.sum() >= 4 and np.median(np.linalg.norm(k[:25][ok] - tri[:25][ok, :3], axis=1)) > c.restart_distance_m:
+                e.init = self._init_from_3d(tri)
+
+    def _solve(self, entries: list["_Entry"], t_s: float) -> list["_Solved"]:
+        """One batch: births (entries without a track) through the 3D alignment and the annealing
+        stages, then every entry's joint solve (collision between them) -> a _Solved per entry."""
+        c = self.config
+        births = [e for e in entries if e.init is not None]
+        start: dict[int, FitParams] = {}
+        iters: dict[int, int] = {}
         if births:
-            bp = _cat([b[3] for b in births])
-            target = torch.as_tensor(np.stack([_sanitize3d(b[0].keypoints3d) for b in births]))
+            bp = _cat([e.init for e in births])
+            target = torch.as_tensor(np.stack([_sanitize3d(e.person.keypoints3d) for e in births]))
             prob3 = self._problem(target3d=target, keypoint_weight=part_weights(1.0, 1.0, 1.0))
             bp, _ = solve_lm(prob3, bp, iterations=c.init3d_iterations, damping=1e-2)
             n_it = 0
             if c.solver != "paper":  # paper mode: its L-BFGS stages below do the 2D fit of every person
-                obs_b = torch.as_tensor(np.stack([b[1] for b in births]))
+                obs_b = torch.as_tensor(np.stack([e.obs for e in births]))
                 bp, n_it = self._stages(obs_b, bp, betas_ref=None, capsules=None)
-            for i in range(len(births)):
-                start_params.append(bp.index(slice(i, i + 1)))
-                iters.append(n_it)
-                pred_params.append(None)
-        for p, obs, views, tr in warm:
-            pred = self._predict(tr, p.root_velocity, t_s)
-            start_params.append(pred)
-            pred_params.append(pred)
-            iters.append(0)
-        entries = births + warm
-        x0 = _cat(start_params)
-        obs_all = torch.as_tensor(np.stack([e[1] for e in entries]))
-        capsules = [self._capsules_for(e) for e in entries]
+            for i, e in enumerate(births):
+                start[id(e)] = bp.index(slice(i, i + 1))
+                iters[id(e)] = n_it
+        predicted = {id(e): self._predict(e.track, e.person.root_velocity, t_s) for e in entries if e.init is None}
+        start.update(predicted)
+        x0 = _cat([start[id(e)] for e in entries])
+        obs_all = torch.as_tensor(np.stack([e.obs for e in entries]))
+        capsules = [e.track.capsules if e.init is None else
+                    build_capsules(self.model.data, start[id(e)].coeffs[0, :self.num_betas].numpy()) for e in entries]
         refs, free, mu = [], [], []
-        for e, sp in zip(entries, start_params):
-            tr = e[3] if isinstance(e[3], _Track) else None
+        for e in entries:
+            tr = e.track if e.init is None else None
             # paper mode: a new track has no previous frame, so no temporal shape term
             mu.append(0.0 if tr is None and c.solver == "paper" else c.shape_mu)
             if tr is None:
-                refs.append(sp.coeffs[0, :self.num_betas])
+                refs.append(start[id(e)].coeffs[0, :self.num_betas])
                 free.append(True)
             elif c.solver == "paper":
                 refs.append(tr.params.coeffs[0, :self.num_betas])
@@ -237,7 +350,7 @@ class MultiPersonFitter:
         shape_free = torch.tensor(free)
         if c.solver == "paper":
             out, n_it = self._stages(obs_all, x0, betas_ref, capsules, paper=True, shape_mu=torch.tensor(mu))
-            conv = torch.ones(len(entries), dtype=torch.bool)
+            conv = [True] * len(entries)
             it_all = [n_it] * len(entries)
             with torch.no_grad():
                 st = self.kin.forward(out.pose, out.transl, out.coeffs)
@@ -248,38 +361,28 @@ class MultiPersonFitter:
             prob = self._problem(observed=obs_all, keypoint_weight=part_weights(*gam), betas_ref=betas_ref,
                                  capsules=capsules, collision_weight=c.collision_weight, shape_free=shape_free,
                                  pose_ref=pose_ref, transl_ref=x0.transl.clone() if pose_ref is not None else None)
-            view_scale = torch.tensor([max(1.0, e[2] / c.smooth_views) for e in entries], dtype=torch.float64)
+            view_scale = torch.tensor([max(1.0, e.views / c.smooth_views) for e in entries], dtype=torch.float64)
             prob.smooth_pose, prob.smooth_transl = c.smooth_pose * view_scale, c.smooth_transl * view_scale
             out, info = solve_lm(prob, x0, iterations=c.iterations)
-            conv = info.converged
-            it_all = [i + int(n) for i, n in zip(iters, info.iterations.tolist())]
+            conv = info.converged.tolist()
+            it_all = [iters.get(id(e), 0) + int(n) for e, n in zip(entries, info.iterations.tolist())]
             posed = info.posed
-        solve_ms = (time.perf_counter() - t0) * 1000.0
 
         keypoints, joints, _ = posed
         keypoints_np, joints_np = as_array(keypoints), joints.numpy()
         quats = _local_quaternions(out.pose).numpy()
         finite_all = (torch.isfinite(out.vector()).all(1).numpy() & np.isfinite(keypoints_np).all((1, 2)))
         qualities = self._reprojection(keypoints_np, obs_all.numpy())
+        solved = []
         for b, e in enumerate(entries):
-            p, obs, views = e[0], e[1], e[2]
-            tr = e[3] if isinstance(e[3], _Track) else None
             params_b = out.index(slice(b, b + 1))
             quality = qualities[b]
-            finite = bool(finite_all[b])
-            jump = 0.0 if pred_params[b] is None else float((params_b.transl - pred_params[b].transl).norm())
-            bad = (not finite) or not (quality["reprojection_body_px"] <= c.rollback_px) or jump > c.rollback_jump_m
-            if bad:
-                res = self._predicted(p, tr, t_s, ROLLED_BACK, views)
-                res.quality["solve_ms"] = solve_ms / len(entries)
-                results[p.track_id] = res
-                continue
-            self._update_track(p.track_id, tr, params_b, t_s, capsules[b])
-            quality.update(views_used=float(views), iterations=float(it_all[b]), converged=float(bool(conv[b])),
-                           solve_ms=solve_ms / len(entries))
-            results[p.track_id] = self._result(p.track_id, FITTED, params_b, quality,
-                                               (keypoints_np[b], joints_np[b], quats[b]))
-        return [results[p.track_id] for p in people]
+            pred = predicted.get(id(e))
+            jump = 0.0 if pred is None else float((params_b.transl - pred.transl).norm())
+            ok = bool(finite_all[b]) and quality["reprojection_body_px"] <= c.rollback_px and jump <= c.rollback_jump_m
+            solved.append(_Solved(ok, params_b, quality, (keypoints_np[b], joints_np[b], quats[b]), capsules[b], it_all[b],
+                                  bool(conv[b]), _disagreement(keypoints_np[b], e.person, c.disagreement_views) if ok else 0.0))
+        return solved
 
     # ------------------------------------------------------------------ pieces
     def _problem(self, observed=None, target3d=None, keypoint_weight=None, betas_ref=None, capsules=None,
@@ -326,23 +429,21 @@ class MultiPersonFitter:
         return int((conf.sum(1) >= self.config.min_view_keypoints).sum())
 
     def _init_from_3d(self, kp3d: np.ndarray | None) -> FitParams | None:
-        """Root orientation and translation from the triangulated torso (Kabsch), rest pose, mean shape."""
+        """The pose of the triangulated skeleton in closed form (`pose_from_skeleton`: pelvis, spine
+        twist, limbs by their planes, head, hands and feet when measured), mean shape; None when
+        the skeleton has too little torso."""
         if kp3d is None:
             return None
         kp = _sanitize3d(kp3d)
-        body = np.flatnonzero(kp[:25, 3] > 0)
-        torso = np.intersect1d(_TORSO, body)
-        if len(torso) < 3 or len(body) < 6:
+        if int((kp[:25, 3] > 0).sum()) < 6:
             return None
-        src = self.rest_keypoints[torso]
-        dst = kp[torso, :3]
-        R, t = _kabsch(src, dst)
-        # the model rotates about its pelvis: X = R (x - j0) + j0 + transl
-        transl = t + R @ self.rest_pelvis - self.rest_pelvis
-        pose = np.zeros((1, NUM_JOINTS, 3))
-        pose[0, 0] = matrix_to_axis_angle(torch.as_tensor(R)).numpy()
+        posed = pose_from_skeleton(self.rest_joints, self.rest_keypoints, kp)
+        if posed is None:
+            return None
+        pose, pelvis = posed
+        transl = pelvis - self.rest_pelvis  # the model rotates about its pelvis: X = R (x - j0) + j0 + transl
         d = torch.float64
-        return FitParams(torch.as_tensor(pose, dtype=d), torch.as_tensor(transl[None], dtype=d),
+        return FitParams(torch.as_tensor(pose[None], dtype=d), torch.as_tensor(transl[None], dtype=d),
                          torch.zeros(1, self.num_coeffs, dtype=d))
 
     def _predict(self, tr: _Track, root_velocity: np.ndarray | None, t_s: float) -> FitParams:
@@ -362,57 +463,71 @@ class MultiPersonFitter:
             coeffs[0, :self.num_betas] = tr.consensus
         return FitParams(torch.from_numpy(pose), torch.from_numpy(transl), torch.from_numpy(coeffs))
 
-    def _capsules_for(self, entry) -> Capsules:
-        tr = entry[3] if isinstance(entry[3], _Track) else None
-        if tr is not None:
-            return tr.capsules
-        return build_capsules(self.model.data, entry[3].coeffs[0, :self.num_betas].numpy())
-
-    def _update_track(self, track_id: int, tr: _Track | None, params: FitParams, t_s: float, capsules: Capsules) -> None:
+    def _update_track(self, track_id: int, tr: _Track | None, params: FitParams, t_s: float, capsules: Capsules,
+                      evidence: np.ndarray, confidence: np.ndarray) -> None:
+        """Store a good fit: a new track (tr None; also a track fitted from its skeleton anew, whose
+        motion state and shape restart: its warm start failed, so what it had learnt is suspect) or
+        the track's update (velocity, pose rate, consensus shape)."""
         betas = params.coeffs[0, :self.num_betas].numpy().copy()
+        old = self.tracks.get(track_id)
         if tr is None:
-            self.tracks[track_id] = _Track(params.clone(), betas, 1, capsules, t_s)
-            return
-        dt = t_s - tr.time_s
-        if dt > 0:
-            v = (params.transl[0].numpy() - tr.params.transl[0].numpy()) / dt
-            tr.velocity = 0.5 * tr.velocity + 0.5 * v
-            # per-joint pose rate; a jump over _MAX_POSE_STEP (an axis-angle wrap near pi, a
-            # re-fit) carries no rate
-            step = params.pose.numpy() - tr.params.pose.numpy()
-            step[~(np.abs(step) < _MAX_POSE_STEP)] = 0.0
-            rate = step / dt
-            tr.pose_rate = rate if tr.pose_rate is None else 0.5 * tr.pose_rate + 0.5 * rate
-        if tr.shape_count < self.config.shape_frames:
-            tr.shape_count += 1
-            tr.consensus = tr.consensus + (betas - tr.consensus) / tr.shape_count
-            if tr.shape_count == self.config.shape_frames:  # the shape is final: proxies to match it
-                tr.capsules = build_capsules(self.model.data, tr.consensus)
-        tr.params = params.clone()
-        tr.time_s = t_s
+            tr = self.tracks[track_id] = _Track(params.clone(), betas, 1, capsules, t_s)
+            if old is not None:
+                tr.measured_s, tr.measured_conf = old.measured_s, old.measured_conf
+        else:
+            dt = t_s - tr.time_s
+            if dt > 0:
+                v = (params.transl[0].numpy() - tr.params.transl[0].numpy()) / dt
+                tr.velocity = 0.5 * tr.velocity + 0.5 * v
+                # per-joint pose rate; a jump over _MAX_POSE_STEP (an axis-angle wrap near pi, a
+                # re-fit) carries no rate
+                step = params.pose.numpy() - tr.params.pose.numpy()
+                step[~(np.abs(step) < _MAX_POSE_STEP)] = 0.0
+                rate = step / dt
+                tr.pose_rate = rate if tr.pose_rate is None else 0.5 * tr.pose_rate + 0.5 * rate
+            if tr.shape_count < self.config.shape_frames:
+                tr.shape_count += 1
+                tr.consensus = tr.consensus + (betas - tr.consensus) / tr.shape_count
+                if tr.shape_count == self.config.shape_frames:  # the shape is final: proxies to match it
+                    tr.capsules = build_capsules(self.model.data, tr.consensus)
+            tr.params = params.clone()
+            tr.time_s = t_s
+        measured = evidence == ev.MEASURED
+        tr.measured_s[measured] = t_s
+        tr.measured_conf[measured] = confidence[measured]
 
     def _predicted(self, p: PersonObservation, tr: _Track | None, t_s: float, status: str, views: int) -> PersonResult:
+        """A person not fitted this frame: the track's prediction (its keypoints PREDICTED where the
+        track measured them, else MODEL), or without a track the triangulation as it came."""
         quality = {"views_used": float(views), "iterations": 0.0, "converged": 0.0, "solve_ms": 0.0,
                    "reprojection_body_px": float("nan"), "reprojection_hands_px": float("nan"),
                    "reprojection_face_px": float("nan")}
         if tr is None:
-            kp = np.zeros((135, 4))
+            kp = np.zeros((wb.NUM_KEYPOINTS, 4))
+            evidence = np.zeros(wb.NUM_KEYPOINTS, dtype=np.uint8)
             if p.keypoints3d is not None:
                 kp = _sanitize3d(p.keypoints3d)
-            return PersonResult(p.track_id, status, {}, kp, None, None, quality)
+                evidence = (np.asarray(p.keypoint_evidence, dtype=np.uint8).copy() if p.keypoint_evidence is not None
+                            else np.where(kp[:, 3] > 0, ev.MEASURED, ev.MISSING).astype(np.uint8))
+                kp[evidence == ev.MISSING, :3] = np.nan
+            return PersonResult(p.track_id, status, {}, kp, None, None, quality, evidence)
         pred = self._predict(tr, p.root_velocity, t_s)
-        return self._result(p.track_id, status, pred, quality)
+        known = np.isfinite(tr.measured_s) & self._keypoint_valid
+        evidence = np.where(known, ev.PREDICTED, np.where(self._keypoint_valid, ev.MODEL, ev.MISSING)).astype(np.uint8)
+        return self._result(p.track_id, status, pred, quality, None, evidence, np.where(known, tr.measured_conf * _PREDICTED_CONFIDENCE, 0.0))
 
     def _result(self, track_id: int, status: str, params: FitParams, quality: dict,
-                posed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> PersonResult:
-        """posed: (keypoints (135, 3), joints (55, 3), local quaternions (55, 4)) at params when already computed."""
+                posed: tuple[np.ndarray, np.ndarray, np.ndarray] | None, evidence: np.ndarray,
+                confidence: np.ndarray) -> PersonResult:
+        """posed: (keypoints (135, 3), joints (55, 3), local quaternions (55, 4)) at params when already
+        computed, else None; evidence (135,) codes and confidence (135,) of the keypoints."""
         if posed is None:
             with torch.no_grad():
                 st = self.kin.forward(params.pose, params.transl, params.coeffs)
                 posed = (st.keypoints[0].numpy(), st.joints[0].numpy(), _local_quaternions(params.pose)[0].numpy())
-        kv = self._keypoint_valid
-        kp = np.concatenate([posed[0], kv[:, None].astype(np.float64)], 1)
-        kp[~kv, :3] = 0.0
+        kp = np.concatenate([posed[0], confidence[:, None]], 1)
+        kp[evidence == ev.MISSING, :3] = np.nan
+        kp[evidence == ev.MISSING, 3] = 0.0
         # views into private float64 copies (disjoint slices: one array per name)
         pose = np.array(params.pose[0].numpy(), dtype=np.float64)
         coeffs = np.array(params.coeffs[0].numpy(), dtype=np.float64)
@@ -422,7 +537,31 @@ class MultiPersonFitter:
                  "betas": coeffs[:S], "expression": coeffs[S:], "transl": np.array(params.transl[0].numpy(), dtype=np.float64)}
         # reprojection of a part nobody observed is NaN (the wire schema's convention); all else finite
         quality = {k: float(v) if np.isfinite(v) or k.startswith("reprojection") else 0.0 for k, v in quality.items()}
-        return PersonResult(track_id, status, named, kp, np.array(posed[1]), np.array(posed[2]), quality)
+        return PersonResult(track_id, status, named, kp, np.array(posed[1]), np.array(posed[2]), quality, evidence)
+
+
+def _fit_evidence(obs: np.ndarray, keypoint_valid: np.ndarray, min_confidence: float) -> tuple[np.ndarray, np.ndarray]:
+    """obs (V, 135, 3) the detections a fit used -> (evidence (135,) uint8, confidence (135,)): MEASURED
+    with the mean confidence of its views where >= 2 views detected the keypoint, MODEL (confidence
+    0) where the model has the keypoint but fewer views saw it, MISSING where the model has none."""
+    seen = obs[..., 2] > min_confidence
+    n = seen.sum(0)
+    measured = (n >= 2) & keypoint_valid
+    confidence = np.where(measured, np.where(seen, obs[..., 2], 0.0).sum(0) / np.maximum(n, 1), 0.0)
+    evidence = np.where(measured, ev.MEASURED, np.where(keypoint_valid, ev.MODEL, ev.MISSING)).astype(np.uint8)
+    return evidence, confidence
+
+
+def _disagreement(keypoints: np.ndarray, person: PersonObservation, min_views: int) -> float:
+    """keypoints (135, 3) fitted -> the largest distance (m) of a BODY_25 keypoint from its triangulation
+    where >= min_views views support that; 0 when none does (or nothing says how many views)."""
+    if person.keypoints3d is None or person.keypoint_views is None:
+        return 0.0
+    tri = person.keypoints3d[:25]
+    strong = (np.asarray(person.keypoint_views[:25]) >= min_views) & (tri[:, 3] > 0) & np.isfinite(tri[:, :3]).all(1)
+    if not strong.any():
+        return 0.0
+    return float(np.linalg.norm(keypoints[:25][strong] - tri[strong, :3], axis=1).max())
 
 
 def _local_quaternions(pose: torch.Tensor) -> torch.Tensor:
@@ -447,15 +586,6 @@ def _sanitize3d(kp3d: np.ndarray) -> np.ndarray:
     bad = ~np.isfinite(kp).all(-1) | ~(kp[..., 3] > 0)
     kp[bad] = 0.0
     return kp
-
-
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) -> rotation R, translation t minimising |R src + t - dst|^2."""
-    cs, cd = src.mean(0), dst.mean(0)
-    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    R = vt.T @ np.diag([1, 1, d]) @ u.T
-    return R, cd - R @ cs
 
 
 def _cat(params: list[FitParams]) -> FitParams:

@@ -60,17 +60,26 @@ class EngineFitter:
                 dets = frame.views.get(cam, [])
                 if cam in names and 0 <= int(idx) < len(dets):
                     kp2[names.index(cam)] = dets[int(idx)].keypoints
+            inliers = getattr(p, "inlier_views", None)
+            views = None
+            if inliers is not None and np.shape(inliers) == kp2.shape[:2]:
+                # the fit uses the evidence the triangulation kept: a view it rejected for a joint
+                # (another person's limb, a left/right swap) is not the person's there
+                triangulated = inliers.any(0)
+                kp2[~inliers & triangulated[None]] = 0.0
+                views = inliers.sum(0)
             kp3 = getattr(p, "keypoints3d", None)
             vel = getattr(p, "root_velocity", None)
             obs.append(PersonObservation(int(p.track_id), kp2, None if kp3 is None else np.asarray(kp3, dtype=np.float64),
-                                         None if vel is None else np.asarray(vel, dtype=np.float64)))
+                                         None if vel is None else np.asarray(vel, dtype=np.float64), views,
+                                         getattr(p, "keypoint_evidence", None)))
         results = fitter.fit_frame(obs, frame.timestamp_ns)
         out = []
         for p, r in zip(people, results):
             out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=FitStatus(r.status),
                                  params=r.params, local_rotations=r.local_rotations, joints3d=r.joints3d,
                                  detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
-                                 quality=_wire_quality(r.quality)))
+                                 quality=_wire_quality(r.quality), keypoint_evidence=r.keypoint_evidence))
         return out
 
 
@@ -81,9 +90,10 @@ def _wire_quality(q: dict) -> dict:
             "iterations": int(q["iterations"]), "converged": bool(q["converged"])}
 
 
-def create_fitter(solver: str = "streaming", body_model: str = "default") -> EngineFitter:
+def create_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None) -> EngineFitter:
     """What streamcap.engine.stages.create_fitter calls: a fitter for `solver` ("streaming" | "paper")
-    and `body_model` ("default" | SMPL-X path). The model loads when the session sets the rig."""
+    and `body_model` ("default" | SMPL-X path); `config`: FitterConfig options (its solver is set to
+    `solver`), default FitterConfig(solver=solver). The model loads when the session sets the rig."""
     if solver not in ("streaming", "paper"):
         raise ValueError(f"fit.solver: expected 'streaming' or 'paper', got {solver!r}")
-    return EngineFitter(solver, body_model)
+    return EngineFitter(solver, body_model, config=config)

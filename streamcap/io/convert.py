@@ -18,6 +18,7 @@ import streamcap
 from streamcap.cameras.camera import Camera, Rig
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.io.schema import SCHEMA_VERSION, pb
+from streamcap.keypoints import evidence as kp_evidence
 from streamcap.keypoints.wholebody135 import NAMES as KEYPOINT_NAMES
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 
@@ -49,6 +50,7 @@ FIT_STATUS = {
     "predicted": pb.FIT_STATUS_PREDICTED,
     "rolled_back": pb.FIT_STATUS_ROLLED_BACK,
     "triangulated": pb.FIT_STATUS_TRIANGULATED,
+    "inconsistent": pb.FIT_STATUS_INCONSISTENT,
 }
 TRACK_STATE = {
     "tentative": pb.TRACK_STATE_TENTATIVE,
@@ -276,6 +278,48 @@ def skeleton_arrays(msg: pb.SkeletonDefinition, where: str = "") -> dict[str, An
 
 
 # ---------------------------------------------------------------------------------------------
+# Keypoint evidence (streamcap.keypoints.evidence; docs/CONVENTIONS.md "Keypoint evidence and confidence")
+
+
+def evidence_array(value: Any, field: str = "keypoint_evidence", where: str = "") -> np.ndarray | None:
+    """None -> None; 135 evidence codes (array-like or bytes) -> (135,) uint8; ValueError naming
+    `field` on a wrong length or a code other than MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3."""
+    if value is None:
+        return None
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        a = np.frombuffer(bytes(value), dtype=np.uint8)
+    else:
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "biu" or (raw.size and (raw.min() < 0 or raw.max() > 255)):
+            raise ValueError(f"{_prefix(where)}{field}: expected integer evidence codes 0..3, got {raw.dtype} values")
+        a = raw.astype(np.uint8).ravel()
+    if a.size != NUM_KEYPOINTS:
+        raise ValueError(f"{_prefix(where)}{field}: expected {NUM_KEYPOINTS} evidence codes (one per keypoint), got {a.size}")
+    bad = np.flatnonzero(a > kp_evidence.MEASURED)
+    if bad.size:
+        raise ValueError(f"{_prefix(where)}{field}[{bad[0]}]: expected an evidence code 0..3 "
+                         f"({', '.join(kp_evidence.NAMES)}), got {a[bad[0]]}")
+    return a.copy()
+
+
+def keypoints_with_evidence(keypoints3d: Any, evidence: Any, where: str = "") -> tuple[np.ndarray, np.ndarray | None]:
+    """(135, 4) keypoints + evidence (or None) -> (keypoints float64 copy, (135,) uint8 or None),
+    made to agree the way every output writes them: a keypoint without a finite position is
+    MISSING (xyz NaN); MISSING and MODEL keypoints have confidence 0; a non-finite confidence is 0.
+    Evidence None (the producer does not say): the keypoints are returned as they are."""
+    kp = np.array(keypoints3d, dtype=np.float64)
+    if kp.shape != (NUM_KEYPOINTS, 4):
+        raise ValueError(f"{_prefix(where)}keypoints3d: expected shape ({NUM_KEYPOINTS}, 4), got {kp.shape}")
+    ev = evidence_array(evidence, "keypoint_evidence", where)
+    if ev is None:
+        return kp, None
+    ev[~np.isfinite(kp[:, :3]).all(axis=1)] = kp_evidence.MISSING
+    kp[ev == kp_evidence.MISSING, :3] = np.nan
+    kp[(ev <= kp_evidence.MODEL) | ~np.isfinite(kp[:, 3]), 3] = 0.0
+    return kp, ev
+
+
+# ---------------------------------------------------------------------------------------------
 # Body frames
 
 
@@ -289,14 +333,17 @@ def body_frame_to_proto(
     latency_ns: Mapping[str, int] | None = None,
     skeleton_revision: int = 0,
     track_state: str | int | None = None,
+    keypoint_evidence: Any = None,
     **arrays: Any,
 ) -> pb.BodyFrame:
     """Keyword arrays (names of BODY_FRAME_ARRAYS; numpy, CPU torch or lists; any shape with the
     right number of values, e.g. body_pose (63,) or (21, 3)) -> BodyFrame. Omitted arrays stay empty.
 
     quality: a FitQuality or a dict of its fields (`status` may be "fitted", "predicted",
-    "rolled_back", "triangulated"); latency_ns: {stage: duration_ns} in pipeline order;
-    track_state: "tentative" | "confirmed" | "lost" or the enum value.
+    "rolled_back", "triangulated", "inconsistent"); latency_ns: {stage: duration_ns} in pipeline
+    order; track_state: "tentative" | "confirmed" | "lost" or the enum value; keypoint_evidence:
+    (135,) codes of streamcap.keypoints.evidence (None: left empty, "unknown"). Values are written
+    as given (`keypoints_with_evidence` makes keypoints and evidence agree; the engine's sinks call it).
     """
     unknown = set(arrays) - set(BODY_FRAME_ARRAYS)
     if unknown:
@@ -323,6 +370,9 @@ def body_frame_to_proto(
         msg.latency.extend(pb.StageLatency(stage=s, duration_ns=int(d)) for s, d in latency_ns.items())
     if track_state is not None:
         msg.track_state = _enum(TRACK_STATE, track_state, "BodyFrame.track_state") if isinstance(track_state, str) else track_state
+    ev = evidence_array(keypoint_evidence, "BodyFrame.keypoint_evidence")
+    if ev is not None:
+        msg.keypoint_evidence = ev.tobytes()
     return msg
 
 
@@ -336,8 +386,9 @@ def _enum(table: Mapping[str, int], name: str, field: str) -> int:
 def body_frame_arrays(msg: pb.BodyFrame, where: str = "") -> dict[str, Any]:
     """BodyFrame -> dict of the present array fields as float32 arrays shaped as BODY_FRAME_ARRAYS
     (keypoints3d (135, 4), local_rotations (55, 4), body_pose (63,), ...), plus track_id,
-    frame_index, timestamp_ns, session_id, skeleton_revision, status (lower-case name) and
-    latency_ns ({stage: ns}). Empty (absent) array fields are left out."""
+    frame_index, timestamp_ns, session_id, skeleton_revision, status (lower-case name),
+    latency_ns ({stage: ns}); keypoint_evidence (135,) uint8 codes when the frame carries them.
+    Empty (absent) array fields and an empty keypoint_evidence are left out."""
     here = f"{_prefix(where)}BodyFrame track {msg.track_id} frame {msg.frame_index}"
     out: dict[str, Any] = {
         "session_id": msg.session_id,
@@ -352,7 +403,44 @@ def body_frame_arrays(msg: pb.BodyFrame, where: str = "") -> dict[str, Any]:
         values = getattr(msg, name)
         if len(values):
             out[name] = _array(values, shape, name, here)
+    if msg.keypoint_evidence:
+        out["keypoint_evidence"] = evidence_array(msg.keypoint_evidence, "keypoint_evidence", here)
     return out
+
+
+def person_fit_from_body_frame(msg: pb.BodyFrame, where: str = ""):
+    """BodyFrame -> streamcap.engine.stages.PersonFit (replay, tests): keypoints3d (135, 4) float64
+    with NaN xyz where the keypoint is missing (evidence MISSING; without evidence, confidence
+    <= 0, the pre-evidence convention), status, SMPL-X params, local_rotations, joints3d (only the
+    root, from root_translation; (55, 3) with NaN elsewhere), quality fields and keypoint_evidence.
+    detections and rest_joints are not carried by a BodyFrame and stay empty."""
+    from streamcap.engine.stages import FitStatus, PersonFit  # imported here: a client never loads the engine
+
+    a = body_frame_arrays(msg, where)
+    here = f"{_prefix(where)}BodyFrame track {msg.track_id} frame {msg.frame_index}"
+    kp = a.get("keypoints3d")
+    kp = np.full((NUM_KEYPOINTS, 4), np.nan) if kp is None else kp.astype(np.float64)
+    ev = a.get("keypoint_evidence")
+    if ev is None:
+        kp[~(kp[:, 3] > 0), :3] = np.nan
+        kp[~(kp[:, 3] > 0), 3] = 0.0
+    else:
+        kp, ev = keypoints_with_evidence(kp, ev, here)
+    try:
+        status = FitStatus(a["status"])
+    except ValueError:
+        raise ValueError(f"{here}: quality.status: expected one of {[s.value for s in FitStatus]}, got {a['status']!r}") from None
+    joints3d = None
+    if "root_translation" in a:
+        joints3d = np.full((NUM_JOINTS, 3), np.nan)
+        joints3d[0] = a["root_translation"]
+    q = msg.quality
+    quality = {"reprojection_body_px": q.reprojection_body_px, "reprojection_hands_px": q.reprojection_hands_px,
+               "reprojection_face_px": q.reprojection_face_px, "views_used": q.views_used,
+               "iterations": q.iterations, "converged": q.converged}
+    params = {k: a[k] for k in BODY_FRAME_ARRAYS if k in a and k not in ("keypoints3d", "local_rotations", "root_translation")}
+    return PersonFit(track_id=msg.track_id, keypoints3d=kp, status=status, params=params,
+                     local_rotations=a.get("local_rotations"), joints3d=joints3d, quality=quality, keypoint_evidence=ev)
 
 
 # ---------------------------------------------------------------------------------------------

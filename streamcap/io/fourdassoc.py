@@ -279,14 +279,20 @@ class FourDAssocFrames(Sequence[MultiViewFrame]):
             yield self[i]
 
 
-def load_fourdassoc_dataset(root: str | Path, fps: float = 25.0, **assembly) -> tuple[Rig, FourDAssocFrames]:
+def load_fourdassoc_dataset(root: str | Path, fps: float = 25.0, cameras: Sequence[str] | None = None,
+                            **assembly) -> tuple[Rig, FourDAssocFrames]:
     """A 4DA dataset folder (calibration.json, detection/<camera>.txt) -> (Rig, FourDAssocFrames).
 
     fps sets timestamps (frame i at i / fps s); 4DA does not state the Shelf rate, 25 is assumed.
+    cameras: only these calibration cameras (rig and frames; the other detection files are not
+    read); the rig keeps the calibration order; an unknown name raises ValueError listing the cameras.
     assembly: keyword arguments of assemble_people. Every view must have the same frame count.
     """
+    from streamcap.io.sources import select_cameras
+
     root = Path(root)
-    rig = load_calibration(root / "calibration.json", format="fourdassoc")
+    rig = select_cameras(load_calibration(root / "calibration.json", format="fourdassoc"), cameras,
+                         f"4da:{root}: source.cameras")
     detections = {}
     for cam in rig.cameras:
         path = root / "detection" / f"{cam.name}.txt"

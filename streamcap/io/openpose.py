@@ -78,11 +78,14 @@ def _normalise_name(name: str) -> str:
 
 
 def match_camera_folders(folders: Sequence[str], camera_names: Sequence[str]) -> dict[str, str]:
-    """Map calibration camera names to folder names: by normalised name, else sorted order (warning).
+    """Map calibration camera names to folder names by normalised name (`_normalise_name`).
 
-    A count mismatch raises ValueError listing both sides.
+    Equal counts: when the names do not all match one-to-one, folders are paired in sorted order
+    (with a warning). More folders than cameras (a camera subset, or a tree with extra cameras):
+    every camera must match exactly one folder by name, else ValueError naming the unmatched
+    cameras. Fewer folders than cameras raises ValueError listing both sides.
     """
-    if len(folders) != len(camera_names):
+    if len(folders) < len(camera_names):
         raise ValueError(
             f"OpenPose folders and calibration cameras differ in number: folders {sorted(folders)} "
             f"vs cameras {list(camera_names)}"
@@ -93,6 +96,14 @@ def match_camera_folders(folders: Sequence[str], camera_names: Sequence[str]) ->
     matched = {c: by_key.get(_normalise_name(c), []) for c in camera_names}
     if all(len(v) == 1 for v in matched.values()) and len({v[0] for v in matched.values()}) == len(camera_names):
         return {c: v[0] for c, v in matched.items()}
+    if len(folders) > len(camera_names):
+        problems = [f"{c!r} matches no folder" if not v else f"{c!r} matches {sorted(v)}" for c, v in matched.items() if len(v) != 1]
+        shared = sorted({v[0] for v in matched.values() if len(v) == 1 and sum(w == v for w in matched.values()) > 1})
+        problems += [f"folder {f!r} matches several cameras" for f in shared]
+        raise ValueError(
+            f"OpenPose folders {sorted(folders)} outnumber the cameras {list(camera_names)}, so every camera must match "
+            f"one folder by name: {'; '.join(problems)}"
+        )
     pairs = dict(zip(camera_names, sorted(folders)))
     warnings.warn(f"OpenPose folders do not match camera names {list(camera_names)}; pairing by sorted order: {pairs}",
                   stacklevel=2)
@@ -221,8 +232,9 @@ def read_openpose_folder(
 
     root: folder whose subfolders holding *.json files are the cameras; rig_or_camera_names: a Rig
     or camera names (rig order); layout: "body25", "body25b", ... (pose_keypoints_2d layout).
-    Folder-level problems (no frame number in a file name, two files with one number, folder/camera
-    count mismatch) raise at once; problems inside a file reject only that view of that frame.
+    Folder-level problems (no frame number in a file name, two files with one number, fewer folders
+    than cameras, or more folders than cameras without a name match for each camera) raise at once;
+    problems inside a file reject only that view of that frame. Only the matched folders are read.
     """
     root = Path(root)
     names = list(getattr(rig_or_camera_names, "names", rig_or_camera_names))

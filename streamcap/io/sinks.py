@@ -8,6 +8,10 @@ and hands that `EncodedFrame` to every `EncodedSink`:
 - `ZenohSink`: body streams, stats, skeleton/session/history queryables, liveliness;
 - `JsonlSink`: 3D keypoints as JSON Lines (the association issue's format);
 - `NpzSink`: one .npz per track of SMPL-X parameters (and keypoints) over time.
+
+Every sink writes a person's keypoints and keypoint evidence made to agree the same way
+(`streamcap.io.convert.keypoints_with_evidence`: MODEL/MISSING keypoints confidence 0, no finite
+position = MISSING), so the recording, the stream, JSON Lines and npz say the same thing.
 """
 
 from __future__ import annotations
@@ -24,17 +28,21 @@ from streamcap.io.convert import (
     associations_to_proto,
     body_frame_to_proto,
     frame_to_proto,
+    keypoints_with_evidence,
     pipeline_stats_to_proto,
     skeleton_to_proto,
 )
 from streamcap.io.foxglove_scene import skeleton_scene_update
 from streamcap.io.schema import pb
+from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 
 # SMPL-X parameter names an npz per track carries (when the fitter produced them).
 SMPLX_PARAMS = (
     "global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose",
     "reye_pose", "betas", "expression", "transl",
 )
+# npz keypoint_evidence rows of frames whose producer gave no evidence (not a streamcap.keypoints.evidence code)
+NPZ_EVIDENCE_UNKNOWN = 255
 
 
 @dataclass
@@ -83,7 +91,8 @@ def _quality_fields(quality: dict) -> dict:
 def body_frame_message(person: PersonFit, result: FrameResult, session_id: str, latency_ns: dict[str, int],
                        skeleton_revision: int = 0) -> pb.BodyFrame:
     arrays = {name: person.params[name] for name in SMPLX_PARAMS if name in person.params}
-    arrays["keypoints3d"] = np.nan_to_num(person.keypoints3d, nan=0.0)
+    kp, evidence = keypoints_with_evidence(person.keypoints3d, person.keypoint_evidence, f"track {person.track_id}")
+    arrays["keypoints3d"] = np.nan_to_num(kp, nan=0.0)
     if person.local_rotations is not None:
         arrays["local_rotations"] = person.local_rotations
     if person.joints3d is not None:
@@ -99,6 +108,7 @@ def body_frame_message(person: PersonFit, result: FrameResult, session_id: str, 
         latency_ns=latency_ns,
         skeleton_revision=skeleton_revision,
         track_state="confirmed",
+        keypoint_evidence=evidence,
         **arrays,
     )
 
@@ -286,7 +296,8 @@ class JsonlSink:
 
     def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
         people = {p.track_id: p.keypoints3d for p in result.people}
-        self._file.write(self._to_json(result.frame.index, result.frame.timestamp_ns, people) + "\n")
+        evidence = {p.track_id: p.keypoint_evidence for p in result.people if p.keypoint_evidence is not None}
+        self._file.write(self._to_json(result.frame.index, result.frame.timestamp_ns, people, evidence) + "\n")
         self._file.flush()
 
     def write_stats(self, stats: pb.PipelineStats) -> None:
@@ -302,13 +313,16 @@ class _TrackSeries:
     timestamp_ns: list[int] = field(default_factory=list)
     status: list[str] = field(default_factory=list)
     keypoints3d: list[np.ndarray] = field(default_factory=list)
+    evidence: list[np.ndarray | None] = field(default_factory=list)
     params: dict[str, list[np.ndarray]] = field(default_factory=dict)
 
 
 class NpzSink:
     """One `track_<id>.npz` per track in `directory`, written at close: frame_index (T,),
-    timestamp_ns (T,), status (T,) str, keypoints3d (T, 135, 4) and each SMPL-X parameter present
-    (T, D) under its SMPL-X name (frames without it hold NaN)."""
+    timestamp_ns (T,), status (T,) str, keypoints3d (T, 135, 4), keypoint_evidence (T, 135) uint8
+    (streamcap.keypoints.evidence codes; only when some frame of the track had evidence; frames
+    without it hold NPZ_EVIDENCE_UNKNOWN = 255) and each SMPL-X parameter present (T, D) under its
+    SMPL-X name (frames without it hold NaN)."""
 
     def __init__(self, directory: str | Path) -> None:
         self.directory = Path(directory)
@@ -321,7 +335,9 @@ class NpzSink:
             s.frame_index.append(result.frame.index)
             s.timestamp_ns.append(result.frame.timestamp_ns)
             s.status.append(p.status.value)
-            s.keypoints3d.append(np.asarray(p.keypoints3d, dtype=np.float32))
+            kp, evidence = keypoints_with_evidence(p.keypoints3d, p.keypoint_evidence, f"track {p.track_id}")
+            s.keypoints3d.append(kp.astype(np.float32))
+            s.evidence.append(evidence)
             n = len(s.frame_index)
             for name in SMPLX_PARAMS:
                 if name in p.params:
@@ -341,6 +357,9 @@ class NpzSink:
                 "status": np.asarray(s.status),
                 "keypoints3d": np.stack(s.keypoints3d),
             }
+            if any(e is not None for e in s.evidence):
+                arrays["keypoint_evidence"] = np.stack([e if e is not None else np.full(NUM_KEYPOINTS, NPZ_EVIDENCE_UNKNOWN, np.uint8)
+                                                        for e in s.evidence])
             for name, values in s.params.items():
                 dim = next(v.size for v in values if v is not None)
                 arrays[name] = np.stack([v if v is not None else np.full(dim, np.nan, np.float32) for v in values])

@@ -9,12 +9,18 @@ folders, MCAP recordings, the synthetic studio); reading runs in a worker thread
 loop stays free. An MCAP source can be paced (recorded pace × speed), stepped (wait for a
 step request before each frame) and started at a time offset. The live Zenoh source lives in
 `streamcap.io.zenoh_transport.ZenohCameraSource`.
+
+Every source takes `cameras` (source.cameras, CLI --cameras A,B): only those cameras of its rig are
+used (`select_cameras`: the rig keeps its calibration order; an unknown name is a SourceError
+listing the rig's cameras). OpenPose folders and 4DA detection files of other cameras are not
+read; recorded and studio frames lose the other views.
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Awaitable, Callable, Iterable, Iterator
+import dataclasses
+from collections.abc import Awaitable, Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -30,6 +36,35 @@ SOURCE_KINDS = ("openpose", "4da", "mcap", "studio", "zenoh")
 
 class SourceError(ValueError):
     """A source cannot be opened: the message names the path or option and what was expected."""
+
+
+def select_cameras(rig: Rig, cameras: Iterable[str] | None, where: str = "source.cameras") -> Rig:
+    """The rig restricted to `cameras` (None or empty: the whole rig), in the rig's own (calibration)
+    order. SourceError names an unknown or repeated camera and lists the rig's cameras."""
+    if not cameras:
+        return rig
+    wanted = list(cameras)
+    unknown = [c for c in wanted if c not in rig.names]
+    if unknown:
+        raise SourceError(f"{where}: unknown camera{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+                          f"the calibration has {rig.names}")
+    repeated = sorted({c for c in wanted if wanted.count(c) > 1})
+    if repeated:
+        raise SourceError(f"{where}: camera(s) {repeated} named more than once")
+    return Rig(tuple(c for c in rig.cameras if c.name in wanted))
+
+
+def only_views(frames: Iterable[MultiViewFrame], names: Sequence[str]) -> Iterator[MultiViewFrame]:
+    """The frames with only the views (and images) of cameras `names`."""
+    keep = set(names)
+    for f in frames:
+        images = {c: im for c, im in f.images.items() if c in keep} if f.images else f.images
+        yield dataclasses.replace(f, views={c: v for c, v in f.views.items() if c in keep}, images=images)
+
+
+def _cameras_note(cameras, rig: Rig) -> str:
+    """Suffix of a source description when a camera subset is selected."""
+    return f" (cameras {','.join(rig.names)})" if cameras else ""
 
 
 class FrameSource:
@@ -137,33 +172,43 @@ class VideoFrames:
 
 
 def openpose_source(root: str | Path, calibration: str | Path, layout: str = "body25", fps: float = 30.0,
-                    videos: dict[str, str] | None = None) -> FrameSource:
-    """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder."""
+                    videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None) -> FrameSource:
+    """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder.
+
+    cameras: only these calibration cameras; the folder tree may then hold more camera folders
+    (each selected camera must match one folder by name); videos of other cameras are ignored."""
     from streamcap.cameras.calibration import load_calibration
     from streamcap.io.openpose import read_openpose_folder
 
     if not calibration:
         raise SourceError(f"openpose:{root}: a calibration is needed (--calibration FILE|DIR)")
-    rig = load_calibration(calibration)
+    rig = select_cameras(load_calibration(calibration), cameras, f"openpose:{root}: source.cameras")
+    if cameras and videos:
+        videos = {c: v for c, v in videos.items() if c in rig.names}
     seq = read_openpose_folder(root, rig, layout=layout, fps=fps)
-    return FrameSource(rig, seq, f"openpose:{root}", total=len(seq), videos=VideoFrames(videos) if videos else None)
+    return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig), total=len(seq),
+                       videos=VideoFrames(videos) if videos else None)
 
 
-def fourdassoc_source(root: str | Path, fps: float = 25.0) -> FrameSource:
-    """A folder laid out like shelf-4dassoc (calibration.json + detection/)."""
+def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str] | None = None) -> FrameSource:
+    """A folder laid out like shelf-4dassoc (calibration.json + detection/); cameras: only these views."""
     from streamcap.io.fourdassoc import load_fourdassoc_dataset
 
-    rig, frames = load_fourdassoc_dataset(root, fps=fps)
-    return FrameSource(rig, frames, f"4da:{root}", total=len(frames))
+    rig, frames = load_fourdassoc_dataset(root, fps=fps, cameras=cameras)
+    return FrameSource(rig, frames, f"4da:{root}" + _cameras_note(cameras, rig), total=len(frames))
 
 
 def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: int = 120, seed: int = 0,
-                  fps: float = 30.0, detector: str = "realistic") -> FrameSource:
-    """The synthetic studio (streamcap.studio.render_scene): a simulated take, no files needed."""
+                  fps: float = 30.0, detector: str = "realistic", cameras: Sequence[str] | None = None) -> FrameSource:
+    """The synthetic studio (streamcap.studio.render_scene): a simulated take, no files needed.
+    cameras: only these of its `views` cameras (cam00, cam01, ...)."""
     from streamcap.studio import render_scene
 
     capture = render_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed, detector=detector)
-    return FrameSource(capture.rig, capture.frames, f"studio:{scene}:{people}p{views}v:seed{seed}", total=len(capture.frames))
+    rig = select_cameras(capture.rig, cameras, f"studio:{scene}: source.cameras")
+    description = f"studio:{scene}:{people}p{views}v:seed{seed}" + _cameras_note(cameras, rig)
+    frames_ = list(only_views(capture.frames, rig.names)) if cameras else capture.frames
+    return FrameSource(rig, frames_, description, total=len(frames_))
 
 
 def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFrame]:
@@ -181,10 +226,10 @@ def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFr
 
 
 def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[[], Awaitable[bool]] | None = None,
-                start_s: float = 0.0) -> FrameSource:
+                start_s: float = 0.0, cameras: Sequence[str] | None = None) -> FrameSource:
     """The input frames of a streamcap recording. speed: None = as fast as possible, else the
     recorded pace times `speed`; step: awaited before each frame; start_s: seek to this many
-    seconds after the first input frame."""
+    seconds after the first input frame; cameras: only these cameras of the recorded rig."""
     from streamcap.io.convert import rig_from_proto
     from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
 
@@ -192,7 +237,7 @@ def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[
         raise SourceError(f"replay: recording not found: {path}")
     reader = RecordingReader(path)
     info = reader.session_info()
-    rig = rig_from_proto(info.rig, where=str(path))
+    rig = select_cameras(rig_from_proto(info.rig, where=str(path)), cameras, f"replay:{path}: source.cameras")
     summary = reader.summary()
     total = summary.message_counts.get(TOPIC_INPUT_FRAMES, 0)
     if total == 0:
@@ -201,6 +246,8 @@ def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[
     if start_s:
         first = next(reader.messages(TOPIC_INPUT_FRAMES)).log_time_ns
         start_ns = first + int(start_s * 1e9)
-    source = FrameSource(rig, recorded_frames(reader, start_ns), f"replay:{path}", total=total, pace=speed, step=step)
+    frames = recorded_frames(reader, start_ns)
+    source = FrameSource(rig, only_views(frames, rig.names) if cameras else frames, f"replay:{path}" + _cameras_note(cameras, rig), total=total,
+                         pace=speed, step=step)
     source.clock_start_ns = info.start_time_ns
     return source

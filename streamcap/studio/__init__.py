@@ -10,10 +10,11 @@ from streamcap.studio.capture import FrameTruth, PersonTruth, SyntheticCapture, 
 from streamcap.studio.dataset import write_dataset
 from streamcap.studio.detector import FALSE_POSITIVE_LABEL, DetectorModel
 from streamcap.studio.motion import PAIR_PRESETS, PRESETS
-from streamcap.studio.people import People, simulate_people
+from streamcap.studio.people import People, people_from_params, simulate_people
 from streamcap.studio.rig import make_rig
 
 write_openpose_dataset = write_dataset  # the name in the team map
 
 __all__ = ["FALSE_POSITIVE_LABEL", "PAIR_PRESETS", "PRESETS", "DetectorModel", "FrameTruth", "People", "PersonTruth",
-           "SyntheticCapture", "make_rig", "render_scene", "simulate_people", "write_dataset", "write_openpose_dataset"]
+           "SyntheticCapture", "make_rig", "people_from_params", "render_scene", "simulate_people", "write_dataset",
+           "write_openpose_dataset"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import os
 from dataclasses import dataclass
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from streamcap.body.model import BodyModel
 from streamcap.cameras.camera import Rig
 from streamcap.frames import MultiViewFrame
 from streamcap.studio.detector import DetectorModel, synthesize_detections, visibility
-from streamcap.studio.people import People, simulate_people
+from streamcap.studio.people import People, people_from_params, simulate_people
 from streamcap.studio.rig import make_rig
 from streamcap.studio.silhouette import render_silhouettes
 
@@ -101,14 +102,18 @@ def render_scene(preset: str = "walk", num_people: int = 2, num_views: int = 8, 
                  fps: float = 30.0, seed: int = 0, detector: DetectorModel | str = "realistic",
                  rig: Rig | None = None, model: BodyModel | str | os.PathLike = "default",
                  occlusion: bool = True, bboxes: bool = False, descriptor_dim: int = 0,
-                 images: bool = False, with_vertices: bool = False) -> SyntheticCapture:
+                 images: bool = False, with_vertices: bool = False,
+                 motion: Sequence[Mapping[str, np.ndarray]] | None = None) -> SyntheticCapture:
     """Simulate a take: people move per `preset` (streamcap.studio.PRESETS), a rig films them (rig
     given, else make_rig(num_views, seed=seed)) and a simulated detector reports shuffled 2D
     detections. detector: a DetectorModel, "realistic" (DetectorModel()) or "clean" (exact
     projections of visible points, nothing spurious). model: BodyModel, "default" or an SMPL-X
     file. bboxes / descriptor_dim / images: attach boxes, appearance descriptors (D floats), or
     per-view silhouette images (BGR, person colours; memory grows with frames x views).
-    Same arguments -> identical output."""
+    motion: instead of the preset's scripted motion, per person a dict of per-frame SMPL-X
+    parameters of `model` (see streamcap.studio.people.people_from_params: world z up, lowest
+    vertex put on the floor each frame); num_people and num_frames then come from it and `preset`
+    only names the take. Same arguments -> identical output."""
     if isinstance(detector, str):
         if detector not in ("realistic", "clean"):
             raise ValueError(f"render_scene: detector must be a DetectorModel, 'realistic' or 'clean', got {detector!r}")
@@ -118,8 +123,14 @@ def render_scene(preset: str = "walk", num_people: int = 2, num_views: int = 8, 
     body = _resolve_model(model)
     root = np.random.default_rng(seed)
     people_rng, det_rng, look_rng = root.spawn(3)
-    people = simulate_people(preset, num_people, num_frames, fps, people_rng, body,
-                             with_vertices=with_vertices)
+    if motion is not None:
+        people = people_from_params(body, motion, with_vertices=with_vertices)
+        num_people, num_frames = people.present.shape
+        if fps <= 0:
+            raise ValueError(f"render_scene: fps must be > 0, got {fps}")
+    else:
+        people = simulate_people(preset, num_people, num_frames, fps, people_rng, body,
+                                 with_vertices=with_vertices)
     colors = look_rng.integers(30, 226, (num_people, 2, 3)).astype(np.uint8)
     signatures = look_rng.standard_normal((num_people, descriptor_dim)) if descriptor_dim > 0 else None
 

@@ -2,11 +2,14 @@
 
 Feet are put on the floor (z = 0) frame by frame at the model's own toe and heel keypoints, before
 the arm reaches are solved, so that reach targets on another person's body are where that body is.
+`people_from_params` skins given per-frame SMPL-X parameters instead (e.g. retargeted mocap) and
+puts each frame's lowest vertex on the floor (so seated, kneeling and lying bodies rest on it).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -107,3 +110,57 @@ def simulate_people(preset: str, num_people: int, num_frames: int, fps: float, r
         vertices[..., 2] -= residual[..., None]
     return People(keypoints=keypoints, keypoint_valid=out.keypoint_valid.numpy().astype(bool), joints=joints,
                   present=np.stack([s.present for s in scripts]), params=params, vertices=vertices)
+
+
+SMPLX_PARAM_SIZES = {"global_orient": 3, "body_pose": 63, "jaw_pose": 3, "leye_pose": 3, "reye_pose": 3,
+                     "left_hand_pose": 45, "right_hand_pose": 45, "transl": 3}
+
+
+def people_from_params(model: BodyModel, motion: Sequence[Mapping[str, np.ndarray]], present: np.ndarray | None = None,
+                       floor: bool = True, with_vertices: bool = False) -> People:
+    """Skin given motion: one SMPL-X-named dict per person of per-frame arrays (F, D) in the
+    studio's world (z up, metres; global_orient maps the model frame to the world), betas (S,) or
+    (F, S), expression likewise; missing names are zeros, all people have the same F.
+    floor: shift each person's transl along z, frame by frame, so that the lowest mesh vertex
+    touches z = 0 (seated, kneeling, lying people rest on the floor; jumps are flattened).
+    present (P, F) bool: in the capture area (default: always)."""
+    if not motion:
+        raise ValueError("render_scene: motion must hold at least one person")
+    P = len(motion)
+    frames = {int(np.asarray(m["body_pose"] if "body_pose" in m else m["global_orient"]).shape[0]) for m in motion}
+    if len(frames) != 1 or min(frames) < 1:
+        raise ValueError(f"render_scene: every person's motion needs the same number (>= 1) of frames, got {sorted(frames)}")
+    F = frames.pop()
+    S, E = model.num_betas, model.num_expression
+    params = []
+    for m in motion:
+        unknown = set(m) - set(SMPLX_PARAM_SIZES) - {"betas", "expression"}
+        if unknown:
+            raise ValueError(f"render_scene: unknown motion parameters {sorted(unknown)}")
+        out = {}
+        for name, size in {**SMPLX_PARAM_SIZES, "betas": S, "expression": E}.items():
+            a = np.zeros(size) if name not in m else np.asarray(m[name], dtype=np.float64)
+            if a.ndim == 1:
+                a = np.broadcast_to(a, (F, a.size))
+            if a.shape[0] != F:
+                raise ValueError(f"render_scene: motion {name!r} has {a.shape[0]} frames, expected {F}")
+            if name in ("betas", "expression"):  # fewer coefficients than the model: zero-padded
+                a = np.concatenate([a[:, :size], np.zeros((F, max(0, size - a.shape[1])))], axis=1)
+            elif a.shape[1] != size:
+                raise ValueError(f"render_scene: motion {name!r} must be (F, {size}), got {a.shape}")
+            out[name] = np.ascontiguousarray(a, dtype=np.float32)
+        params.append(out)
+    res = _forward(model, params, keypoints_only=not (floor or with_vertices))
+    keypoints = res.keypoints.double().numpy().reshape(P, F, -1, 3)
+    joints = res.joints.double().numpy().reshape(P, F, -1, 3)
+    vertices = None if res.vertices is None else res.vertices.double().numpy().reshape(P, F, -1, 3)
+    if floor:
+        lowest = vertices[..., 2].min(axis=2)  # (P, F)
+        for p, param in enumerate(params):
+            param["transl"][:, 2] -= lowest[p].astype(np.float32)
+        keypoints[..., 2] -= lowest[..., None]
+        joints[..., 2] -= lowest[..., None]
+        vertices[..., 2] -= lowest[..., None]
+    present = np.ones((P, F), bool) if present is None else np.asarray(present, bool).reshape(P, F)
+    return People(keypoints=keypoints, keypoint_valid=res.keypoint_valid.numpy().astype(bool), joints=joints,
+                  present=present, params=params, vertices=vertices if with_vertices else None)

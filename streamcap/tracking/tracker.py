@@ -7,11 +7,15 @@ docs/TRACKING.md):
 - tentative: born from a cross-view group of >= `min_views` views whose triangulated skeleton has
   >= `min_valid_joints` body joints and lies inside the capture volume (its root projects into at
   least min(`capture_volume_views`, V) images). Deleted at its first miss.
-- confirmed: after `confirm_hits` consecutive observed frames.
+- confirmed: at birth when the group is seen in >= `confirm_views` views (a person is then output
+  from its first frame), else after `confirm_hits` consecutive observed frames.
 - lost: a confirmed track not observed this frame. For `coast_s` it keeps being predicted and
   offered to association; afterwards only re-identification (appearance, bone lengths, position
   reachable at `reid_max_speed`) against new groups can revive it, with its old id.
 - deleted: lost for longer than `delete_lost_s`.
+
+With `independent_frames` (snapshot data) nothing is kept between frames: every group is a new
+person, confirmed at once, ids count from 0 in each frame, no joint is filled from a track.
 
 "Observed" means owning detections in >= `min_views` views that triangulate to >= `min_valid_joints`
 body joints. A track owning a detection in one view only is not triangulated (that frame is a miss).
@@ -31,6 +35,7 @@ from streamcap.association.associator import Association, AssociationConfig, Ass
 from streamcap.cameras.camera import Rig
 from streamcap.cameras.triangulation import triangulate
 from streamcap.frames import Detection2D, MultiViewFrame
+from streamcap.keypoints.evidence import MEASURED, MISSING, PREDICTED
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 from streamcap.tracking.kalman import JointFilter, RootFilter
 
@@ -50,9 +55,15 @@ class TrackerConfig:
     outlier_px, outlier_ratio: a view whose joint reprojects further than max(outlier_px,
       outlier_ratio x the people's median box diagonal) is dropped for that joint (triangulate()),
       so the gate follows image resolution and distance (OpenPose joint noise scales with person size).
+    two_view_outlier_px, two_view_outlier_ratio: the same gate for a joint left with two views (no
+      view can be dropped from those; their epipolar mismatch is all there is to test).
+    max_limb_asymmetry: a limb joint (elbow, wrist, knee, ankle) of two views whose bone differs from
+      its mirror bone by more than this factor (either way) is dropped, when the mirror bone is as
+      well supported (a joint taken from another person, a left/right mix-up).
     min_valid_joints: triangulated body joints for a frame to count as an observation.
     min_view_inlier_fraction: a view keeping fewer of its joints as inliers is removed from the person.
     capture_volume_views: a new person must project into this many images (capped at V).
+    confirm_views: a new person seen in at least this many views is confirmed at birth.
     confirm_hits, coast_s, delete_lost_s: lifecycle (see module docstring).
     reid_base_distance, reid_max_speed: a lost track is re-identified only within
       base + speed * time lost (m) of its last root position.
@@ -63,6 +74,8 @@ class TrackerConfig:
       fill_missing_s keeps its Kalman prediction when it is missing this frame, with confidence
       scaled by fill_confidence (so consumers can tell; 0 disables).
     default_dt: frame interval used when timestamps do not advance.
+    independent_frames: snapshot data (frames unrelated in time): no state across frames, every
+      person is new in every frame and published at once, ids are per frame, nothing is filled.
     """
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -70,10 +83,14 @@ class TrackerConfig:
     min_confidence: float = 0.2
     outlier_px: float = 15.0
     outlier_ratio: float = 0.06
+    two_view_outlier_px: float = 8.0
+    two_view_outlier_ratio: float = 0.02
+    max_limb_asymmetry: float = 1.5
     min_valid_joints: int = 6
     min_view_inlier_fraction: float = 0.5
-    capture_volume_views: int = 3
-    confirm_hits: int = 3
+    capture_volume_views: int = 2
+    confirm_views: int = 3
+    confirm_hits: int = 2
     coast_s: float = 0.5
     delete_lost_s: float = 10.0
     reid_base_distance: float = 0.5
@@ -85,6 +102,7 @@ class TrackerConfig:
     fill_missing_s: float = 0.25
     fill_confidence: float = 0.5
     default_dt: float = 1.0 / 30.0
+    independent_frames: bool = False
 
 
 @dataclass
@@ -97,6 +115,10 @@ class TrackedPerson:
     Warm-start state: last_keypoints3d (135, 4) last observed skeleton; bone_lengths (len(SHAPE_BONES),)
     m, NaN unknown; appearance (D,) or None; root_position, root_velocity (3,) and root_covariance
     (6, 6) of the root Kalman filter; age_s since birth, lost_s since last observation.
+    keypoint_evidence (135,) uint8 (`streamcap.keypoints.evidence`): MEASURED where triangulated this
+    frame, PREDICTED where a missing joint was filled from the track, MISSING elsewhere.
+    inlier_views (V, 135) bool, rig order: the views whose detection of the keypoint the
+    triangulation kept (all False where it was not triangulated this frame).
     """
 
     track_id: int
@@ -113,6 +135,8 @@ class TrackedPerson:
     root_covariance: np.ndarray
     age_s: float
     lost_s: float
+    keypoint_evidence: np.ndarray | None = None
+    inlier_views: np.ndarray | None = None
 
     @property
     def observed(self) -> bool:
@@ -211,6 +235,8 @@ class _Track:
         self.predicted = keypoints3d.copy()
         self.joint_seen = np.where(keypoints3d[:, 3] > 0, t, -np.inf)
         self.last_root = root_position(keypoints3d[:, :3])
+        self.measured = np.isfinite(keypoints3d[:, 0]) & (keypoints3d[:, 3] > 0)  # this frame, not filled
+        self.inliers: np.ndarray | None = None  # (V, 135) views kept by this frame's triangulation
 
     def update_appearance(self, appearance: np.ndarray | None, config: TrackerConfig) -> None:
         if appearance is not None:
@@ -244,6 +270,7 @@ def _update_tracks(tracks: list[_Track], keypoints3d: list[np.ndarray], appearan
     joint and root filters, bone-length and appearance models, the missing-joint fill, lifecycle counters."""
     root = np.empty(3)
     for tr, points, desc in zip(tracks, keypoints3d, appearance):
+        tr.measured = np.isfinite(points[:, 0]) & (points[:, 3] > 0)  # before the fill below
         seen = tr.joints.update(points[:, :3], points[:, 3])
         if _absorb_observation(points, seen, tr.joints.valid, tr.predicted, tr.joint_seen, tr.bones, float(t), float(config.fill_missing_s),
                                float(config.fill_confidence), float(config.bone_momentum), root):
@@ -325,26 +352,32 @@ def _median_body_scale(kp: np.ndarray, min_confidence: float) -> float:
 
 
 @numba.njit(cache=True)
-def _people_from_points(kp, cols, points, confidence, inliers, reprojection, gate, min_confidence, result, fraction, n_valid):
+def _people_from_points(kp, cols, points, confidence, inliers, reprojection, gate, two_view_gate, min_confidence, result,
+                        fraction, n_valid, kept_views):
     """Split a batch triangulation back into people. kp (V, P, 135, 3) the people's 2D keypoints;
     cols (C,) flat index p * 135 + joint of each triangulated point; points (C, 3), confidence (C,),
     inliers (V, C), reprojection (C,) px its Triangulation -> result (P, 135, 4) [x, y, z, conf] (NaN
-    xyz, 0 conf where not triangulated or reprojecting beyond gate px: with min_views views no view
-    can be dropped, so inconsistent joints are removed here), fraction (P, V) of each view's seen
+    xyz, 0 conf where not triangulated or reprojecting beyond gate px, two_view_gate px for a point of
+    two views (no view can be dropped from those, so inconsistent joints are removed here)), fraction (P, V) of each view's seen
     body joints (2D conf > min_confidence, 3D kept) that are inliers (0 where it sees none), n_valid
-    (P,) body joints kept."""
+    (P,) body joints kept, kept_views (P, V, 135) the inlier views of each kept point (False elsewhere)."""
     V, P, J = kp.shape[0], kp.shape[1], kp.shape[2]
     result[:, :, :3] = np.nan
     result[:, :, 3] = 0.0
+    kept_views[:] = False
     inlier = np.zeros((V, P, J), dtype=np.bool_)
     for c in range(cols.shape[0]):
         p, j = cols[c] // J, cols[c] % J
+        views = 0
         for v in range(V):
             inlier[v, p, j] = inliers[v, c]
-        if reprojection[c] <= gate:  # False for NaN
+            views += inliers[v, c]
+        if reprojection[c] <= (two_view_gate if views == 2 else gate):  # False for NaN
             for k in range(3):
                 result[p, j, k] = points[c, k]
             result[p, j, 3] = confidence[c]
+            for v in range(V):
+                kept_views[p, v, j] = inliers[v, c]
     for p in range(P):
         n_valid[p] = 0
         for v in range(V):
@@ -358,6 +391,58 @@ def _people_from_points(kp, cols, points, confidence, inliers, reprojection, gat
             fraction[p, v] = kept / seen if seen > 0 else 0.0
         for j in range(25):
             n_valid[p] += np.isfinite(result[p, j, 0])
+
+
+# (joint, its parent, the mirror joint, the mirror's parent) for the limb check, BODY_25
+_LIMB_MIRRORS = np.array([(3, 2, 6, 5), (4, 3, 7, 6), (6, 5, 3, 2), (7, 6, 4, 3),
+                          (10, 9, 13, 12), (11, 10, 14, 13), (13, 12, 10, 9), (14, 13, 11, 10)])
+# each row's bone over the trunk (neck to mid hip) in adults: upper arm, forearm, thigh, shin
+_LIMB_TO_TRUNK = np.array([0.54, 0.48, 0.54, 0.48, 0.77, 0.75, 0.77, 0.75])
+
+
+@numba.njit(cache=True)
+def _drop_implausible_limbs(result, kept_views, max_ratio, n_valid):
+    """result (P, 135, 4), kept_views (P, V, 135): drop (NaN, conf 0, no views) each two-view limb
+    joint whose bone to its parent is over max_ratio times longer or shorter than the mirror bone,
+    where the mirror bone's ends have more views, or as many and the mirror bone is the closer of
+    the two to its usual share of the trunk (without a trunk, both go); n_valid (P,) updated."""
+    P, V = kept_views.shape[0], kept_views.shape[1]
+    for p in range(P):
+        views = np.zeros(25, dtype=np.int64)
+        for j in range(25):
+            for v in range(V):
+                views[j] += kept_views[p, v, j]
+        trunk = 0.0
+        for k in range(3):
+            trunk += (result[p, 1, k] - result[p, 8, k]) ** 2
+        trunk = np.sqrt(trunk)  # NaN without neck or mid hip
+        drop = np.zeros(25, dtype=np.bool_)
+        for r in range(_LIMB_MIRRORS.shape[0]):
+            j, a, m, b = _LIMB_MIRRORS[r, 0], _LIMB_MIRRORS[r, 1], _LIMB_MIRRORS[r, 2], _LIMB_MIRRORS[r, 3]
+            if views[j] != 2 or views[a] == 0 or views[m] == 0 or views[b] == 0:
+                continue
+            own, mirror = min(views[j], views[a]), min(views[m], views[b])
+            if mirror < own:
+                continue
+            d1 = d2 = 0.0
+            for k in range(3):
+                d1 += (result[p, j, k] - result[p, a, k]) ** 2
+                d2 += (result[p, m, k] - result[p, b, k]) ** 2
+            d1, d2 = np.sqrt(d1), np.sqrt(d2)
+            if not (d2 > 0 and not (d1 <= max_ratio * d2 and d2 <= max_ratio * d1)):
+                continue
+            if mirror == own and trunk > 0:  # a tie: the bone farther from its usual proportion goes
+                usual = _LIMB_TO_TRUNK[r] * trunk
+                if abs(np.log(d1 / usual)) < abs(np.log(d2 / usual)):
+                    continue
+            drop[j] = True
+        for j in range(25):
+            if drop[j]:
+                result[p, j, :3] = np.nan
+                result[p, j, 3] = 0.0
+                for v in range(V):
+                    kept_views[p, v, j] = False
+                n_valid[p] -= 1
 
 
 def _blend_descriptors(model: np.ndarray, new: np.ndarray, momentum: float) -> np.ndarray:
@@ -419,6 +504,8 @@ class Tracker:
         if self._pending is not None:
             raise RuntimeError(f"Tracker.associate: frame {self._pending[0]}'s association was never passed to update()")
         c = self.config
+        if c.independent_frames:  # nothing carries over: no tracks, ids from 0, no motion model
+            self.reset()
         t = frame.timestamp_ns * 1e-9
         dt = c.default_dt if self._time is None or t <= self._time else t - self._time
         if self._time is not None and t <= self._time:
@@ -443,7 +530,7 @@ class Tracker:
 
         # triangulate every multi-view track and group in one batch
         owners = [dict(d) for d in assoc.tracks] + [dict(g) for g in assoc.groups]
-        points, removed = self._triangulate(frame, owners)
+        points, inliers, removed = self._triangulate(frame, owners)
         unassigned = list(assoc.unassigned) + removed
         observed: set[int] = set()
         track_views: dict[int, dict[int, int]] = {}
@@ -455,6 +542,8 @@ class Tracker:
                 observed.add(tr.id)
         _update_tracks([active[k] for k in seen_k], [points[k] for k in seen_k],
                        [self._mean_descriptor(owners[k], assoc.descriptors) for k in seen_k], t, c)
+        for k in seen_k:
+            active[k].inliers = inliers[k]
         # new groups: re-identify lost tracks first, else start tentative tracks
         births = []
         for g in range(len(assoc.groups)):
@@ -480,8 +569,11 @@ class Tracker:
                 _update_tracks([tr], [points[k]], [desc], t, c)
             else:
                 tr = _Track(self._next_id, points[k], desc, t)
+                if c.independent_frames or len(owners[k]) >= c.confirm_views:
+                    tr.status = CONFIRMED
                 self._next_id += 1
                 self.tracks.append(tr)
+            tr.inliers = inliers[k]
             observed.add(tr.id)
             track_views[tr.id] = owners[k]
 
@@ -503,6 +595,11 @@ class Tracker:
             views = track_views.get(tr.id, {})
             seen = tr.id in observed
             kp = tr.last.copy() if seen else _missing()
+            if seen:
+                evidence = np.where(tr.measured, MEASURED, np.where(np.isfinite(kp[:, 0]), PREDICTED, MISSING)).astype(np.uint8)
+                inlier_views = tr.inliers.copy()
+            else:
+                evidence, inlier_views = np.zeros(NUM_KEYPOINTS, dtype=np.uint8), np.zeros((len(names), NUM_KEYPOINTS), dtype=bool)
             people.append(
                 TrackedPerson(
                     track_id=tr.id,
@@ -519,6 +616,8 @@ class Tracker:
                     root_covariance=tr.root.covariance,
                     age_s=t - tr.born,
                     lost_s=t - tr.last_seen,
+                    keypoint_evidence=evidence,
+                    inlier_views=inlier_views,
                 )
             )
         # a detection owned by a track that could not be triangulated stays reported by that track
@@ -526,15 +625,18 @@ class Tracker:
         unassigned = sorted({u for u in unassigned if u not in owned})
         return FrameResult(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
 
-    def _triangulate(self, frame: MultiViewFrame, owners: list[dict[int, int]]) -> tuple[list[np.ndarray | None], list[tuple[int, int]]]:
+    def _triangulate(self, frame: MultiViewFrame, owners: list[dict[int, int]]
+                     ) -> tuple[list[np.ndarray | None], list[np.ndarray | None], list[tuple[int, int]]]:
         """Triangulate each owner's views (edited in place when a view is rejected) in one batch.
 
-        -> per owner keypoints3d (135, 4) or None (too few views / joints), and the rejected detections.
+        -> per owner keypoints3d (135, 4) or None (too few views / joints), its inlier views (V, 135)
+        bool or None, and the rejected detections.
         """
         c = self.config
         V, P = len(self.rig), len(owners)
         names = self.rig.names
         out: list[np.ndarray | None] = [None] * P
+        kept: list[np.ndarray | None] = [None] * P
         removed: list[tuple[int, int]] = []
         todo = [p for p in range(P) if len(owners[p]) >= c.min_views]
         for _ in range(V):  # each pass may remove one view per person
@@ -546,12 +648,16 @@ class Tracker:
                     kp4[v, n] = frame.views[names[v]][i].keypoints
             cols = _solvable_joints(kp4, float(c.min_confidence), int(c.min_views))
             kp = kp4.reshape(V, -1, 3)
-            gate = float(max(c.outlier_px, c.outlier_ratio * _median_body_scale(kp4, float(c.min_confidence))))
+            scale = _median_body_scale(kp4, float(c.min_confidence))
+            gate = float(max(c.outlier_px, c.outlier_ratio * scale))
+            two_view_gate = float(min(gate, max(c.two_view_outlier_px, c.two_view_outlier_ratio * scale)))
             tri = triangulate(self.rig, kp[:, cols], c.min_views, gate, c.min_confidence)
             result = np.empty((len(todo), NUM_KEYPOINTS, 4))
             fraction, n_valid = np.empty((len(todo), V)), np.empty(len(todo), dtype=np.int64)
-            _people_from_points(kp4, cols, tri.points, tri.confidence, tri.inliers, tri.reprojection_px, gate, float(c.min_confidence),
-                                result, fraction, n_valid)
+            kept_views = np.empty((len(todo), V, NUM_KEYPOINTS), dtype=bool)
+            _people_from_points(kp4, cols, tri.points, tri.confidence, tri.inliers, tri.reprojection_px, gate, two_view_gate,
+                                float(c.min_confidence), result, fraction, n_valid, kept_views)
+            _drop_implausible_limbs(result, kept_views, float(c.max_limb_asymmetry), n_valid)
             frac, n_valid = fraction.tolist(), n_valid.tolist()  # [P][V], [P]
             retry = []
             for n, p in enumerate(todo):
@@ -563,8 +669,9 @@ class Tracker:
                     continue
                 if n_valid[n] >= c.min_valid_joints:
                     out[p] = result[n]
+                    kept[p] = kept_views[n]
             todo = retry
-        return out, removed
+        return out, kept, removed
 
     def _in_capture_volume(self, keypoints3d: np.ndarray) -> bool:
         root = root_position(keypoints3d[:, :3])

@@ -15,6 +15,7 @@ from streamcap.io.schema.streamcap_pb2 import (
     Detection2D,
     FitQuality,
     FitStatus,
+    KeypointEvidence,
     MultiViewFrame,
     PersonAssociation,
     PipelineStats,
@@ -37,7 +38,7 @@ SCHEMA_VERSION: int = pb.SCHEMA_VERSION_CURRENT
 __all__ = [
     "PACKAGE", "PROTO_PATH", "SCHEMA_VERSION", "pb",
     "Associations", "BodyFrame", "BoundingBox", "Camera", "CameraRig", "Detection2D", "FitQuality",
-    "FitStatus", "MultiViewFrame", "PersonAssociation", "PipelineStats", "QueueDepth", "ReasonCount",
+    "FitStatus", "KeypointEvidence", "MultiViewFrame", "PersonAssociation", "PipelineStats", "QueueDepth", "ReasonCount",
     "SessionInfo", "SkeletonDefinition", "StageLatency", "StageLatencyStats", "TrackState",
     "UnassignedDetections", "View",
 ]

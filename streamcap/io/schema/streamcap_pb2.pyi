@@ -11,6 +11,7 @@ class SchemaVersion(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     SCHEMA_VERSION_UNSPECIFIED: _ClassVar[SchemaVersion]
     SCHEMA_VERSION_1: _ClassVar[SchemaVersion]
+    SCHEMA_VERSION_2: _ClassVar[SchemaVersion]
     SCHEMA_VERSION_CURRENT: _ClassVar[SchemaVersion]
 
 class FitStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
@@ -20,6 +21,14 @@ class FitStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     FIT_STATUS_PREDICTED: _ClassVar[FitStatus]
     FIT_STATUS_ROLLED_BACK: _ClassVar[FitStatus]
     FIT_STATUS_TRIANGULATED: _ClassVar[FitStatus]
+    FIT_STATUS_INCONSISTENT: _ClassVar[FitStatus]
+
+class KeypointEvidence(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    KEYPOINT_EVIDENCE_MISSING: _ClassVar[KeypointEvidence]
+    KEYPOINT_EVIDENCE_MODEL: _ClassVar[KeypointEvidence]
+    KEYPOINT_EVIDENCE_PREDICTED: _ClassVar[KeypointEvidence]
+    KEYPOINT_EVIDENCE_MEASURED: _ClassVar[KeypointEvidence]
 
 class TrackState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -29,12 +38,18 @@ class TrackState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     TRACK_STATE_LOST: _ClassVar[TrackState]
 SCHEMA_VERSION_UNSPECIFIED: SchemaVersion
 SCHEMA_VERSION_1: SchemaVersion
+SCHEMA_VERSION_2: SchemaVersion
 SCHEMA_VERSION_CURRENT: SchemaVersion
 FIT_STATUS_UNSPECIFIED: FitStatus
 FIT_STATUS_FITTED: FitStatus
 FIT_STATUS_PREDICTED: FitStatus
 FIT_STATUS_ROLLED_BACK: FitStatus
 FIT_STATUS_TRIANGULATED: FitStatus
+FIT_STATUS_INCONSISTENT: FitStatus
+KEYPOINT_EVIDENCE_MISSING: KeypointEvidence
+KEYPOINT_EVIDENCE_MODEL: KeypointEvidence
+KEYPOINT_EVIDENCE_PREDICTED: KeypointEvidence
+KEYPOINT_EVIDENCE_MEASURED: KeypointEvidence
 TRACK_STATE_UNSPECIFIED: TrackState
 TRACK_STATE_TENTATIVE: TrackState
 TRACK_STATE_CONFIRMED: TrackState
@@ -167,7 +182,7 @@ class StageLatency(_message.Message):
     def __init__(self, stage: _Optional[str] = ..., duration_ns: _Optional[int] = ...) -> None: ...
 
 class BodyFrame(_message.Message):
-    __slots__ = ("session_id", "track_id", "frame_index", "timestamp_ns", "global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose", "reye_pose", "betas", "expression", "transl", "keypoints3d", "local_rotations", "root_translation", "quality", "latency", "skeleton_revision", "track_state")
+    __slots__ = ("session_id", "track_id", "frame_index", "timestamp_ns", "global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose", "reye_pose", "betas", "expression", "transl", "keypoints3d", "local_rotations", "root_translation", "quality", "latency", "skeleton_revision", "track_state", "keypoint_evidence")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     TRACK_ID_FIELD_NUMBER: _ClassVar[int]
     FRAME_INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -189,6 +204,7 @@ class BodyFrame(_message.Message):
     LATENCY_FIELD_NUMBER: _ClassVar[int]
     SKELETON_REVISION_FIELD_NUMBER: _ClassVar[int]
     TRACK_STATE_FIELD_NUMBER: _ClassVar[int]
+    KEYPOINT_EVIDENCE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     track_id: int
     frame_index: int
@@ -210,7 +226,8 @@ class BodyFrame(_message.Message):
     latency: _containers.RepeatedCompositeFieldContainer[StageLatency]
     skeleton_revision: int
     track_state: TrackState
-    def __init__(self, session_id: _Optional[str] = ..., track_id: _Optional[int] = ..., frame_index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., global_orient: _Optional[_Iterable[float]] = ..., body_pose: _Optional[_Iterable[float]] = ..., left_hand_pose: _Optional[_Iterable[float]] = ..., right_hand_pose: _Optional[_Iterable[float]] = ..., jaw_pose: _Optional[_Iterable[float]] = ..., leye_pose: _Optional[_Iterable[float]] = ..., reye_pose: _Optional[_Iterable[float]] = ..., betas: _Optional[_Iterable[float]] = ..., expression: _Optional[_Iterable[float]] = ..., transl: _Optional[_Iterable[float]] = ..., keypoints3d: _Optional[_Iterable[float]] = ..., local_rotations: _Optional[_Iterable[float]] = ..., root_translation: _Optional[_Iterable[float]] = ..., quality: _Optional[_Union[FitQuality, _Mapping]] = ..., latency: _Optional[_Iterable[_Union[StageLatency, _Mapping]]] = ..., skeleton_revision: _Optional[int] = ..., track_state: _Optional[_Union[TrackState, str]] = ...) -> None: ...
+    keypoint_evidence: bytes
+    def __init__(self, session_id: _Optional[str] = ..., track_id: _Optional[int] = ..., frame_index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., global_orient: _Optional[_Iterable[float]] = ..., body_pose: _Optional[_Iterable[float]] = ..., left_hand_pose: _Optional[_Iterable[float]] = ..., right_hand_pose: _Optional[_Iterable[float]] = ..., jaw_pose: _Optional[_Iterable[float]] = ..., leye_pose: _Optional[_Iterable[float]] = ..., reye_pose: _Optional[_Iterable[float]] = ..., betas: _Optional[_Iterable[float]] = ..., expression: _Optional[_Iterable[float]] = ..., transl: _Optional[_Iterable[float]] = ..., keypoints3d: _Optional[_Iterable[float]] = ..., local_rotations: _Optional[_Iterable[float]] = ..., root_translation: _Optional[_Iterable[float]] = ..., quality: _Optional[_Union[FitQuality, _Mapping]] = ..., latency: _Optional[_Iterable[_Union[StageLatency, _Mapping]]] = ..., skeleton_revision: _Optional[int] = ..., track_state: _Optional[_Union[TrackState, str]] = ..., keypoint_evidence: _Optional[bytes] = ...) -> None: ...
 
 class PersonAssociation(_message.Message):
     __slots__ = ("track_id", "detection_index")
