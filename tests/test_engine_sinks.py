@@ -10,6 +10,7 @@ from streamcap.engine.metrics import FrameTiming, SessionMetrics, now_ns
 from streamcap.engine.stages import FitStatus, FrameResult, PersonFit
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.io.foxglove_scene import BONES, skeleton_entity
+from streamcap.keypoints import evidence as ev
 from streamcap.io.jsonl import read_keypoints_jsonl
 from streamcap.io.schema import pb
 from streamcap.io.sinks import Fanout, JsonlSink, NpzSink
@@ -89,6 +90,13 @@ def test_scene_draws_only_bones_between_present_keypoints():
     assert len(line.indices) == 2 * np.sum((BONES != 4).all(axis=1))
     assert len(pts) == len(np.unique(BONES[(BONES != 4).all(axis=1)]))
     assert e.id == "person/2" and e.timestamp.seconds == 1 and e.timestamp.nanos == 5
+    # with evidence, a keypoint placed by the body model (confidence 0) is drawn; a missing one is not
+    kp[4, 3] = 0.0
+    evidence = np.full(135, ev.MEASURED, dtype=np.uint8)
+    evidence[4] = ev.MODEL
+    assert len(skeleton_entity(2, kp, 0, evidence=evidence).lines[0].indices) == 2 * len(BONES)
+    evidence[4] = ev.MISSING
+    assert len(skeleton_entity(2, kp, 0, evidence=evidence).lines[0].indices) == 2 * np.sum((BONES != 4).all(axis=1))
 
 
 def test_npz_per_track_and_jsonl(tmp_path):

@@ -195,19 +195,22 @@ def test_independent_frames_keep_nothing(model):
 @pytest.mark.parametrize("cameras", ["", "00_06,00_12,00_23"])
 @pytest.mark.parametrize("mode", ["--independent-frames", "tracked"])
 def test_fit_beats_its_triangulation_on_real_people(tmp_path, cameras, mode):
-    """Panoptic pizza1 (real GT), 12 snapshots, the CLI's pipeline: fitted body MPJPE over measured
+    """Panoptic pizza1 (real GT), all 100 snapshots, the CLI's pipeline: fitted body MPJPE over measured
     joints <= the triangulation's, each well under the issue's bounds."""
     root = shared_path("panoptic-pizza1-dev")
     bench = load_tool("bench_realdata")
     gt = bench.read_pizza_gt(root / "gt.jsonl")
     flags = ["--source", f"openpose:{root / 'openpose'}", "--calibration", str(root / "calibration" / "Calib.toml"),
-             "--max-frames", "12"] + ([mode] if mode != "tracked" else []) + (["--cameras", cameras] if cameras else [])
+             ] + ([mode] if mode != "tracked" else []) + (["--cameras", cameras] if cameras else [])
     scores = {}
     for fit in (False, True):
         out = tmp_path / f"{fit}.jsonl"
         bench.run_flags(flags + ([] if fit else ["--no-fit"]), out)
         pred = bench.read_jsonl(out)
-        scores[fit] = bench.score_snapshot_frames(pred, gt, frames=range(12))
+        scores[fit] = bench.score_snapshot_frames(pred, gt)
     tri, fitted = scores[False]["mpjpe_measured_mm"], scores[True]["mpjpe_measured_mm"]
     assert fitted <= tri, (tri, fitted)
-    assert tri < (35 if cameras else 26) and scores[True]["recall"] >= (0.8 if cameras else 0.95)
+    if cameras:  # 3 views: of the ~8 % of people missed, 5 in 6 are seen by one camera only
+        assert tri <= 35 and scores[True]["recall"] >= 0.88 and scores[True]["precision"] >= 0.98
+    else:
+        assert tri <= 25 and scores[True]["recall"] >= 0.98 and scores[True]["precision"] >= 0.98

@@ -6,8 +6,8 @@ subject's left +x; T-pose with palms down). See docs/BODY_MODELS.md for the tabl
 
 - `joint_limit_penalty(pose (B,55,3)) -> (B,)`: squared excess over per-axis anatomical limits.
 - `body_pose_prior(body_pose (B,63), prior=None) -> (B,)`: Gaussian-mixture cost learned by
-  tools/learn_pose_prior.py from the DeepMimic clips in the pybullet wheel (ships as
-  data/pose_prior.npz).
+  tools/learn_pose_prior.py from real motion capture (CMU Graphics Lab Motion Capture Database:
+  sitting, crouching, kneeling, bending, reaching, lying, walking; ships as data/pose_prior.npz).
 - `l2_prior(x (B,...)) -> (B,)` for hands, jaw/eyes, shape and expression.
 - `VPoser` / `load_vposer(path)`: a user-supplied VPoser v2 checkpoint (our own implementation of
   its encoder/decoder; human_body_prior is not imported).
@@ -39,21 +39,26 @@ POSE_PRIOR_PATH = Path(__file__).parent / "data" / "pose_prior.npz"
 # Recording", 1965; Norkin & White, "Measurement of Joint Motion", 5th ed.), widened by ~10 deg
 # because a rotation vector only approximates a joint's anatomical angles and mocap fits need
 # slack; SMPL-X spreads trunk and neck motion over several joints, so those ranges are split.
+# Widened where real motion capture goes further (CMU clips, tools/learn_pose_prior.py
+# suggest_limits: the category-balanced 0.5..99.5th percentile of clean clips plus 0.1 rad, rounded
+# out to 0.05; never narrowed): hip flexion (deep squats, floor sitting), extension of the neck and
+# head (looking ahead from a bent trunk), knee flexion (kneeling, squatting), ankle dorsiflexion and
+# toe-out (squats, crouched walking), arm backwards (shoulder y), forearm twist at the wrist (x).
 _LEFT_AND_MIDLINE_LIMITS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = {
     "pelvis": ((-math.pi, math.pi),) * 3,  # global orientation: free
-    "left_hip": ((-2.3, 0.6), (-0.9, 0.9), (-0.6, 1.0)),
+    "left_hip": ((-2.6, 0.6), (-0.9, 1.05), (-0.65, 1.3)),
     "spine1": ((-0.4, 0.7), (-0.4, 0.4), (-0.4, 0.4)),
-    "left_knee": ((-0.1, 2.6), (-0.3, 0.3), (-0.15, 0.15)),
+    "left_knee": ((-0.1, 2.85), (-0.3, 0.3), (-0.15, 0.15)),
     "spine2": ((-0.4, 0.6), (-0.4, 0.4), (-0.4, 0.4)),
-    "left_ankle": ((-0.5, 1.0), (-0.6, 0.6), (-0.6, 0.6)),
+    "left_ankle": ((-0.85, 1.0), (-0.7, 0.85), (-0.6, 0.6)),
     "spine3": ((-0.4, 0.6), (-0.4, 0.4), (-0.4, 0.4)),
     "left_foot": ((-0.9, 0.6), (-0.2, 0.2), (-0.2, 0.2)),
-    "neck": ((-0.6, 0.8), (-0.8, 0.8), (-0.6, 0.6)),
+    "neck": ((-0.7, 0.8), (-0.8, 0.8), (-0.6, 0.6)),
     "left_collar": ((-0.3, 0.3), (-0.5, 0.4), (-0.3, 0.6)),
-    "head": ((-0.6, 0.6), (-0.7, 0.7), (-0.5, 0.5)),
-    "left_shoulder": ((-1.7, 1.7), (-2.4, 0.9), (-1.8, 1.7)),
+    "head": ((-0.7, 0.6), (-0.7, 0.7), (-0.5, 0.5)),
+    "left_shoulder": ((-1.7, 1.7), (-2.4, 1.05), (-1.8, 1.7)),
     "left_elbow": ((-1.7, 1.7), (-2.7, 0.15), (-0.3, 0.3)),
-    "left_wrist": ((-1.2, 1.2), (-0.5, 0.7), (-1.5, 1.3)),
+    "left_wrist": ((-1.2, 1.65), (-0.5, 0.7), (-1.5, 1.3)),
     "jaw": ((-0.1, 0.6), (-0.2, 0.2), (-0.15, 0.15)),
     "left_eye": ((-0.6, 0.6), (-0.8, 0.8), (-0.15, 0.15)),
     # Finger joints: 1 = MCP (flexion and spread), 2/3 = PIP/DIP (flexion only).

@@ -14,6 +14,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.duration_pb2 import Duration
 from google.protobuf.timestamp_pb2 import Timestamp
 
+from streamcap.keypoints.evidence import MISSING
 from streamcap.keypoints.wholebody135 import FACE, LEFT_HAND, RIGHT_HAND
 
 # OpenPose BODY_25 limbs (pairs of keypoint indices).
@@ -54,12 +55,14 @@ def _timestamp(ns: int) -> Timestamp:
 
 
 def skeleton_entity(track_id: int, keypoints3d: np.ndarray, timestamp_ns: int, frame_id: str = "world",
-                    lifetime_s: float = 0.5) -> SceneEntity:
+                    lifetime_s: float = 0.5, evidence: np.ndarray | None = None) -> SceneEntity:
     """(135, 4) keypoints (x, y, z, conf) metres -> SceneEntity "person/<track_id>": one LINE_LIST
     over the present keypoints (`indices` pick the bones) — one primitive per person keeps the
-    message cheap to build every frame."""
+    message cheap to build every frame. evidence (135,) codes: present = not MISSING (a body-model
+    keypoint has confidence 0 but a position); without it, present = confidence > 0."""
     kp = np.asarray(keypoints3d, dtype=np.float64)
-    present = (kp[:, 3] > 0) & np.all(np.isfinite(kp[:, :3]), axis=1)
+    known = (kp[:, 3] > 0) if evidence is None else (np.asarray(evidence) != MISSING)
+    present = known & np.all(np.isfinite(kp[:, :3]), axis=1)
     bones = BONES[present[BONES[:, 0]] & present[BONES[:, 1]]]
     used = np.unique(bones)
     slot = np.full(len(kp), -1, dtype=np.int64)
@@ -75,6 +78,8 @@ def skeleton_entity(track_id: int, keypoints3d: np.ndarray, timestamp_ns: int, f
     return entity
 
 
-def skeleton_scene_update(people: list[tuple[int, np.ndarray]], timestamp_ns: int, frame_id: str = "world") -> SceneUpdate:
-    """[(track_id, (135, 4) keypoints)] of one frame -> SceneUpdate with one entity per person."""
-    return SceneUpdate(entities=[skeleton_entity(t, kp, timestamp_ns, frame_id) for t, kp in people])
+def skeleton_scene_update(people: list[tuple[int, np.ndarray, np.ndarray | None]], timestamp_ns: int,
+                          frame_id: str = "world") -> SceneUpdate:
+    """[(track_id, (135, 4) keypoints, (135,) evidence or None)] of one frame -> SceneUpdate with one
+    entity per person."""
+    return SceneUpdate(entities=[skeleton_entity(t, kp, timestamp_ns, frame_id, evidence=e) for t, kp, e in people])

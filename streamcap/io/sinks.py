@@ -139,7 +139,7 @@ def encode_result(result: FrameResult, session_id: str, cameras: list[str],
         if free:
             unassigned[c] = free
     associations = associations_to_proto(frame.index, frame.timestamp_ns, cameras, owned, unassigned)
-    scene = skeleton_scene_update([(p.track_id, p.keypoints3d) for p in result.people], frame.timestamp_ns)
+    scene = skeleton_scene_update([(p.track_id, p.keypoints3d, p.keypoint_evidence) for p in result.people], frame.timestamp_ns)
     return EncodedFrame(
         frame_index=frame.index,
         timestamp_ns=frame.timestamp_ns,
