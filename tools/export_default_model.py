@@ -562,14 +562,11 @@ def write_provenance(path: Path, provenance: str, metrics: dict, args) -> None:
         f"- joint regressor held-out error: mean {metrics['joint_regressor_error_heldout_mm']['mean']:.2f} / "
         f"max {metrics['joint_regressor_error_heldout_mm']['max']:.2f} mm",
         "- all metrics: default_model_metrics.json; licences: LICENSES/", "",
-        "## pose_prior.npz", "",
-        "Written by tools/learn_pose_prior.py from the DeepMimic clips in the pybullet 3.2.7 wheel "
-        "(distributed under the wheel's zlib licence; clips from DeepMimic, Peng et al. 2018). Its own `provenance` field records the clips, their "
-        "sha256 and the command:", "",
-        "    pip download pybullet==3.2.7 --no-deps -d /tmp/pyb",
-        "    python tools/learn_pose_prior.py --source /tmp/pyb/pybullet-3.2.7-*.whl", "",
     ]
-    path.write_text("\n".join(lines))
+    # the pose prior's section belongs to tools/learn_pose_prior.py: kept as it is
+    old = path.read_text() if path.exists() else ""
+    prior = old[old.index("## pose_prior.npz"):] if "## pose_prior.npz" in old else ""
+    path.write_text("\n".join(lines) + prior)
 
 
 if __name__ == "__main__":

@@ -157,6 +157,7 @@ class _Entry:
     views: int
     track: _Track | None
     init: FitParams | None
+    prediction: FitParams | None = None  # the track's prediction for this frame, once made
 
 
 @dataclass
@@ -296,7 +297,9 @@ class MultiPersonFitter:
         body keypoints triangulated from >= 2 views beyond `restart_distance_m`: a motion no warm
         start follows, or frames that are not a video) get the skeleton's pose as start instead."""
         c = self.config
-        pred = _cat([self._predict(e.track, e.person.root_velocity, t_s) for e in warm])
+        for e in warm:
+            e.prediction = self._predict(e.track, e.person.root_velocity, t_s)
+        pred = _cat([e.prediction for e in warm])
         with torch.inference_mode():
             kp = as_array(self.kin.forward(pred.pose, pred.transl, pred.coeffs).keypoints)
         for e, k in zip(warm, kp):
@@ -326,7 +329,8 @@ class MultiPersonFitter:
             for i, e in enumerate(births):
                 start[id(e)] = bp.index(slice(i, i + 1))
                 iters[id(e)] = n_it
-        predicted = {id(e): self._predict(e.track, e.person.root_velocity, t_s) for e in entries if e.init is None}
+        predicted = {id(e): e.prediction if e.prediction is not None else self._predict(e.track, e.person.root_velocity, t_s)
+                     for e in entries if e.init is None}
         start.update(predicted)
         x0 = _cat([start[id(e)] for e in entries])
         obs_all = torch.as_tensor(np.stack([e.obs for e in entries]))
