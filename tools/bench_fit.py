@@ -340,7 +340,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--paper-frames", type=int, default=3)
     ap.add_argument("--scene", default="hug")
-    ap.add_argument("--json", default="bench_fit.json")
+    ap.add_argument("--json", default="out/bench_fit.json")
     ap.add_argument("--model", default="default")
     ap.add_argument("--no-paper", action="store_true")
     ap.add_argument("--shelf", action="store_true")
@@ -400,6 +400,7 @@ def main(argv=None) -> int:
               + ", ".join(f"{k} {v:.1f}" for k, v in ps["reprojection_px_fitted"].items())
               + " | triangulated: " + ", ".join(f"{k} {v:.1f}" for k, v in ps["reprojection_px_triangulated"].items())
               + f" {ps['statuses']}")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=1))
     print(f"wrote {args.json}")
     return 0
