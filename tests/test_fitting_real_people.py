@@ -214,3 +214,35 @@ def test_fit_beats_its_triangulation_on_real_people(tmp_path, cameras, mode):
         assert tri <= 35 and scores[True]["recall"] >= 0.88 and scores[True]["precision"] >= 0.98
     else:
         assert tri <= 25 and scores[True]["recall"] >= 0.98 and scores[True]["precision"] >= 0.98
+
+
+def test_landmark_offsets_learn_where_this_detector_puts_a_keypoint(model):
+    """Detections whose shoulders and ears sit 3 cm from the model's (another definition, a jacket):
+    the track learns the offsets, its published keypoints follow the detections, and the body
+    underneath is not bent to reach them."""
+    rig = ring_rig(6)
+    moved = [wb.index(n) for n in ("right_shoulder", "left_shoulder", "right_ear", "left_ear")]
+    offset_local = np.array([[0.0, 0.03, 0.0], [0.0, 0.03, 0.0], [0.0, 0.0, 0.03], [0.0, 0.0, 0.03]])  # up, and forward
+    joint_of = {moved[0]: 17, moved[1]: 16, moved[2]: 15, moved[3]: 15}
+    errors = {}
+    for learn in (False, True):
+        fitter = MultiPersonFitter(load_model("default", num_betas=10, num_expression=10), rig,
+                                   FitterConfig(landmark_offsets=learn))
+        for f in range(45):
+            pose = _pose(seed=21)
+            pose[16, 2] += 0.3 * np.sin(f / 7)  # arms and trunk move: the offsets turn with their joints
+            pose[0, 2] += 0.2 * np.sin(f / 11)
+            betas = torch.zeros(1, 10, dtype=D)
+            out = model.forward(betas=betas, global_orient=torch.tensor(pose[None, 0]),
+                                body_pose=torch.tensor(pose[None, 1:22].reshape(1, -1)), transl=torch.tensor([[0.0, 0.0, 1.0]], dtype=D),
+                                keypoints_only=True)
+            kp, rot = out.keypoints[0].numpy().copy(), out.joint_transforms[0, :, :3, :3].numpy()
+            for k, d in zip(moved, offset_local):
+                kp[k] += rot[joint_of[k]] @ d
+            obs = _observe(rig, kp)
+            tri, views = _tri(rig, obs)
+            r = fitter.fit_frame([PersonObservation(0, obs, tri, None, views)], int(f * 1e9 / 30))[0]
+        errors[learn] = (np.linalg.norm(r.keypoints3d[moved, :3] - kp[moved], axis=1).max(),
+                         np.linalg.norm(r.joints3d[[1, 2, 4, 5, 18, 19]] - out.joints[0].numpy()[[1, 2, 4, 5, 18, 19]], axis=1).max())
+    assert errors[False][0] > 0.012 and errors[True][0] < 0.006, errors
+    assert errors[True][1] <= errors[False][1] + 0.002, errors  # hips, knees, elbows: no worse for it

@@ -531,7 +531,8 @@ def rest_joints_of(model, betas: np.ndarray) -> np.ndarray:
 
 def oracle_people(capture, f: int, min_views: int = 2) -> list:
     """Frame f's detections grouped by the truth labels as tracked-person-like objects (track_id,
-    detections {camera: index}, keypoints3d (135, 4) robustly triangulated, root_velocity None)."""
+    detections {camera: index}, keypoints3d (135, 4) robustly triangulated, its inlier_views (V, 135),
+    root_velocity None): what the tracker hands the fitter, with perfect association."""
     from types import SimpleNamespace
 
     from streamcap.cameras.triangulation import triangulate
@@ -547,7 +548,7 @@ def oracle_people(capture, f: int, min_views: int = 2) -> list:
             kp2[capture.rig.index(cam)] = frame.views[cam][i].keypoints
         tri = triangulate(capture.rig, kp2, min_views=min_views, outlier_px=25.0, min_confidence=0.1)
         kp3 = np.concatenate([tri.points, tri.confidence[:, None]], axis=1)
-        out.append(SimpleNamespace(track_id=pid, detections=dets, keypoints3d=kp3, root_velocity=None))
+        out.append(SimpleNamespace(track_id=pid, detections=dets, keypoints3d=kp3, inlier_views=tri.inliers, root_velocity=None))
     return out
 
 

@@ -46,6 +46,9 @@ from streamcap.keypoints import wholebody135 as wb
 from streamcap.keypoints import evidence as ev
 
 FITTED, PREDICTED, ROLLED_BACK, INCONSISTENT = "fitted", "predicted", "rolled_back", "inconsistent"
+# the SMPL-X joint whose frame carries each BODY_25 keypoint's landmark offset (head, spine3 for the
+# neck, the limb joints, pelvis for the mid hip, feet for the toes, ankles for the heels)
+_LANDMARK_JOINT = np.array([15, 9, 17, 19, 21, 16, 18, 20, 0, 2, 5, 8, 1, 4, 7, 15, 15, 15, 15, 10, 10, 7, 11, 11, 8])
 _PREDICTED_CONFIDENCE = 0.5  # a keypoint carried by the track: its last measured confidence times this
 _MAX_POSE_STEP = 0.5  # rad per frame and axis-angle component
 _MAX_POSE_EXTRAPOLATION_S = 0.1
@@ -92,6 +95,13 @@ class FitterConfig:
     # skeleton is replaced by the skeleton's pose (fitted like a new track, keeping its shape)
     restart_distance_m: float = 0.06
     predicted_keypoint_s: float = 0.25  # a keypoint the track measured this recently is PREDICTED when unseen
+    # per-track landmark offsets: where this person's detected BODY_25 keypoints sit relative to the
+    # model's (detector and model define a shoulder or an ear differently; a person's clothes, hair),
+    # learnt from joints triangulated by >= disagreement_views views, in the frame of the keypoint's
+    # joint: mean over n frames x n / (n + landmark_prior_frames), at most landmark_max_m long
+    landmark_offsets: bool = True
+    landmark_prior_frames: float = 10.0
+    landmark_max_m: float = 0.05
     # snapshot data: every person is fitted from scratch (the birth procedure) and forgotten after the frame
     independent_frames: bool = False
 
@@ -144,6 +154,9 @@ class _Track:
     # per keypoint: when it was last measured (s) and its confidence then
     measured_s: np.ndarray = field(default_factory=lambda: np.full(wb.NUM_KEYPOINTS, -np.inf))
     measured_conf: np.ndarray = field(default_factory=lambda: np.zeros(wb.NUM_KEYPOINTS))
+    # landmark offsets (FitterConfig.landmark_offsets): sums and counts of the per-frame estimates
+    offset_sum: np.ndarray = field(default_factory=lambda: np.zeros((25, 3)))
+    offset_count: np.ndarray = field(default_factory=lambda: np.zeros(25))
 
 
 @dataclass
@@ -158,6 +171,8 @@ class _Entry:
     track: _Track | None
     init: FitParams | None
     prediction: FitParams | None = None  # the track's prediction for this frame, once made
+    predicted_rotations: np.ndarray | None = None  # (55, 3, 3) world rotations of the prediction
+    correction: np.ndarray | None = None  # (25, 3) world offsets of the landmarks from the model's keypoints
 
 
 @dataclass
@@ -286,6 +301,8 @@ class MultiPersonFitter:
                 confidence[recent] = e.track.measured_conf[recent] * _PREDICTED_CONFIDENCE
             restarted = sv.refitted or e.init is not None
             self._update_track(p.track_id, None if restarted else e.track, sv.params, t_s, sv.capsules, evidence, confidence)
+            if not restarted and c.landmark_offsets:
+                self._learn_landmarks(e.track, e, sv.posed[0])
             sv.quality.update(views_used=float(e.views), iterations=float(sv.iterations), converged=float(sv.converged),
                               solve_ms=share, disagreement_m=sv.disagreement)
             status = INCONSISTENT if sv.disagreement > c.disagreement_m else FITTED
@@ -301,14 +318,48 @@ class MultiPersonFitter:
             e.prediction = self._predict(e.track, e.person.root_velocity, t_s)
         pred = _cat([e.prediction for e in warm])
         with torch.inference_mode():
-            kp = as_array(self.kin.forward(pred.pose, pred.transl, pred.coeffs).keypoints)
-        for e, k in zip(warm, kp):
+            st = self.kin.forward(pred.pose, pred.transl, pred.coeffs)
+        kp, rot = as_array(st.keypoints), as_array(st.rot_world)
+        for e, k, r in zip(warm, kp, rot):
+            e.predicted_rotations = r
             tri = e.person.keypoints3d
-            if tri is None:
-                continue
-            ok = (tri[:25, 3] > 0) & np.isfinite(tri[:25, :3]).all(1)
-            if ok.sum() >= 4 and np.median(np.linalg.norm(k[:25][ok] - tri[:25][ok, :3], axis=1)) > c.restart_distance_m:
-                e.init = self._init_from_3d(tri)
+            if tri is not None:
+                ok = (tri[:25, 3] > 0) & np.isfinite(tri[:25, :3]).all(1)
+                if ok.sum() >= 4 and np.median(np.linalg.norm(k[:25][ok] - tri[:25][ok, :3], axis=1)) > c.restart_distance_m:
+                    e.init = self._init_from_3d(tri)
+            if e.init is None and c.landmark_offsets and e.track.offset_count.any():
+                self._shift_to_landmarks(e, k)
+
+    def _shift_to_landmarks(self, e: _Entry, predicted_keypoints: np.ndarray) -> None:
+        """Move e's BODY_25 detections by what the track's landmark offsets change in their projection
+        at the predicted pose (first order in the pose change of one frame), so that the solve fits
+        the model's keypoints to detections of the model's definition; e.correction (25, 3) is what
+        the published keypoints add back."""
+        e.correction = np.einsum("kij,kj->ki", e.predicted_rotations[_LANDMARK_JOINT], self._offsets(e.track))
+        uv = self.rig.project(np.concatenate([predicted_keypoints[:25], predicted_keypoints[:25] + e.correction]))
+        seen = e.obs[:, :25, 2] > 0
+        e.obs[:, :25, :2] -= np.where(seen[..., None], uv[:, 25:] - uv[:, :25], 0.0)
+
+    def _offsets(self, tr: _Track) -> np.ndarray:
+        """(25, 3) the track's landmark offsets in their joints' frames (shrunk, capped)."""
+        c = self.config
+        d = tr.offset_sum / (tr.offset_count + c.landmark_prior_frames)[:, None]
+        n = np.linalg.norm(d, axis=1, keepdims=True)
+        return d * np.minimum(1.0, c.landmark_max_m / np.maximum(n, 1e-12))
+
+    def _learn_landmarks(self, tr: _Track, e: _Entry, keypoints: np.ndarray) -> None:
+        """Add this frame's estimate of the offsets: the triangulated keypoint (>= disagreement_views
+        views) minus the model's fitted one (keypoints (135, 3) published, correction removed), in the
+        keypoint joint's frame."""
+        p = e.person
+        if p.keypoints3d is None or p.keypoint_views is None or e.predicted_rotations is None:
+            return
+        tri = p.keypoints3d[:25]
+        strong = (np.asarray(p.keypoint_views[:25]) >= self.config.disagreement_views) & (tri[:, 3] > 0) & np.isfinite(tri[:, :3]).all(1)
+        model = keypoints[:25] - (e.correction if e.correction is not None else 0.0)
+        local = np.einsum("kji,kj->ki", e.predicted_rotations[_LANDMARK_JOINT], tri[:, :3] - model)
+        tr.offset_sum[strong] += local[strong]
+        tr.offset_count[strong] += 1
 
     def _solve(self, entries: list["_Entry"], t_s: float) -> list["_Solved"]:
         """One batch: births (entries without a track) through the 3D alignment and the annealing
@@ -373,10 +424,13 @@ class MultiPersonFitter:
             posed = info.posed
 
         keypoints, joints, _ = posed
-        keypoints_np, joints_np = as_array(keypoints), joints.numpy()
+        keypoints_np, joints_np = np.array(as_array(keypoints)), joints.numpy()
         quats = _local_quaternions(out.pose).numpy()
         finite_all = (torch.isfinite(out.vector()).all(1).numpy() & np.isfinite(keypoints_np).all((1, 2)))
-        qualities = self._reprojection(keypoints_np, obs_all.numpy())
+        qualities = self._reprojection(keypoints_np, obs_all.numpy())  # model keypoints vs the shifted detections
+        for b, e in enumerate(entries):
+            if e.init is None and e.correction is not None:
+                keypoints_np[b, :25] += e.correction  # the landmarks, where the detections put them
         solved = []
         for b, e in enumerate(entries):
             params_b = out.index(slice(b, b + 1))
