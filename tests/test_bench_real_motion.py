@@ -126,7 +126,7 @@ def test_retargeted_clip_keeps_the_mocap_limb_directions(truth_body):
     assert info["frames"] == 24 and info["tagged_fraction"] > 0.5
     people = people_from_params(truth_body, [params])
     bvh, _, root, _, _ = b.load_clip(MOTION, "23_03")
-    local, r = b.bvh_rotations(bvh)
+    local, r = b.bvh_local_rotations(bvh)
     _, X, _ = b.bvh_world(bvh, local, r)
     X = X[info["start"]:info["start"] + 24] @ b.BVH_TO_WORLD.T
     k = {n: i for i, n in enumerate(bvh.names)}

@@ -56,6 +56,10 @@ from scipy.optimize import linear_sum_assignment  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from streamcap.body.skeleton import JOINT_NAMES, PARENTS  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from learn_pose_prior import Bvh, bvh_forward_kinematics, bvh_local_rotations, read_bvh  # noqa: E402
+
+from streamcap.fitting.initialise import min_rotation  # noqa: E402
 from streamcap.keypoints import wholebody135 as wb  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -155,100 +159,14 @@ class Scorer:
 
 
 # ----------------------------------------------------------------------------- BVH (CMU, cgspeed Daz skeleton)
-
-
-@dataclass
-class Bvh:
-    """names (J,), parents (J,) (-1 root), offsets (J, 3), channels per joint, motion (F, C) raw
-    values, frame_time s; end_sites: (joint index, offset (3,)) of the End Site children."""
-
-    names: list[str]
-    parents: np.ndarray
-    offsets: np.ndarray
-    channels: list[list[str]]
-    motion: np.ndarray
-    frame_time: float
-    end_sites: list[tuple[int, np.ndarray]]
-
-
-def read_bvh(path: str | os.PathLike) -> Bvh:
-    tokens = Path(path).read_text().split()
-    names, parents, offsets, channels, ends = [], [], [], [], []
-    stack: list[int] = []
-    i, pending, in_end = 0, -1, False
-    while tokens[i] != "MOTION":
-        tok = tokens[i]
-        if tok in ("ROOT", "JOINT"):
-            names.append(tokens[i + 1])
-            parents.append(stack[-1] if stack else -1)
-            offsets.append(np.zeros(3))
-            channels.append([])
-            pending = len(names) - 1
-            i += 2
-        elif tok == "End":
-            in_end, i = True, i + 2
-        elif tok == "{":
-            stack.append(pending if not in_end else -2)
-            i += 1
-        elif tok == "}":
-            if stack.pop() == -2:
-                in_end = False
-            i += 1
-        elif tok == "OFFSET":
-            v = np.array([float(x) for x in tokens[i + 1:i + 4]])
-            if in_end:
-                ends.append((stack[-2], v))
-            else:
-                offsets[pending] = v
-            i += 4
-        elif tok == "CHANNELS":
-            n = int(tokens[i + 1])
-            channels[pending] = tokens[i + 2:i + 2 + n]
-            i += 2 + n
-        else:
-            i += 1
-    frames = int(tokens[i + 2])
-    frame_time = float(tokens[i + 5])
-    values = np.array(tokens[i + 6:], dtype=np.float64)
-    C = sum(len(c) for c in channels)
-    return Bvh(names, np.array(parents), np.array(offsets), channels, values.reshape(frames, C), frame_time, ends)
-
-
-def bvh_rotations(bvh: Bvh) -> tuple[np.ndarray, np.ndarray]:
-    """-> local rotations (F, J, 3, 3) (column vectors, R = product of the channel rotations in
-    channel order, as BVH defines) and root positions (F, 3) in file units."""
-    F, col = bvh.motion.shape[0], 0
-    local = np.empty((F, len(bvh.names), 3, 3))
-    root = np.zeros((F, 3))
-    for j, chans in enumerate(bvh.channels):
-        rot_axes, rot_cols = "", []
-        for c in chans:
-            if c.endswith("position"):
-                root[:, "XYZ".index(c[0])] = bvh.motion[:, col]
-            else:
-                rot_axes += c[0]
-                rot_cols.append(col)
-            col += 1
-        local[:, j] = (Rotation.from_euler(rot_axes, bvh.motion[:, rot_cols], degrees=True).as_matrix()
-                       if rot_axes else np.eye(3))
-    return local, root
+# One BVH reader and forward kinematics for the project's tools: tools/learn_pose_prior.py's.
 
 
 def bvh_world(bvh: Bvh, local: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """FK -> world rotations Q (F, J, 3, 3), joint positions (F, J, 3), end-site positions (F, E, 3)
     (file units, BVH world: y up, facing +z)."""
-    F, n = local.shape[:2]
-    Q = np.empty_like(local)
-    X = np.empty((F, n, 3))
-    for j in range(n):
-        p = bvh.parents[j]
-        if p < 0:
-            Q[:, j], X[:, j] = local[:, j], root + bvh.offsets[j]
-        else:
-            Q[:, j] = Q[:, p] @ local[:, j]
-            X[:, j] = X[:, p] + Q[:, p] @ bvh.offsets[j]
-    E = np.stack([X[:, j] + Q[:, j] @ off for j, off in bvh.end_sites], axis=1)
-    return Q, X, E
+    Q, X, ends = bvh_forward_kinematics(bvh, local, root)
+    return Q, X, np.stack(list(ends.values()), axis=1)
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -300,23 +218,13 @@ ALIGN_BONES = {  # SMPL-X joint: (SMPL-X child joint, BVH child)
 BVH_TO_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 
-def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(3,), (3,) -> (3, 3) the smallest rotation taking direction a onto direction b."""
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis)
-    if s < 1e-9:
-        return np.eye(3)
-    return Rotation.from_rotvec(axis / s * np.arctan2(s, a @ b)).as_matrix()
-
-
 def retarget_bvh(bvh: Bvh, Q: np.ndarray, rest_joints: np.ndarray) -> np.ndarray:
     """BVH world rotations Q (F, J, 3, 3) -> SMPL-X local rotations (F, 55, 3, 3) for a body with rest
     joints (55, 3) (model frame = BVH frame: y up, facing +z, left +x; T-pose rest). Each body joint
     takes its BVH joint's world rotation (a limb times the rest-bone alignment); spine2 half of
     the abdomen->chest rotation; fingers, toes, jaw, eyes stay at rest."""
     k = {n: i for i, n in enumerate(bvh.names)}
-    ends = {j: off for j, off in bvh.end_sites}
+    ends = bvh.end_sites
     F = Q.shape[0]
     G = np.tile(np.eye(3), (F, 55, 1, 1))
     for name, src in BVH_JOINT.items():
@@ -325,7 +233,7 @@ def retarget_bvh(bvh: Bvh, Q: np.ndarray, rest_joints: np.ndarray) -> np.ndarray
             child, bchild = ALIGN_BONES[name]
             d_smplx = rest_joints[J[child]] - rest_joints[J[name]]
             d_bvh = ends[k[bchild[4:]]] if bchild.startswith("end:") else bvh.offsets[k[bchild]]
-            G[:, J[name]] = G[:, J[name]] @ _min_rotation(d_smplx, d_bvh)
+            G[:, J[name]] = G[:, J[name]] @ min_rotation(d_smplx, d_bvh)
     a, c = Q[:, k["abdomen"]], Q[:, k["chest"]]
     half = Rotation.from_matrix(np.swapaxes(a, -1, -2) @ c).as_rotvec() * 0.5
     G[:, J["spine2"]] = a @ Rotation.from_rotvec(half).as_matrix()
@@ -408,7 +316,7 @@ def load_clip(motion_dir: Path, clip: str) -> tuple[Bvh, np.ndarray, np.ndarray,
     """-> (bvh, world rotations Q, root positions (file units), pose tags, suspect frames)."""
     row = _clip_index(motion_dir)[clip]
     bvh = read_bvh(motion_dir / row["file"])
-    local, root = bvh_rotations(bvh)
+    local, root = bvh_local_rotations(bvh)
     Q, X, E = bvh_world(bvh, local, root)
     return bvh, Q, root, pose_tags(bvh, X, E), suspect_frames(row.get("pose_suspect_frame_ranges", ""), len(root))
 

@@ -69,6 +69,7 @@ from scipy.spatial.transform import Rotation
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 from streamcap.body.skeleton import JOINT_NAMES, PARENTS  # noqa: E402
+from streamcap.fitting.initialise import min_rotation  # noqa: E402
 
 OUT = REPO / "streamcap" / "body" / "data" / "pose_prior.npz"
 DATA = REPO.parent / "shared" / "data" / "motion-prior"
@@ -259,16 +260,6 @@ def _smplx_rest_joints() -> np.ndarray:
     return np.asarray(d.J_regressor @ d.v_template, dtype=np.float64)
 
 
-def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotation matrix turning direction a onto direction b."""
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis)
-    if s < 1e-12:
-        return np.eye(3)
-    return Rotation.from_rotvec(axis / s * np.arctan2(s, float(a @ b))).as_matrix()
-
-
 def _bvh_bone(bvh: Bvh, joint: str, end: str) -> np.ndarray:
     """Rest direction (offset) of the BVH bone from `joint` to `end` (a child joint, or
     "<joint>/end" for its End Site)."""
@@ -286,7 +277,7 @@ def rest_corrections(bvh: Bvh, smplx_rest: np.ndarray | None = None) -> dict[str
     out = {}
     for j, (children, end) in REST_BONES.items():
         a = rest[[J[c] for c in children]].mean(0) - rest[J[j]]
-        out[j] = _min_rotation(a, _bvh_bone(bvh, WORLD_MATCHED[j], end))
+        out[j] = min_rotation(a, _bvh_bone(bvh, WORLD_MATCHED[j], end))
         side, _, kind = j.partition("_")
         if kind in TWISTED:
             sign = 1.0 if side == "left" else -1.0

@@ -97,7 +97,7 @@ def pose_from_skeleton(rest_joints: np.ndarray, rest_keypoints: np.ndarray, keyp
     if ok[NOSE] and shoulders:
         target = G[9].T @ (P[NOSE] - neck_t)
         nose_r = _unit(rest_keypoints[NOSE] - neck_r)
-        R = _swing(nose_r, target)
+        R = min_rotation(nose_r, target)
         if have(L_EAR, R_EAR):
             R = _frame_rotation(nose_r, rest_dir(R_EAR, L_EAR), target, G[9].T @ (P[L_EAR] - P[R_EAR]))
         half = Rotation.from_matrix(R).as_rotvec() / 2
@@ -119,11 +119,11 @@ def pose_from_skeleton(rest_joints: np.ndarray, rest_keypoints: np.ndarray, keyp
             if np.linalg.norm(n) > _STRAIGHT:
                 world = _frame_rotation(a_r, h_r, a_t, n)
         if world is None:  # straight or unmeasured: the smallest rotation, keeping the parent's twist
-            world = _swing(G[parent] @ a_r, a_t) @ G[parent]
+            world = min_rotation(G[parent] @ a_r, a_t) @ G[parent]
         local[upper] = G[parent].T @ world
         if ok[ke]:
             G_upper = world
-            local[lower] = _swing(rest_dir(kl, ke), G_upper.T @ (P[ke] - P[kl]))
+            local[lower] = min_rotation(rest_dir(kl, ke), G_upper.T @ (P[ke] - P[kl]))
 
     # hands and feet from their own keypoints
     _compose(local, G, upto=NUM_JOINTS - 1)
@@ -131,7 +131,7 @@ def pose_from_skeleton(rest_joints: np.ndarray, rest_keypoints: np.ndarray, keyp
         if ok[k0] and all(ok[k] for k in ks):
             target = np.mean([P[k] for k in ks], axis=0) - P[k0]
             rest = np.mean([rest_keypoints[k] for k in ks], axis=0) - rest_keypoints[k0]
-            local[joint] = _swing(rest, G[PARENTS[joint]].T @ target)
+            local[joint] = min_rotation(rest, G[PARENTS[joint]].T @ target)
     pose = Rotation.from_matrix(local).as_rotvec()
     # the pelvis joint sits above the hips' centre: place it so that the hips' centre lands on target
     pelvis = hip_centre - G0 @ (hip_centre_r - rest_joints[PELVIS])
@@ -156,8 +156,9 @@ def _flat(v: np.ndarray, axis: np.ndarray) -> np.ndarray | None:
     return p / n if n > 1e-6 else None
 
 
-def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking direction a to direction b (3, 3)."""
+def min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3,), (3,) -> (3, 3) the smallest rotation taking direction a onto direction b (a half turn
+    about a perpendicular axis when they are opposite)."""
     a, b = _unit(a), _unit(b)
     axis = np.cross(a, b)
     s, c = np.linalg.norm(axis), float(np.dot(a, b))
@@ -182,5 +183,5 @@ def _frame_rotation(a_r: np.ndarray, b_r: np.ndarray, a_t: np.ndarray, b_t: np.n
 
     Fr, Ft = frame(a_r, b_r), frame(a_t, b_t)
     if Fr is None or Ft is None:
-        return _swing(a_r, a_t)
+        return min_rotation(a_r, a_t)
     return Ft @ Fr.T
