@@ -268,7 +268,7 @@ class MultiPersonFitter:
 
         t0 = time.perf_counter()
         if warm and c.solver != "paper":
-            self._restart_far_predictions(warm, t_s)
+            self._prepare_warm_starts(warm, t_s)
         entries = births + warm
         solved = self._solve(entries, t_s)
         if c.solver != "paper":
@@ -276,8 +276,9 @@ class MultiPersonFitter:
             # fast move, a wrong local minimum, snapshot data fed as video) is fitted again from the skeleton
             again = [e for e, sv in zip(entries, solved)
                      if e.init is None and (not sv.ok or sv.disagreement > c.disagreement_m)]
-            again = [_Entry(e.person, e.obs, e.views, e.track, init) for e in again
-                     if (init := self._init_from_3d(e.person.keypoints3d)) is not None]
+            # a refit starts afresh: the detections as they came, not moved to the track's landmarks
+            again = [_Entry(e.person, e.obs if e.correction is None else _sanitize(e.person.keypoints2d), e.views, e.track, init)
+                     for e in again if (init := self._init_from_3d(e.person.keypoints3d)) is not None]
             if again:
                 index = {id(e.person): i for i, e in enumerate(entries)}
                 for e, sv in zip(again, self._solve(again, t_s)):
@@ -309,10 +310,12 @@ class MultiPersonFitter:
             results[p.track_id] = self._result(p.track_id, status, sv.params, sv.quality, sv.posed, evidence, confidence)
         return [results[p.track_id] for p in people]
 
-    def _restart_far_predictions(self, warm: list[_Entry], t_s: float) -> None:
-        """Warm entries whose prediction is far from this frame's skeleton (median distance over its
-        body keypoints triangulated from >= 2 views beyond `restart_distance_m`: a motion no warm
-        start follows, or frames that are not a video) get the skeleton's pose as start instead."""
+    def _prepare_warm_starts(self, warm: list[_Entry], t_s: float) -> None:
+        """Predict each warm entry (one forward pass for all). One whose prediction is far from this
+        frame's skeleton (median distance over its body keypoints triangulated from >= 2 views beyond
+        `restart_distance_m`: a motion no warm start follows, or frames that are not a video) gets
+        the skeleton's pose as start instead; the others get their detections moved to the track's
+        landmark offsets (`_shift_to_landmarks`)."""
         c = self.config
         for e in warm:
             e.prediction = self._predict(e.track, e.person.root_velocity, t_s)
