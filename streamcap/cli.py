@@ -5,7 +5,8 @@
     streamcap run <pipelines/NAME.toml> [--set key=value ...] [options]
     streamcap demo [options]
     streamcap replay <REC.mcap> [--speed X | --step] [--from T] [--zenoh] [--zenoh-listen EP]
-    streamcap inspect <REC.mcap>
+    streamcap inspect <REC.mcap> [--json] [--plot OUT.png]
+    streamcap render <REC.mcap> [--camera NAME[,NAME...] | --grid] --out OUT.png|OUT.mp4 [--frame N] [--zoom]
     streamcap cameras <REC.mcap> --session S [--zenoh-connect EP]   (replay inputs as live cameras)
 
 Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
@@ -94,6 +95,18 @@ def build_parser() -> argparse.ArgumentParser:
     inspect = sub.add_parser("inspect", help="summarise a recording: sessions, people, frames, drops, latency")
     inspect.add_argument("recording")
     inspect.add_argument("--json", action="store_true", help="print the summary as JSON")
+    inspect.add_argument("--plot", metavar="OUT.png", help="also plot people over time, per-stage latency and fit quality")
+
+    render = sub.add_parser("render", help="draw a recording's 2D detections and reprojected fit per camera (PNG or MP4)")
+    render.add_argument("recording")
+    which = render.add_mutually_exclusive_group()
+    which.add_argument("--camera", metavar="NAME[,NAME...]", help="only these cameras")
+    which.add_argument("--grid", action="store_true", help="every camera of the rig, tiled (the default)")
+    render.add_argument("--out", required=True, metavar="OUT.png|OUT.mp4", help=".png: one frame; .mp4: the whole recording")
+    render.add_argument("--frame", type=int, metavar="N", help="PNG: the frame index to draw (default: the middle frame)")
+    render.add_argument("--width", type=int, default=480, metavar="PX", help="width of each camera's view (default 480)")
+    render.add_argument("--zoom", action="store_true", help="each view shows only where the people are")
+    render.add_argument("--max-frames", type=int, metavar="N", help="MP4: at most N frames")
 
     cams = sub.add_parser("cameras", help="publish a recording's inputs as live per-camera Zenoh messages")
     cams.add_argument("recording")
@@ -356,6 +369,10 @@ def inspect_recording(path: str | Path) -> dict:
 
 def cmd_inspect(args) -> int:
     info = inspect_recording(args.recording)
+    if args.plot:
+        from streamcap.io.plot import plot_recording
+
+        plot_recording(args.recording, args.plot)
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
@@ -374,6 +391,20 @@ def cmd_inspect(args) -> int:
     print("topics:")
     for t, d in info["topics"].items():
         print(f"  {t:28s} {d['type']:34s} {d['messages']}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from streamcap.io.render import render_recording
+
+    cameras = _camera_names(args.camera) if args.camera else None
+    done = render_recording(args.recording, args.out, cameras=cameras, frame_index=args.frame, tile_width=args.width,
+                            zoom=args.zoom, max_frames=args.max_frames)
+    w, h = done["size"]
+    print(f"{done['path']}: {done['frames']} frame{'s' if done['frames'] != 1 else ''}, {w}x{h} px, "
+          f"cameras {', '.join(done['cameras'])}" + (f", {done['fps']:.2f} frames/s" if done["frames"] > 1 else ""))
     return 0
 
 
@@ -406,7 +437,8 @@ def cmd_cameras(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras}
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras,
+            "render": cmd_render}
 
 
 def main(argv: list[str] | None = None) -> int:

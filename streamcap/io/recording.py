@@ -53,6 +53,12 @@ TOPIC_BODY = "/streamcap/body"  # every track on one topic; BodyFrame.track_id t
 TOPIC_STATS = "/streamcap/stats"
 TOPIC_SCENE = "/streamcap/scene"  # foxglove.SceneUpdate, so the file opens as a 3D scene
 
+
+def camera_image_topic(camera: str) -> str:
+    """The topic of one camera's images (foxglove.CompressedImage, logged at the frame's capture time)."""
+    return f"/streamcap/camera/{camera}/image"
+
+
 # The message type each streamcap topic carries; write() refuses anything else on these topics.
 TOPIC_TYPES: dict[str, str] = {
     TOPIC_SESSION: "streamcap.v1.SessionInfo",
@@ -445,5 +451,5 @@ class _StreamScan:
 __all__ = [
     "DEFAULT_CHUNK_SIZE", "DEFAULT_FLUSH_INTERVAL_S", "RecordedMessage", "RecordingError", "RecordingReader",
     "RecordingSummary", "RecordingWriter", "TOPIC_ASSOCIATIONS", "TOPIC_BODY", "TOPIC_INPUT_FRAMES", "TOPIC_RIG",
-    "TOPIC_SCENE", "TOPIC_SESSION", "TOPIC_SKELETON", "TOPIC_STATS", "TOPIC_TYPES",
+    "TOPIC_SCENE", "TOPIC_SESSION", "TOPIC_SKELETON", "TOPIC_STATS", "TOPIC_TYPES", "camera_image_topic",
 ]
