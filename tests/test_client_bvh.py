@@ -71,7 +71,7 @@ def test_keypoint_retargeting_reproduces_the_skeleton():
         kp = np.zeros((135, 4))
         kp[:25, :3] = people_at(f)[1]
         kp[:25, 3] = 1
-        samples.append(SimpleNamespace(keypoints3d=kp, timestamp_ns=f * 33_333_333))
+        samples.append(SimpleNamespace(keypoints3d=kp, frame_index=f, timestamp_ns=f * 33_333_333))
     w2b = bvh.world_to_bvh("z")
     names, pos = parse_and_pose(bvh.bvh_from_keypoints(samples, w2b, scale=100.0))
     kp_of = {j[0]: j[1] for j in bvh.KEYPOINT_SKELETON}
@@ -93,7 +93,8 @@ def test_fitted_retargeting_follows_the_stream_rotations(rng):
     for f in range(5):
         q = Rotation.from_rotvec(rng.normal(0, 0.4, (55, 3))).as_quat()
         root = rng.normal(0, 1, 3)
-        samples.append(SimpleNamespace(local_rotations=q, root_translation=root, timestamp_ns=f * 10**7))
+        samples.append(SimpleNamespace(local_rotations=q, root_translation=root, keypoints3d=np.zeros((135, 4)),
+                                       frame_index=f, timestamp_ns=f * 10**7))
         Rl = Rotation.from_quat(q).as_matrix()
         W, P = [None] * 55, np.zeros((55, 3))
         for j in range(55):  # world frame = model frame here (w2b = identity)
@@ -114,3 +115,39 @@ def test_world_up_mapping():
     np.testing.assert_allclose(bvh.world_to_bvh("z") @ [0, 0, 1], [0, 1, 0], atol=1e-12)
     np.testing.assert_allclose(bvh.world_to_bvh("y"), np.eye(3))
     np.testing.assert_allclose(bvh.world_to_bvh(np.array([0, -1.0, 0])) @ [0, -1, 0], [0, 1, 0], atol=1e-12)
+
+
+def test_fitted_bvh_of_a_recording_names_joints_like_the_keypoint_bvh_and_ends_where_the_body_ends():
+    from streamcap.client import open_stream
+    from streamcap.keypoints.wholebody135 import NAMES
+
+    with open_stream(str(REPO / "recordings" / "demo.mcap")) as stream:
+        samples = [b for b in stream if b.track_id == 0]
+        skeleton = stream.skeleton(0)
+    w2b = bvh.world_to_bvh("z")
+    text = bvh.bvh_from_fitted(skeleton, samples, w2b, scale=100.0)
+    names, pos = parse_and_pose(text)
+    keypoint_names = {j[0] for j in bvh.KEYPOINT_SKELETON}
+    assert keypoint_names - {"Head", "RightHand", "LeftHand", "RightToe", "LeftToe"} < set(names)  # one scheme
+    assert {"Hips", "Spine2", "LeftHandIndex3", "RightHandThumb1", "Jaw", "LeftEye"} < set(names)
+    # End Sites: where the fitted body's toe tips, fingertips and chin are (skinned vertices, so not
+    # rigidly on the leaf's frame: within 1.5 cm)
+    kp = np.stack([s.keypoints3d[:, :3] for s in samples]) @ w2b.T * 100
+    for leaf, keypoints in (("LeftToe", ("left_big_toe", "left_small_toe")), ("RightHandIndex3", ("right_hand_index4",)),
+                            ("Jaw", ("face_08",))):
+        end = pos[:, names.index(f"End Site of {leaf}")]
+        target = kp[:, [NAMES.index(k) for k in keypoints]].mean(axis=1)
+        assert np.linalg.norm(end - target, axis=1).max() < 1.5, leaf
+    assert text.count("End Site") == 2 + 1 + 2 + 10  # toes, jaw, eyes, fingertips
+
+
+def test_a_missed_frame_holds_the_pose_and_the_frame_rate_is_the_sources():
+    kp = np.zeros((135, 4))
+    kp[:25, :3] = people_at(0)[1]
+    kp[:25, 3] = 1
+    frames = [0, 1, 2, 5, 6]  # the track was not seen in frames 3 and 4
+    samples = [SimpleNamespace(keypoints3d=kp, frame_index=f, timestamp_ns=1_000 + f * 40_000_000) for f in frames]
+    text = bvh.bvh_from_keypoints(samples, bvh.world_to_bvh("z"))
+    assert "Frames: 7\n" in text and "Frame Time: 0.040000\n" in text
+    held, period = bvh.contiguous(samples)
+    assert [s.frame_index for s in held] == [0, 1, 2, 2, 2, 5, 6] and period == 0.04

@@ -6,15 +6,28 @@
 Stops after --idle-timeout seconds without a body frame (live) or at the end of the recording,
 then writes out/bvh/track_<id>.bvh. Two cases, chosen per track from what the engine sent:
 
-- fitted body frames (local_rotations present): the 55-joint SMPL-X hierarchy with the session's
-  rest offsets (SkeletonDefinition), joint rotations straight from the stream;
+- fitted body frames (local_rotations present): the 55-joint SMPL-X hierarchy with the track's
+  rest offsets (its latest SkeletonDefinition), joint rotations straight from the stream;
 - triangulated keypoints only (the engine ran without a fit): a BODY_25 skeleton whose bone
   lengths are the track's median lengths, joint rotations solved per frame from the keypoints
   (swing of each bone onto its observed direction; hips and chest get full orientations from
   their side and up vectors). A joint whose keypoints are missing keeps its last rotation.
 
-BVH frame: y up, metres x --scale (100: centimetres). The world's up axis is SessionInfo.world_up
-when set, else --up (z for Shelf, Pose2Sim and the studio).
+Both use one joint naming scheme (BVH_NAMES: Hips, Spine, LeftUpLeg, LeftArm, LeftHandIndex1, ...,
+the names Blender, Mixamo-style rigs and Unity's humanoid auto-mapping recognise). End Sites sit
+where the body ends: toe tips, fingertips, chin, eye surfaces (from the track's keypoints, in the
+leaf joint's frame, median over frames), the nose and wrists for the BODY_25 skeleton. One BVH
+frame per source frame from the track's first to its last, at the source's frame rate (from the
+capture timestamps); a frame the track missed holds its previous pose.
+
+BVH frame: y up, metres x --scale (100: centimetres); the world's floor (up coordinate 0) is the
+BVH's y = 0, so the character stands on it. The world's up axis is SessionInfo.world_up when set,
+else --up (z for Shelf, Pose2Sim and the studio).
+
+A fitted track's BVH joints are the engine's fitted joints for the frames posed with the track's
+latest skeleton revision (BodyFrame.skeleton_revision): earlier frames, while the fitter was still
+estimating the body's shape, had other bone lengths. Head, jaw and eyes of the default model move
+with facial expression, which a skeleton cannot carry (docs/SCHEMA.md, "Retargeting").
 """
 
 from __future__ import annotations
@@ -38,6 +51,26 @@ KEYPOINT_SKELETON = (
     ("RightArm", 2, "Neck", (-1, 0, 0)), ("RightForeArm", 3, "RightArm", (-1, 0, 0)), ("RightHand", 4, "RightForeArm", (-1, 0, 0)),
     ("LeftArm", 5, "Neck", (1, 0, 0)), ("LeftForeArm", 6, "LeftArm", (1, 0, 0)), ("LeftHand", 7, "LeftForeArm", (1, 0, 0)),
 )
+# The one BVH naming scheme: SMPL-X joint -> BVH joint. The BODY_25 skeleton above uses the same
+# names (its Neck hangs off the Hips; the ankle joint is "Foot", the toe joint "Toe").
+_SIDES = (("left_", "Left"), ("right_", "Right"))
+BVH_NAMES = {
+    "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2", "neck": "Neck", "head": "Head",
+    "jaw": "Jaw",
+    **{f"{s}{a}": f"{S}{b}" for s, S in _SIDES for a, b in (
+        ("hip", "UpLeg"), ("knee", "Leg"), ("ankle", "Foot"), ("foot", "Toe"), ("collar", "Shoulder"),
+        ("shoulder", "Arm"), ("elbow", "ForeArm"), ("wrist", "Hand"), ("eye", "Eye"))},
+    **{f"{s}{f}{k}": f"{S}Hand{f.title()}{k}" for s, S in _SIDES for f in ("thumb", "index", "middle", "ring", "pinky")
+       for k in (1, 2, 3)},
+}
+# SMPL-X leaf joint -> the wholebody135 keypoints whose mean is its End Site
+END_SITE_KEYPOINTS = {
+    **{f"{s}foot": (f"{s}big_toe", f"{s}small_toe") for s, _ in _SIDES},
+    "jaw": ("face_08",),  # the chin
+    "left_eye": tuple(f"face_{i}" for i in range(42, 48)), "right_eye": tuple(f"face_{i}" for i in range(36, 42)),
+    **{f"{s}{f}3": (f"{s}hand_{f}4",) for s, _ in _SIDES for f in ("thumb", "index", "middle", "ring", "pinky")},
+}
+
 # joints oriented from two vectors (side: from the right child to the left child; up: to the up child)
 FRAME_JOINTS = {"Hips": ("RightUpLeg", "LeftUpLeg", "Neck"), "Neck": ("RightArm", "LeftArm", "Head")}
 
@@ -118,26 +151,75 @@ def _write(names, parents, offsets, root_pos, rotations, frame_time: float, leav
     return "\n".join(lines) + "\n"
 
 
-def _frame_time(samples) -> float:
+def contiguous(samples: list) -> tuple[list, float]:
+    """A track's samples (frame_index, timestamp_ns) -> (one sample per source frame from its first
+    to its last frame, a missed frame holding the previous sample; the source's frame period in s,
+    the median over the track of timestamp step / frame-index step; 1/30 s with a single frame)."""
+    samples = sorted(samples, key=lambda s: s.frame_index)
+    idx = np.array([s.frame_index for s in samples])
     ts = np.array([s.timestamp_ns for s in samples], dtype=np.float64)
-    return float(np.median(np.diff(ts)) / 1e9) if len(ts) > 1 and np.any(np.diff(ts) > 0) else 1 / 30
+    steps = np.diff(idx)
+    period = float(np.median(np.diff(ts)[steps > 0] / steps[steps > 0]) / 1e9) if np.any(steps > 0) else 1 / 30
+    held = [samples[np.searchsorted(idx, f, side="right") - 1] for f in range(idx[0], idx[-1] + 1)]
+    return held, period
+
+
+def _forward(parents: np.ndarray, offsets: np.ndarray, root: np.ndarray, local: np.ndarray):
+    """offsets (J, 3), root (T, 3), local (T, J, 3, 3) -> world rotations (T, J, 3, 3), positions (T, J, 3)."""
+    W, P = np.empty_like(local), np.empty(local.shape[:2] + (3,))
+    for j, p in enumerate(parents):
+        if p < 0:
+            W[:, j], P[:, j] = local[:, j], root + offsets[j]
+        else:
+            W[:, j] = W[:, p] @ local[:, j]
+            P[:, j] = P[:, p] + W[:, p] @ offsets[j]
+    return W, P
+
+
+def end_sites(names, parents, W: np.ndarray, P: np.ndarray, targets: dict[int, np.ndarray], offsets: np.ndarray):
+    """Leaf joint -> End Site offset in its own frame: the median over frames of where `targets[leaf]`
+    (T, 3) lies (NaN rows: not seen); a leaf with no target continues its parent bone by half."""
+    out = {}
+    for j in range(len(names)):
+        if j in set(parents.tolist()):
+            continue
+        t = targets.get(j)
+        ok = np.isfinite(t).all(axis=1) if t is not None else np.zeros(len(W), bool)
+        out[j] = (np.median(np.einsum("tji,tj->ti", W[ok, j], t[ok] - P[ok, j]), axis=0) if ok.any()
+                  else 0.5 * offsets[j])
+    return out
 
 
 def bvh_from_fitted(skeleton: dict, samples: list, w2b: np.ndarray, scale: float = 100.0) -> str:
     """SMPL-X hierarchy from skeleton arrays (streamcap.io.convert.skeleton_arrays) and BodySamples
-    with local_rotations (55, 4) xyzw and root_translation (3,)."""
+    with frame_index, timestamp_ns, local_rotations (55, 4) xyzw, root_translation (3,) and
+    keypoints3d (135, 4) (NaN or conf-0-without-position rows: missing; for the End Sites)."""
+    from streamcap.keypoints.wholebody135 import NAMES
+
+    frames, period = contiguous(samples)
     parents = np.asarray(skeleton["parents"])
     offsets = np.asarray(skeleton["rest_offsets"], dtype=np.float64) * scale
     offsets[0] = 0
-    R = Rotation.from_quat(np.stack([s.local_rotations for s in samples]).reshape(-1, 4)).as_matrix().reshape(len(samples), -1, 3, 3)
+    T = len(frames)
+    R = Rotation.from_quat(np.stack([s.local_rotations for s in frames]).reshape(-1, 4)).as_matrix().reshape(T, -1, 3, 3)
     R[:, 0] = w2b @ R[:, 0]  # joint 0's local rotation is global_orient: model frame -> world
-    root = np.stack([w2b @ s.root_translation for s in samples]) * scale
-    leaves = {j: np.zeros(3) for j in range(len(parents)) if j not in set(parents.tolist())}
-    return _write(list(skeleton["joint_names"]), parents, offsets, root, R, _frame_time(samples), leaves)
+    root = np.stack([w2b @ s.root_translation for s in frames]) * scale
+    W, P = _forward(parents, offsets, root, R)
+    smplx_names = list(skeleton["joint_names"])
+    kp = np.stack([np.asarray(s.keypoints3d, dtype=np.float64) for s in frames])  # (T, 135, 4)
+    evidence = [getattr(s, "keypoint_evidence", None) for s in frames]
+    for t, ev in enumerate(evidence):  # without evidence, conf 0 means missing (docs/SCHEMA.md)
+        kp[t, (ev == 0) if ev is not None else ~(kp[t, :, 3] > 0), :3] = np.nan
+    targets = {smplx_names.index(j): np.mean(np.stack([kp[:, NAMES.index(k), :3] for k in ks]), axis=0) @ w2b.T * scale
+               for j, ks in END_SITE_KEYPOINTS.items() if j in smplx_names}
+    leaves = end_sites(smplx_names, parents, W, P, targets, offsets)
+    return _write([BVH_NAMES.get(n, n) for n in smplx_names], parents, offsets, root, R, period, leaves)
 
 
 def bvh_from_keypoints(samples: list, w2b: np.ndarray, scale: float = 100.0) -> str:
-    """BODY_25 hierarchy with rotations solved from each frame's (135, 4) keypoints."""
+    """BODY_25 hierarchy with rotations solved from each frame's (135, 4) keypoints (samples with
+    frame_index, timestamp_ns, keypoints3d)."""
+    samples, period = contiguous(samples)
     names = [j[0] for j in KEYPOINT_SKELETON]
     index = {n: i for i, n in enumerate(names)}
     kp_of = np.array([j[1] for j in KEYPOINT_SKELETON])
@@ -197,7 +279,7 @@ def bvh_from_keypoints(samples: list, w2b: np.ndarray, scale: float = 100.0) -> 
     remap = {j: k for k, j in enumerate(keep)}
     leaves = {remap[parents[j]]: offsets[j] for j in leaves_set}
     return _write([names[j] for j in keep], np.array([remap.get(parents[j], -1) for j in keep]), offsets[keep], root,
-                  local[:, keep], _frame_time(samples), leaves)
+                  local[:, keep], period, leaves)
 
 
 def main(argv=None) -> int:

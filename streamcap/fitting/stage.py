@@ -6,11 +6,16 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.fitter import FitterConfig, MultiPersonFitter, PersonObservation
 from streamcap.frames import MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+
+
+# A change of betas below this moves no rest joint by more than ~0.1 mm (default model): no new skeleton for it.
+SKELETON_BETAS_TOLERANCE = 1e-3
 
 
 class EngineFitter:
@@ -29,6 +34,7 @@ class EngineFitter:
         self._model = None
         self._fitter: MultiPersonFitter | None = None
         self.rig = rig
+        self._published_betas: dict[int, np.ndarray] = {}  # track id -> betas of its last published skeleton
 
     def set_rig(self, rig: Rig) -> None:
         """The session's camera rig (must be called before the first frame). Builds the fitter now
@@ -79,8 +85,25 @@ class EngineFitter:
             out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=FitStatus(r.status),
                                  params=r.params, local_rotations=r.local_rotations, joints3d=r.joints3d,
                                  detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
-                                 quality=_wire_quality(r.quality), keypoint_evidence=r.keypoint_evidence))
+                                 quality=_wire_quality(r.quality), keypoint_evidence=r.keypoint_evidence,
+                                 rest_joints=self._new_rest_joints(fitter, r.track_id, r.params)))
         return out
+
+    def _new_rest_joints(self, fitter: MultiPersonFitter, track_id: int, params: dict) -> np.ndarray | None:
+        """The track's rest joints (55, 3) for its betas when they moved since its last published
+        skeleton (the engine then publishes a per-track SkeletonDefinition, so a client's rest offsets
+        are the fitted body's), else None. Expression is left at zero: a skeleton is the body's shape."""
+        betas = params.get("betas")
+        if betas is None:
+            return None
+        last = self._published_betas.get(track_id)
+        if last is not None and np.abs(last - betas).max() <= SKELETON_BETAS_TOLERANCE:
+            return None
+        self._published_betas[track_id] = np.array(betas, dtype=np.float64)
+        coeffs = torch.zeros(1, fitter.num_coeffs, dtype=torch.float64)
+        coeffs[0, :len(betas)] = torch.as_tensor(betas, dtype=torch.float64)
+        with torch.no_grad():
+            return fitter.kin.rest_joints(coeffs)[0].numpy()
 
 
 def _wire_quality(q: dict) -> dict:
