@@ -6,8 +6,13 @@ STAMP := $(VENV)/.installed-stamp
 # optional: without node/npm the test skips with its reason.
 NODE_DIR := .cache/node
 NODE_STAMP := $(NODE_DIR)/.installed-stamp
+# Blender as a Python module, for the BVH/FBX import checks and tools/export_fbx.py; optional:
+# without it those tests skip with their reason. bpy 5.0.1 needs Python 3.11 and numpy<2, so it has
+# its own environment (measured: ~40 s to install, ~1 GB on disk).
+BPY_VENV := .cache/bpy-venv
+BPY_STAMP := $(BPY_VENV)/.installed-stamp
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench clean blender
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -25,7 +30,15 @@ $(NODE_STAMP):
 	    && touch $(NODE_STAMP) || echo "note: npm install of @mcap/core failed; its test will skip"; \
 	else echo "note: npm not found; the @mcap/core cross-reader test will skip"; fi
 
-test: $(STAMP) $(NODE_STAMP)
+$(BPY_STAMP):
+	@if command -v python3.11 >/dev/null 2>&1; then \
+	  (python3.11 -m venv $(BPY_VENV) && $(BPY_VENV)/bin/python -m pip install -q bpy==5.0.1) >/dev/null 2>&1 \
+	    && touch $(BPY_STAMP) || echo "note: pip install of bpy failed; the Blender import tests will skip"; \
+	else echo "note: python3.11 not found (bpy 5.0.1 needs it); the Blender import tests will skip"; fi
+
+blender: $(BPY_STAMP)
+
+test: $(STAMP) $(NODE_STAMP) $(BPY_STAMP)
 	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q
 
 clean:

@@ -8,6 +8,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from engine_scene import people_at
@@ -148,6 +149,15 @@ def test_a_missed_frame_holds_the_pose_and_the_frame_rate_is_the_sources():
     frames = [0, 1, 2, 5, 6]  # the track was not seen in frames 3 and 4
     samples = [SimpleNamespace(keypoints3d=kp, frame_index=f, timestamp_ns=1_000 + f * 40_000_000) for f in frames]
     text = bvh.bvh_from_keypoints(samples, bvh.world_to_bvh("z"))
-    assert "Frames: 7\n" in text and "Frame Time: 0.040000\n" in text
+    assert "Frames: 7\n" in text and "Frame Time: 0.04000000\n" in text
     held, period = bvh.contiguous(samples)
     assert [s.frame_index for s in held] == [0, 1, 2, 2, 2, 5, 6] and period == 0.04
+
+
+def test_export_fbx_without_blender_says_how_to_get_it(tmp_path):
+    from conftest import load_tool
+
+    export = load_tool("export_fbx")
+    with pytest.raises(SystemExit, match="no Blender Python at .*make blender"):
+        export.main([str(REPO / "recordings" / "demo.mcap"), "--out", str(tmp_path), "--blender", str(tmp_path / "nope")])
+    assert not list(tmp_path.iterdir())  # nothing written before the check

@@ -144,7 +144,7 @@ def _write(names, parents, offsets, root_pos, rotations, frame_time: float, leav
 
     emit(0, 0)
     angles = _euler_zxy(rotations)[:, order]  # (T, J, 3)
-    lines += ["MOTION", f"Frames: {len(root_pos)}", f"Frame Time: {frame_time:.6f}"]
+    lines += ["MOTION", f"Frames: {len(root_pos)}", f"Frame Time: {frame_time:.8f}"]
     for t in range(len(root_pos)):
         vals = list(root_pos[t]) + list(angles[t].ravel())
         lines.append(" ".join(f"{v:.5f}" for v in vals))

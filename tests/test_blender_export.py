@@ -1,0 +1,117 @@
+"""BVH and FBX that a real tool imports: Blender's own importers (bpy, its own environment:
+`make blender`) read tools/retarget_bvh.py's BVH and tools/export_fbx.py's FBX of an engine session,
+and the armature Blender builds has the engine's fitted joints, the source's frame rate and frame
+count, and stands on the floor.
+
+Frames: the project's world is Z up (the studio's floor is z = 0); a BVH is Y up (the tool maps
+the world's up onto +y); Blender is Z up again (its importer maps BVH +y to +z), so Blender's
+world coordinates are the session's world coordinates, in metres at import scale 1/100.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import load_tool
+from streamcap.body.skeleton import JOINT_NAMES
+from streamcap.client import open_stream
+from streamcap.engine import DEFAULTS, merge, run_session
+
+REPO = Path(__file__).resolve().parents[1]
+BLENDER_PYTHON = Path(os.environ.get("STREAMCAP_BLENDER_PYTHON") or REPO / ".cache" / "bpy-venv" / "bin" / "python")
+pytestmark = pytest.mark.skipif(not BLENDER_PYTHON.is_file(),
+                                reason=f"no Blender Python at {BLENDER_PYTHON} (`make blender` installs bpy 5.0.1 there)")
+
+# Joints the default model moves with facial expression (its expression blend shapes reach the
+# joint regressor): a skeleton, one set of bone lengths for the whole clip, cannot follow them.
+EXPRESSION_JOINTS = ("head", "jaw", "left_eye", "right_eye")
+FRAMES, VIEWS = 40, 4
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """A fitted studio session (2 people, 4 views) recorded to MCAP, with the engine's own fitted
+    world joints per (frame, track) taken from the pipeline as it ran."""
+    d = tmp_path_factory.mktemp("blender")
+    joints: dict[tuple[int, int], np.ndarray] = {}
+
+    def on_frame(result, metrics):
+        for p in result.people:
+            joints[(result.frame.index, p.track_id)] = np.array(p.joints3d)
+
+    rec = d / "session.mcap"
+    run_session(merge(DEFAULTS, {"session": {"id": "blender"}, "sinks": {"mcap": {"path": str(rec)}},
+                                 "source": {"kind": "studio", "scene": "hug", "frames": FRAMES, "views": VIEWS, "people": 2}}),
+                on_frame=on_frame, handle_signals=False)
+    with open_stream(str(rec)) as stream:
+        tracks: dict[int, list] = {}
+        for b in stream:
+            tracks.setdefault(b.track_id, []).append(b)
+        revisions = {t: stream.skeleton(t)["revision"] for t in tracks}
+    return {"dir": d, "recording": rec, "joints": joints, "tracks": tracks, "revisions": revisions}
+
+
+def blender_joints(path: Path, frames: list[int], out: Path) -> dict:
+    done = subprocess.run([str(BLENDER_PYTHON), str(REPO / "tools" / "blender_bvh.py"), "joints", str(path),
+                           "--frames", ",".join(map(str, frames)), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(out.read_text())
+
+
+def sampled_frames(samples: list, revision: int) -> list[int]:
+    """BVH frame numbers (0 = the track's first frame) of frames posed with the track's latest
+    skeleton revision, four of them spread over the clip."""
+    first = samples[0].frame_index
+    at = [s.frame_index - first for s in samples if s.skeleton_revision == revision]
+    assert len(at) >= 4, f"only {len(at)} frames posed with the final skeleton"
+    return [at[i] for i in np.linspace(0, len(at) - 1, 4).round().astype(int)]
+
+
+def test_blender_imports_the_bvh_with_the_engines_joints_rate_length_and_floor(session, tmp_path):
+    retarget = load_tool("retarget_bvh")
+    out = tmp_path / "bvh"
+    assert retarget.main([str(session["recording"]), "--out", str(out)]) == 0
+    names = [retarget.BVH_NAMES[n] for n in JOINT_NAMES]
+    for track_id, samples in session["tracks"].items():
+        assert session["revisions"][track_id] >= 1  # the engine published the track's own skeleton
+        frames = sampled_frames(samples, session["revisions"][track_id])
+        got = blender_joints(out / f"track_{track_id}.bvh", frames, tmp_path / f"joints_{track_id}.json")
+        ts = np.array([s.timestamp_ns for s in samples], dtype=np.float64)
+        assert got["fps"] == pytest.approx(1e9 / np.median(np.diff(ts)), rel=1e-5)  # the studio's 30 frames/s
+        assert got["frames"] == samples[-1].frame_index - samples[0].frame_index + 1 == FRAMES
+        blender = np.stack([np.array(got["bones"][n]["head"]) for n in names], axis=1)  # (F, 55, 3) metres, Z up
+        engine = np.stack([session["joints"][(samples[0].frame_index + f, track_id)] for f in frames])
+        err_mm = np.linalg.norm(blender - engine, axis=-1) * 1000
+        body = [j for j, n in enumerate(JOINT_NAMES) if n not in EXPRESSION_JOINTS]
+        assert err_mm[:, body].max() < 1.0, (track_id, err_mm[:, body].max(axis=0))
+        face = [JOINT_NAMES.index(n) for n in EXPRESSION_JOINTS]
+        assert err_mm[:, face].max() < 40.0, err_mm[:, face]  # expression moves them: bounded, not followed
+        # on the floor: the lowest bone end of each frame (toe tips, heels of the End Sites) at z ~ 0
+        ends = np.stack([np.array(b[k]) for b in got["bones"].values() for k in ("head", "tail")], axis=1)
+        lowest = ends[..., 2].min(axis=1)
+        assert np.all(np.abs(lowest) < 0.04), lowest
+
+
+def test_export_fbx_gives_blender_the_same_armature_and_animation(session, tmp_path):
+    export = load_tool("export_fbx")
+    out = tmp_path / "fbx"
+    track_id = min(session["tracks"])
+    assert export.main([str(session["recording"]), "--out", str(out), "--blender", str(BLENDER_PYTHON)]) == 0
+    frames = [0, FRAMES // 2, FRAMES - 1]
+    bvh = blender_joints(out / f"track_{track_id}.bvh", frames, tmp_path / "bvh.json")
+    fbx = blender_joints(out / f"track_{track_id}.fbx", frames, tmp_path / "fbx.json")
+    assert fbx["frames"] == bvh["frames"] == FRAMES and fbx["fps"] == pytest.approx(bvh["fps"], rel=1e-6)
+    leaves = {n for n in bvh["bones"] if f"{n}_end" in fbx["bones"]}
+    assert set(fbx["bones"]) == set(bvh["bones"]) | {f"{n}_end" for n in leaves} and len(leaves) == 15
+    for name, bone in bvh["bones"].items():
+        np.testing.assert_allclose(fbx["bones"][name]["head"], bone["head"], atol=1e-3, err_msg=name)
+        if name in leaves:  # the BVH End Site, kept as a leaf bone
+            np.testing.assert_allclose(fbx["bones"][f"{name}_end"]["head"], bone["tail"], atol=1e-3, err_msg=name)
+
