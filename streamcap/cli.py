@@ -41,6 +41,8 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
     p.add_argument("--no-fit", action="store_true", help="publish triangulated keypoints, no body-model fit")
     p.add_argument("--solver", choices=("streaming", "paper"), help="fitting solver (default streaming)")
     p.add_argument("--mcap", metavar="OUT", help="write the MCAP recording here")
+    p.add_argument("--mcap-images", action="store_true",
+                   help="the recording also keeps camera images (JPEG) with 2D detections and reprojected fit, when the source has video")
     p.add_argument("--jsonl", metavar="OUT", help="write 3D keypoints as JSON Lines here")
     p.add_argument("--npz", metavar="DIR", help="write one .npz of model parameters per track into DIR")
     if zenoh_flag:
@@ -132,6 +134,8 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
     for name in ("mcap", "jsonl", "npz"):
         if getattr(args, name, None):
             over["sinks"][name] = {"path": getattr(args, name)}
+    if getattr(args, "mcap_images", False):
+        over["sinks"].setdefault("mcap", {})["images"] = True
     listen, connect = getattr(args, "zenoh_listen", []), getattr(args, "zenoh_connect", [])
     if getattr(args, "zenoh", False) or listen or connect:
         z = over["sinks"]["zenoh"] = {"enabled": True}

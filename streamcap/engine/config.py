@@ -16,7 +16,8 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                fitter keep no state across frames; CLI --independent-frames)
     [tracking] options of streamcap.tracking.TrackerConfig (independent_frames is engine.independent_frames)
     [fit]      enabled, solver = "streaming" | "paper", body_model = "default" | path
-    [sinks.mcap]  path ("" = off), scene
+    [sinks.mcap]  path ("" = off), scene, images (camera images + overlays when the source has
+                  video; CLI --mcap-images), image_fps (0 = every frame), image_width, image_quality
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
     [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion
 """
@@ -41,7 +42,7 @@ DEFAULTS: dict[str, Any] = {
     "tracking": {},
     "fit": {"enabled": True, "solver": "streaming", "body_model": "default"},
     "sinks": {
-        "mcap": {"path": "", "scene": True},
+        "mcap": {"path": "", "scene": True, "images": False, "image_fps": 5.0, "image_width": 640, "image_quality": 80},
         "jsonl": {"path": ""},
         "npz": {"path": ""},
         "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": ""},
@@ -141,6 +142,11 @@ def validate(config: dict, where: str = "configuration") -> dict:
     fit = config["fit"]
     if fit.get("solver") not in SOLVERS:
         raise ConfigError(f"{where}: fit.solver: expected one of {SOLVERS}, got {fit.get('solver')!r}")
+    m = config["sinks"]["mcap"]
+    for key, low, high in (("image_fps", 0, None), ("image_width", 16, None), ("image_quality", 1, 100)):
+        v = m.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < low or (high is not None and v > high):
+            raise ConfigError(f"{where}: sinks.mcap.{key}: expected a number >= {low}{f' and <= {high}' if high else ''}, got {v!r}")
     z = config["sinks"]["zenoh"]
     for key in ("listen", "connect"):
         if isinstance(z.get(key), str):

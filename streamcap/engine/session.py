@@ -165,7 +165,10 @@ async def run_session_async(
             sc = config["sinks"]
             if sc["mcap"].get("path"):
                 outcome.mcap_path = Path(sc["mcap"]["path"])
-                encoded_sinks.append(S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(sc["mcap"].get("scene", True))))
+                m = sc["mcap"]
+                images = S.ImageOptions(fps=float(m["image_fps"]), width=int(m["image_width"]), quality=int(m["image_quality"])) \
+                    if m.get("images") else None
+                encoded_sinks.append(S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(m.get("scene", True)), images=images))
             if sc["jsonl"].get("path"):
                 outcome.jsonl_path = Path(sc["jsonl"]["path"])
                 encoded_sinks.append(S.JsonlSink(outcome.jsonl_path))

@@ -9,7 +9,9 @@ or triangulated when the fit was off) projected with the camera's calibration, d
 included, labelled with the track id and the body reprojection error. Where the two agree, the
 fit explains what the camera saw.
 
-`streamcap render` (streamcap/cli.py) writes one frame as PNG or the whole recording as MP4.
+`streamcap render` (streamcap/cli.py) writes one frame as PNG or the whole recording as MP4 (where
+a camera's last recorded image stays up, labelled, until its next: images are often kept at a
+lower rate than the frames).
 """
 
 from __future__ import annotations
@@ -240,19 +242,30 @@ def tile(images: list[np.ndarray], cols: int) -> np.ndarray:
 class Renderer:
     """Draws frames of one recording for a set of its cameras, one window (ViewWindow) per camera."""
 
-    def __init__(self, cameras: list[Camera], windows: list[ViewWindow], world_up: np.ndarray, caption: str):
+    def __init__(self, cameras: list[Camera], windows: list[ViewWindow], world_up: np.ndarray, caption: str,
+                 hold_images: bool = False):
         self.cameras = cameras
         self.windows = windows
         self.backgrounds = [neutral_view(c, w, world_up) for c, w in zip(cameras, windows)]
         self.cols = grid_shape(len(cameras))[1]
         self.caption = caption
+        # video: a camera's last image stays up until its next (images are often recorded at a lower rate)
+        self.hold_images = hold_images
+        self._held: dict[str, tuple[int, np.ndarray]] = {}
 
     def draw(self, frame: RecordedFrame) -> np.ndarray:
         views = []
         for cam, window, neutral in zip(self.cameras, self.windows, self.backgrounds):
             data = frame.images.get(cam.name)
             background = None if data is None else image_background(data, cam, window)
-            views.append(draw_view(neutral if background is None else background, cam, window, frame))
+            if background is not None and self.hold_images:
+                self._held[cam.name] = (frame.frame_index, background)
+            held = self._held.get(cam.name) if background is None else None
+            view = draw_view(neutral if background is None and held is None else background if held is None else held[1],
+                             cam, window, frame)
+            if held is not None:
+                _text(view, f"image of frame {held[0]}", (6, 34))
+            views.append(view)
         grid = tile(views, self.cols)
         footer = np.full((2 * FOOTER_LINE_PX + 4, grid.shape[1], 3), BACKGROUND_BGR, dtype=np.uint8)
         people = ", ".join(f"{p.track_id} {p.status}" + (f" {p.reprojection_body_px:.1f} px" if math.isfinite(p.reprojection_body_px) else "")
@@ -318,7 +331,7 @@ def render_recording(path: str | Path, out: str | Path, cameras: list[str] | Non
 
         boxes = people_boxes(selected(), cams) if zoom else [None] * len(cams)
         windows = [ViewWindow.whole(c, tile_width) if b is None else ViewWindow.around(c, b, tile_width) for c, b in zip(cams, boxes)]
-        renderer = Renderer(cams, windows, up, f"{Path(path).name} ({info.session_id})")
+        renderer = Renderer(cams, windows, up, f"{Path(path).name} ({info.session_id})", hold_images=kind == ".mp4")
         out.parent.mkdir(parents=True, exist_ok=True)
         writer = None
         n, img = 0, None

@@ -23,6 +23,7 @@ from typing import Protocol
 import numpy as np
 
 from streamcap.engine.metrics import SessionMetrics, now_ns
+from streamcap.io.camera_images import CameraImageRecorder, ImageFrame, ImageOptions
 from streamcap.engine.stages import FrameResult, PersonFit, track_status_name
 from streamcap.io.convert import (
     associations_to_proto,
@@ -30,6 +31,7 @@ from streamcap.io.convert import (
     frame_to_proto,
     keypoints_with_evidence,
     pipeline_stats_to_proto,
+    rig_from_proto,
     skeleton_to_proto,
 )
 from streamcap.io.foxglove_scene import skeleton_scene_update
@@ -226,10 +228,11 @@ class Fanout:
 class McapSink:
     """The recording, through streamcap.io.recording.RecordingWriter (zstd chunks, schemas
     registered, complete chunks on disk as it goes). Per-frame messages are logged at the frame's
-    capture timestamp; statistics at the timestamp of the last frame written."""
+    capture timestamp; statistics at the timestamp of the last frame written. images: keep the
+    frames' camera images with overlays (streamcap.io.camera_images, its own thread), None = not."""
 
     def __init__(self, path: str | Path, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition,
-                 scene: bool = True) -> None:
+                 scene: bool = True, images: ImageOptions | None = None) -> None:
         from streamcap.io import recording
 
         self._topics = recording
@@ -239,6 +242,8 @@ class McapSink:
         self._writer.write(recording.TOPIC_SKELETON, skeleton, session_info.start_time_ns)
         self._scene = scene
         self._last_ts = session_info.start_time_ns
+        self.images = None if images is None else CameraImageRecorder(
+            self._writer, rig_from_proto(session_info.rig, str(self.path)), images, session_info.start_time_ns)
 
     def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
         t, w, ts = self._topics, self._writer, encoded.timestamp_ns
@@ -250,13 +255,36 @@ class McapSink:
             w.write(t.TOPIC_BODY, body, ts)
         if self._scene:
             w.write(t.TOPIC_SCENE, encoded.scene, ts)
+        if self.images is not None and result.frame.images and self.images.due(ts):
+            self.images.submit(image_frame(result))
         self._last_ts = ts
 
     def write_stats(self, stats: pb.PipelineStats) -> None:
         self._writer.write(self._topics.TOPIC_STATS, stats, self._last_ts)
 
     def close(self) -> None:
-        self._writer.close()
+        try:
+            if self.images is not None:
+                self.images.close()
+        finally:
+            self._writer.close()
+
+
+def image_frame(result: FrameResult) -> ImageFrame:
+    """What the image worker draws of a frame (references to the images, copies of the small arrays)."""
+    frame = result.frame
+    owner: dict[str, dict[int, int]] = {}
+    for t in result.tracked:
+        for cam, i in (getattr(t, "detections", None) or {}).items():
+            owner.setdefault(cam, {})[int(i)] = int(t.track_id)
+    people = []
+    for p in result.people:
+        kp, _ = keypoints_with_evidence(p.keypoints3d, p.keypoint_evidence, f"track {p.track_id}")
+        if p.keypoint_evidence is None:  # no evidence: conf 0 means missing
+            kp[~(kp[:, 3] > 0), :3] = np.nan
+        people.append((p.track_id, kp[:, :3]))
+    return ImageFrame(timestamp_ns=frame.timestamp_ns, images=dict(frame.images),
+                      detections={c: [d.keypoints for d in dets] for c, dets in frame.views.items()}, owner=owner, people=people)
 
 
 class ZenohSink:
