@@ -175,14 +175,15 @@ class CameraImageRecorder:
         except queue.Full:
             self.dropped += 1
             return
-        if self.options.fps > 0:
-            self._next_ns = frame.timestamp_ns + round(1e9 / self.options.fps)
+        if self.options.fps > 0:  # 2 % early still counts: capture clocks round frame times
+            self._next_ns = frame.timestamp_ns + round(0.98e9 / self.options.fps)
 
     def _run(self) -> None:
         while True:
             frame = self._queue.get()
             if frame is None:
                 return
+            kept = 0
             for name, image in frame.images.items():
                 camera = self._cameras.get(name)
                 if camera is None:
@@ -196,7 +197,8 @@ class CameraImageRecorder:
                     continue
                 self._writer.write(self._image_topic(name), msg, frame.timestamp_ns)
                 self._writer.write(annotations_topic(name), image_annotations(camera, scale, frame), frame.timestamp_ns)
-            self.written += 1
+                kept += 1
+            self.written += kept > 0
 
     def close(self) -> None:
         """Write every queued frame, then stop the worker."""
