@@ -407,7 +407,7 @@ def cmd_render(args) -> int:
     done = render_recording(args.recording, args.out, cameras=cameras, frame_index=args.frame, tile_width=args.width,
                             zoom=args.zoom, max_frames=args.max_frames)
     w, h = done["size"]
-    print(f"{done['path']}: {done['frames']} frame{'s' if done['frames'] != 1 else ''}, {w}x{h} px, "
+    print(f"{done['path']}: {done['frames']} frame{'s' if done['frames'] != 1 else ''} from frame {done['first_frame']}, {w}x{h} px, "
           f"cameras {', '.join(done['cameras'])}" + (f", {done['fps']:.2f} frames/s" if done["frames"] > 1 else ""))
     return 0
 

@@ -97,22 +97,21 @@ def test_render_mp4_has_every_frame_at_the_recordings_rate(tmp_path):
         cap.release()
 
 
-def _one_camera_recording(path: Path, image: bytes | None) -> tuple[object, object]:
-    """A recording of the demo's frame 30 seen by cam02 only, with `image` on cam02's image topic."""
+def _one_camera_recording(path: Path, image: bytes | None, frames=(30,)) -> None:
+    """A recording of the demo's `frames` seen by cam02 only, with `image` on cam02's image topic at the first."""
     with R.RecordingReader(DEMO) as reader:
         info = reader.session_info()
         msgs = [m for m in reader.messages([R.TOPIC_INPUT_FRAMES, R.TOPIC_ASSOCIATIONS, R.TOPIC_BODY])
-                if m.message.frame_index == 30]
+                if m.message.frame_index in frames]
     keep = [c for c in info.rig.cameras if c.name == "cam02"]
     del info.rig.cameras[:]
     info.rig.cameras.extend(keep)
     with R.RecordingWriter(path, info) as rec:
-        t = msgs[0].log_time_ns
         for m in msgs:
             rec.write(m.topic, m.message, m.log_time_ns)
         if image is not None:
-            rec.write(R.camera_image_topic("cam02"), CompressedImage(frame_id="cam02", data=image, format="jpeg"), t)
-    return info, msgs
+            rec.write(R.camera_image_topic("cam02"), CompressedImage(frame_id="cam02", data=image, format="jpeg"),
+                      next(m.log_time_ns for m in msgs if m.message.frame_index == frames[0]))
 
 
 def test_render_draws_over_the_recorded_camera_image_at_any_stored_size(tmp_path):
@@ -129,6 +128,25 @@ def test_render_draws_over_the_recorded_camera_image_at_any_stored_size(tmp_path
     assert np.abs(img[300, 40] - (200, 40, 40)).max() <= 20   # left edge, below the label
     assert np.abs(img[300, 600] - (40, 200, 40)).max() <= 20  # right edge
     assert np.abs(img[300, 300] - (200, 40, 40)).max() <= 20 and np.abs(img[300, 340] - (40, 200, 40)).max() <= 20
+
+
+def test_a_png_shows_a_frame_with_images_by_default_and_a_video_holds_the_last_image(tmp_path):
+    rec = tmp_path / "one_image.mcap"
+    ok, jpeg = cv2.imencode(".jpg", np.full((720, 1280, 3), (30, 30, 200), np.uint8))
+    _one_camera_recording(rec, jpeg.tobytes(), frames=(22, 20, 21, 23, 24))  # the image is frame 22's
+    assert render_recording(rec, tmp_path / "a.png", tile_width=320)["first_frame"] == 22  # not the middle, 22
+    assert render_recording(rec, tmp_path / "b.png", tile_width=320, frame_index=21)["first_frame"] == 21
+    assert np.abs(cv2.imread(str(tmp_path / "b.png")).astype(int)[150, 300] - np.array(BACKGROUND_BGR)).max() <= 10
+    render_recording(rec, tmp_path / "v.mp4", tile_width=320)
+    cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    reds = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        reds.append(bool(np.abs(img.astype(int)[150, 300] - (30, 30, 200)).max() <= 25))
+    cap.release()
+    assert reds == [False, False, True, True, True]  # frames 20, 21 before the image; 23, 24 hold it
 
 
 def test_render_falls_back_to_the_neutral_view_when_an_image_does_not_decode(tmp_path):

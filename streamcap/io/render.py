@@ -293,10 +293,12 @@ def people_boxes(frames: Iterable[RecordedFrame], cameras: list[Camera]) -> list
 
 def render_recording(path: str | Path, out: str | Path, cameras: list[str] | None = None, frame_index: int | None = None,
                      tile_width: int = 480, zoom: bool = False, max_frames: int | None = None) -> dict:
-    """Draw a recording: out *.png -> one frame (`frame_index`, default the middle one), *.mp4 -> every
+    """Draw a recording: out *.png -> one frame (`frame_index`, default the middle one; the middle one
+    with images when the recording has the cameras' images), *.mp4 -> every
     frame (at most max_frames) at the recording's frame rate. cameras: the rig's names to draw (None:
     all, tiled); zoom: each view shows only the part of the image where the people are (over the
-    frames drawn), else the whole image. Returns {"path", "frames", "size": (w, h), "cameras", "fps"}."""
+    frames drawn), else the whole image. Returns {"path", "frames", "first_frame" (its frame index),
+    "size": (w, h), "cameras", "fps"}."""
     out = Path(out)
     kind = out.suffix.lower()
     if kind not in (".png", ".mp4"):
@@ -319,13 +321,22 @@ def render_recording(path: str | Path, out: str | Path, cameras: list[str] | Non
         span = (summary.end_ns - summary.start_ns) / 1e9
         fps = (count - 1) / span if count > 1 and span > 0 else 30.0
 
+        # PNG by default: the middle frame, or when the cameras' images are recorded (often at a
+        # lower rate), the middle frame that has the first camera's image
+        image_topic = R.camera_image_topic(names[0])
+        images = summary.message_counts.get(image_topic, 0)
+        middle_ns = None
+        if kind == ".png" and frame_index is None and images:
+            middle_ns = next(m.log_time_ns for k, m in enumerate(reader.messages(image_topic)) if k == images // 2)
+
         def selected() -> Iterator[RecordedFrame]:
             for k, frame in enumerate(recorded_frames(reader, names)):
                 if kind == ".mp4":
                     if max_frames is not None and k >= max_frames:
                         return
                     yield frame
-                elif (frame_index is None and k == count // 2) or frame.frame_index == frame_index:
+                elif (frame_index is None and (frame.timestamp_ns == middle_ns if middle_ns is not None else k == count // 2)) \
+                        or frame.frame_index == frame_index:
                     yield frame
                     return
 
@@ -334,11 +345,12 @@ def render_recording(path: str | Path, out: str | Path, cameras: list[str] | Non
         renderer = Renderer(cams, windows, up, f"{Path(path).name} ({info.session_id})", hold_images=kind == ".mp4")
         out.parent.mkdir(parents=True, exist_ok=True)
         writer = None
-        n, img = 0, None
+        n, img, first = 0, None, None
         try:
             for frame in selected():
                 img = renderer.draw(frame)
                 n += 1
+                first = frame.frame_index if first is None else first
                 if kind == ".png":
                     if not cv2.imwrite(str(out), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
                         raise OSError(f"render: could not write {out}")
@@ -353,4 +365,5 @@ def render_recording(path: str | Path, out: str | Path, cameras: list[str] | Non
                 writer.release()
         if img is None:
             raise ValueError(f"{path}: no frame {frame_index} in the recording ({count} frames)")
-        return {"path": str(out), "frames": n, "size": (img.shape[1], img.shape[0]), "cameras": names, "fps": fps}
+        return {"path": str(out), "frames": n, "first_frame": first, "size": (img.shape[1], img.shape[0]), "cameras": names,
+                "fps": fps}
