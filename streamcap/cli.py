@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--camera", metavar="NAME[,NAME...]", help="only these cameras")
     which.add_argument("--grid", action="store_true", help="every camera of the rig, tiled (the default)")
     render.add_argument("--out", required=True, metavar="OUT.png|OUT.mp4", help=".png: one frame; .mp4: the whole recording")
-    render.add_argument("--frame", type=int, metavar="N", help="PNG: the frame index to draw (default: the middle frame)")
+    render.add_argument("--frame", type=int, metavar="N", help="PNG: the frame index to draw (default: the middle frame; the middle one with images when they are recorded)")
     render.add_argument("--width", type=int, default=480, metavar="PX", help="width of each camera's view (default 480)")
     render.add_argument("--zoom", action="store_true", help="each view shows only where the people are")
     render.add_argument("--max-frames", type=int, metavar="N", help="MP4: at most N frames")

@@ -208,3 +208,6 @@ class CameraImageRecorder:
         if self.dropped or self.failed:
             log.warning("camera images: %d frames dropped (encoder behind), %d images not encoded; %d frames written",
                         self.dropped, self.failed, self.written)
+        elif not self.written:
+            log.warning("camera images: none recorded: the source sent no images (a source with video, e.g. "
+                        "the OpenPose source's [source.videos], has them)")
