@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from streamcap.cameras import Camera, Rig
+from streamcap.cameras import Camera
 from streamcap.io import recording as R
 from streamcap.io.convert import associations_from_proto, body_frame_arrays, keypoints_with_evidence, rig_from_proto
 from streamcap.io.foxglove_scene import BONES, track_color
@@ -175,22 +175,20 @@ def image_background(data: bytes, camera: Camera, window: ViewWindow) -> np.ndar
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         return None
-    # the image may be stored smaller than the calibration: map source pixels onto it
-    fx, fy = img.shape[1] / camera.size[0], img.shape[0] / camera.size[1]
-    M = np.array([[window.scale / fx, 0, -window.origin[0] * window.scale],
-                  [0, window.scale / fy, -window.origin[1] * window.scale]])
-    return cv2.warpAffine(img, M, window.size, flags=cv2.INTER_AREA, borderValue=BACKGROUND_BGR)
+    # the image may be stored at another size than the calibration's: scale it to the tile's pixels
+    # per calibration pixel (area-averaged), then cut the window out
+    s = window.scale
+    full = cv2.resize(img, (max(1, round(camera.size[0] * s)), max(1, round(camera.size[1] * s))), interpolation=cv2.INTER_AREA)
+    M = np.array([[1.0, 0, -window.origin[0] * s], [0, 1.0, -window.origin[1] * s]])
+    return cv2.warpAffine(full, M, window.size, flags=cv2.INTER_LINEAR, borderValue=BACKGROUND_BGR)
 
 
-def _draw_skeleton(img: np.ndarray, uv: np.ndarray, present: np.ndarray, color, thickness: int, dot: int) -> None:
+def _draw_skeleton(img: np.ndarray, uv: np.ndarray, present: np.ndarray, color, thickness: int) -> None:
     h, w = img.shape[:2]
     lim = 4 * max(h, w)
     present = present & np.isfinite(uv).all(axis=1) & (np.abs(uv) < lim).all(axis=1)
     for a, b in BONES[present[BONES[:, 0]] & present[BONES[:, 1]]]:
         cv2.line(img, (int(uv[a, 0]), int(uv[a, 1])), (int(uv[b, 0]), int(uv[b, 1])), color, thickness, cv2.LINE_AA)
-    if dot:
-        for x, y in uv[present]:
-            cv2.circle(img, (int(x), int(y)), dot, color, -1, cv2.LINE_AA)
 
 
 def _text(img: np.ndarray, text: str, org: tuple[int, int], color=TEXT_BGR, size: float = 0.45) -> None:
@@ -204,12 +202,12 @@ def draw_view(background: np.ndarray, camera: Camera, window: ViewWindow, frame:
     owner = frame.owner.get(camera.name, {})
     for i, kp in enumerate(frame.detections.get(camera.name, [])):
         color = track_bgr(owner[i]) if i in owner else UNASSIGNED_BGR
-        _draw_skeleton(img, window.to_tile(kp[:, :2]), kp[:, 2] > 0, color, 1, 0)
+        _draw_skeleton(img, window.to_tile(kp[:, :2]), kp[:, 2] > 0, color, 1)
     for person in frame.people:
         uv = window.to_tile(camera.project(person.keypoints3d[:, :3]))
         present = np.isfinite(person.keypoints3d[:, :3]).all(axis=1)
         color = track_bgr(person.track_id)
-        _draw_skeleton(img, uv, present, color, 2, 0)
+        _draw_skeleton(img, uv, present, color, 2)
         if present[0] and np.isfinite(uv[0]).all() and 0 <= uv[0, 0] < img.shape[1] and 0 <= uv[0, 1] < img.shape[0]:
             _text(img, str(person.track_id), (int(uv[0, 0]) - 4, max(12, int(uv[0, 1]) - 14)), color)
     _text(img, camera.name, (6, 16))
