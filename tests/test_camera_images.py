@@ -4,6 +4,10 @@ and output; off by default; the encoder never holds up the pipeline."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+import textwrap
 import threading
 
 import cv2
@@ -73,6 +77,26 @@ def test_recorded_images_calibration_and_overlays_match_the_video_and_the_output
                 assert (err < 1e-5 * (1 + np.abs(drawn).max(axis=1)) + 0.01).all(), err.max()
         cap.release()
     assert {t.text for n in notes.values() for a in n for t in a.texts} == {str(p.track_id) for f in frames for p in f.people}
+    # what Foxglove does: decode the camera topics from the file's own schemas, without streamcap
+    script = textwrap.dedent(f"""
+        import json, sys
+        from mcap.reader import make_reader
+        from mcap_protobuf.decoder import DecoderFactory
+        seen = {{}}
+        with open({str(out)!r}, "rb") as f:
+            for schema, channel, message, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+                if channel.topic.startswith("/streamcap/camera/cam_01/"):
+                    size = len(m.data) if hasattr(m, "data") else len(m.points) if hasattr(m, "points") else m.width
+                    seen.setdefault(channel.topic, []).append([schema.name, m.timestamp.ToNanoseconds(), size])
+        assert not any(n.startswith("streamcap") for n in sys.modules)
+        print(json.dumps(seen))
+    """)
+    seen = json.loads(subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout)
+    stamps = [f.timestamp_ns for f in frames]
+    for kind, schema in (("image", "foxglove.CompressedImage"), ("annotations", "foxglove.ImageAnnotations")):
+        got = seen[f"/streamcap/camera/cam_01/{kind}"]
+        assert [g[:2] for g in got] == [[schema, t] for t in stamps] and all(g[2] > 0 for g in got)
+    assert seen["/streamcap/camera/cam_01/calibration"][0][0] == "foxglove.CameraCalibration"
 
 
 def test_images_are_off_by_default_and_options_are_checked(tmp_path, pose2sim_dir):

@@ -108,7 +108,7 @@ def _bone_lines(uv: np.ndarray, present: np.ndarray, color: Color, thickness: fl
 def image_annotations(camera: Camera, scale: float, frame: ImageFrame) -> ImageAnnotations:
     """The frame's detections (thin) and reprojected people (thick, with ids) in stored pixels."""
     ts = _timestamp(frame.timestamp_ns)
-    out = ImageAnnotations()
+    out = ImageAnnotations(timestamp=ts)
     owner = frame.owner.get(camera.name, {})
     for i, kp in enumerate(frame.detections.get(camera.name, [])):
         color = track_color(owner[i]) if i in owner else UNASSIGNED
