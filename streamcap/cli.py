@@ -48,6 +48,10 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
                    help="listen there (peer mode, no multicast), e.g. tcp/127.0.0.1:7447; implies --zenoh")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                    help="connect to a Zenoh peer/router there; implies --zenoh")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT",
+                   help="serve the session live to Foxglove (ws://, loopback unless HOST is given; 0 = a free port)")
+    p.add_argument("--foxglove-meshes", action="store_true", help="also send the fitted body meshes to Foxglove")
+    p.add_argument("--vmc", metavar="HOST:PORT", help="send VMC (OSC/UDP) bundles there; person k goes to PORT + k")
     p.add_argument("--session", metavar="ID", help="session id (Zenoh keys streamcap/<ID>/...)")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--independent-frames", action="store_true",
@@ -126,6 +130,12 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
             z["listen"] = listen
         if connect:
             z["connect"] = connect
+    if getattr(args, "foxglove", None):
+        over["sinks"]["foxglove"] = {"listen": args.foxglove}
+    if getattr(args, "foxglove_meshes", False):
+        over["sinks"].setdefault("foxglove", {})["meshes"] = True
+    if getattr(args, "vmc", None):
+        over["sinks"]["vmc"] = {"target": args.vmc}
     if getattr(args, "session", None):
         over["session"]["id"] = args.session
     if getattr(args, "max_frames", None) is not None:
@@ -205,8 +215,16 @@ def _run_with_progress(config: dict, quiet: bool, step=None):
 
             callbacks.update(on_start=on_start, on_frame=on_frame)
             bar = state
+    def announce(outcome, pipeline):  # the live outputs' addresses, as soon as they listen
+        if outcome.foxglove_url:
+            sys.stderr.write(f"streamcap: Foxglove: open {outcome.foxglove_url} (3D panel, display frame \"world\")\n")
+        if outcome.vmc_targets:
+            sys.stderr.write(f"streamcap: VMC: sending to {outcome.vmc_targets}\n")
+        if "on_start" in callbacks:
+            callbacks["on_start"](outcome, pipeline)
+
     try:
-        outcome = asyncio.run(run_session_async(config, step=step, **callbacks))
+        outcome = asyncio.run(run_session_async(config, step=step, **{**callbacks, "on_start": announce}))
     finally:
         slow_start.cancel()
         if bar and "bar" in bar:
@@ -237,6 +255,10 @@ def _report(outcome) -> None:
         where = ", ".join(outcome.zenoh_endpoints) or "in-process only"
         print(f"  Zenoh ({where}): body {k.body()}  stats {k.stats}  skeleton {k.skeleton}  session {k.session}  "
               f"history {k.history}  liveliness {k.alive()}")
+    if outcome.foxglove_url:
+        print(f"  Foxglove (live, while the session ran): {outcome.foxglove_url}  (3D panel, display frame \"world\")")
+    if outcome.vmc_targets:
+        print(f"  VMC (OSC/UDP): {outcome.vmc_targets}")
     if outcome.stopped_by_signal:
         print("  stopped by signal; recordings closed")
 

@@ -19,6 +19,8 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
     [sinks.mcap]  path ("" = off), scene
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
     [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion
+    [sinks.foxglove] listen = "[HOST:]PORT" ("" = off; loopback when no host), meshes, mesh_fps
+    [sinks.vmc]   target = "HOST:PORT" ("" = off; person k goes to PORT + k), max_people
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ DEFAULTS: dict[str, Any] = {
         "jsonl": {"path": ""},
         "npz": {"path": ""},
         "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": ""},
+        "foxglove": {"listen": "", "meshes": False, "mesh_fps": 10.0},
+        "vmc": {"target": "", "max_people": 4},
     },
 }
 SOURCE_KINDS = ("studio", "openpose", "4da", "mcap", "zenoh")
@@ -147,7 +151,37 @@ def validate(config: dict, where: str = "configuration") -> dict:
             z[key] = [z[key]] if z[key] else []
     if z.get("congestion") not in ("", "block", "drop"):
         raise ConfigError(f"{where}: sinks.zenoh.congestion: expected 'block' or 'drop', got {z.get('congestion')!r}")
+    _check_live_outputs(config["sinks"], where)
     return config
+
+
+def parse_host_port(text: Any, where: str, example: str, allow_any_port: bool = False) -> tuple[str, int]:
+    """"[HOST:]PORT" -> (host, port), host 127.0.0.1 when not given; port 0 ("any free port")
+    only with allow_any_port. ConfigError naming `where` otherwise."""
+    host, sep, port = str(text).rpartition(":")
+    host = host.strip("[]") if sep else "127.0.0.1"
+    try:
+        p = int(port)
+    except ValueError:
+        p = -1
+    if not host or not (0 if allow_any_port else 1) <= p <= 65535:
+        raise ConfigError(f"{where} {text!r}: expected [HOST:]PORT with PORT {0 if allow_any_port else 1}..65535, e.g. {example}")
+    return host, p
+
+
+def _check_live_outputs(sinks: dict, where: str) -> None:
+    """[sinks.foxglove] and [sinks.vmc]: addresses that parse, sane numbers."""
+    fox, vmc = sinks["foxglove"], sinks["vmc"]
+    if str(fox.get("listen", "")):
+        parse_host_port(fox["listen"], f"{where}: sinks.foxglove.listen", "8765 or 0.0.0.0:8765", allow_any_port=True)
+    if str(vmc.get("target", "")):
+        parse_host_port(vmc["target"], f"{where}: sinks.vmc.target", "127.0.0.1:39539")
+    if not isinstance(fox.get("meshes"), bool):
+        raise ConfigError(f"{where}: sinks.foxglove.meshes: expected true or false, got {fox.get('meshes')!r}")
+    if not isinstance(fox.get("mesh_fps"), (int, float)) or fox["mesh_fps"] < 0:
+        raise ConfigError(f"{where}: sinks.foxglove.mesh_fps: expected a number >= 0 (0 = every frame), got {fox.get('mesh_fps')!r}")
+    if not isinstance(vmc.get("max_people"), int) or vmc["max_people"] < 1:
+        raise ConfigError(f"{where}: sinks.vmc.max_people: expected an integer >= 1, got {vmc.get('max_people')!r}")
 
 
 def _camera_list(value: Any, where: str) -> list[str]:

@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from streamcap.engine.config import validate
+from streamcap.engine.config import parse_host_port, validate
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.stages import FrameResult, create_fitter, create_tracker
@@ -42,6 +42,8 @@ class SessionOutcome:
     zenoh_endpoints: list[str] = field(default_factory=list)
     stats: pb.PipelineStats | None = None
     stopped_by_signal: bool = False
+    foxglove_url: str | None = None  # ws://host:port of the live Foxglove server
+    vmc_targets: str | None = None  # "host:port..port" the VMC bundles went to
 
 
 def skeleton_template(body_model: str, num_betas: int | None = None, num_expression: int | None = None
@@ -178,6 +180,22 @@ async def run_session_async(
                                                  history_size=int(zcfg["history_size"]), congestion=congestion))
                 outcome.zenoh_keys = Keys(session_id)
                 outcome.zenoh_endpoints = list(zcfg["listen"]) + list(zcfg["connect"])
+            fox = sc["foxglove"]
+            if str(fox.get("listen", "")):
+                from streamcap.io.foxglove_live import FoxgloveLiveSink
+
+                host, port = parse_host_port(fox["listen"], "sinks.foxglove.listen", "8765", allow_any_port=True)
+                live = FoxgloveLiveSink(host, port, session_id, source.rig, meshes=bool(fox["meshes"]),
+                                        body_model=config["fit"]["body_model"], mesh_fps=float(fox["mesh_fps"]))
+                encoded_sinks.append(live)
+                outcome.foxglove_url = live.url
+            vmc = sc["vmc"]
+            if str(vmc.get("target", "")):
+                from streamcap.io.vmc import VmcSink
+
+                host, port = parse_host_port(vmc["target"], "sinks.vmc.target", "127.0.0.1:39539")
+                encoded_sinks.append(VmcSink(host, port, world_up=info.world_up, max_people=int(vmc["max_people"])))
+                outcome.vmc_targets = f"{host}:{port}..{port + int(vmc['max_people']) - 1}"
         except BaseException:
             for s in encoded_sinks:
                 s.close()

@@ -7,7 +7,9 @@ and hands that `EncodedFrame` to every `EncodedSink`:
 - `McapSink`: the recording (inputs, associations, body frames, stats, skeletons, scene);
 - `ZenohSink`: body streams, stats, skeleton/session/history queryables, liveliness;
 - `JsonlSink`: 3D keypoints as JSON Lines (the association issue's format);
-- `NpzSink`: one .npz per track of SMPL-X parameters (and keypoints) over time.
+- `NpzSink`: one .npz per track of SMPL-X parameters (and keypoints) over time;
+- `streamcap.io.foxglove_live.FoxgloveLiveSink`: the scene, bodies and stats to live Foxglove clients;
+- `streamcap.io.vmc.VmcSink`: VMC (OSC over UDP) bundles for game engines and VTuber tools.
 
 Every sink writes a person's keypoints and keypoint evidence made to agree the same way
 (`streamcap.io.convert.keypoints_with_evidence`: MODEL/MISSING keypoints confidence 0, no finite
@@ -206,7 +208,9 @@ class Fanout:
             s.write(result, encoded)
 
     def write_stats(self, metrics: SessionMetrics, queues: dict[str, tuple[int, int]]) -> None:
-        extra = self.extra_dropped() if self.extra_dropped is not None else None
+        extra = dict(self.extra_dropped()) if self.extra_dropped is not None else {}
+        for s in self.sinks:  # sinks that drop rather than wait (VMC, live Foxglove) count it in `dropped`
+            extra.update(getattr(s, "dropped", {}))
         stats = stats_message(metrics, queues, self.session_id, self._tracked, extra)
         self.last_stats = stats
         for s in self.sinks:
