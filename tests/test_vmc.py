@@ -9,9 +9,11 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 from pythonosc.osc_bundle import OscBundle
 from scipy.spatial.transform import Rotation
 
+from streamcap.body import load_model
 from streamcap.body.skeleton import PARENTS
 from streamcap.engine.config import DEFAULTS, ConfigError, merge, validate
 from streamcap.engine.session import run_session
@@ -72,7 +74,7 @@ def vmc_session():
 
     def on_frame(result, metrics):
         i = result.frame.index
-        results[i] = [(p.track_id, np.array(p.local_rotations), np.array(p.joints3d)) for p in result.people
+        results[i] = [(p.track_id, np.array(p.local_rotations), np.array(p.joints3d), {k: p.params[k] for k in ("betas", "expression")}) for p in result.people
                       if p.local_rotations is not None]
         if i == 8:
             late["first"] = Receiver(base)
@@ -143,6 +145,8 @@ def _unity_fk(bundle) -> np.ndarray:
 
 
 def test_received_bones_reproduce_the_fitted_pose(vmc_session):
+    global MODEL
+    MODEL = load_model("default")
     _, results, got = vmc_session
     w2u = world_to_unity()
     checked = 0
@@ -151,9 +155,9 @@ def test_received_bones_reproduce_the_fitted_pose(vmc_session):
         people = results[_frame_of(bundle)]
         world = pos @ np.linalg.inv(w2u).T
         # which person is this: the one whose fitted joints the bundle reproduces
-        errors = [np.abs(world - joints).max() for _, _, joints in people]
+        errors = [np.abs(world - joints).max() for _, _, joints, _ in people]
         k = int(np.argmin(errors))
-        _, rotations, joints = people[k]
+        _, rotations, joints, shape = people[k]
         assert errors[k] < 1e-3, f"received skeleton is {errors[k] * 1e3:.2f} mm from the fitted joints"
         # the local rotations themselves: Unity's are A L A of the fitted ones (same rotation up to sign)
         back = Rotation.from_quat(local[1:, 3:]).as_matrix()
@@ -161,6 +165,13 @@ def test_received_bones_reproduce_the_fitted_pose(vmc_session):
         assert np.abs(back - expected).max() < 1e-5
         hips = Rotation.from_quat(local[0, 3:]).as_matrix()
         assert np.abs(hips - w2u @ Rotation.from_quat(rotations[0]).as_matrix() @ MODEL_TO_UNITY).max() < 1e-5
+        # the bones sent are the person's own: the body model's rest skeleton for the fitted shape and expression
+        if checked % 10 == 0:
+            with torch.no_grad():
+                rest = MODEL.forward(**{k: torch.as_tensor(v[None], dtype=torch.float32) for k, v in shape.items()},
+                                     keypoints_only=True).joints[0].numpy()
+            offsets = rest[1:] - rest[PARENTS[1:]]
+            assert np.abs(local[1:, :3] @ MODEL_TO_UNITY - offsets).max() < 1e-3
         checked += 1
     assert checked >= FRAMES // 2
 
@@ -168,10 +179,10 @@ def test_received_bones_reproduce_the_fitted_pose(vmc_session):
 def test_receiver_started_late_or_restarted_gets_the_next_frames(vmc_session):
     _, results, got = vmc_session
     # slot 0 belongs to the lowest track id of the first frame with fitted people
-    track0 = min(t for t, _, _ in results[min(i for i in results if results[i])])
+    track0 = min(t for t, *_ in results[min(i for i in results if results[i])])
 
     def slot0(lo, hi):
-        return {i for i in range(lo, hi) if any(t == track0 for t, _, _ in results.get(i, []))}
+        return {i for i in range(lo, hi) if any(t == track0 for t, *_ in results.get(i, []))}
 
     first = {_frame_of(b) for b in got["first"]}
     second = {_frame_of(b) for b in got["second"]}

@@ -36,7 +36,7 @@ from streamcap.io.sinks import SMPLX_PARAMS
 
 TOPIC_CAMERAS = "/streamcap/cameras"
 TOPIC_MESH = "/streamcap/mesh"
-DEFAULT_PORT = 8765
+STOP_WAIT_S = 2.0
 
 log = logging.getLogger(__name__)
 
@@ -156,4 +156,8 @@ class FoxgloveLiveSink:
                 self._meshes.get_nowait()  # the worker may be busy: make room for the stop mark
             self._meshes.put(None)
             self._mesh_worker.join(timeout=10)
-        self._server.stop()
+        # stop() waits for every client's close handshake, which a client that stopped reading
+        # never completes (measured: 40 s): the session ends without waiting for it
+        stopper = threading.Thread(target=self._server.stop, name="foxglove-stop", daemon=True)
+        stopper.start()
+        stopper.join(STOP_WAIT_S)
