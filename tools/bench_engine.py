@@ -8,7 +8,11 @@
    engine's synchroniser, the live policy — measured from the last camera message of a frame to its
    published body frames (p50 / p99), with the frames the live policy dropped;
 3. memory: resident set size while --memory-frames frames go through the engine (no fit, MCAP +
-   Zenoh sinks): it must stay flat (bounded queues, history and metric windows).
+   Zenoh sinks): it must stay flat (bounded queues, history and metric windows);
+4. live outputs' overhead: the same fitted replay with and without live Foxglove (a WebSocket
+   client on loopback subscribed to every topic and reading) and VMC (a UDP receiver on loopback),
+   alternated in this process (--outputs-frames each, 0: skip): the publish stage's p50 and mean
+   difference (the budget: 1 ms per frame), the outputs' own write time per frame, frames/s.
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
 "with fitting" uses `streamcap.fitting.create_fitter` when it exists; otherwise that row says the
@@ -134,6 +138,141 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 2), "latency_ms_p99": round(float(np.percentile(lat, 99)), 2)}
 
 
+class TimedSink:
+    """Wraps an EncodedSink and adds up the CPU time its writes take on the publish thread (thread
+    time: the waits for the GIL that the fitter's thread holds are not the sink's cost)."""
+
+    def __init__(self, sink) -> None:
+        self.sink, self.write_s, self.frames = sink, 0.0, 0
+
+    @property
+    def dropped(self):
+        return getattr(self.sink, "dropped", {})
+
+    def write(self, result, encoded) -> None:
+        t0 = time.thread_time()
+        self.sink.write(result, encoded)
+        self.write_s += time.thread_time() - t0
+        self.frames += 1
+
+    def write_stats(self, stats) -> None:
+        self.sink.write_stats(stats)
+
+    def close(self) -> None:
+        self.sink.close()
+
+
+def _foxglove_reader(port: int, subscribed: threading.Event, stop: threading.Event, counts: dict) -> None:
+    """A Foxglove WebSocket client subscribed to every advertised topic, reading all it gets."""
+    import websockets
+
+    async def run():
+        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+            channels = []
+            while len(channels) < 4:
+                msg = json.loads(await ws.recv())
+                if msg["op"] == "advertise":
+                    channels += msg["channels"]
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": c["id"], "channelId": c["id"]} for c in channels]}))
+            subscribed.set()
+            while not stop.is_set():
+                try:
+                    data = await asyncio.wait_for(ws.recv(), 0.2)
+                except (asyncio.TimeoutError, websockets.ConnectionClosed):
+                    continue
+                counts["messages"] = counts.get("messages", 0) + 1
+                counts["bytes"] = counts.get("bytes", 0) + len(data)
+
+    asyncio.run(run())
+
+
+def live_outputs(capture, stop: threading.Event, counts: dict):
+    """[FoxgloveLiveSink, VmcSink] with their receivers on loopback (a subscribed WebSocket client,
+    a UDP socket) running in threads until `stop`; returns (sinks, threads)."""
+    from streamcap.io.foxglove_live import FoxgloveLiveSink
+    from streamcap.io.vmc import VmcSink
+
+    fox = FoxgloveLiveSink("127.0.0.1", 0, "bench", capture.rig)
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(0.2)
+    vmc = VmcSink("127.0.0.1", receiver.getsockname()[1], max_people=1)  # the second person: counted, not sent
+
+    def read_vmc():
+        while not stop.is_set():
+            try:
+                counts["vmc_bundles"] = counts.get("vmc_bundles", 0) + bool(receiver.recv(65536))
+            except (TimeoutError, socket.timeout):
+                pass
+        receiver.close()
+
+    subscribed = threading.Event()
+    threads = [threading.Thread(target=_foxglove_reader, args=(fox.port, subscribed, stop, counts)), threading.Thread(target=read_vmc)]
+    for t in threads:
+        t.start()
+    subscribed.wait(30)
+    return [fox, vmc], threads
+
+
+def publish_overhead(capture, n: int, fps: float, repeats: int = 5) -> dict:
+    """The publish stage alone over n recorded fitted frames: Fanout.write with no sink vs with the
+    live outputs (receivers subscribed), alternated `repeats` times in this process; CPU ms per frame."""
+    results = []
+    fitter, _ = create_fitter("streaming", "default", enabled=True, rig=capture.rig)
+    source = FrameSource(capture.rig, ping_pong(capture.frames, n, fps), "bench", total=n)
+    pipeline = Pipeline(source, create_tracker(capture.rig), fitter, [Fanout([], "bench", capture.rig.names)], policy="replay",
+                        on_frame=lambda r, m: results.append(r))
+    asyncio.run(pipeline.run())
+    stop, counts = threading.Event(), {}
+    sinks, threads = live_outputs(capture, stop, counts)
+    per_frame = {"without": [], "with": []}
+    for _ in range(repeats):
+        for label, fan in (("without", Fanout([], "bench", capture.rig.names)), ("with", Fanout(sinks, "bench", capture.rig.names))):
+            t0 = time.thread_time()
+            for r in results:
+                fan.write(r)
+            per_frame[label].append(1e3 * (time.thread_time() - t0) / len(results))
+    dropped = {k: v for s in sinks for k, v in s.dropped.items()}
+    stop.set()
+    for s in sinks:
+        s.close()
+    for t in threads:
+        t.join()
+    best = {k: min(v) for k, v in per_frame.items()}  # the least disturbed pass of each
+    return {"frames": len(results), "people_per_frame": round(np.mean([len(r.people) for r in results]), 2),
+            "publish_cpu_ms_per_frame": {k: [round(x, 3) for x in v] for k, v in per_frame.items()},
+            "added_cpu_ms_per_frame": round(best["with"] - best["without"], 3), "received": counts, "dropped": dropped}
+
+
+def outputs_run(capture, n: int, fps: float, outputs: bool) -> dict:
+    """Fitted replay over n frames with no other sink; outputs: live Foxglove + VMC, each with a
+    receiver on loopback."""
+    fitter, note = create_fitter("streaming", "default", enabled=True, rig=capture.rig)
+    sinks, threads = [], []
+    stop, counts = threading.Event(), {}
+    if outputs:
+        outs, threads = live_outputs(capture, stop, counts)
+        sinks = [TimedSink(s) for s in outs]
+    source = FrameSource(capture.rig, ping_pong(capture.frames, n, fps), "bench", total=n)
+    pipeline = Pipeline(source, create_tracker(capture.rig), fitter, [Fanout(sinks, "bench", capture.rig.names)], policy="replay")
+    t0 = time.perf_counter()
+    m = asyncio.run(pipeline.run())
+    elapsed = time.perf_counter() - t0
+    stop.set()
+    for t in threads:
+        t.join()
+    publish = np.asarray(m.stage["publish"].samples())
+    out = {"outputs": outputs, "frames": m.frames_out, "fps": round(m.frames_out / elapsed, 2), "fit": note,
+           "publish_ms_p50": round(float(np.percentile(publish, 50)), 3), "publish_ms_mean": round(float(publish.mean()), 3)}
+    if outputs:
+        out["write_cpu_ms_per_frame"] = {type(s.sink).__name__: round(1e3 * s.write_s / max(1, s.frames), 3) for s in sinks}
+        out["received"] = dict(counts)
+        out["dropped"] = {k: v for s in sinks for k, v in s.dropped.items()}
+        for s in sinks:
+            s.close()
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=300, help="frames per throughput run")
@@ -141,6 +280,8 @@ def main(argv=None) -> int:
     p.add_argument("--memory-frames", type=int, default=10_000, help="frames of the memory run (0: skip)")
     p.add_argument("--fps", type=float, default=30.0, help="camera rate of the live run")
     p.add_argument("--fit", choices=("both", "off", "on"), default="both", help="which fit settings to run")
+    p.add_argument("--outputs-frames", type=int, default=150, help="frames per live-outputs overhead run (0: skip)")
+    p.add_argument("--only-outputs", action="store_true", help="run only the live-outputs overhead comparison")
     p.add_argument("--json", default="out/bench_engine.json")
     args = p.parse_args(argv)
 
@@ -151,10 +292,22 @@ def main(argv=None) -> int:
 
     capture = render_scene("hug", num_people=2, num_views=8, num_frames=150, seed=0)
     results = {"scene": "studio hug, 2 people x 8 views", "throughput": [], "live": []}
-    for fit in {"both": (False, True), "off": (False,), "on": (True,)}[args.fit]:
+    for fit in () if args.only_outputs else {"both": (False, True), "off": (False,), "on": (True,)}[args.fit]:
         results["throughput"].append(offline_run(capture, args.frames, fit, args.fps))
         results["live"].append(live_run(capture, args.live_frames, fit, args.fps))
-    if args.memory_frames:
+    if args.outputs_frames:
+        results["publish_overhead"] = publish_overhead(capture, args.outputs_frames, args.fps)
+        # alternated, twice each, so that load drifting on a shared machine hits both alike
+        runs = [outputs_run(capture, args.outputs_frames, args.fps, outputs) for outputs in (False, True, False, True)]
+        base = [r for r in runs if not r["outputs"]]
+        withs = [r for r in runs if r["outputs"]]
+        results["outputs"] = {
+            "runs": runs,
+            "publish_ms_p50_added": round(np.mean([r["publish_ms_p50"] for r in withs]) - np.mean([r["publish_ms_p50"] for r in base]), 3),
+            "publish_ms_mean_added": round(np.mean([r["publish_ms_mean"] for r in withs]) - np.mean([r["publish_ms_mean"] for r in base]), 3),
+            "fps_ratio": round(np.mean([r["fps"] for r in withs]) / np.mean([r["fps"] for r in base]), 3),
+        }
+    if args.memory_frames and not args.only_outputs:
         results["memory"] = offline_run(capture, args.memory_frames, False, args.fps, every=max(1, args.memory_frames // 10))
 
     print(f"\nstreamcap engine benchmark — {results['scene']}")
@@ -172,6 +325,20 @@ def main(argv=None) -> int:
             later = [v for _, v in mem[len(mem) // 3:]]
             results["memory_growth_mb_after_first_third"] = round(max(later) - min(later), 1)
             print(f"RSS growth after the first third: {results['memory_growth_mb_after_first_third']} MB")
+    if "outputs" in results:
+        o = results["outputs"]
+        print(f"\nlive outputs (Foxglove with a subscribed client + VMC), fitted replay, {args.outputs_frames} frames per run:")
+        po = results["publish_overhead"]
+        print(f"publish stage alone, {po['frames']} recorded fitted frames ({po['people_per_frame']} people/frame), CPU ms/frame "
+              f"per pass: without {po['publish_cpu_ms_per_frame']['without']}, with {po['publish_cpu_ms_per_frame']['with']}")
+        print(f"  -> the outputs add {po['added_cpu_ms_per_frame']:.3f} ms CPU per frame (best passes; budget 1 ms); "
+              f"received {po['received']}, dropped {po['dropped'] or 'none'}")
+        print(f"{'full pipeline run':22s} {'frames/s':>9s} {'publish p50 ms':>15s} {'publish mean ms':>16s}  outputs' write CPU ms/frame")
+        for r in o["runs"]:
+            print(f"{'with outputs' if r['outputs'] else 'without':22s} {r['fps']:9.2f} {r['publish_ms_p50']:15.3f} "
+                  f"{r['publish_ms_mean']:16.3f}  {r.get('write_cpu_ms_per_frame', '')} {r.get('received', '')}")
+        print(f"added per frame: publish p50 {o['publish_ms_p50_added']:+.3f} ms, mean {o['publish_ms_mean_added']:+.3f} ms "
+              f"(budget 1 ms); frames/s ratio {o['fps_ratio']}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))

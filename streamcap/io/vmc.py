@@ -65,6 +65,10 @@ def _unity_bone(joint: str) -> str:
 
 
 UNITY_BONES: tuple[str, ...] = tuple(_unity_bone(j) for j in JOINT_NAMES)
+_DEPTH = np.zeros(len(PARENTS), dtype=np.int64)
+for _j in range(1, len(PARENTS)):  # parents precede children
+    _DEPTH[_j] = _DEPTH[PARENTS[_j]] + 1
+_TREE_LEVELS = tuple(np.flatnonzero(_DEPTH == d) for d in range(1, _DEPTH.max() + 1))
 # SMPL-X model frame -> Unity humanoid rest frame (the avatar's left is -x in Unity)
 MODEL_TO_UNITY = np.diag([-1.0, 1.0, 1.0])
 
@@ -133,27 +137,19 @@ class BundleTemplate:
         return self._buffer.tobytes()
 
 
-def quaternion_matrices(q: np.ndarray) -> np.ndarray:
-    """(J, 4) unit xyzw quaternions -> (J, 3, 3) rotation matrices."""
-    x, y, z, w = np.asarray(q, dtype=np.float64).T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1).reshape(-1, 3, 3)
-
-
 def bone_offsets(local_rotations: np.ndarray, joints3d: np.ndarray) -> np.ndarray:
     """(55, 4) xyzw local rotations and (55, 3) posed world joints -> (55, 3) each joint's offset
     from its parent in the parent's rest frame (model frame; the root's row is 0): the person's own
     bone lengths, p_j = p_parent + G_parent o_j solved for o_j (the engine's body frames carry no
     per-track rest skeleton, and the template's would not fit the person's shape)."""
-    R = quaternion_matrices(local_rotations)
+    R = Rotation.from_quat(local_rotations).as_matrix()
     G = np.empty_like(R)
     G[0] = R[0]
-    for j in range(1, len(PARENTS)):  # parents precede children
-        G[j] = G[PARENTS[j]] @ R[j]
+    for level in _TREE_LEVELS:  # one batched product per depth of the tree
+        G[level] = G[PARENTS[level]] @ R[level]
     p = np.asarray(joints3d, dtype=np.float64)
     offsets = np.zeros_like(p)
-    offsets[1:] = np.einsum("jki,jk->ji", G[PARENTS[1:]], p[1:] - p[PARENTS[1:]])
+    offsets[1:] = ((p[1:] - p[PARENTS[1:]])[:, None, :] @ G[PARENTS[1:]])[:, 0]  # G_parent^T d, row-wise
     return offsets
 
 
