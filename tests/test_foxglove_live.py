@@ -19,7 +19,7 @@ import websockets
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from conftest import free_port
-from streamcap.cli import main
+from streamcap.cli import config_for_run, main
 from streamcap.engine.config import DEFAULTS, ConfigError, merge, validate
 from streamcap.engine.session import run_session
 from streamcap.io.foxglove_live import TOPIC_CAMERAS, TOPIC_MESH
@@ -244,3 +244,10 @@ def test_port_in_use_is_an_error_at_start(capsys):
 def test_a_bad_foxglove_address_is_a_config_error(listen):
     with pytest.raises(ConfigError, match="sinks.foxglove.listen"):
         validate(merge(DEFAULTS, {"sinks": {"foxglove": {"listen": listen}}}))
+
+
+def test_the_live_output_flags_reach_the_configuration():
+    config = config_for_run(["--source", "studio", "--foxglove", "0.0.0.0:9000", "--foxglove-meshes", "--vmc", "10.0.0.2:39539"])
+    assert config["sinks"]["foxglove"] == {"listen": "0.0.0.0:9000", "meshes": True, "mesh_fps": 10.0}
+    assert config["sinks"]["vmc"] == {"target": "10.0.0.2:39539", "max_people": 4}
+    assert config_for_run(["--source", "studio"])["sinks"]["foxglove"]["listen"] == ""
