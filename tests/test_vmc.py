@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -16,8 +17,12 @@ from scipy.spatial.transform import Rotation
 from streamcap.body import load_model
 from streamcap.body.skeleton import PARENTS
 from streamcap.engine.config import DEFAULTS, ConfigError, merge, validate
+from streamcap.engine.metrics import FrameTiming
 from streamcap.engine.session import run_session
-from streamcap.io.vmc import MODEL_TO_UNITY, UNITY_BONES, world_to_unity
+from streamcap.engine.stages import FitStatus, FrameResult, PersonFit
+from streamcap.frames import MultiViewFrame
+from streamcap.io.sinks import EncodedFrame
+from streamcap.io.vmc import MODEL_TO_UNITY, UNITY_BONES, VmcSink, world_to_unity
 
 FPS = 30.0
 FRAMES = 36
@@ -211,3 +216,42 @@ def test_unfitted_people_are_counted_not_sent():
 def test_a_bad_vmc_target_is_a_config_error(target):
     with pytest.raises(ConfigError, match="sinks.vmc.target"):
         validate(merge(DEFAULTS, {"sinks": {"vmc": {"target": target}}}))
+
+
+def _fitted(track_id: int, seed: int) -> PersonFit:
+    rng = np.random.default_rng(seed)
+    return PersonFit(track_id=track_id, keypoints3d=np.zeros((135, 4)), status=FitStatus.FITTED,
+                     local_rotations=Rotation.random(55, random_state=seed).as_quat(), joints3d=rng.normal(size=(55, 3)))
+
+
+def test_slots_overflow_release_and_nonfinite_fits_are_counted():
+    base = _udp_port_pair()
+    receivers = [Receiver(base), Receiver(base + 1)]
+    sink = VmcSink("127.0.0.1", base, max_people=2, release_s=1.0)
+    bad = _fitted(9, 9)
+    bad.local_rotations[3] = np.nan
+
+    def frame(i, people):
+        ts = int(i * 1e9 / FPS)
+        sink.write(FrameResult(frame=MultiViewFrame(index=i, timestamp_ns=ts, views={}), timing=FrameTiming(received_ns=0),
+                               people=people), EncodedFrame(i, ts, None, None, [], [], None))
+
+    for i in range(3):
+        frame(i, [_fitted(1, i), _fitted(2, i), _fitted(3, i), bad])  # three people, two ports
+    assert sink.dropped == {"vmc_no_port": 3, "vmc_nonfinite": 3}
+    for i in range(3, 3 + int(1.5 * FPS)):
+        frame(i, [_fitted(2, i)])  # track 1 gone for more than release_s: its port is freed
+    frame(60, [_fitted(2, 60), _fitted(3, 60)])
+    sink.close()
+    assert sink.dropped["vmc_no_port"] == 3
+    for r in receivers:
+        r.sock.settimeout(0.5)
+    deadline = time.monotonic() + 30
+    while sum(map(len, (r.bundles for r in receivers))) < 3 + 3 + 45 + 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for r in receivers:
+        r.close()
+    frames0 = [_frame_of(b) for b in receivers[0].bundles]
+    frames1 = [_frame_of(b) for b in receivers[1].bundles]
+    assert frames0 == [0, 1, 2, 60]  # track 1 on PORT, then track 3 takes the freed slot
+    assert frames1 == list(range(0, 3 + 45)) + [60]  # track 2 kept PORT + 1 throughout

@@ -1,6 +1,6 @@
 """VMC protocol out (Virtual Motion Capture over OSC/UDP) for Unity, Unreal (VMC4UE), VSeeFace, ...
 
-Per frame and per fitted person, ONE OSC bundle (VSeeFace drops bones sent across bundles) holding
+Per frame and per fitted person, ONE OSC bundle (VSeeFace needs a frame's bones in one bundle) holding
 
     /VMC/Ext/Root/Pos  "root" px py pz qx qy qz qw      (the avatar root: origin, no rotation)
     /VMC/Ext/Bone/Pos  <Unity bone> px py pz qx qy qz qw (55 humanoid bones, local to the parent)
@@ -186,7 +186,6 @@ class VmcSink:
         self._release_ns = int(release_s * 1e9)
         self._t0_ns: int | None = None
         self.dropped: Counter = Counter()
-        self.sent = 0
 
     def _slot(self, track_id: int, now_ns: int) -> int | None:
         for t in [t for t, seen in self._last_seen_ns.items() if now_ns - seen > self._release_ns]:
@@ -207,6 +206,9 @@ class VmcSink:
             if p.local_rotations is None or p.joints3d is None:
                 self.dropped["vmc_unfitted"] += 1
                 continue
+            if not (np.isfinite(p.local_rotations).all() and np.isfinite(p.joints3d).all()):
+                self.dropped["vmc_nonfinite"] += 1  # a receiver would pose its avatar with NaN
+                continue
             slot = self._slot(p.track_id, ts)
             if slot is None:
                 self.dropped["vmc_no_port"] += 1
@@ -214,7 +216,6 @@ class VmcSink:
             values = person_bundle_values(p.local_rotations, p.joints3d, self._frame, (ts - self._t0_ns) / 1e9)
             try:
                 self._socket.sendto(self._template.fill(values), (self.host, self.port + slot))
-                self.sent += 1
             except BlockingIOError:
                 self.dropped["vmc_send_busy"] += 1
             except OSError:
