@@ -186,6 +186,21 @@ def _foxglove_reader(port: int, subscribed: threading.Event, stop: threading.Eve
     asyncio.run(run())
 
 
+def udp_port_pair() -> list[socket.socket]:
+    """Two UDP sockets bound to consecutive loopback ports (VMC: person k goes to PORT + k)."""
+    for _ in range(50):
+        a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        a.bind(("127.0.0.1", 0))
+        b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            b.bind(("127.0.0.1", a.getsockname()[1] + 1))
+            return [a, b]
+        except OSError:
+            a.close()
+            b.close()
+    raise RuntimeError("no two consecutive free UDP ports")
+
+
 def live_outputs(capture, stop: threading.Event, counts: dict):
     """[FoxgloveLiveSink, VmcSink] with their receivers on loopback (a subscribed WebSocket client,
     a UDP socket) running in threads until `stop`; returns (sinks, threads)."""
@@ -193,12 +208,11 @@ def live_outputs(capture, stop: threading.Event, counts: dict):
     from streamcap.io.vmc import VmcSink
 
     fox = FoxgloveLiveSink("127.0.0.1", 0, "bench", capture.rig)
-    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    receiver.bind(("127.0.0.1", 0))
-    receiver.settimeout(0.2)
-    vmc = VmcSink("127.0.0.1", receiver.getsockname()[1], max_people=1)  # the second person: counted, not sent
+    receivers = udp_port_pair()
+    vmc = VmcSink("127.0.0.1", receivers[0].getsockname()[1], max_people=2)  # person k -> PORT + k
 
-    def read_vmc():
+    def read_vmc(receiver):
+        receiver.settimeout(0.2)
         while not stop.is_set():
             try:
                 counts["vmc_bundles"] = counts.get("vmc_bundles", 0) + bool(receiver.recv(65536))
@@ -207,7 +221,8 @@ def live_outputs(capture, stop: threading.Event, counts: dict):
         receiver.close()
 
     subscribed = threading.Event()
-    threads = [threading.Thread(target=_foxglove_reader, args=(fox.port, subscribed, stop, counts)), threading.Thread(target=read_vmc)]
+    threads = [threading.Thread(target=_foxglove_reader, args=(fox.port, subscribed, stop, counts))]
+    threads += [threading.Thread(target=read_vmc, args=(r,)) for r in receivers]
     for t in threads:
         t.start()
     subscribed.wait(30)

@@ -28,10 +28,16 @@ import queue
 import threading
 from collections import Counter
 
+import foxglove
 import numpy as np
+import torch
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from mcap_protobuf.schema import build_file_descriptor_set
 
+from streamcap.body import load_model
 from streamcap.io.foxglove_scene import MeshEntities, camera_frusta_scene_update
 from streamcap.io.recording import TOPIC_BODY, TOPIC_SCENE, TOPIC_STATS
+from streamcap.io.schema import pb
 from streamcap.io.sinks import SMPLX_PARAMS
 
 TOPIC_CAMERAS = "/streamcap/cameras"
@@ -41,9 +47,7 @@ STOP_WAIT_S = 2.0
 log = logging.getLogger(__name__)
 
 
-def _protobuf_channel(foxglove, context, topic: str, message_class):
-    from mcap_protobuf.schema import build_file_descriptor_set
-
+def _protobuf_channel(context, topic: str, message_class):
     schema = foxglove.Schema(name=message_class.DESCRIPTOR.full_name, encoding="protobuf",
                              data=build_file_descriptor_set(message_class).SerializeToString())
     return foxglove.Channel(topic, schema=schema, message_encoding="protobuf", context=context)
@@ -54,11 +58,6 @@ class FoxgloveLiveSink:
 
     def __init__(self, host: str, port: int, session_id: str, rig, *, meshes: bool = False, body_model: str = "default",
                  mesh_fps: float = 10.0) -> None:
-        import foxglove
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
-        from streamcap.io.schema import pb
-
         self._context = foxglove.Context()
         try:
             self._server = foxglove.start_server(name=f"streamcap {session_id}", host=host, port=port, context=self._context)
@@ -66,10 +65,10 @@ class FoxgloveLiveSink:
             raise OSError(f"--foxglove {host}:{port}: cannot serve there ({e})") from None
         self.host, self.port = host, self._server.port
         self.url = f"ws://{'localhost' if host in ('127.0.0.1', '::1') else host}:{self.port}"
-        self._scene = _protobuf_channel(foxglove, self._context, TOPIC_SCENE, SceneUpdate)
-        self._cameras = _protobuf_channel(foxglove, self._context, TOPIC_CAMERAS, SceneUpdate)
-        self._body = _protobuf_channel(foxglove, self._context, TOPIC_BODY, pb.BodyFrame)
-        self._stats = _protobuf_channel(foxglove, self._context, TOPIC_STATS, pb.PipelineStats)
+        self._scene = _protobuf_channel(self._context, TOPIC_SCENE, SceneUpdate)
+        self._cameras = _protobuf_channel(self._context, TOPIC_CAMERAS, SceneUpdate)
+        self._body = _protobuf_channel(self._context, TOPIC_BODY, pb.BodyFrame)
+        self._stats = _protobuf_channel(self._context, TOPIC_STATS, pb.PipelineStats)
         self._rig = rig
         self._last_ts = 0
         self._frusta_sent = False
@@ -77,7 +76,7 @@ class FoxgloveLiveSink:
         self._dropped_lock = threading.Lock()  # the mesh worker counts while the pipeline reads
         self._meshes = None
         if meshes:
-            self._mesh_channel = _protobuf_channel(foxglove, self._context, TOPIC_MESH, SceneUpdate)
+            self._mesh_channel = _protobuf_channel(self._context, TOPIC_MESH, SceneUpdate)
             self._mesh_period_ns = int(1e9 / mesh_fps) if mesh_fps > 0 else 0
             self._last_mesh_ns = None
             self._meshes = queue.Queue(maxsize=1)
@@ -122,11 +121,6 @@ class FoxgloveLiveSink:
             self._stats.log(stats.SerializeToString(), log_time=self._last_ts)
 
     def _skin_meshes(self, body_model: str) -> None:
-        import torch
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
-        from streamcap.body import load_model
-
         try:
             model = load_model(body_model)
         except Exception as e:  # the skeletons still go out; say once why the meshes do not

@@ -36,6 +36,7 @@ from __future__ import annotations
 import socket
 from collections import Counter
 
+import numba
 import numpy as np
 from pythonosc.osc_message_builder import OscMessageBuilder
 from scipy.spatial.transform import Rotation
@@ -65,10 +66,6 @@ def _unity_bone(joint: str) -> str:
 
 
 UNITY_BONES: tuple[str, ...] = tuple(_unity_bone(j) for j in JOINT_NAMES)
-_DEPTH = np.zeros(len(PARENTS), dtype=np.int64)
-for _j in range(1, len(PARENTS)):  # parents precede children
-    _DEPTH[_j] = _DEPTH[PARENTS[_j]] + 1
-_TREE_LEVELS = tuple(np.flatnonzero(_DEPTH == d) for d in range(1, _DEPTH.max() + 1))
 # SMPL-X model frame -> Unity humanoid rest frame (the avatar's left is -x in Unity)
 MODEL_TO_UNITY = np.diag([-1.0, 1.0, 1.0])
 
@@ -79,23 +76,9 @@ def world_to_unity(up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return np.diag([1.0, 1.0, -1.0]) @ min_rotation(np.asarray(up, dtype=np.float64), np.array([0.0, 1.0, 0.0]))
 
 
-def unity_local_quaternions(local_rotations: np.ndarray) -> np.ndarray:
-    """(J, 4) xyzw local rotations in the SMPL-X model frame -> (J, 4) xyzw in Unity's frame
-    (A L A with A = MODEL_TO_UNITY: the y and z components change sign)."""
-    return np.asarray(local_rotations, dtype=np.float64) * np.array([1.0, -1.0, -1.0, 1.0])
-
-
-def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """xyzw quaternions: the rotation a after b."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
-
-
 class UnityFrame:
-    """World -> Unity for one session: `w2u` (3, 3) for positions and `hips_turn`, the xyzw
-    quaternion of the proper rotation w2u A, so that Hips' rotation M G A = hips_turn (A G A)."""
+    """World -> Unity for one session: `w2u` (3, 3) = M for positions and `hips_turn`, the xyzw
+    quaternion of the proper rotation M A, so that Hips' rotation M G A = (M A)(A G A)."""
 
     def __init__(self, world_up=(0.0, 0.0, 1.0)) -> None:
         self.w2u = world_to_unity(world_up)
@@ -137,31 +120,58 @@ class BundleTemplate:
         return self._buffer.tobytes()
 
 
-def bone_offsets(local_rotations: np.ndarray, joints3d: np.ndarray) -> np.ndarray:
-    """(55, 4) xyzw local rotations and (55, 3) posed world joints -> (55, 3) each joint's offset
-    from its parent in the parent's rest frame (model frame; the root's row is 0): the person's own
-    bone lengths, p_j = p_parent + G_parent o_j solved for o_j (the engine's body frames carry no
-    per-track rest skeleton, and the template's would not fit the person's shape)."""
-    R = Rotation.from_quat(local_rotations).as_matrix()
-    G = np.empty_like(R)
-    G[0] = R[0]
-    for level in _TREE_LEVELS:  # one batched product per depth of the tree
-        G[level] = G[PARENTS[level]] @ R[level]
-    p = np.asarray(joints3d, dtype=np.float64)
-    offsets = np.zeros_like(p)
-    offsets[1:] = ((p[1:] - p[PARENTS[1:]])[:, None, :] @ G[PARENTS[1:]])[:, 0]  # G_parent^T d, row-wise
-    return offsets
+@numba.njit(cache=True)
+def _bundle_values(q, p, parents, w2u, hips_turn, t_s):
+    """The kernel of people_bundle_values (a few microseconds where numpy's per-call overhead on
+    55 tiny rotations costs ~0.3 ms per person)."""
+    P, J = q.shape[0], q.shape[1]
+    out = np.zeros((P, 7 + 7 * J + 1))
+    G = np.empty((J, 3, 3))
+    R = np.empty((3, 3))
+    for k in range(P):
+        out[k, 6] = 1.0  # the root transform: origin, identity rotation
+        for j in range(J):
+            x, y, z, w = q[k, j, 0], q[k, j, 1], q[k, j, 2], q[k, j, 3]
+            n = np.sqrt(x * x + y * y + z * z + w * w)
+            x, y, z, w = x / n, y / n, z / n, w / n
+            R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+            R[1, 0], R[1, 1], R[1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+            R[2, 0], R[2, 1], R[2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+            par = parents[j]
+            base = 7 + 7 * j
+            if par < 0:
+                G[j] = R
+                for r in range(3):  # Hips: position M p, rotation hips_turn (A G A)
+                    out[k, base + r] = w2u[r, 0] * p[k, j, 0] + w2u[r, 1] * p[k, j, 1] + w2u[r, 2] * p[k, j, 2]
+                ax, ay, az, aw = hips_turn[0], hips_turn[1], hips_turn[2], hips_turn[3]
+                bx, by, bz, bw = x, -y, -z, w
+                out[k, base + 3] = aw * bx + ax * bw + ay * bz - az * by
+                out[k, base + 4] = aw * by - ax * bz + ay * bw + az * bx
+                out[k, base + 5] = aw * bz + ax * by - ay * bx + az * bw
+                out[k, base + 6] = aw * bw - ax * bx - ay * by - az * bz
+            else:
+                for r in range(3):
+                    for c in range(3):
+                        G[j, r, c] = G[par, r, 0] * R[0, c] + G[par, r, 1] * R[1, c] + G[par, r, 2] * R[2, c]
+                d0, d1, d2 = p[k, j, 0] - p[k, par, 0], p[k, j, 1] - p[k, par, 1], p[k, j, 2] - p[k, par, 2]
+                for c in range(3):  # o = G_parent^T d, then A o with A = diag(-1, 1, 1)
+                    o = G[par, 0, c] * d0 + G[par, 1, c] * d1 + G[par, 2, c] * d2
+                    out[k, base + c] = -o if c == 0 else o
+                out[k, base + 3], out[k, base + 4], out[k, base + 5], out[k, base + 6] = x, -y, -z, w  # A L A
+        out[k, 7 + 7 * J] = t_s
+    return out
 
 
-def person_bundle_values(local_rotations: np.ndarray, joints3d: np.ndarray, frame: UnityFrame, t_s: float) -> np.ndarray:
-    """A fitted person -> BundleTemplate slot values (pure). local_rotations (55, 4) xyzw (joint 0:
-    global_orient, model frame -> world), joints3d (55, 3) posed joints, world."""
-    pos = bone_offsets(local_rotations, joints3d) @ MODEL_TO_UNITY.T
-    quat = unity_local_quaternions(local_rotations)
-    pos[0] = frame.w2u @ np.asarray(joints3d[0], dtype=np.float64)
-    quat[0] = quaternion_multiply(frame.hips_turn, quat[0])
-    root = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-    return np.concatenate([root, np.hstack([pos, quat]).ravel(), [t_s]])
+def people_bundle_values(local_rotations: np.ndarray, joints3d: np.ndarray, frame: UnityFrame, t_s: float) -> np.ndarray:
+    """P fitted people -> (P, BundleTemplate.num_slots) slot values (pure). local_rotations
+    (P, 55, 4) xyzw (joint 0: global_orient, model frame -> world), joints3d (P, 55, 3) posed, world.
+
+    Per bone: rotation A L A (quaternion (x, -y, -z, w)); position A o, o the person's own offset
+    from the parent at rest (model frame), solved from the pose as p_j = p_parent + G_parent o
+    (the engine's body frames carry no per-track rest skeleton, and the template's would not fit
+    the person's shape). Hips: position M p_pelvis, rotation M G A."""
+    return _bundle_values(np.ascontiguousarray(local_rotations, dtype=np.float64), np.ascontiguousarray(joints3d, dtype=np.float64),
+                          PARENTS, frame.w2u, frame.hips_turn, float(t_s))
 
 
 class VmcSink:
@@ -202,20 +212,23 @@ class VmcSink:
     def write(self, result, encoded) -> None:
         ts = encoded.timestamp_ns
         self._t0_ns = ts if self._t0_ns is None else self._t0_ns
+        sendable = []
         for p in sorted(result.people, key=lambda p: p.track_id):
             if p.local_rotations is None or p.joints3d is None:
                 self.dropped["vmc_unfitted"] += 1
-                continue
-            if not (np.isfinite(p.local_rotations).all() and np.isfinite(p.joints3d).all()):
+            elif not (np.isfinite(p.local_rotations).all() and np.isfinite(p.joints3d).all()):
                 self.dropped["vmc_nonfinite"] += 1  # a receiver would pose its avatar with NaN
-                continue
-            slot = self._slot(p.track_id, ts)
-            if slot is None:
+            elif (slot := self._slot(p.track_id, ts)) is None:
                 self.dropped["vmc_no_port"] += 1
-                continue
-            values = person_bundle_values(p.local_rotations, p.joints3d, self._frame, (ts - self._t0_ns) / 1e9)
+            else:
+                sendable.append((slot, p))
+        if not sendable:
+            return
+        values = people_bundle_values(np.stack([p.local_rotations for _, p in sendable]), np.stack([p.joints3d for _, p in sendable]),
+                                      self._frame, (ts - self._t0_ns) / 1e9)
+        for (slot, _), v in zip(sendable, values):
             try:
-                self._socket.sendto(self._template.fill(values), (self.host, self.port + slot))
+                self._socket.sendto(self._template.fill(v), (self.host, self.port + slot))
             except BlockingIOError:
                 self.dropped["vmc_send_busy"] += 1
             except OSError:
