@@ -50,7 +50,6 @@ class Client:
         self.subscribed = threading.Event()
         self.stop = threading.Event()
         self.error: BaseException | None = None
-        self.closed_by_server = False
         self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
         self._thread.start()
 
@@ -84,7 +83,6 @@ class Client:
                 except asyncio.TimeoutError:
                     continue
                 except websockets.ConnectionClosedOK:  # the session ended and stopped the server
-                    self.closed_by_server = True
                     return
                 if isinstance(data, bytes) and data[0] == 0x01:  # MessageData: sub id u32, log time u64, payload
                     sub_id, log_time = struct.unpack_from("<IQ", data, 1)

@@ -1,7 +1,8 @@
 """Engine benchmark: frames/s, latency and memory for the demo scene (2 people x 8 views).
 
     .venv/bin/python tools/bench_engine.py [--frames 300] [--live-frames 300] [--memory-frames 10000]
-                                           [--fit both|off|on] [--json out/bench_engine.json]
+                                           [--fit both|off|on] [--outputs-frames 150] [--only-outputs]
+                                           [--json out/bench_engine.json]
 
 1. throughput: the replay policy, as fast as possible, MCAP + Zenoh sinks, with and without fitting;
 2. latency: a live session over Zenoh on loopback — one publisher per camera at --fps, the
@@ -211,13 +212,17 @@ def live_outputs(capture, stop: threading.Event, counts: dict):
     receivers = udp_port_pair()
     vmc = VmcSink("127.0.0.1", receivers[0].getsockname()[1], max_people=2)  # person k -> PORT + k
 
+    counts_lock = threading.Lock()
+
     def read_vmc(receiver):
         receiver.settimeout(0.2)
         while not stop.is_set():
             try:
-                counts["vmc_bundles"] = counts.get("vmc_bundles", 0) + bool(receiver.recv(65536))
+                receiver.recv(65536)
             except (TimeoutError, socket.timeout):
-                pass
+                continue
+            with counts_lock:  # two receivers count into one number
+                counts["vmc_bundles"] = counts.get("vmc_bundles", 0) + 1
         receiver.close()
 
     subscribed = threading.Event()
