@@ -215,6 +215,7 @@ def _run_with_progress(config: dict, quiet: bool, step=None):
 
             callbacks.update(on_start=on_start, on_frame=on_frame)
             bar = state
+
     def announce(outcome, pipeline):  # the live outputs' addresses, as soon as they listen
         if outcome.foxglove_url:
             sys.stderr.write(f"streamcap: Foxglove: open {outcome.foxglove_url} (3D panel, display frame \"world\")\n")
