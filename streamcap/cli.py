@@ -6,7 +6,9 @@
     streamcap demo [options]
     streamcap replay <REC.mcap> [--speed X | --step] [--from T] [--zenoh] [--zenoh-listen EP]
     streamcap inspect <REC.mcap>
-    streamcap cameras <REC.mcap> --session S [--zenoh-connect EP]   (replay inputs as live cameras)
+    streamcap cameras <REC.mcap> --session S [--zenoh-connect EP] [--cameras A,B]   (replay inputs as live cameras)
+    streamcap router --listen EP [--connect EP] [--config FILE]   (a Zenoh router in-process)
+    streamcap certs DIR [--host NAME|IP ...] [--client NAME ...]   (a test CA and TLS certificates)
 
 Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
 """
@@ -33,6 +35,7 @@ from streamcap import __version__
 
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
+ZENOH_MODES = ("peer", "client")
 
 
 def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> None:
@@ -48,6 +51,10 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
                    help="listen there (peer mode, no multicast), e.g. tcp/127.0.0.1:7447; implies --zenoh")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                    help="connect to a Zenoh peer/router there; implies --zenoh")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh JSON5 config (TLS, authentication, access control...); implies --zenoh")
+    p.add_argument("--zenoh-mode", choices=ZENOH_MODES,
+                   help="peer (default) or client (what a node connected to a `streamcap router` must be)")
     p.add_argument("--session", metavar="ID", help="session id (Zenoh keys streamcap/<ID>/...)")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--independent-frames", action="store_true",
@@ -101,7 +108,24 @@ def build_parser() -> argparse.ArgumentParser:
     cams.add_argument("--fps", type=float, default=30.0)
     cams.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
     cams.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    cams.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config (TLS, authentication...)")
+    cams.add_argument("--zenoh-mode", choices=ZENOH_MODES, help="peer (default) or client (connected to a router)")
+    cams.add_argument("--cameras", metavar="A,B,C", help="publish only these cameras (one camera node each)")
     cams.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the engine to subscribe")
+
+    router = sub.add_parser("router", help="run a Zenoh router in this process until interrupted")
+    router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="listen there, e.g. tls/0.0.0.0:7447 (repeatable; or listen/endpoints in --config)")
+    router.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="connect to another router there")
+    router.add_argument("--config", metavar="FILE", help="a Zenoh JSON5 config (TLS, authentication, access control...)")
+
+    certs = sub.add_parser("certs", help="make a test certificate authority and TLS certificates (openssl)")
+    certs.add_argument("out", metavar="DIR", help="write ca.pem, server.pem, server-key.pem, <client>.pem... here")
+    certs.add_argument("--host", action="append", default=[], metavar="NAME|IP",
+                       help="a name or address the server certificate is valid for (repeatable; default localhost, 127.0.0.1)")
+    certs.add_argument("--client", action="append", default=[], metavar="NAME",
+                       help="a client certificate with this common name (repeatable; default: client)")
+    certs.add_argument("--days", type=int, default=365)
     return parser
 
 
@@ -120,12 +144,17 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
         if getattr(args, name, None):
             over["sinks"][name] = {"path": getattr(args, name)}
     listen, connect = getattr(args, "zenoh_listen", []), getattr(args, "zenoh_connect", [])
-    if getattr(args, "zenoh", False) or listen or connect:
+    zenoh_file, zenoh_mode = getattr(args, "zenoh_config", None), getattr(args, "zenoh_mode", None)
+    if getattr(args, "zenoh", False) or listen or connect or zenoh_file or zenoh_mode:
         z = over["sinks"]["zenoh"] = {"enabled": True}
         if listen:
             z["listen"] = listen
         if connect:
             z["connect"] = connect
+        if zenoh_file:
+            z["config"] = zenoh_file
+        if zenoh_mode:
+            z["mode"] = zenoh_mode
     if getattr(args, "session", None):
         over["session"]["id"] = args.session
     if getattr(args, "max_frames", None) is not None:
@@ -269,7 +298,8 @@ def cmd_run(args) -> int:
     return 0
 
 
-def cmd_demo(args) -> int:
+def demo_config(args: argparse.Namespace) -> dict:
+    """The configuration `streamcap demo` runs."""
     from streamcap.engine.config import DEFAULTS, merge
 
     base = merge(DEFAULTS, {
@@ -278,19 +308,17 @@ def cmd_demo(args) -> int:
         "sinks": {"mcap": {"path": DEMO_MCAP}},
     })
     if not args.no_zenoh:
-        base = merge(base, {"sinks": {"zenoh": {"enabled": True, "listen": args.zenoh_listen or [DEMO_ENDPOINT],
-                                                "connect": args.zenoh_connect}}})
-    args.zenoh_listen, args.zenoh_connect = [], []
-    config = _config_from_args(args, base)
-    try:
-        outcome = _run_with_progress(config, args.quiet)
-    except Exception as e:
-        if args.no_zenoh or "zenoh" not in f"{type(e).__module__} {e}".lower():
-            raise
-        print(f"streamcap demo: Zenoh could not listen on {config['sinks']['zenoh']['listen']} ({e}); running without Zenoh",
-              file=sys.stderr)
-        config["sinks"]["zenoh"]["enabled"] = False
-        outcome = _run_with_progress(config, args.quiet)
+        # listens on the default endpoint only when told nowhere else (a failure to start is an error)
+        listen = args.zenoh_listen or ([] if args.zenoh_connect or args.zenoh_config else [DEMO_ENDPOINT])
+        base = merge(base, {"sinks": {"zenoh": {"enabled": True, "listen": listen, "connect": args.zenoh_connect,
+                                                "config": args.zenoh_config or "", "mode": args.zenoh_mode or ""}}})
+    args.zenoh_listen, args.zenoh_connect, args.zenoh_config, args.zenoh_mode = [], [], None, None
+    return _config_from_args(args, base)
+
+
+def cmd_demo(args) -> int:
+    config = demo_config(args)
+    outcome = _run_with_progress(config, args.quiet)
     _report(outcome)
     if outcome.zenoh_keys is not None:
         print(f"  (the session has ended; `streamcap replay {outcome.mcap_path} --speed 1 --zenoh-listen {DEMO_ENDPOINT}` "
@@ -380,15 +408,19 @@ def cmd_inspect(args) -> int:
 def cmd_cameras(args) -> int:
     """Publish a recording's input frames per camera on streamcap/<session>/input/<camera>, paced at
     --fps, stamped with the wall clock: a live camera rig for `run pipelines/live_zenoh.toml`."""
-    import zenoh
-
     from streamcap.io import recording as R
     from streamcap.io.convert import frame_from_proto
-    from streamcap.io.zenoh_transport import CameraPublisher, zenoh_config
+    from streamcap.io.zenoh_transport import CameraPublisher, camera_message, open_session, zenoh_config
 
-    with R.RecordingReader(args.recording) as reader, \
-            zenoh.open(zenoh_config(listen=args.zenoh_listen, connect=args.zenoh_connect)) as session:
+    cfg = zenoh_config(listen=args.zenoh_listen, connect=args.zenoh_connect, mode=args.zenoh_mode, config_file=args.zenoh_config)
+    with R.RecordingReader(args.recording) as reader, open_session(cfg) as session:
         cameras = [c.name for c in reader.session_info().rig.cameras]
+        if args.cameras:
+            wanted = _camera_names(args.cameras)
+            unknown = sorted(set(wanted) - set(cameras))
+            if unknown:
+                raise ValueError(f"--cameras: {unknown} not in {args.recording}'s rig {cameras}")
+            cameras = [c for c in cameras if c in wanted]
         pub = CameraPublisher(session, args.session, cameras)
         if not pub.wait_for_subscriber(args.wait):
             raise RuntimeError(f"no subscriber on streamcap/{args.session}/input/* after {args.wait} s: is the engine running?")
@@ -400,13 +432,55 @@ def cmd_cameras(args) -> int:
             delay = start + (n - 1) * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            pub.publish_frame(frame, timestamp_ns=time.time_ns())
+            stamp = time.time_ns()
+            for cam, detections in frame.views.items():
+                if cam in cameras:
+                    pub.publish(cam, camera_message(cam, frame.index, stamp, detections))
         pub.close()
     print(f"published {n} frames × {len(cameras)} cameras on streamcap/{args.session}/input/*")
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras}
+def cmd_router(args) -> int:
+    """A Zenoh router in this process (no zenohd binary needed) until SIGINT (130) or SIGTERM (143)."""
+    import signal
+
+    from streamcap.io.zenoh_transport import listen_endpoints, open_session, zenoh_config
+
+    cfg = zenoh_config(listen=args.listen, connect=args.connect, mode="router", config_file=args.config)
+    endpoints = listen_endpoints(cfg)
+    if not endpoints:
+        raise ValueError("router: expected --listen ENDPOINT (or listen/endpoints in --config)")
+    stop = threading.Event()
+    received = []
+
+    def on_signal(signum, _frame):
+        received.append(signum)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    with open_session(cfg) as session:
+        print(f"router {session.zid()} listening on {', '.join(endpoints)}"
+              + (f", connected to {', '.join(args.connect)}" if args.connect else ""), flush=True)
+        while not stop.wait(1.0):
+            pass
+    return 128 + received[0]
+
+
+def cmd_certs(args) -> int:
+    from streamcap.io.certs import make_test_certificates
+
+    written = make_test_certificates(args.out, hosts=args.host or ["localhost", "127.0.0.1"],
+                                     clients=args.client or ["client"], days=args.days)
+    for name, path in written.items():
+        print(f"{name:14s} {path}")
+    print("test certificates only (keys unencrypted): README 'Deploying across machines' shows the Zenoh config that uses them")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras,
+            "router": cmd_router, "certs": cmd_certs}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,7 +18,11 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
     [fit]      enabled, solver = "streaming" | "paper", body_model = "default" | path
     [sinks.mcap]  path ("" = off), scene
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
-    [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion
+    [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion,
+                  config = "FILE.json5" (a Zenoh config: TLS, authentication, access control; the
+                  session the zenoh source uses too; CLI --zenoh-config),
+                  mode = "peer" | "client" ("": the config file's, else peer; client to reach a
+                  `streamcap router`; CLI --zenoh-mode)
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ DEFAULTS: dict[str, Any] = {
         "mcap": {"path": "", "scene": True},
         "jsonl": {"path": ""},
         "npz": {"path": ""},
-        "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": ""},
+        "zenoh": {"enabled": False, "listen": [], "connect": [], "config": "", "mode": "", "history_size": 4096, "congestion": ""},
     },
 }
 SOURCE_KINDS = ("studio", "openpose", "4da", "mcap", "zenoh")
@@ -145,6 +149,10 @@ def validate(config: dict, where: str = "configuration") -> dict:
     for key in ("listen", "connect"):
         if isinstance(z.get(key), str):
             z[key] = [z[key]] if z[key] else []
+    if not isinstance(z.get("config", ""), str):
+        raise ConfigError(f"{where}: sinks.zenoh.config: expected the path of a Zenoh JSON5 config file, got {z.get('config')!r}")
+    if z.get("mode", "") not in ("", "peer", "client"):
+        raise ConfigError(f"{where}: sinks.zenoh.mode: expected 'peer' or 'client', got {z.get('mode')!r}")
     if z.get("congestion") not in ("", "block", "drop"):
         raise ConfigError(f"{where}: sinks.zenoh.congestion: expected 'block' or 'drop', got {z.get('congestion')!r}")
     return config

@@ -134,10 +134,8 @@ async def run_session_async(
     on_start: Callable[[SessionOutcome, Any], None] | None = None,
 ) -> SessionOutcome:
     """Run one session to its end (source exhausted, max_frames, or SIGINT/SIGTERM)."""
-    import zenoh
-
     from streamcap.io import sinks as S
-    from streamcap.io.zenoh_transport import Keys, zenoh_config
+    from streamcap.io.zenoh_transport import Keys, open_session, zenoh_config
 
     config = validate(config)
     config["session"]["id"] = session_id = default_session_id(config)
@@ -147,7 +145,9 @@ async def run_session_async(
     async with contextlib.AsyncExitStack() as stack:
         zsession = None
         if use_zenoh:
-            zsession = stack.enter_context(zenoh.open(zenoh_config(listen=zcfg["listen"], connect=zcfg["connect"])))
+            zsession = stack.enter_context(open_session(zenoh_config(listen=zcfg["listen"], connect=zcfg["connect"],
+                                                                     mode=zcfg.get("mode") or None,
+                                                                     config_file=zcfg.get("config") or None)))
         source = build_source(config, zsession, step)
         independent = bool(config["engine"]["independent_frames"])
         fitter, fitter_note = create_fitter(config["fit"]["solver"], config["fit"]["body_model"], bool(config["fit"]["enabled"]),

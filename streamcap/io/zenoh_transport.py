@@ -13,7 +13,9 @@ Key space of a session `<s>` (all payloads are streamcap.v1 protobuf messages):
     streamcap/<s>/alive/<track_id> liveliness token while the person is tracked
 
 Sessions are peer mode with multicast and gossip scouting off and explicit endpoints only (the
-zenoh default scouts the network and listens on every interface); every session is closed by a
+zenoh default scouts the network and listens on every interface); a standard Zenoh JSON5 config
+file adds TLS, authentication and access control (README: Deploying across machines). Listening
+beyond loopback with neither TLS nor authentication logs a warning. Every session is closed by a
 context manager, because a callback subscriber still declared at interpreter exit hangs it.
 """
 
@@ -21,10 +23,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
+import re
+import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 
 import zenoh
 
@@ -36,6 +42,8 @@ from streamcap.io.convert import detection_to_proto, frame_from_proto
 from streamcap.io.schema import pb
 
 PREFIX = "streamcap"
+log = logging.getLogger(__name__)
+_ZENOH_DEFAULTS = zenoh.Config()
 
 
 class Keys:
@@ -73,22 +81,120 @@ class Keys:
         return f"{self.root}/history"
 
 
-def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str = "peer") -> zenoh.Config:
-    """A Zenoh config with only the given endpoints: multicast and gossip scouting off.
+class ZenohConfigError(ValueError):
+    """A Zenoh configuration or endpoint that cannot work: the message names it and why."""
 
-    listen/connect: endpoints such as "tcp/127.0.0.1:7447". With neither, the session talks to
-    nothing outside the process (still useful for tests inside one process).
+
+LOOPBACK_HOSTS = ("localhost", "::1")
+
+
+def _endpoint_host(endpoint: str) -> tuple[str, str]:
+    """"tcp/127.0.0.1:7447?x#y" -> ("tcp", "127.0.0.1"); "tls/[::1]:7447" -> ("tls", "::1")."""
+    protocol, _, address = endpoint.partition("/")
+    address = re.split(r"[?#]", address, maxsplit=1)[0]
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    return protocol, host.strip("[]")
+
+
+def _is_loopback(host: str) -> bool:
+    return host in LOOPBACK_HOSTS or host.startswith("127.")
+
+
+def _check_endpoint(endpoint: str) -> None:
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ZenohConfigError(f"zenoh endpoint {endpoint!r}: expected <protocol>/<address>:<port>, e.g. tcp/127.0.0.1:7447")
+    protocol, host = _endpoint_host(endpoint)
+    if protocol in ("tcp", "udp", "tls", "quic") and host:
+        try:
+            socket.getaddrinfo(host, None)
+        except (socket.gaierror, UnicodeError):
+            raise ZenohConfigError(f"zenoh endpoint {endpoint}: host {host!r} is not an address and does not resolve") from None
+
+
+def _is_set(cfg: zenoh.Config, key: str) -> bool:
+    """Whether `key` differs from zenoh's default (unset options read as null)."""
+    return json.loads(cfg.get_json(key)) != json.loads(_ZENOH_DEFAULTS.get_json(key))
+
+
+def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None,
+                 config_file: str | Path | None = None) -> zenoh.Config:
+    """A Zenoh config that listens only where told: multicast and gossip scouting off unless asked.
+
+    listen/connect: endpoints such as "tcp/127.0.0.1:7447" (they replace the file's). With
+    neither, the session talks to nothing outside the process. config_file: a standard Zenoh
+    JSON5 config for what the flags do not cover (TLS, authentication, access control, ...);
+    what it sets is kept, except that streamcap never inherits zenoh's own defaults of listening
+    on every interface and scouting the network. mode: "peer" | "client" | "router" (default: the
+    file's, else peer). A connect endpoint that does not answer yet is retried in the background
+    (start order does not matter); one that cannot resolve is an error.
     """
+    listen, connect = list(listen), list(connect)
     for e in (*listen, *connect):
-        if "/" not in e:
-            raise ValueError(f"zenoh endpoint {e!r}: expected <protocol>/<address>:<port>, e.g. tcp/127.0.0.1:7447")
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        _check_endpoint(e)
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ZenohConfigError(f"zenoh config {path}: file not found")
+        try:
+            cfg = zenoh.Config.from_file(str(path))
+        except Exception as e:
+            raise ZenohConfigError(f"zenoh config {path}: {zenoh_reason(e)}") from None
+    else:
+        cfg = zenoh.Config()
+    if mode is not None or not _is_set(cfg, "mode"):
+        cfg.insert_json5("mode", json.dumps(mode or "peer"))
+    for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+        if not _is_set(cfg, key):
+            cfg.insert_json5(key, "false")
+    if listen or not _is_set(cfg, "listen/endpoints"):
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    _warn_if_exposed(cfg, str(config_file or "flags"))
     return cfg
+
+
+def listen_endpoints(cfg: zenoh.Config) -> list[str]:
+    """The endpoints a config listens on (a per-mode table resolved for its mode)."""
+    endpoints = json.loads(cfg.get_json("listen/endpoints"))
+    if isinstance(endpoints, dict):
+        endpoints = endpoints.get(json.loads(cfg.get_json("mode")) or "peer") or []
+    return list(endpoints)
+
+
+def _warn_if_exposed(cfg: zenoh.Config, where: str) -> None:
+    """Warn when a config listens beyond loopback with neither TLS nor authentication."""
+    auth = json.loads(cfg.get_json("transport/auth/usrpwd"))
+    authenticated = bool(auth.get("dictionary_file") or auth.get("user"))
+    for endpoint in listen_endpoints(cfg):
+        protocol, host = _endpoint_host(endpoint)
+        if not _is_loopback(host) and protocol not in ("tls", "quic") and not authenticated:
+            log.warning("zenoh (%s): listening on %s, beyond loopback, with neither TLS nor authentication: any host "
+                        "that reaches it can read and publish every streamcap key (README: Deploying across machines)",
+                        where, endpoint)
+
+
+_RUST_LOCATION = re.compile(r"\s*at /\S+\.rs:\d+\.?")
+
+
+def zenoh_reason(error: BaseException) -> str:
+    """A zenoh error as one readable line (without the Rust source locations it carries)."""
+    text = _RUST_LOCATION.sub("", str(error))
+    text = re.sub(r'^Json5Err\(Message \{ msg: "(.*?)", location.*$', r"\1", text, flags=re.S)
+    return " ".join(text.split()).rstrip(".") or type(error).__name__
+
+
+class ZenohStartError(RuntimeError):
+    """Zenoh could not start with the requested endpoints/config (a one-line reason)."""
+
+
+def open_session(cfg: zenoh.Config) -> zenoh.Session:
+    """zenoh.open, with a failure (port in use, bad endpoint, missing TLS key...) as ZenohStartError."""
+    try:
+        return zenoh.open(cfg)
+    except Exception as e:
+        where = ", ".join(listen_endpoints(cfg)) or "no listen endpoint"
+        raise ZenohStartError(f"zenoh could not start (listen: {where}): {zenoh_reason(e)}") from None
 
 
 def wait_until(predicate, timeout_s: float, interval_s: float = 0.005) -> bool:
