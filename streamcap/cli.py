@@ -25,6 +25,7 @@ import argparse
 import asyncio
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -112,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     cams.add_argument("--zenoh-mode", choices=ZENOH_MODES, help="peer (default) or client (connected to a router)")
     cams.add_argument("--cameras", metavar="A,B,C", help="publish only these cameras (one camera node each)")
     cams.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the engine to subscribe")
+    cams.add_argument("--frames", type=int, default=0, metavar="N", help="publish N frames, looping the take (default: the take once)")
+    cams.add_argument("--start-at", type=float, metavar="UNIX_S",
+                      help="the rig's first tick (Unix seconds): camera nodes given the same one publish in step")
 
     router = sub.add_parser("router", help="run a Zenoh router in this process until interrupted")
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -424,20 +428,28 @@ def cmd_cameras(args) -> int:
         pub = CameraPublisher(session, args.session, cameras)
         if not pub.wait_for_subscriber(args.wait):
             raise RuntimeError(f"no subscriber on streamcap/{args.session}/input/* after {args.wait} s: is the engine running?")
+        take = [frame_from_proto(m.message) for m in reader.messages(R.TOPIC_INPUT_FRAMES)]
+        if not take:
+            raise ValueError(f"{args.recording}: no input frames to publish")
+        total = args.frames or len(take)
         period = 1.0 / args.fps
-        start = time.monotonic()
-        n = 0
-        for n, m in enumerate(reader.messages(R.TOPIC_INPUT_FRAMES), 1):
-            frame = frame_from_proto(m.message)
-            delay = start + (n - 1) * period - time.monotonic()
+        start = time.time() if args.start_at is None else args.start_at
+        # tick i is captured at start + i * period on every node of the rig; a node that starts (or
+        # restarts) late joins at the rig's current tick, as a hardware-triggered camera would
+        first = max(0, math.ceil((time.time() - start) / period))
+        print(f"cameras {', '.join(cameras)}: publishing ticks {first}..{total - 1} on streamcap/{args.session}/input/*",
+              flush=True)
+        for i in range(first, total):
+            at = start + i * period
+            delay = at - time.time()
             if delay > 0:
                 time.sleep(delay)
-            stamp = time.time_ns()
-            for cam, detections in frame.views.items():
+            stamp = int(at * 1e9)
+            for cam, detections in take[i % len(take)].views.items():
                 if cam in cameras:
-                    pub.publish(cam, camera_message(cam, frame.index, stamp, detections))
+                    pub.publish(cam, camera_message(cam, i, stamp, detections))
         pub.close()
-    print(f"published {n} frames × {len(cameras)} cameras on streamcap/{args.session}/input/*")
+    print(f"published {max(0, total - first)} frames × {len(cameras)} cameras on streamcap/{args.session}/input/*")
     return 0
 
 

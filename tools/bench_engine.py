@@ -2,6 +2,7 @@
 
     .venv/bin/python tools/bench_engine.py [--frames 300] [--live-frames 300] [--memory-frames 10000]
                                            [--fit both|off|on] [--json out/bench_engine.json]
+    .venv/bin/python tools/bench_engine.py --multihost [--live-frames 300] [--fit off] [--json out/bench_multihost.json]
 
 1. throughput: the replay policy, as fast as possible, MCAP + Zenoh sinks, with and without fitting;
 2. latency: a live session over Zenoh on loopback — one publisher per camera at --fps, the
@@ -9,6 +10,9 @@
    published body frames (p50 / p99), with the frames the live policy dropped;
 3. memory: resident set size while --memory-frames frames go through the engine (no fit, MCAP +
    Zenoh sinks): it must stay flat (bounded queues, history and metric windows).
+--multihost instead: 8 camera nodes -> engine -> 3 clients, each its own process, through one
+`streamcap router` with TLS on every link: frames/s delivered per client, camera -> client latency
+p50/p99, payload bytes per frame per link, router CPU (see multihost_run).
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
 "with fitting" uses `streamcap.fitting.create_fitter` when it exists; otherwise that row says the
@@ -134,6 +138,118 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 2), "latency_ms_p99": round(float(np.percentile(lat, 99)), 2)}
 
 
+MULTIHOST_CLIENT = r'''
+import sys, signal, threading, time
+from streamcap.io.schema import pb
+from streamcap.io.zenoh_transport import open_session, zenoh_config
+endpoint, config, session, out = sys.argv[1:5]
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *a: stop.set())
+rows = []
+with open_session(zenoh_config(connect=[endpoint], mode="client", config_file=config)) as z:
+    def on_body(sample):
+        payload = sample.payload.to_bytes()
+        m = pb.BodyFrame.FromString(payload)
+        rows.append(f"{time.time_ns()} {m.timestamp_ns} {m.frame_index} {m.track_id} {len(payload)}")
+    sub = z.declare_subscriber(f"streamcap/{session}/body/*", on_body)
+    print("connected", flush=True)
+    stop.wait()
+    sub.undeclare()
+open(out, "w").write("\n".join(rows))
+'''
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int = 3) -> dict:
+    """`cameras` camera nodes -> engine -> `clients` clients, each a separate process and Zenoh
+    client of one `streamcap router` process, every link TLS (test CA from `streamcap certs`), on
+    loopback. The take is recordings/demo.mcap (studio hug, 2 people x 8 views) looped to n ticks;
+    the camera nodes publish in step (--start-at) stamped with each tick's time, so a client's
+    latency is its arrival time minus the body frame's capture timestamp."""
+    import subprocess
+
+    from streamcap.io import recording as R
+    from streamcap.io.certs import make_test_certificates
+    from streamcap.io.convert import frame_from_proto
+    from streamcap.io.zenoh_transport import camera_message
+
+    repo = Path(__file__).resolve().parents[1]
+    take = repo / "recordings" / "demo.mcap"
+    with R.RecordingReader(take) as reader:
+        names = [c.name for c in reader.session_info().rig.cameras][:cameras]
+        frames = [frame_from_proto(m.message) for m in reader.messages(R.TOPIC_INPUT_FRAMES)]
+    camera_bytes = np.mean([len(camera_message(c, 0, 0, f.views.get(c, []))) for f in frames for c in names])
+    env = dict(os.environ, PYTHONPATH=str(repo), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    py = sys.executable
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        make_test_certificates(d / "certs", hosts=["localhost", "127.0.0.1"], clients=[], days=1)
+        tls = {"root_ca_certificate": str(d / "certs" / "ca.pem")}
+        (d / "router.json5").write_text(json.dumps({"transport": {"link": {"tls": {
+            "listen_certificate": str(d / "certs" / "server.pem"), "listen_private_key": str(d / "certs" / "server-key.pem")}}}}))
+        (d / "node.json5").write_text(json.dumps({"transport": {"link": {"tls": tls}}}))
+        endpoint = f"tls/127.0.0.1:{free_port()}"
+        node = ["--zenoh-connect", endpoint, "--zenoh-mode", "client", "--zenoh-config", str(d / "node.json5")]
+        procs = []
+
+        def start(args, **kw):
+            procs.append(subprocess.Popen([py, *args], cwd=repo, env=env, text=True, stderr=subprocess.DEVNULL, **kw))
+            return procs[-1]
+
+        try:
+            router = start(["-m", "streamcap.cli", "router", "--listen", endpoint, "--config", str(d / "router.json5")],
+                           stdout=subprocess.PIPE)
+            router.stdout.readline()
+            engine = start(["-m", "streamcap.cli", "run", "--source", "zenoh", "--calibration", str(take), "--session", "bench",
+                            "--quiet", "--mcap", str(d / "engine.mcap"), *([] if fit else ["--no-fit"]), *node,
+                            "--set", "source.idle_timeout_s=2.0", "--set", f"source.fps={fps}"], stdout=subprocess.DEVNULL)
+            outs = [d / f"client{i}.txt" for i in range(clients)]
+            for out in outs:
+                c = start(["-c", MULTIHOST_CLIENT, endpoint, str(d / "node.json5"), "bench", str(out)], stdout=subprocess.PIPE)
+                c.stdout.readline()
+            client_procs = procs[2:]
+            # every camera node waits for the engine's subscription; tick 0 leaves them time to start
+            t0 = time.time() + 10.0 + 1.5 * cameras
+            cams = [start(["-m", "streamcap.cli", "cameras", str(take), "--session", "bench", "--cameras", c, "--fps", str(fps),
+                           "--frames", str(n), "--start-at", str(t0), "--wait", "120", *node], stdout=subprocess.DEVNULL)
+                    for c in names]
+            time.sleep(max(0.0, t0 - time.time()))
+            cpu0, wall0 = cpu_s(router.pid), time.monotonic()
+            for c in cams:
+                c.wait(timeout=n / fps + 300)
+            router_cpu = (cpu_s(router.pid) - cpu0) / (time.monotonic() - wall0)
+            engine.wait(timeout=120)
+            for c in client_procs:
+                c.terminate()
+                c.wait(timeout=60)
+        finally:
+            for p_ in procs:
+                if p_.poll() is None:
+                    p_.kill()
+                    p_.wait()
+        with R.RecordingReader(d / "engine.mcap") as reader:
+            stats = [m.message for m in reader.messages(R.TOPIC_STATS)][-1]
+        rows = [np.loadtxt(out, dtype=np.int64, ndmin=2) if out.stat().st_size else np.zeros((0, 5), np.int64) for out in outs]
+    lat = np.concatenate([(r[:, 0] - r[:, 1]) / 1e6 for r in rows])
+    lat_steady = np.concatenate([(r[r[:, 2] >= 10, 0] - r[r[:, 2] >= 10, 1]) / 1e6 for r in rows])  # after warm-up
+    per_client_frames = [len(set(r[:, 2].tolist())) for r in rows]
+    body_bytes = [r[:, 4].sum() / max(1, len(set(r[:, 2].tolist()))) for r in rows]
+    dropped = {d_.reason: d_.count for d_ in stats.dropped_by_reason}
+    return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps,
+            "ticks": n, "frames_processed": stats.frames_processed, "frames_delivered_per_client": per_client_frames,
+            "delivered_fps_per_client": [round(f / (n / fps), 1) for f in per_client_frames], "dropped": dropped,
+            "latency_ms_p50": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 50)), 2),
+            "latency_ms_p99": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 99)), 2),
+            "bytes_per_frame": {"camera_to_router_per_camera": int(camera_bytes),
+                                "router_to_client": int(np.mean(body_bytes)) if body_bytes else 0},
+            "router_cpu_percent_of_a_core": round(100 * router_cpu, 1)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=300, help="frames per throughput run")
@@ -142,7 +258,11 @@ def main(argv=None) -> int:
     p.add_argument("--fps", type=float, default=30.0, help="camera rate of the live run")
     p.add_argument("--fit", choices=("both", "off", "on"), default="both", help="which fit settings to run")
     p.add_argument("--json", default="out/bench_engine.json")
+    p.add_argument("--multihost", action="store_true",
+                   help="only the multi-host run: 8 camera nodes -> engine -> 3 clients through a TLS router (--live-frames ticks)")
     args = p.parse_args(argv)
+    if args.multihost:
+        return multihost_main(args)
 
     import torch
 
@@ -176,6 +296,22 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
     print(f"wrote {out}")
+    return 0
+
+
+def multihost_main(args) -> int:
+    runs = [multihost_run(args.live_frames, fit, args.fps) for fit in {"both": (False, True), "off": (False,), "on": (True,)}[args.fit]]
+    print("\nstreamcap multi-host benchmark — 8 camera nodes -> engine -> 3 clients, one TLS router, loopback, 2 people")
+    print(f"{'run':10s} {'ticks':>6s} {'processed':>9s} {'fps/client':>18s} {'p50 ms':>7s} {'p99 ms':>7s} "
+          f"{'B/cam msg':>9s} {'B/frame out':>11s} {'router CPU':>10s}  dropped")
+    for r in runs:
+        print(f"{r['fit']:10s} {r['ticks']:6d} {r['frames_processed']:9d} {str(r['delivered_fps_per_client']):>18s} "
+              f"{r['latency_ms_p50']:7.1f} {r['latency_ms_p99']:7.1f} {r['bytes_per_frame']['camera_to_router_per_camera']:9d} "
+              f"{r['bytes_per_frame']['router_to_client']:11d} {r['router_cpu_percent_of_a_core']:9.1f}%  {r['dropped'] or 'none'}")
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"multihost": runs}, indent=2))
+    print(f"wrote {out} (target: no drops at 30 fps, p99 <= 50 ms)")
     return 0
 
 

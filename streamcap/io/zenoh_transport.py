@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import re
 import socket
 import threading
@@ -189,7 +190,10 @@ class ZenohStartError(RuntimeError):
 
 
 def open_session(cfg: zenoh.Config) -> zenoh.Session:
-    """zenoh.open, with a failure (port in use, bad endpoint, missing TLS key...) as ZenohStartError."""
+    """zenoh.open, with a failure (port in use, bad endpoint, missing TLS key...) as ZenohStartError.
+    With RUST_LOG set (e.g. RUST_LOG=zenoh=info), zenoh's own log goes to stderr."""
+    if os.environ.get("RUST_LOG"):
+        zenoh.init_log_from_env_or("error")
     try:
         return zenoh.open(cfg)
     except Exception as e:
