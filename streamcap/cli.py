@@ -411,7 +411,8 @@ def cmd_inspect(args) -> int:
 
 def cmd_cameras(args) -> int:
     """Publish a recording's input frames per camera on streamcap/<session>/input/<camera>, paced at
-    --fps, stamped with the wall clock: a live camera rig for `run pipelines/live_zenoh.toml`."""
+    --fps on the wall clock and stamped with each tick's time: a live camera rig (or, with
+    --cameras and a shared --start-at, one node of it) for `run pipelines/live_zenoh.toml`."""
     from streamcap.io import recording as R
     from streamcap.io.convert import frame_from_proto
     from streamcap.io.zenoh_transport import CameraPublisher, camera_message, open_session, zenoh_config

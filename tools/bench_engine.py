@@ -166,17 +166,19 @@ def cpu_s(pid: int) -> float:
 
 
 def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int = 3) -> dict:
-    """`cameras` camera nodes -> engine -> `clients` clients, each a separate process and Zenoh
-    client of one `streamcap router` process, every link TLS (test CA from `streamcap certs`), on
-    loopback. The take is recordings/demo.mcap (studio hug, 2 people x 8 views) looped to n ticks;
-    the camera nodes publish in step (--start-at) stamped with each tick's time, so a client's
-    latency is its arrival time minus the body frame's capture timestamp."""
+    """`cameras` camera nodes -> engine -> `clients` clients through one `streamcap router`
+    process, every node a Zenoh client with its own TLS link (test CA from `streamcap certs`), on
+    loopback. The router, the engine and each client are separate processes; the camera nodes are
+    sessions of this process (eight more interpreters would spend the run starting up on a small
+    machine). The take is recordings/demo.mcap (studio hug, 2 people x 8 views) looped to n ticks,
+    published in step and stamped with each tick's time, so a client's latency is its arrival time
+    minus the body frame's capture timestamp."""
     import subprocess
 
     from streamcap.io import recording as R
     from streamcap.io.certs import make_test_certificates
     from streamcap.io.convert import frame_from_proto
-    from streamcap.io.zenoh_transport import camera_message
+    from streamcap.io.zenoh_transport import CameraPublisher, camera_message, open_session, zenoh_config
 
     repo = Path(__file__).resolve().parents[1]
     take = repo / "recordings" / "demo.mcap"
@@ -213,15 +215,34 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
                 c = start(["-c", MULTIHOST_CLIENT, endpoint, str(d / "node.json5"), "bench", str(out)], stdout=subprocess.PIPE)
                 c.stdout.readline()
             client_procs = procs[2:]
-            # every camera node waits for the engine's subscription; tick 0 leaves them time to start
-            t0 = time.time() + 10.0 + 1.5 * cameras
-            cams = [start(["-m", "streamcap.cli", "cameras", str(take), "--session", "bench", "--cameras", c, "--fps", str(fps),
-                           "--frames", str(n), "--start-at", str(t0), "--wait", "120", *node], stdout=subprocess.DEVNULL)
-                    for c in names]
-            time.sleep(max(0.0, t0 - time.time()))
-            cpu0, wall0 = cpu_s(router.pid), time.monotonic()
-            for c in cams:
-                c.wait(timeout=n / fps + 300)
+            # camera nodes: one Zenoh client session (its own TLS link to the router) per camera,
+            # publishing in step on the tick grid, stamped with each tick's time
+            node_cfg = zenoh_config(connect=[endpoint], mode="client", config_file=d / "node.json5")
+            sessions = [open_session(node_cfg) for _ in names]
+            try:
+                pubs = [CameraPublisher(sess, "bench", [c]) for sess, c in zip(sessions, names)]
+                if not all(p_.wait_for_subscriber(180) for p_ in pubs):
+                    raise RuntimeError("multihost: the engine did not subscribe within 180 s")
+                t0 = time.time() + 0.5
+
+                def camera_node(pub, cam):
+                    for i in range(n):
+                        at = t0 + i / fps
+                        time.sleep(max(0.0, at - time.time()))
+                        pub.publish(cam, camera_message(cam, i, int(at * 1e9), frames[i % len(frames)].views.get(cam, [])))
+
+                threads = [threading.Thread(target=camera_node, args=(p_, c)) for p_, c in zip(pubs, names)]
+                time.sleep(max(0.0, t0 - time.time()))
+                cpu0, wall0 = cpu_s(router.pid), time.monotonic()
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    t.join()
+                for p_ in pubs:
+                    p_.close()
+            finally:
+                for sess in sessions:
+                    sess.close()
             router_cpu = (cpu_s(router.pid) - cpu0) / (time.monotonic() - wall0)
             engine.wait(timeout=120)
             for c in client_procs:
