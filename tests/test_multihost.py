@@ -13,6 +13,8 @@ without a certificate, with a wrong password or outside the ACL gets nothing whi
 goes on; a camera host's link down for 2 s is survived and counted; a camera node and the client
 killed and restarted rejoin; router r1 restarting does not end the engine and the session
 resumes. Root only (it makes namespaces); everything it made is removed, also on failure.
+Each node's output is in its log file under the test's tmp_path (MULTIHOST_RUST_LOG=zenoh=info
+for Zenoh's own log). About 75-105 s on a loaded 2-core machine.
 """
 
 from __future__ import annotations
