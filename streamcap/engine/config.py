@@ -19,9 +19,13 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
     [sinks.mcap]  path ("" = off), scene, images (camera images + overlays when the source has
                   video; CLI --mcap-images), image_fps (0 = every frame), image_width, image_quality
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
-    [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion
     [sinks.foxglove] listen = "[HOST:]PORT" ("" = off; loopback when no host), meshes, mesh_fps
     [sinks.vmc]   target = "HOST:PORT" ("" = off; person k goes to PORT + k), max_people
+    [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion,
+                  config = "FILE.json5" (a Zenoh config: TLS, authentication, access control; the
+                  session the zenoh source uses too; CLI --zenoh-config),
+                  mode = "peer" | "client" ("": the config file's, else peer; client to reach a
+                  `streamcap router`; CLI --zenoh-mode)
 """
 
 from __future__ import annotations
@@ -47,9 +51,9 @@ DEFAULTS: dict[str, Any] = {
         "mcap": {"path": "", "scene": True, "images": False, "image_fps": 5.0, "image_width": 640, "image_quality": 80},
         "jsonl": {"path": ""},
         "npz": {"path": ""},
-        "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": ""},
         "foxglove": {"listen": "", "meshes": False, "mesh_fps": 10.0},
         "vmc": {"target": "", "max_people": 4},
+        "zenoh": {"enabled": False, "listen": [], "connect": [], "config": "", "mode": "", "history_size": 4096, "congestion": ""},
     },
 }
 SOURCE_KINDS = ("studio", "openpose", "4da", "mcap", "zenoh")
@@ -155,6 +159,10 @@ def validate(config: dict, where: str = "configuration") -> dict:
     for key in ("listen", "connect"):
         if isinstance(z.get(key), str):
             z[key] = [z[key]] if z[key] else []
+    if not isinstance(z.get("config", ""), str):
+        raise ConfigError(f"{where}: sinks.zenoh.config: expected the path of a Zenoh JSON5 config file, got {z.get('config')!r}")
+    if z.get("mode", "") not in ("", "peer", "client"):
+        raise ConfigError(f"{where}: sinks.zenoh.mode: expected 'peer' or 'client', got {z.get('mode')!r}")
     if z.get("congestion") not in ("", "block", "drop"):
         raise ConfigError(f"{where}: sinks.zenoh.congestion: expected 'block' or 'drop', got {z.get('congestion')!r}")
     _check_live_outputs(config["sinks"], where)
