@@ -1,12 +1,14 @@
 """The `streamcap` command line.
 
     streamcap run --source openpose:<DIR> --calibration <FILE|DIR> [--cameras A,B,C] [options]
+    streamcap run --source video:<DIR|GLOB> --calibration <FILE|DIR> [--body-only] [options]
     streamcap run --source 4da:<DIR> [--cameras A,B,C] [--independent-frames] [options]
     streamcap run <pipelines/NAME.toml> [--set key=value ...] [options]
     streamcap demo [options]
     streamcap replay <REC.mcap> [--speed X | --step] [--from T] [--zenoh] [--zenoh-listen EP]
     streamcap inspect <REC.mcap>
     streamcap cameras <REC.mcap> --session S [--zenoh-connect EP]   (replay inputs as live cameras)
+    streamcap detect <VIDEOS...> --out <DIR> [--body-only]   (OpenPose JSON folders from videos)
 
 Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
 """
@@ -56,6 +58,14 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
     p.add_argument("--quiet", action="store_true", help="no progress bar or status line")
 
 
+def _add_detector_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--body-only", action="store_true", help="built-in detector: body and feet only (no hands, no face)")
+    p.add_argument("--redetect-every", type=int, metavar="N",
+                   help="built-in detector: find people every N frames and follow them in between (default 1)")
+    p.add_argument("--detect-tiles", type=int, metavar="PX",
+                   help="built-in detector: also look for (small) people in PX-wide image tiles")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="streamcap",
@@ -67,11 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run a capture session from a source or a pipeline TOML")
     run.add_argument("pipeline", nargs="?", help="pipelines/NAME.toml")
-    run.add_argument("--source", help="openpose:<DIR> | 4da:<DIR> | mcap:<REC> | studio[:<SCENE>] | zenoh")
+    run.add_argument("--source", help="openpose:<DIR> | video:<DIR|GLOB> | 4da:<DIR> | mcap:<REC> | studio[:<SCENE>] | zenoh")
     run.add_argument("--calibration", metavar="FILE|DIR")
     run.add_argument("--layout", choices=("body25", "body25b"), help="OpenPose keypoint layout")
     run.add_argument("--cameras", metavar="A,B,C",
                      help="use only these calibration cameras (comma-separated names; the rig keeps calibration order)")
+    _add_detector_options(run)
     _add_engine_options(run)
 
     demo = sub.add_parser("demo", help="run the built-in synthetic scene end to end (no files needed)")
@@ -102,6 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     cams.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
     cams.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     cams.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the engine to subscribe")
+
+    detect = sub.add_parser("detect", help="detect 2D keypoints in videos with the built-in detector -> OpenPose JSON folders")
+    detect.add_argument("videos", nargs="+", help="video files (or folders of videos)")
+    detect.add_argument("--out", required=True, metavar="DIR", help="writes DIR/<video>_json/<video>_<frame>_keypoints.json")
+    detect.add_argument("--layout", choices=("body25", "body25b"), default="body25", help="pose_keypoints_2d layout")
+    detect.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_detector_options(detect)
     return parser
 
 
@@ -155,7 +173,7 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
 
     kind, _, rest = spec.partition(":")
     src: dict = {"kind": kind}
-    if kind in ("openpose", "4da", "mcap"):
+    if kind in ("openpose", "video", "4da", "mcap"):
         if not rest:
             raise ConfigError(f"--source {spec}: expected {kind}:<PATH>")
         src["path"] = rest
@@ -163,12 +181,26 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
         if rest:
             src["scene"] = rest
     elif kind != "zenoh":
-        raise ConfigError(f"--source {spec}: expected openpose:<DIR>, 4da:<DIR>, mcap:<REC>, studio[:<SCENE>] or zenoh")
+        raise ConfigError(f"--source {spec}: expected openpose:<DIR>, video:<DIR|GLOB>, 4da:<DIR>, mcap:<REC>, "
+                          "studio[:<SCENE>] or zenoh")
+    src.update(_detector_options(args))
     if args.calibration:
         src["calibration"] = args.calibration
     if args.layout:
         src["layout"] = args.layout
     return src
+
+
+def _detector_options(args: argparse.Namespace) -> dict:
+    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles."""
+    out: dict = {}
+    if getattr(args, "body_only", False):
+        out.update(hands=False, face=False)
+    if getattr(args, "redetect_every", None) is not None:
+        out["redetect_every"] = args.redetect_every
+    if getattr(args, "detect_tiles", None) is not None:
+        out["tile_size"] = args.detect_tiles
+    return out
 
 
 def _run_with_progress(config: dict, quiet: bool, step=None):
@@ -253,7 +285,7 @@ def run_config(args: argparse.Namespace) -> dict:
     elif args.source:
         base = merge(DEFAULTS, {"source": _source_config(args.source, args)})
     else:
-        raise ConfigError("run: expected a pipeline TOML or --source openpose:<DIR> | 4da:<DIR> | mcap:<REC> | studio | zenoh")
+        raise ConfigError("run: expected a pipeline TOML or --source openpose:<DIR> | video:<DIR|GLOB> | 4da:<DIR> | mcap:<REC> | studio | zenoh")
     return validate(_config_from_args(args, base), args.pipeline or "command line")
 
 
@@ -406,7 +438,20 @@ def cmd_cameras(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras}
+def cmd_detect(args) -> int:
+    """Detect every frame of each video and write OpenPose JSON folders (readable by --source openpose:)."""
+    from streamcap.engine.session import detector_config
+    from streamcap.io.video import detect_to_openpose, find_videos
+
+    videos = [v for spec in args.videos for v in find_videos(spec)]
+    total = detect_to_openpose(videos, args.out, detector_config(_detector_options(args)), layout=args.layout,
+                               progress=not args.quiet)
+    print(f"detected {total} frames in {len(videos)} videos; OpenPose JSON folders in {args.out}/ "
+          f"(streamcap run --source openpose:{args.out} --calibration ...)")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras, "detect": cmd_detect}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,10 +3,12 @@
 A configuration is a nested dict with these tables (every key optional; DEFAULTS shows all):
 
     [session]  id, name
-    [source]   kind = "studio" | "openpose" | "4da" | "mcap" | "zenoh", plus per-kind keys:
+    [source]   kind = "studio" | "openpose" | "video" | "4da" | "mcap" | "zenoh", plus per-kind keys:
                cameras = ["A", "B"]: only these cameras of the rig (any kind; [] = all; the rig
                  keeps its calibration order; an unknown name is an error listing the cameras)
                openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
+               video: path (folder or glob of videos), calibration, fps (0 = the videos'),
+                 hands, face (true: whole body), redetect_every, tile_size, max_people (detector)
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
                studio: scene, views, people, frames, seed, detector (realistic | clean)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s
@@ -47,7 +49,7 @@ DEFAULTS: dict[str, Any] = {
         "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": ""},
     },
 }
-SOURCE_KINDS = ("studio", "openpose", "4da", "mcap", "zenoh")
+SOURCE_KINDS = ("studio", "openpose", "video", "4da", "mcap", "zenoh")
 SOLVERS = ("streaming", "paper")
 
 
@@ -114,9 +116,9 @@ def validate(config: dict, where: str = "configuration") -> dict:
     src = config["source"]
     if src.get("kind") not in SOURCE_KINDS:
         raise ConfigError(f"{where}: source.kind: expected one of {SOURCE_KINDS}, got {src.get('kind')!r}")
-    if src["kind"] in ("openpose", "4da", "mcap") and not src.get("path"):
+    if src["kind"] in ("openpose", "video", "4da", "mcap") and not src.get("path"):
         raise ConfigError(f"{where}: source.path: a {src['kind']} source needs a path")
-    if src["kind"] in ("openpose", "zenoh") and not src.get("calibration"):
+    if src["kind"] in ("openpose", "video", "zenoh") and not src.get("calibration"):
         raise ConfigError(f"{where}: source.calibration: a {src['kind']} source needs a calibration file or folder")
     src["cameras"] = _camera_list(src.get("cameras"), where)
     eng = config["engine"]

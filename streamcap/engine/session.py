@@ -104,6 +104,9 @@ def build_source(config: dict, zenoh_session=None, step=None):
     if kind == "openpose":
         return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
                                        fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras)
+    if kind == "video":
+        return sources.video_source(src["path"], src["calibration"], fps=fps, cameras=cameras,
+                                    detector=detector_config(src))
     if kind == "4da":
         return sources.fourdassoc_source(src["path"], fps=fps or 25.0, cameras=cameras)
     if kind == "mcap":
@@ -119,6 +122,26 @@ def build_source(config: dict, zenoh_session=None, step=None):
                                  tolerance_s=src.get("tolerance_s"), max_wait_s=src.get("max_wait_s"),
                                  idle_timeout_s=float(idle) if idle else None)
     raise ValueError(f"source.kind: unknown {kind!r}")
+
+
+def detector_config(src: dict):
+    """The built-in detector's options from a video source's keys (ConfigError names a bad one)."""
+    from streamcap.detect.detector import DetectorConfig
+    from streamcap.engine.config import ConfigError
+
+    options = {}
+    for key in ("hands", "face"):
+        if key in src:
+            if not isinstance(src[key], bool):
+                raise ConfigError(f"source.{key}: expected true or false, got {src[key]!r}")
+            options[key] = src[key]
+    for key, least in (("redetect_every", 1), ("max_people", 1), ("tile_size", 0)):
+        if key in src:
+            value = src[key]
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ConfigError(f"source.{key}: expected an integer >= {least}, got {value!r}")
+            options[key] = value
+    return DetectorConfig(**options)
 
 
 def default_session_id(config: dict) -> str:

@@ -31,7 +31,7 @@ from streamcap.engine.metrics import now_ns
 from streamcap.engine.pipeline import SourceItem
 from streamcap.frames import MultiViewFrame
 
-SOURCE_KINDS = ("openpose", "4da", "mcap", "studio", "zenoh")
+SOURCE_KINDS = ("openpose", "video", "4da", "mcap", "studio", "zenoh")
 
 
 class SourceError(ValueError):
@@ -188,6 +188,24 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "bo
     seq = read_openpose_folder(root, rig, layout=layout, fps=fps)
     return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig), total=len(seq),
                        videos=VideoFrames(videos) if videos else None)
+
+
+def video_source(spec: str | Path, calibration: str | Path, fps: float = 0.0, cameras: Sequence[str] | None = None,
+                 detector=None) -> FrameSource:
+    """One video per calibration camera (a folder, or a glob pattern), detected with the built-in
+    detector (`detector`: a streamcap.detect.DetectorConfig). Videos pair with cameras by name like
+    OpenPose folders; cameras: only these calibration cameras (then every one needs its video)."""
+    from streamcap.cameras.calibration import load_calibration
+    from streamcap.io.video import VideoDetections, VideoError, find_videos, match_videos
+
+    if not calibration:
+        raise SourceError(f"video:{spec}: a calibration is needed (--calibration FILE|DIR)")
+    rig = select_cameras(load_calibration(calibration), cameras, f"video:{spec}: source.cameras")
+    try:
+        frames = VideoDetections(match_videos(find_videos(spec), rig.names), detector, fps=fps)
+    except VideoError as e:
+        raise SourceError(f"video:{spec}: {e}") from None
+    return FrameSource(rig, frames, f"video:{spec}" + _cameras_note(cameras, rig), total=len(frames))
 
 
 def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str] | None = None) -> FrameSource:
