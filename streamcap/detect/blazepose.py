@@ -81,7 +81,7 @@ def decode_detections(raw_boxes: np.ndarray, raw_scores: np.ndarray, anchors: np
     centre = raw[:, 0:2] + anc
     half = raw[:, 2:4] / 2
     boxes = np.concatenate([centre - half, centre + half], axis=1)
-    keypoints = raw[:, 4:].reshape(len(raw), -1, 2) + anc[:, None, :]
+    keypoints = raw[:, 4:].reshape(len(raw), (raw_boxes.shape[1] - 4) // 2, 2) + anc[:, None, :]
     return boxes, keypoints, scores
 
 
