@@ -146,10 +146,10 @@ def roi_affine(roi: Roi, size: int) -> np.ndarray:
     """(2, 3) affine mapping image pixels to the size x size crop of `roi` (for cv2.warpAffine)."""
     u, v = roi.axes()
     c = np.array([roi.cx, roi.cy])
-    src = np.stack([c - u / 2 - v / 2, c + u / 2 - v / 2, c - u / 2 + v / 2]).astype(np.float32)
-    dst = np.array([[0, 0], [size, 0], [0, size]], dtype=np.float32)
+    src = np.stack([c - u / 2 - v / 2, c + u / 2 - v / 2, c - u / 2 + v / 2])
+    dst = np.array([[0, 0], [size, 0], [0, size]], dtype=np.float64)
     a = np.linalg.solve(np.c_[src, np.ones(3)], dst)  # exact for three points
-    return a.T.astype(np.float64)
+    return a.T
 
 
 def roi_to_image(points: np.ndarray, roi: Roi) -> np.ndarray:

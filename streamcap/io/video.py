@@ -19,6 +19,7 @@ import glob
 import logging
 import queue
 import threading
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -83,10 +84,17 @@ def match_videos(paths: Sequence[Path], camera_names: Sequence[str]) -> dict[str
     by_stem = {p.stem: p for p in paths}
     if len(by_stem) != len(paths):
         raise VideoError(f"videos with the same name in different folders: {sorted(map(str, paths))}")
+    def for_videos(message: str) -> str:
+        return message.replace("OpenPose folders", "videos").replace("folder", "video")
+
     try:
-        pairs = match_camera_folders(list(by_stem), camera_names)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            pairs = match_camera_folders(list(by_stem), camera_names)
     except ValueError as e:
-        raise VideoError(str(e).replace("OpenPose folders", "videos").replace("folder", "video")) from None
+        raise VideoError(for_videos(str(e))) from None
+    for w in caught:
+        warnings.warn(for_videos(str(w.message)), stacklevel=2)
     return {cam: by_stem[stem] for cam, stem in pairs.items()}
 
 

@@ -1,0 +1,163 @@
+"""The built-in detector: decode geometry (pure), and the models on real Pose2Sim frames vs OpenPose."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from streamcap.detect import blazepose as bp
+from streamcap.detect.evaluate import body_distances, pair_people, pck
+from streamcap.detect.models import ModelsMissing, model_path
+from streamcap.io.openpose import parse_openpose_json
+from streamcap.keypoints import wholebody135 as wb
+
+
+def models_or_skip():
+    try:
+        model_path("pose_detection")
+    except ModelsMissing as e:
+        pytest.skip(str(e))
+
+
+def demo_frame(pose2sim_dir, cam: str, index: int) -> np.ndarray:
+    cap = cv2.VideoCapture(str(pose2sim_dir / "single_person_balancing" / "videos" / f"{cam}.mp4"))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+    ok, image = cap.read()
+    cap.release()
+    assert ok
+    return image
+
+
+def test_ssd_anchors_match_the_models_outputs():
+    pose = bp.ssd_anchors(bp.POSE_DETECTOR_ANCHORS)
+    palm = bp.ssd_anchors(bp.PALM_DETECTOR_ANCHORS)
+    assert pose.shape == (2254, 2) and palm.shape == (2016, 2)  # the models' regressor rows
+    # stride 8 first: 28 x 28 cells, two anchors per cell, row-major
+    np.testing.assert_allclose(pose[0], pose[1])
+    np.testing.assert_allclose(pose[0], [0.5 / 28, 0.5 / 28])
+    np.testing.assert_allclose(pose[2], [1.5 / 28, 0.5 / 28])
+    # the three stride-32 layers share one 7 x 7 grid with 6 anchors per cell
+    np.testing.assert_allclose(pose[-6:], np.tile([6.5 / 7, 6.5 / 7], (6, 1)))
+
+
+def test_decode_detections_places_box_and_keypoints_relative_to_anchor():
+    anchors = np.array([[0.25, 0.5], [0.75, 0.5]])
+    raw = np.zeros((2, 8))
+    raw[1] = [22.4, -11.2, 44.8, 89.6, 0.0, 22.4, -22.4, 0.0]  # in 224-pixel input units
+    boxes, kps, scores = bp.decode_detections(raw, np.array([-5.0, 3.0]), anchors, 224, 0.5)
+    assert len(boxes) == 1 and scores[0] == pytest.approx(1 / (1 + math.exp(-3)))
+    np.testing.assert_allclose(boxes[0], [0.85 - 0.1, 0.45 - 0.2, 0.85 + 0.1, 0.45 + 0.2])
+    np.testing.assert_allclose(kps[0], [[0.75, 0.6], [0.65, 0.5]])
+    empty = bp.decode_detections(raw, np.array([-5.0, -5.0]), anchors, 224, 0.5)
+    assert empty[0].shape == (0, 4) and empty[1].shape == (0, 2, 2)
+
+
+def test_weighted_nms_merges_overlaps_and_keeps_separate_people():
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [50, 50, 60, 60]], dtype=float)
+    kps = boxes[:, None, :2].copy()
+    out = bp.weighted_nms(boxes, kps, np.array([0.9, 0.3, 0.6]), 0.3, 6)
+    assert [round(s, 2) for _, _, s in out] == [0.9, 0.6]
+    np.testing.assert_allclose(out[0][0], [0.25, 0, 10.25, 10])  # score-weighted mean of the first two
+    assert len(bp.weighted_nms(boxes, kps, np.array([0.9, 0.3, 0.6]), 0.3, 1)) == 1
+
+
+def test_roi_crop_and_back_are_inverse_for_a_rotated_roi(rng):
+    roi = bp.Roi(400.0, 300.0, 120.0, 80.0, rotation=0.7)
+    a = bp.roi_affine(roi, 256)
+    pts = rng.uniform(0, 1, size=(20, 2))
+    image_pts = bp.roi_to_image(pts, roi)
+    crop_pts = image_pts @ a[:, :2].T + a[:, 2]
+    np.testing.assert_allclose(crop_pts / 256, pts, atol=1e-9)
+    # the crop's corners are the ROI's corners: width along the rotation
+    tl, tr = bp.roi_to_image(np.array([[0, 0], [1, 0]]), roi)
+    assert np.linalg.norm(tr - tl) == pytest.approx(120.0)
+    assert math.atan2(*(tr - tl)[::-1]) == pytest.approx(0.7)
+
+
+def test_pose_roi_is_upright_for_standing_and_turned_for_lying_people():
+    standing = bp.pose_roi(np.array([[100.0, 200.0], [100.0, 120.0]]))
+    assert standing.rotation == pytest.approx(0.0) and standing.width == pytest.approx(2 * 80 * 1.25)
+    assert (standing.cx, standing.cy) == (100.0, 200.0)
+    lying = bp.pose_roi(np.array([[100.0, 200.0], [180.0, 200.0]]))  # head to the right
+    assert lying.rotation == pytest.approx(math.pi / 2)
+    # the crop's "up" (-v) points from the hip to the head
+    _, v = lying.axes()
+    np.testing.assert_allclose(-v / np.linalg.norm(v), [1.0, 0.0], atol=1e-12)
+
+
+def test_tiles_cover_the_image():
+    tiles = bp.tiles(1080, 1920, 720)
+    assert bp.tiles(1080, 1920, 0) == [] and bp.tiles(640, 480, 800) == []
+    xs = np.arange(0, 1080, 7)
+    ys = np.arange(0, 1920, 7)
+    covered = np.zeros((len(ys), len(xs)), bool)
+    for t in tiles:
+        assert t.width == 720
+        covered |= (np.abs(ys[:, None] - t.cy) <= 360) & (np.abs(xs[None] - t.cx) <= 360)
+    assert covered.all()
+
+
+def test_blazepose_to_body25_maps_sides_midpoints_and_drops_outside_points():
+    pts = np.zeros((33, 2))
+    pts[11], pts[12] = [120, 100], [80, 100]  # left shoulder on the image right (facing the camera)
+    pts[23], pts[24] = [115, 200], [85, 200]
+    pts[31] = [500, 300]  # left foot index outside a 400 x 400 image
+    conf = np.full(33, 0.9)
+    conf[12] = 0.4
+    body = bp.blazepose_to_body25(pts, conf, (400, 400))
+    names = wb.BODY_25_NAMES
+    np.testing.assert_allclose(body[names.index("neck")], [100, 100, 0.4])
+    np.testing.assert_allclose(body[names.index("mid_hip")], [100, 200, 0.9])
+    np.testing.assert_allclose(body[names.index("left_shoulder")], [120, 100, 0.9])
+    assert body[names.index("left_big_toe")].tolist() == [0, 0, 0]
+    assert body[names.index("left_small_toe")].tolist() == [0, 0, 0]
+
+
+def test_pck_counts_hits_per_joint_and_ignores_missing():
+    d = np.array([[1.0, np.nan], [30.0, 2.0]])
+    np.testing.assert_allclose(pck(d, np.array([100.0, 100.0]), 0.1), [0.5, 1.0])
+
+
+def test_detector_matches_openpose_on_real_frames(pose2sim_dir):
+    """Real frames of the 4 demo views: the subject is found in each and agrees with OpenPose's
+    BODY_25B points (PCK at 10 % of the box on at least 85 % of the joints)."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    detector = WholeBodyDetector(DetectorConfig(hands=True, face=True))
+    distances, sizes = [], []
+    for cam in ("cam01", "cam02", "cam03", "cam04"):
+        ours = detector.detect(demo_frame(pose2sim_dir, cam, 40))
+        reference = parse_openpose_json(pose2sim_dir / "single_person_balancing" / "pose" / f"{cam}_json" / f"{cam}.0040.json",
+                                        "body25b")
+        pairs = pair_people(ours, reference)
+        assert pairs, f"{cam}: the subject was not found"
+        for i, j in pairs:
+            d, size = body_distances(ours[i].keypoints, reference[j].keypoints)
+            distances.append(d)
+            sizes.append(size)
+        subject = ours[pairs[0][0]]
+        assert subject.bbox is not None and (subject.bbox[2:] > subject.bbox[:2]).all()
+        assert subject.keypoints[wb.LEFT_HAND][:, 2].max() > 0 or subject.keypoints[wb.RIGHT_HAND][:, 2].max() > 0
+    d, s = np.array(distances), np.array(sizes)
+    hits = (d <= 0.1 * s[:, None])[~np.isnan(d)]
+    assert hits.mean() >= 0.85, f"PCK@10% {hits.mean():.2f}"
+
+
+def test_image_with_no_people_gives_no_detections():
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    detector = WholeBodyDetector(DetectorConfig())
+    assert detector.detect(np.full((480, 640, 3), 128, np.uint8)) == []
+    with pytest.raises(ValueError, match="BGR uint8"):
+        detector.detect(np.zeros((480, 640), np.uint8))
+
+
+def test_missing_models_name_the_install_command(tmp_path, monkeypatch):
+    monkeypatch.setenv("STREAMCAP_MODELS", str(tmp_path))
+    with pytest.raises(ModelsMissing, match="make models"):
+        model_path("pose_landmark_full")

@@ -1,0 +1,111 @@
+"""Video sources: the `video:` source and `streamcap detect` on clips of the real Pose2Sim videos."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from streamcap.cli import config_for_run, main
+from streamcap.engine.session import build_source
+from streamcap.io.openpose import read_openpose_folder
+from streamcap.io.sources import SourceError, video_source
+from streamcap.keypoints import wholebody135 as wb
+
+from tests.test_detect import models_or_skip
+
+
+def write_clip(src, dst, frames: int) -> list[np.ndarray]:
+    """The first `frames` frames of a real video as a new file; returns the frames as decoded from it."""
+    cap = cv2.VideoCapture(str(src))
+    ok, image = cap.read()
+    h, w = image.shape[:2]
+    writer = cv2.VideoWriter(str(dst), cv2.VideoWriter_fourcc(*"mp4v"), 60, (w, h))
+    for _ in range(frames):
+        writer.write(image)
+        ok, image = cap.read()
+    writer.release()
+    cap.release()
+    back = cv2.VideoCapture(str(dst))
+    decoded = [back.read()[1] for _ in range(frames)]
+    back.release()
+    return decoded
+
+
+@pytest.fixture
+def clips(pose2sim_dir, tmp_path):
+    """cam01.mp4 (5 frames) and cam03.mp4 (3 frames: a shorter camera) in one folder."""
+    models_or_skip()
+    videos = pose2sim_dir / "single_person_balancing" / "videos"
+    folder = tmp_path / "videos"
+    folder.mkdir()
+    decoded = {"cam01": write_clip(videos / "cam01.mp4", folder / "cam01.mp4", 5),
+               "cam03": write_clip(videos / "cam03.mp4", folder / "cam03.mp4", 3)}
+    return folder, decoded, pose2sim_dir / "calibration" / "Calib_qualisys.toml"
+
+
+def test_video_source_pairs_videos_with_cameras_in_order_and_counts_a_shorter_video(clips):
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    folder, decoded, calibration = clips
+    source = video_source(folder, calibration, cameras=["cam_01", "cam_03"], detector=DetectorConfig(face=False))
+    frames = list(source._frames)
+    assert list(source.rig.names) == ["cam_01", "cam_03"] and source.total == 5
+    assert [f.index for f in frames] == [0, 1, 2, 3, 4]
+    assert frames[3].timestamp_ns == round(3 * 1e9 / 60)  # the videos' own frame rate
+    reference = WholeBodyDetector(DetectorConfig(face=False))
+    for f in frames:
+        ours = f.views["cam_01"]
+        expected = reference.detect(decoded["cam01"][f.index])
+        assert len(ours) == len(expected) >= 1
+        np.testing.assert_allclose(ours[0].keypoints, expected[0].keypoints)
+        assert f.images["cam_01"].shape == decoded["cam01"][0].shape
+    assert all(len(f.views["cam_03"]) >= 1 for f in frames[:3])
+    assert [f.views["cam_03"] for f in frames[3:]] == [[], []]
+    assert any("cam_03: video missing frame 3" in r for r in frames[3].rejected)
+    assert source._frames.stats.missing == {"cam_01": 0, "cam_03": 2}
+
+
+def test_unreadable_video_is_an_error_naming_camera_and_file(clips):
+    folder, _, calibration = clips
+    (folder / "cam03.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42 truncated")
+    with pytest.raises(SourceError, match=r"camera 'cam_03'.*cam03\.mp4"):
+        video_source(folder, calibration, cameras=["cam_01", "cam_03"])
+    with pytest.raises(SourceError, match=r"videos and calibration cameras differ in number: videos \['cam01', 'cam03'\]"):
+        video_source(folder, calibration, cameras=["cam_01", "cam_02", "cam_03"])
+
+
+def test_run_command_line_builds_the_video_source_with_detector_options(clips):
+    folder, _, calibration = clips
+    config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--cameras", "cam_01,cam_03",
+                             "--body-only", "--redetect-every", "3"])
+    assert config["source"]["kind"] == "video" and config["source"]["redetect_every"] == 3
+    source = build_source(config)
+    detector = source._frames._detectors["cam_01"]
+    assert (detector.config.hands, detector.config.face, detector.config.redetect_every) == (False, False, 3)
+    assert source.description == f"video:{folder} (cameras cam_01,cam_03)"
+
+
+def test_detect_writes_openpose_folders_that_the_openpose_source_reads(clips, tmp_path, capsys):
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    folder, decoded, _ = clips
+    out = tmp_path / "detections"
+    assert main(["detect", str(folder / "cam01.mp4"), str(folder / "cam03.mp4"), "--out", str(out), "--body-only", "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["cam01_json", "cam03_json"]
+    assert len(list((out / "cam03_json").glob("*.json"))) == 3
+    seq = read_openpose_folder(out, ["cam_01", "cam_03"], layout="body25", fps=60)
+    frames = list(seq)
+    assert len(frames) == 5 and seq.stats.missing == {"cam_01": 0, "cam_03": 2}
+    expected = WholeBodyDetector(DetectorConfig(hands=False, face=False)).detect(decoded["cam01"][4])
+    read = frames[4].views["cam_01"]
+    assert len(read) == len(expected)
+    body = wb.BODY
+    np.testing.assert_allclose(read[0].keypoints[body], expected[0].keypoints[body], atol=1e-9)
+    assert read[0].keypoints[wb.LEFT_HAND].max() == 0  # body only: hands written empty
+
+
+def test_detect_on_a_missing_file_fails_with_one_line(tmp_path, capsys):
+    assert main(["detect", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope.mp4" in err[0]
