@@ -9,6 +9,7 @@
     streamcap inspect <REC.mcap>
     streamcap cameras <REC.mcap> --session S [--zenoh-connect EP]   (replay inputs as live cameras)
     streamcap detect <VIDEOS...> --out <DIR> [--body-only]   (OpenPose JSON folders from videos)
+    streamcap camera --input <INDEX|FILE|URL> --name CAM --session S --zenoh-connect EP   (a live camera node)
 
 Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
 """
@@ -120,6 +121,18 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--layout", choices=("body25", "body25b"), default="body25", help="pose_keypoints_2d layout")
     detect.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_detector_options(detect)
+
+    camera = sub.add_parser("camera", help="a live camera node: capture, detect, publish on streamcap/<session>/input/<name>")
+    camera.add_argument("--input", required=True, metavar="INDEX|FILE|URL", help="device index, video file or rtsp/http URL")
+    camera.add_argument("--name", required=True, metavar="CAMERA", help="the calibration camera this is")
+    camera.add_argument("--session", required=True, metavar="ID")
+    camera.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    camera.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    camera.add_argument("--loop", action="store_true", help="a file input starts over at its end")
+    camera.add_argument("--no-realtime", action="store_true", help="a file input as fast as it detects (default: at its frame rate)")
+    camera.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames")
+    camera.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the engine to subscribe")
+    _add_detector_options(camera)
     return parser
 
 
@@ -451,7 +464,18 @@ def cmd_detect(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras, "detect": cmd_detect}
+def cmd_camera(args) -> int:
+    from streamcap.engine.session import detector_config
+    from streamcap.io.camera_node import run_camera_node
+
+    stats = run_camera_node(args.input, args.name, args.session, connect=args.zenoh_connect, listen=args.zenoh_listen,
+                            detector=detector_config(_detector_options(args)), realtime=False if args.no_realtime else None,
+                            loop=args.loop, max_frames=args.max_frames, wait_s=args.wait)
+    print(f"camera {args.name}: {stats.summary()} on streamcap/{args.session}/input/{args.name}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras, "detect": cmd_detect, "camera": cmd_camera}
 
 
 def main(argv: list[str] | None = None) -> int:
