@@ -161,3 +161,34 @@ def test_missing_models_name_the_install_command(tmp_path, monkeypatch):
     monkeypatch.setenv("STREAMCAP_MODELS", str(tmp_path))
     with pytest.raises(ModelsMissing, match="make models"):
         model_path("pose_landmark_full")
+
+
+def test_hand_and_face_rois_follow_the_body_landmarks():
+    wrist, pinky, index = np.array([100.0, 100.0]), np.array([90.0, 70.0]), np.array([110.0, 70.0])
+    hand = bp.hand_roi_from_pose(wrist, pinky, index, scale=3.0)
+    middle = (2 * index + pinky) / 3
+    np.testing.assert_allclose([hand.cx, hand.cy], middle)
+    assert hand.width == pytest.approx(3.0 * np.linalg.norm(middle - wrist))
+    # the fingers point up in the crop: wrist below the centre
+    assert bp.roi_to_image(np.array([0.5, 1.0]), hand)[1] > hand.cy
+    face = np.zeros((33, 2))
+    face[:11] = [[50, 50]] * 11
+    face[5], face[2] = [40, 45], [60, 45]  # right eye on the image left (facing the camera)
+    face[8], face[7] = [30, 50], [70, 50]  # ears
+    roi = bp.face_roi_from_pose(face, scale=2.0)
+    assert roi.rotation == pytest.approx(0.0) and roi.width == pytest.approx(80.0)
+
+
+def test_detector_finds_both_people_of_a_two_person_video(pose2sim_dir):
+    """The composited two-person demo video (a real subject and a rendered woman beside him)."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    cap = cv2.VideoCapture(str(pose2sim_dir / "multi_person_SEMISYNTHETIC" / "videos_with_CG_avatar_composited" / "cam04.mp4"))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, 30)
+    ok, image = cap.read()
+    assert ok
+    people = WholeBodyDetector(DetectorConfig(hands=False, face=False)).detect(image)
+    assert len(people) == 2
+    a, b = (p.bbox for p in people)
+    assert float(bp.box_iou(a, b[None])[0]) < 0.5  # two people, not one found twice

@@ -5,17 +5,25 @@ real person + bystander, OpenPose BODY_25B JSON beside the videos), per BODY_25 
 pixel distance between our keypoints and OpenPose's and PCK at 5 % and 10 % of OpenPose's person
 box (longer side). People are paired by box IoU; OpenPose people we do not find count as misses.
 
+Engine (item 5, 3D): the engine (no fit: triangulated BODY_25) on our detections and on
+OpenPose's, through the same `openpose:` source: per camera the median reprojection error of the
+main person's 3D keypoints against that camera's own 2D input, and per limb bone the median
+length and its frame-to-frame spread (std, mm). Needs our detections as OpenPose folders
+(`streamcap detect <videos> --out DIR`, or --ours DIR); without --ours this part is skipped.
+
 Speed (item 6): milliseconds per image by stage (person detection, body, hands, face) on one core
 (one TFLite thread), body-only and whole-body, for images holding 1, 2 and 4 people (side-by-side
 copies of a demo frame, resized to 720p), and frames/s per camera.
 
-    python tools/bench_detect.py [--frames N] [--json out.json]
+    python tools/bench_detect.py [--frames N] [--ours DIR] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
+import tempfile
 import os
 import sys
 import time
@@ -36,6 +44,7 @@ from streamcap.keypoints.wholebody135 import BODY_25_NAMES  # noqa: E402
 
 DEMO = Path(os.environ.get("STREAMCAP_SHARED_DATA", REPO.parent / "shared" / "data")) / "pose2sim-demo" / "single_person_balancing"
 CAMERAS = ("cam01", "cam02", "cam03", "cam04")
+CALIBRATION = DEMO.parent / "calibration" / "Calib_qualisys.toml"
 
 
 def read_frames(video: Path, step: int, count: int) -> list[tuple[int, np.ndarray]]:
@@ -81,6 +90,75 @@ def accuracy(frames_per_camera: int, config: DetectorConfig) -> dict:
             "median_box_px": float(np.median(s))}
 
 
+BONES = {"right upper arm": ("right_shoulder", "right_elbow"), "right forearm": ("right_elbow", "right_wrist"),
+         "left upper arm": ("left_shoulder", "left_elbow"), "left forearm": ("left_elbow", "left_wrist"),
+         "right thigh": ("right_hip", "right_knee"), "right shank": ("right_knee", "right_ankle"),
+         "left thigh": ("left_hip", "left_knee"), "left shank": ("left_knee", "left_ankle"),
+         "shoulders": ("right_shoulder", "left_shoulder"), "hips": ("right_hip", "left_hip")}
+
+
+def engine_run(folder: Path, layout: str, out: Path) -> dict[int, np.ndarray]:
+    """The engine (triangulated, no fit) on an OpenPose folder tree -> {frame: (135, 4) main person}."""
+    from streamcap.cli import config_for_run
+    from streamcap.engine.session import run_session_async
+
+    config = config_for_run(["--source", f"openpose:{folder}", "--calibration", str(CALIBRATION), "--layout", layout,
+                             "--no-fit", "--jsonl", str(out), "--quiet", "--set", "source.fps=60"])
+    asyncio.run(run_session_async(config, handle_signals=False))
+    frames: dict[int, dict[int, np.ndarray]] = {}
+    for line in out.read_text().splitlines():
+        row = json.loads(line)
+        frames[row["frame"]] = {p["id"]: np.array(p["keypoints3d"], dtype=float) for p in row["people"]}
+    counts: dict[int, int] = {}
+    for people in frames.values():
+        for t in people:
+            counts[t] = counts.get(t, 0) + 1
+    main = max(counts, key=counts.get)
+    return {f: people[main] for f, people in frames.items() if main in people}
+
+
+def engine_comparison(ours: Path, tmp: Path) -> dict:
+    from streamcap.cameras.calibration import load_calibration
+    from streamcap.io.openpose import read_openpose_folder
+
+    rig = load_calibration(CALIBRATION)
+    idx = {n: i for i, n in enumerate(BODY_25_NAMES)}
+    result = {}
+    for name, folder, layout in (("ours", ours, "body25"), ("openpose", DEMO / "pose", "body25b")):
+        track = engine_run(folder, layout, tmp / f"{name}.jsonl")
+        seq = read_openpose_folder(folder, rig, layout=layout, fps=60)
+        reprojection = {cam: [] for cam in rig.names}
+        for frame in seq:
+            X = track.get(frame.index)
+            if X is None:
+                continue
+            body = X[:25]
+            ok = np.isfinite(body[:, :3]).all(1) & (body[:, 3] > 0)
+            for cam in rig.names:
+                dets = frame.views.get(cam) or []
+                if not dets or not ok.any():
+                    continue
+                uv = rig[cam].project(body[ok, :3])
+                errors = []
+                for d in dets:
+                    kp = d.keypoints[:25][ok]
+                    seen = kp[:, 2] > 0
+                    if seen.sum() >= 5:
+                        errors.append(float(np.median(np.linalg.norm(uv[seen] - kp[seen, :2], axis=1))))
+                if errors:
+                    reprojection[cam].append(min(errors))  # the input detection of this person
+        bones = {}
+        for bone, (a, b) in BONES.items():
+            lengths = [float(np.linalg.norm(X[idx[a], :3] - X[idx[b], :3])) * 1000 for X in track.values()
+                       if X[idx[a], 3] > 0 and X[idx[b], 3] > 0]
+            if lengths:
+                bones[bone] = {"median_mm": float(np.median(lengths)), "std_mm": float(np.std(lengths)), "frames": len(lengths)}
+        result[name] = {"frames_with_main_person": len(track),
+                        "reprojection_px": {c: float(np.median(v)) for c, v in reprojection.items() if v},
+                        "bones": bones}
+    return result
+
+
 def people_image(image: np.ndarray, people: int) -> np.ndarray:
     """`people` side-by-side copies of the demo frame's subject, 1280 x 720."""
     person = image[300:1300, 100:820]  # cam01 frame 50: the subject, head to feet
@@ -120,12 +198,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=25, help="frames per camera for the accuracy part (of 100)")
     p.add_argument("--repeats", type=int, default=10, help="timed runs per speed row")
+    p.add_argument("--ours", metavar="DIR", help="our detections as OpenPose folders (streamcap detect ... --out DIR)")
+    p.add_argument("--skip-speed", action="store_true")
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
     if not DEMO.is_dir():
         print(f"Pose2Sim demo not found at {DEMO}", file=sys.stderr)
         return 1
-    result = {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False)), "speed": speed(args.repeats)}
+    result = {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False))}
+    if args.ours:
+        with tempfile.TemporaryDirectory() as tmp:
+            result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
+    if not args.skip_speed:
+        result["speed"] = speed(args.repeats)
     acc = result["accuracy"]
     print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {args.frames} frames x 4 cameras: "
           f"{acc['found']} of {acc['reference_people']} OpenPose people found; median box {acc['median_box_px']:.0f} px")
@@ -134,6 +219,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:16s} {j['median_px']:9.1f} {j['pck05']:7.2f} {j['pck10']:8.2f} {j['samples']:4d}")
     a = acc["all"]
     print(f"{'all':16s} {a['median_px']:9.1f} {a['pck05']:7.2f} {a['pck10']:8.2f}")
+    if "engine" in result:
+        e = result["engine"]
+        print("\nengine (triangulated BODY_25, main person) on our detections vs OpenPose's")
+        print("reprojection px (median) per camera: " + "; ".join(
+            f"{n}: " + ", ".join(f"{c} {v:.1f}" for c, v in e[n]["reprojection_px"].items()) for n in e))
+        print(f"{'bone':16s} {'ours median/std mm':>19s} {'OpenPose median/std mm':>23s}")
+        for bone in BONES:
+            o, r = e["ours"]["bones"].get(bone), e["openpose"]["bones"].get(bone)
+            fmt = lambda b: f"{b['median_mm']:.0f} / {b['std_mm']:.1f}" if b else "-"  # noqa: E731
+            print(f"{bone:16s} {fmt(o):>19s} {fmt(r):>23s}")
+    if "speed" not in result:
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=2))
+        return 0
     print("\nspeed, one TFLite thread, 1280x720 images, median ms per image: wall clock by stage, and the")
     print("thread's CPU time (what one free core would take; the wall clock includes waiting for a busy machine)")
     print(f"{'people':>6s} {'found':>5s} {'whole':>5s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "

@@ -43,6 +43,7 @@ class DetectorConfig:
     min_person_score: float = 0.5
     nms_iou: float = 0.3
     min_pose_presence: float = 0.5
+    min_body_confidence: float = 0.5  # mean over the 33 landmarks: drops look-alikes (measured: 0.34 vs >= 0.56)
     min_hand_presence: float = 0.5
     min_face_presence: float = 0.5
     hands: bool = True
@@ -170,6 +171,8 @@ class WholeBodyDetector:
         raw = out["Identity"].reshape(39, 5)
         points = bp.roi_to_image(raw[:, :2] / self._body.size, roi)
         confidence = bp.sigmoid(raw[:, 3]) * presence
+        if confidence[:33].mean() < self.config.min_body_confidence:
+            return None
         h, w = rgb.shape[:2]
         kp = np.zeros((wb.NUM_KEYPOINTS, 3))
         kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, (w, h))
@@ -215,6 +218,13 @@ def _inside(points: np.ndarray, confidence: float, w: int, h: int) -> np.ndarray
     return out
 
 
-def _same_person(a: Person, b: Person, iou: float = 0.6) -> bool:
-    """Two landmark results of one person (two detections or a followed ROI that drifted onto them)."""
-    return float(bp.box_iou(a.bbox, b.bbox[None])[0]) > iou
+def _same_person(a: Person, b: Person, fraction: float = 0.15) -> bool:
+    """Two landmark results of one person (two detections, or a followed ROI that drifted onto
+    someone): their body points lie within `fraction` of the smaller box of each other (median).
+    Keypoints, not boxes: people in close contact have overlapping boxes."""
+    ka, kb = a.keypoints[wb.BODY], b.keypoints[wb.BODY]
+    both = (ka[:, 2] > 0) & (kb[:, 2] > 0)
+    if both.sum() < 3:
+        return False
+    size = min(float(max(a.bbox[2:] - a.bbox[:2])), float(max(b.bbox[2:] - b.bbox[:2])))
+    return float(np.median(np.linalg.norm(ka[both, :2] - kb[both, :2], axis=1))) < fraction * size
