@@ -109,3 +109,20 @@ def test_detect_on_a_missing_file_fails_with_one_line(tmp_path, capsys):
     assert main(["detect", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope.mp4" in err[0]
+
+
+def test_frame_shifts_pair_unsynchronised_videos(clips):
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+    from streamcap.io.video import VideoDetections
+
+    folder, decoded, _ = clips
+    body = DetectorConfig(hands=False, face=False)
+    seq = VideoDetections({"cam_01": folder / "cam01.mp4", "cam_03": folder / "cam03.mp4"}, body,
+                          frame_shifts={"cam_01": 1, "cam_03": -1})
+    frames = list(seq)
+    assert seq.total == 4 and len(frames) == 4  # cam_01 frames 1..4, cam_03 frames 0..2 from frame 1
+    assert frames[0].views["cam_03"] == [] and "starts 1 frames later" in frames[0].rejected[0]
+    expected = WholeBodyDetector(body).detect(decoded["cam03"][0])[0].keypoints
+    np.testing.assert_allclose(frames[1].views["cam_03"][0].keypoints, expected)
+    expected = WholeBodyDetector(body).detect(decoded["cam01"][1])[0].keypoints
+    np.testing.assert_allclose(frames[0].views["cam_01"][0].keypoints, expected)

@@ -130,12 +130,17 @@ class VideoDetections:
     """Iterable of MultiViewFrame over one video per camera (see the module docstring).
 
     videos: {camera: path} in rig order; detector: a `streamcap.detect.DetectorConfig`; fps: the
-    frame rate for timestamps (0: the first video's); images: attach the decoded images to frames.
+    frame rate for timestamps (0: the first video's); images: attach the decoded images to frames;
+    frame_shifts: {camera: k}: frame n holds that camera's video frame n + k (time offsets between
+    unsynchronised cameras, as the OpenPose source applies them; a frame before a video's start
+    is a missing view).
     `total` (the longest video's frame count), `fps`, `infos` and `stats` describe it; during a pass
     `ended` maps each camera whose video has ended to its number of frames."""
 
-    def __init__(self, videos: dict[str, Path], detector=None, fps: float = 0.0, images: bool = True) -> None:
+    def __init__(self, videos: dict[str, Path], detector=None, fps: float = 0.0, images: bool = True,
+                 frame_shifts: dict[str, int] | None = None) -> None:
         self.videos = {cam: Path(p) for cam, p in videos.items()}
+        self.frame_shifts = {cam: int((frame_shifts or {}).get(cam, 0)) for cam in self.videos}
         self.infos: dict[str, VideoInfo] = {}
         for cam, p in self.videos.items():
             try:
@@ -146,7 +151,7 @@ class VideoDetections:
         self.fps = float(fps) or next(iter(rates.values())) or 30.0
         if len({round(r, 3) for r in rates.values()}) > 1:
             log.warning("videos differ in frame rate %s; frames are paired by index at %.3f frames/s", rates, self.fps)
-        self.total = max(i.frames for i in self.infos.values())
+        self.total = max(i.frames - self.frame_shifts[cam] for cam, i in self.infos.items())
         self.images = images
         self._config = detector or DetectorConfig()
         # built here so a missing model fails before any thread starts
@@ -161,6 +166,8 @@ class VideoDetections:
         detector = self._detectors[cam]
         cap = cv2.VideoCapture(str(self.videos[cam]))
         index = 0
+        for _ in range(max(self.frame_shifts[cam], 0)):  # this camera started earlier: skip ahead
+            cap.grab()
         try:
             while not stop.is_set():
                 ok, image = cap.read()
@@ -193,6 +200,12 @@ class VideoDetections:
                 images: dict[str, np.ndarray] = {}
                 rejected: list[str] = []
                 for cam, q in queues.items():
+                    if index < -self.frame_shifts[cam]:  # this camera started later
+                        views[cam] = []
+                        rejected.append(f"{cam}: video missing frame {index}: {self.videos[cam]} starts "
+                                        f"{-self.frame_shifts[cam]} frames later (time offset)")
+                        self.stats.missing[cam] += 1
+                        continue
                     item = _END if cam in ended else q.get()
                     if item is _END:
                         ended.setdefault(cam, index)
