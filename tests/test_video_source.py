@@ -68,8 +68,12 @@ def test_video_source_pairs_videos_with_cameras_in_order_and_counts_a_shorter_vi
 
 def test_unreadable_video_is_an_error_naming_camera_and_file(clips):
     folder, _, calibration = clips
-    (folder / "cam03.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42 truncated")
+    video = folder / "cam03.mp4"
+    video.write_bytes(video.read_bytes()[: video.stat().st_size * 6 // 10])  # truncated (a copy cut short)
     with pytest.raises(SourceError, match=r"camera 'cam_03'.*cam03\.mp4"):
+        video_source(folder, calibration, cameras=["cam_01", "cam_03"])
+    video.write_bytes(b"not a video")
+    with pytest.raises(SourceError, match=r"camera 'cam_03'.*cam03\.mp4: cannot open"):
         video_source(folder, calibration, cameras=["cam_01", "cam_03"])
     with pytest.raises(SourceError, match=r"videos and calibration cameras differ in number: videos \['cam01', 'cam03'\]"):
         video_source(folder, calibration, cameras=["cam_01", "cam_02", "cam_03"])

@@ -108,7 +108,8 @@ def engine_run(folder: Path, layout: str, out: Path) -> dict[int, np.ndarray]:
     frames: dict[int, dict[int, np.ndarray]] = {}
     for line in out.read_text().splitlines():
         row = json.loads(line)
-        frames[row["frame"]] = {p["id"]: np.array(p["keypoints3d"], dtype=float) for p in row["people"]}
+        frames[row["frame"]] = {p["id"]: np.array([k if k is not None else [np.nan] * 3 + [0.0] for k in p["keypoints3d"]])
+                                for p in row["people"]}  # null: a missing keypoint
     counts: dict[int, int] = {}
     for people in frames.values():
         for t in people:
