@@ -15,12 +15,12 @@ from streamcap.keypoints import wholebody135 as wb
 from tests.test_detect import models_or_skip
 
 
-def write_clip(src, dst, frames: int) -> list[np.ndarray]:
+def write_clip(src, dst, frames: int, fps: float = 60) -> list[np.ndarray]:
     """The first `frames` frames of a real video as a new file; returns the frames as decoded from it."""
     cap = cv2.VideoCapture(str(src))
     ok, image = cap.read()
     h, w = image.shape[:2]
-    writer = cv2.VideoWriter(str(dst), cv2.VideoWriter_fourcc(*"mp4v"), 60, (w, h))
+    writer = cv2.VideoWriter(str(dst), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     for _ in range(frames):
         writer.write(image)
         ok, image = cap.read()
