@@ -192,3 +192,25 @@ def test_detector_finds_both_people_of_a_two_person_video(pose2sim_dir):
     assert len(people) == 2
     a, b = (p.bbox for p in people)
     assert float(bp.box_iou(a, b[None])[0]) < 0.5  # two people, not one found twice
+
+
+def test_face_points_land_on_the_face(pose2sim_dir):
+    """The rendered woman of the two-person video faces cam04 (frame 80): her 68 face points are
+    found and sit around the body model's nose, inside her head."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    cap = cv2.VideoCapture(str(pose2sim_dir / "multi_person_SEMISYNTHETIC" / "videos_with_CG_avatar_composited" / "cam04.mp4"))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, 80)
+    ok, image = cap.read()
+    assert ok
+    people = WholeBodyDetector(DetectorConfig()).detect_people(image)
+    with_face = [p for p in people if p.keypoints[wb.FACE][:, 2].min() > 0.5]
+    assert len(with_face) == 1
+    p = with_face[0]
+    face = p.keypoints[wb.FACE][:, :2]
+    nose, ears = p.landmarks[0], np.linalg.norm(p.landmarks[7] - p.landmarks[8])
+    assert np.linalg.norm(face[30] - nose) < 0.3 * ears  # iBUG 30: nose tip
+    assert np.linalg.norm(face.mean(0) - nose) < 0.5 * ears
+    assert (face[:17, 1] >= face[17:27, 1].min()).all()  # the jaw below the brows' top
+    assert face[36:42, 0].mean() < face[42:48, 0].mean()  # right eye on the image left: facing the camera

@@ -12,8 +12,8 @@ length and its frame-to-frame spread (std, mm). Needs our detections as OpenPose
 (`streamcap detect <videos> --out DIR`, or --ours DIR); without --ours this part is skipped.
 
 Speed (item 6): milliseconds per image by stage (person detection, body, hands, face) on one core
-(one TFLite thread), body-only and whole-body, for images holding 1, 2 and 4 people (side-by-side
-copies of a demo frame, resized to 720p), and frames/s per camera.
+(one TFLite thread), body-only and whole-body, for images holding 1, 2 and 4 people (copies of the
+demo subject in a 1280 x 720 image), and frames/s per camera (one core each).
 
     python tools/bench_detect.py [--frames N] [--ours DIR] [--json out.json]
 """
@@ -161,23 +161,42 @@ def engine_comparison(ours: Path, tmp: Path) -> dict:
 
 
 def people_image(image: np.ndarray, people: int) -> np.ndarray:
-    """`people` side-by-side copies of the demo frame's subject, 1280 x 720."""
-    person = image[300:1300, 100:820]  # cam01 frame 50: the subject, head to feet
-    tile = cv2.resize(person, (1280 // max(people, 2), 720)) if people > 1 else cv2.resize(person, (640, 720))
-    row = np.concatenate([tile] * people, axis=1)
-    canvas = np.zeros((720, 1280, 3), np.uint8)
-    x0 = (1280 - row.shape[1]) // 2
-    canvas[:, x0:x0 + row.shape[1]] = row
+    """A 1280 x 720 image of `people` copies of the demo subject (cam01 frame 50, head to feet),
+    side by side (1, 2) or in a 2 x 2 grid (4), each scaled to fit its cell with its aspect kept."""
+    person = image[300:1300, 100:820]
+    rows = 2 if people > 2 else 1
+    cols = -(-people // rows)
+    cell_w, cell_h = 1280 // cols, 720 // rows
+    scale = min(cell_w / person.shape[1], cell_h / person.shape[0])
+    tile = cv2.resize(person, (int(person.shape[1] * scale), int(person.shape[0] * scale)))
+    canvas = np.full((720, 1280, 3), 200, np.uint8)
+    for k in range(people):
+        r, c = divmod(k, cols)
+        y = r * cell_h + (cell_h - tile.shape[0]) // 2
+        x = c * cell_w + (cell_w - tile.shape[1]) // 2
+        canvas[y:y + tile.shape[0], x:x + tile.shape[1]] = tile
     return canvas
 
 
+VARIANTS = {  # name: detector options
+    "body": dict(hands=False, face=False),
+    "body, follow": dict(hands=False, face=False, redetect_every=1_000_000),
+    "whole": dict(),
+    "whole, follow": dict(redetect_every=1_000_000),
+}
+
+
 def speed(repeats: int) -> list[dict]:
+    cv2.setNumThreads(1)  # one core: OpenCV's own worker threads would escape the CPU-time count
     frame = read_frames(DEMO / "videos" / "cam01.mp4", 1, 51)[-1][1]
     rows = []
     for people in (1, 2, 4):
         image = people_image(frame, people)
-        for whole in (False, True):
-            detector = WholeBodyDetector(DetectorConfig(hands=whole, face=whole))
+        # 4 people of 360 px in a 720 px image are too small for the whole-image detector (it finds
+        # none): the 4-person rows also search 640 px tiles (6 more detector runs)
+        tiles = 640 if people == 4 else 0
+        for variant, options in VARIANTS.items():
+            detector = WholeBodyDetector(DetectorConfig(**options, tile_size=tiles))
             detector.detect(image)
             stages = {k: [] for k in detector.timings}
             totals, cpu, found = [], [], 0
@@ -188,7 +207,7 @@ def speed(repeats: int) -> list[dict]:
                 cpu.append((time.thread_time() - c) * 1e3)
                 for k, v in detector.timings.items():
                     stages[k].append(v)
-            rows.append({"people": people, "found": found, "whole_body": whole,
+            rows.append({"people": people, "found": found, "variant": variant, "tile_size": tiles,
                          **{f"{k}_ms": float(np.median(v)) for k, v in stages.items()},
                          "total_ms": float(np.median(totals)), "fps": 1000.0 / float(np.median(totals)),
                          "cpu_ms": float(np.median(cpu)), "fps_per_core": 1000.0 / float(np.median(cpu))})
@@ -201,49 +220,61 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=10, help="timed runs per speed row")
     p.add_argument("--ours", metavar="DIR", help="our detections as OpenPose folders (streamcap detect ... --out DIR)")
     p.add_argument("--skip-speed", action="store_true")
+    p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
     if not DEMO.is_dir():
         print(f"Pose2Sim demo not found at {DEMO}", file=sys.stderr)
         return 1
-    result = {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False))}
+    result = {} if args.skip_accuracy else {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False))}
     if args.ours:
         with tempfile.TemporaryDirectory() as tmp:
             result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
     if not args.skip_speed:
         result["speed"] = speed(args.repeats)
-    acc = result["accuracy"]
-    print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {args.frames} frames x 4 cameras: "
+    if "accuracy" in result:
+        print_accuracy(result["accuracy"], args.frames)
+    if "engine" in result:
+        print_engine(result["engine"])
+    if "speed" in result:
+        print_speed(result["speed"])
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def print_accuracy(acc: dict, frames: int) -> None:
+    print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {frames} frames x 4 cameras: "
           f"{acc['found']} of {acc['reference_people']} OpenPose people found; median box {acc['median_box_px']:.0f} px")
     print(f"{'joint':16s} {'median px':>9s} {'PCK@5%':>7s} {'PCK@10%':>8s} {'n':>4s}")
     for name, j in acc["joints"].items():
         print(f"{name:16s} {j['median_px']:9.1f} {j['pck05']:7.2f} {j['pck10']:8.2f} {j['samples']:4d}")
     a = acc["all"]
     print(f"{'all':16s} {a['median_px']:9.1f} {a['pck05']:7.2f} {a['pck10']:8.2f}")
-    if "engine" in result:
-        e = result["engine"]
-        print("\nengine (triangulated BODY_25, main person) on our detections vs OpenPose's")
-        print("reprojection px (median) per camera: " + "; ".join(
-            f"{n}: " + ", ".join(f"{c} {v:.1f}" for c, v in e[n]["reprojection_px"].items()) for n in e))
-        print(f"{'bone':16s} {'ours median/std mm':>19s} {'OpenPose median/std mm':>23s}")
-        for bone in BONES:
-            o, r = e["ours"]["bones"].get(bone), e["openpose"]["bones"].get(bone)
-            fmt = lambda b: f"{b['median_mm']:.0f} / {b['std_mm']:.1f}" if b else "-"  # noqa: E731
-            print(f"{bone:16s} {fmt(o):>19s} {fmt(r):>23s}")
-    if "speed" not in result:
-        if args.json:
-            Path(args.json).write_text(json.dumps(result, indent=2))
-        return 0
+
+
+def print_engine(e: dict) -> None:
+    print("\nengine (triangulated BODY_25, main person) on our detections vs OpenPose's")
+    print("reprojection px (median) per camera: " + "; ".join(
+        f"{n}: " + ", ".join(f"{c} {v:.1f}" for c, v in e[n]["reprojection_px"].items()) for n in e))
+    print(f"{'bone':16s} {'ours median/std mm':>19s} {'OpenPose median/std mm':>23s}")
+
+    def fmt(b):
+        return f"{b['median_mm']:.0f} / {b['std_mm']:.1f}" if b else "-"
+
+    for bone in BONES:
+        print(f"{bone:16s} {fmt(e['ours']['bones'].get(bone)):>19s} {fmt(e['openpose']['bones'].get(bone)):>23s}")
+
+
+def print_speed(rows: list[dict]) -> None:
     print("\nspeed, one TFLite thread, 1280x720 images, median ms per image: wall clock by stage, and the")
-    print("thread's CPU time (what one free core would take; the wall clock includes waiting for a busy machine)")
-    print(f"{'people':>6s} {'found':>5s} {'whole':>5s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
+    print("thread's CPU time (what one free core would take; the wall clock includes waiting for a busy machine);")
+    print("'follow': people followed from their landmarks, no person detection (redetect_every large)")
+    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>13s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
           f"{'cpu':>7s} {'fps/core':>8s}")
-    for r in result["speed"]:
-        print(f"{r['people']:6d} {r['found']:5d} {str(r['whole_body']):>5s} {r['person_ms']:7.1f} {r['body_ms']:6.1f} "
+    for r in rows:
+        print(f"{r['people']:6d} {r['found']:5d} {r['tile_size']:5d} {r['variant']:>13s} {r['person_ms']:7.1f} {r['body_ms']:6.1f} "
               f"{r['hands_ms']:6.1f} {r['face_ms']:6.1f} {r['total_ms']:7.1f} {r['cpu_ms']:7.1f} {r['fps_per_core']:8.1f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
 
 
 if __name__ == "__main__":

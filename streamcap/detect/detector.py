@@ -218,10 +218,13 @@ def _inside(points: np.ndarray, confidence: float, w: int, h: int) -> np.ndarray
     return out
 
 
-def _same_person(a: Person, b: Person, fraction: float = 0.15) -> bool:
+def _same_person(a: Person, b: Person, fraction: float = 0.15, iou: float = 0.8) -> bool:
     """Two landmark results of one person (two detections, or a followed ROI that drifted onto
-    someone): their body points lie within `fraction` of the smaller box of each other (median).
-    Keypoints, not boxes: people in close contact have overlapping boxes."""
+    someone): their body points lie within `fraction` of the smaller box of each other (median),
+    or their boxes overlap by more than `iou` (the same person with left and right swapped).
+    Mainly keypoints, not boxes: people in close contact have overlapping boxes."""
+    if float(bp.box_iou(a.bbox, b.bbox[None])[0]) > iou:
+        return True
     ka, kb = a.keypoints[wb.BODY], b.keypoints[wb.BODY]
     both = (ka[:, 2] > 0) & (kb[:, 2] > 0)
     if both.sum() < 3:
