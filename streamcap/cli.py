@@ -65,6 +65,7 @@ def _add_detector_options(p: argparse.ArgumentParser) -> None:
                    help="built-in detector: find people every N frames and follow them in between (default 1)")
     p.add_argument("--detect-tiles", type=int, metavar="PX",
                    help="built-in detector: also look for (small) people in PX-wide image tiles")
+    p.add_argument("--hand-model", choices=("full", "lite"), help="built-in detector: MediaPipe hand model (default full)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -205,7 +206,7 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
 
 
 def _detector_options(args: argparse.Namespace) -> dict:
-    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles."""
+    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles / --hand-model."""
     out: dict = {}
     if getattr(args, "body_only", False):
         out.update(hands=False, face=False)
@@ -213,6 +214,8 @@ def _detector_options(args: argparse.Namespace) -> dict:
         out["redetect_every"] = args.redetect_every
     if getattr(args, "detect_tiles", None) is not None:
         out["tile_size"] = args.detect_tiles
+    if getattr(args, "hand_model", None):
+        out["hand_model"] = args.hand_model
     return out
 
 

@@ -33,8 +33,8 @@ def demo_frame(pose2sim_dir, cam: str, index: int) -> np.ndarray:
 
 def test_ssd_anchors_match_the_models_outputs():
     pose = bp.ssd_anchors(bp.POSE_DETECTOR_ANCHORS)
-    palm = bp.ssd_anchors(bp.PALM_DETECTOR_ANCHORS)
-    assert pose.shape == (2254, 2) and palm.shape == (2016, 2)  # the models' regressor rows
+    assert pose.shape == (2254, 2)  # the model's regressor rows
+    assert bp.ssd_anchors(bp.AnchorSpec(192, (8, 16, 16, 16))).shape == (2016, 2)  # MediaPipe's palm detector layout
     # stride 8 first: 28 x 28 cells, two anchors per cell, row-major
     np.testing.assert_allclose(pose[0], pose[1])
     np.testing.assert_allclose(pose[0], [0.5 / 28, 0.5 / 28])

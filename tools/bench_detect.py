@@ -183,6 +183,7 @@ VARIANTS = {  # name: detector options
     "body, follow": dict(hands=False, face=False, redetect_every=1_000_000),
     "whole": dict(),
     "whole, follow": dict(redetect_every=1_000_000),
+    "whole lite": dict(hand_model="lite", redetect_every=1_000_000),
 }
 
 
@@ -269,11 +270,12 @@ def print_engine(e: dict) -> None:
 def print_speed(rows: list[dict]) -> None:
     print("\nspeed, one TFLite thread, 1280x720 images, median ms per image: wall clock by stage, and the")
     print("thread's CPU time (what one free core would take; the wall clock includes waiting for a busy machine);")
-    print("'follow': people followed from their landmarks, no person detection (redetect_every large)")
-    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>13s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
+    print("'follow': people followed from their landmarks, no person detection (redetect_every large); "
+          "'lite': the lite hand model, following")
+    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>16s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
           f"{'cpu':>7s} {'fps/core':>8s}")
     for r in rows:
-        print(f"{r['people']:6d} {r['found']:5d} {r['tile_size']:5d} {r['variant']:>13s} {r['person_ms']:7.1f} {r['body_ms']:6.1f} "
+        print(f"{r['people']:6d} {r['found']:5d} {r['tile_size']:5d} {r['variant']:>16s} {r['person_ms']:7.1f} {r['body_ms']:6.1f} "
               f"{r['hands_ms']:6.1f} {r['face_ms']:6.1f} {r['total_ms']:7.1f} {r['cpu_ms']:7.1f} {r['fps_per_core']:8.1f}")
 
 

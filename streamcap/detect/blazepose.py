@@ -1,11 +1,12 @@
-"""Pure decode kernels of the MediaPipe (BlazePose / BlazePalm / BlazeFace) TFLite models.
+"""Pure decode kernels of the MediaPipe TFLite models (BlazePose person detector and landmarks,
+hand landmarks, face mesh).
 
 Geometry is in image pixels (x right, y down). A region of interest (`Roi`) is a rotated
 rectangle: centre, width, height and a rotation in radians; its crop axes in the image are
 u = width (cos r, sin r) and v = height (-sin r, cos r), so a crop's normalised point (a, b) in
 [0, 1]^2 lies at centre + (a - 0.5) u + (b - 0.5) v. The models see crops made with `roi_affine`;
 their outputs come back to pixels with `roi_to_image`. Constants follow MediaPipe's graphs
-(pose_detection_cpu, pose_landmark_by_roi_cpu, palm_detection_cpu, hand_landmark_cpu).
+(pose_detection_cpu, pose_landmark_by_roi_cpu, holistic's hand placement).
 """
 
 from __future__ import annotations
@@ -41,7 +42,6 @@ class AnchorSpec:
 
 
 POSE_DETECTOR_ANCHORS = AnchorSpec(224, (8, 16, 32, 32, 32))
-PALM_DETECTOR_ANCHORS = AnchorSpec(192, (8, 16, 16, 16))
 
 
 def ssd_anchors(spec: AnchorSpec) -> np.ndarray:
@@ -157,22 +157,6 @@ def roi_to_image(points: np.ndarray, roi: Roi) -> np.ndarray:
     u, v = roi.axes()
     p = np.asarray(points, dtype=np.float64)
     return np.array([roi.cx, roi.cy]) + (p[..., :1] - 0.5) * u + (p[..., 1:2] - 0.5) * v
-
-
-def roi_from_points(points_px: np.ndarray, start: int, end: int, scale: float, target_angle: float = math.pi / 2) -> Roi:
-    """A square ROI around a set of landmarks (pixels), oriented along points[start] -> points[end]:
-    the landmarks' box in the rotated frame, its longer side x scale (MediaPipe's landmarks-to-ROI
-    step, used to follow a person from frame to frame without re-detecting)."""
-    rotation = normalise_angle(target_angle - math.atan2(-(points_px[end, 1] - points_px[start, 1]),
-                                                         points_px[end, 0] - points_px[start, 0]))
-    c, s = math.cos(rotation), math.sin(rotation)
-    # coordinates along the ROI's axes
-    local = points_px @ np.array([[c, -s], [s, c]])
-    lo, hi = local.min(0), local.max(0)
-    mid = (lo + hi) / 2
-    centre = mid @ np.array([[c, s], [-s, c]])
-    side = float(max(hi - lo)) * scale
-    return Roi(float(centre[0]), float(centre[1]), side, side, rotation)
 
 
 # BlazePose's 33 landmarks -> BODY_25 slots (the subject's own left/right; no small toes).

@@ -47,6 +47,7 @@ class DetectorConfig:
     min_hand_presence: float = 0.5
     min_face_presence: float = 0.5
     hands: bool = True
+    hand_model: str = "full"  # "lite": MediaPipe's smaller hand model (faster, less accurate)
     face: bool = True
     redetect_every: int = 1
     tile_size: int = 0  # > 0: also detect people in overlapping square tiles this many pixels wide (small people)
@@ -102,7 +103,9 @@ class WholeBodyDetector:
         t = self.config.threads
         self._person = TfliteModel("pose_detection", t)
         self._body = TfliteModel("pose_landmark_full", t)
-        self._hand = TfliteModel("hand_landmark_full", t) if self.config.hands else None
+        if self.config.hand_model not in ("full", "lite"):
+            raise ValueError(f"DetectorConfig.hand_model: expected 'full' or 'lite', got {self.config.hand_model!r}")
+        self._hand = TfliteModel(f"hand_landmark_{self.config.hand_model}", t) if self.config.hands else None
         self._face = TfliteModel("face_landmark", t) if self.config.face else None
         self._anchors = bp.ssd_anchors(bp.POSE_DETECTOR_ANCHORS)
         self._followed: list[bp.Roi] = []

@@ -135,6 +135,10 @@ def detector_config(src: dict):
             if not isinstance(src[key], bool):
                 raise ConfigError(f"source.{key}: expected true or false, got {src[key]!r}")
             options[key] = src[key]
+    if "hand_model" in src:
+        if src["hand_model"] not in ("full", "lite"):
+            raise ConfigError(f"source.hand_model: expected 'full' or 'lite', got {src['hand_model']!r}")
+        options["hand_model"] = src["hand_model"]
     for key, least in (("redetect_every", 1), ("max_people", 1), ("tile_size", 0)):
         if key in src:
             value = src[key]
