@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -130,3 +132,16 @@ def test_frame_shifts_pair_unsynchronised_videos(clips):
     np.testing.assert_allclose(frames[1].views["cam_03"][0].keypoints, expected)
     expected = WholeBodyDetector(body).detect(decoded["cam01"][1])[0].keypoints
     np.testing.assert_allclose(frames[0].views["cam_01"][0].keypoints, expected)
+
+
+def test_the_video_pipeline_file_opens_the_demo_videos(pose2sim_dir, monkeypatch):
+    models_or_skip()
+    repo = Path(__file__).resolve().parents[1]
+    if not (repo.parent / "shared" / "data" / "pose2sim-demo").is_dir():
+        pytest.skip("pipelines/video.toml reads ../shared/data beside the repository, absent here")
+    monkeypatch.chdir(repo)  # the pipeline's paths are relative to the repository root
+    source = build_source(config_for_run([str(repo / "pipelines" / "video.toml")]))
+    assert list(source.rig.names) == ["cam_01", "cam_02", "cam_03", "cam_04"] and source.total == 100
+    assert {cam: p.name for cam, p in source._frames.videos.items()} == {
+        "cam_01": "cam01.mp4", "cam_02": "cam02.mp4", "cam_03": "cam03.mp4", "cam_04": "cam04.mp4"}
+    assert source._frames.fps == 60.0
