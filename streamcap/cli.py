@@ -166,6 +166,7 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
         over["engine"]["independent_frames"] = True
     if getattr(args, "cameras", None) is not None:
         over["source"]["cameras"] = _camera_names(args.cameras)
+    over["source"].update(_detector_options(args))
     config = merge(base, over)
     for a in getattr(args, "set", []):
         config = apply_set(config, a)
@@ -197,7 +198,6 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
     elif kind != "zenoh":
         raise ConfigError(f"--source {spec}: expected openpose:<DIR>, video:<DIR|GLOB>, 4da:<DIR>, mcap:<REC>, "
                           "studio[:<SCENE>] or zenoh")
-    src.update(_detector_options(args))
     if args.calibration:
         src["calibration"] = args.calibration
     if args.layout:

@@ -145,3 +145,10 @@ def test_the_video_pipeline_file_opens_the_demo_videos(pose2sim_dir, monkeypatch
     assert {cam: p.name for cam, p in source._frames.videos.items()} == {
         "cam_01": "cam01.mp4", "cam_02": "cam02.mp4", "cam_03": "cam03.mp4", "cam_04": "cam04.mp4"}
     assert source._frames.fps == 60.0
+
+
+def test_detector_flags_apply_over_a_pipeline_file():
+    repo = Path(__file__).resolve().parents[1]
+    config = config_for_run([str(repo / "pipelines" / "video.toml"), "--body-only", "--redetect-every", "5", "--hand-model", "lite"])
+    src = config["source"]
+    assert (src["hands"], src["face"], src["redetect_every"], src["hand_model"]) == (False, False, 5, "lite")
