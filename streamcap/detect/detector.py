@@ -112,6 +112,13 @@ class WholeBodyDetector:
         self.frames = 0
         self.timings = dict.fromkeys(STAGES, 0.0)
 
+    def warm_up(self) -> None:
+        """Run every model once on a blank input (the first inference sets up the interpreters),
+        so that a paced capture's first frame is not late; the detector's state is untouched."""
+        for model in (self._person, self._body, self._hand, self._face):
+            if model is not None:
+                model(np.zeros((model.size, model.size, 3), np.float32))
+
     def detect(self, image_bgr: np.ndarray) -> list[Detection2D]:
         people = self.detect_people(image_bgr)
         return [Detection2D(p.keypoints, bbox=p.bbox, source_index=i) for i, p in enumerate(people)]

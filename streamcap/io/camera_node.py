@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-import numpy as np
 import zenoh
 
 from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
@@ -69,8 +68,7 @@ def run_camera_node(spec: str, camera: str, session_id: str, *, connect=(), list
     pace = is_file if realtime is None else realtime
     period = 1.0 / (cap.get(cv2.CAP_PROP_FPS) or 30.0)
     det = WholeBodyDetector(detector or DetectorConfig())
-    det.detect(np.zeros((64, 64, 3), np.uint8))  # the first inference sets the models up: not on the clock
-    det.frames = 0
+    det.warm_up()
     stats = NodeStats()
     try:
         with zenoh.open(zenoh_config(listen=listen, connect=connect)) as session:
