@@ -152,3 +152,15 @@ def test_detector_flags_apply_over_a_pipeline_file():
     config = config_for_run([str(repo / "pipelines" / "video.toml"), "--body-only", "--redetect-every", "5", "--hand-model", "lite"])
     src = config["source"]
     assert (src["hands"], src["face"], src["redetect_every"], src["hand_model"]) == (False, False, 5, "lite")
+
+
+def test_bad_detector_options_name_the_key(clips):
+    from streamcap.engine.config import ConfigError
+
+    folder, _, calibration = clips
+    for option, message in (("source.redetect_every=0", "source.redetect_every: expected an integer >= 1, got 0"),
+                            ("source.hands=1", "source.hands: expected true or false, got 1"),
+                            ("source.hand_model='tiny'", "source.hand_model: expected 'full' or 'lite'")):
+        config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--set", option])
+        with pytest.raises(ConfigError, match=message):
+            build_source(config)
