@@ -66,6 +66,7 @@ def _add_detector_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detect-tiles", type=int, metavar="PX",
                    help="built-in detector: also look for (small) people in PX-wide image tiles")
     p.add_argument("--hand-model", choices=("full", "lite"), help="built-in detector: MediaPipe hand model (default full)")
+    p.add_argument("--detect-threads", type=int, metavar="N", help="built-in detector: interpreter threads per camera (default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -206,7 +207,7 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
 
 
 def _detector_options(args: argparse.Namespace) -> dict:
-    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles / --hand-model."""
+    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles / --hand-model / --detect-threads."""
     out: dict = {}
     if getattr(args, "body_only", False):
         out.update(hands=False, face=False)
@@ -216,6 +217,8 @@ def _detector_options(args: argparse.Namespace) -> dict:
         out["tile_size"] = args.detect_tiles
     if getattr(args, "hand_model", None):
         out["hand_model"] = args.hand_model
+    if getattr(args, "detect_threads", None) is not None:
+        out["threads"] = args.detect_threads
     return out
 
 

@@ -51,7 +51,7 @@ class DetectorConfig:
     face: bool = True
     redetect_every: int = 1
     tile_size: int = 0  # > 0: also detect people in overlapping square tiles this many pixels wide (small people)
-    threads: int = 1
+    threads: int = 1  # TFLite interpreter threads per model (more than 1: faster per camera, more cores)
     hand_scale: float = 3.0
     face_scale: float = 2.0
 
@@ -74,10 +74,11 @@ class TfliteModel:
         return {name: self._it.get_tensor(i)[0] for name, i in self._outputs.items()}
 
 
-def crop(image_rgb: np.ndarray, roi: bp.Roi, size: int, value_range: tuple[float, float]) -> np.ndarray:
-    """The size x size float32 crop of `roi`, scaled to value_range (zeros outside the image)."""
-    patch = cv2.warpAffine(image_rgb, bp.roi_affine(roi, size), (size, size), flags=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+def crop(image_bgr: np.ndarray, roi: bp.Roi, size: int, value_range: tuple[float, float]) -> np.ndarray:
+    """The size x size float32 RGB crop of `roi` in a BGR image, scaled to value_range (zeros
+    outside the image). Channels are swapped on the crop, not on the whole image."""
+    patch = cv2.warpAffine(image_bgr, bp.roi_affine(roi, size), (size, size), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)[..., ::-1]
     lo, hi = value_range
     return patch.astype(np.float32) * ((hi - lo) / 255.0) + lo
 
@@ -128,42 +129,41 @@ class WholeBodyDetector:
             raise ValueError(f"detector input: expected a BGR uint8 (H, W, 3) image, got "
                              f"{getattr(image_bgr, 'shape', None)} {getattr(image_bgr, 'dtype', None)}")
         cfg = self.config
-        rgb = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB)
         self.timings = dict.fromkeys(STAGES, 0.0)
         t0 = time.perf_counter()
         if self.frames % cfg.redetect_every == 0 or not self._followed:
-            rois = self.person_rois(rgb)
+            rois = self.person_rois(image_bgr)
         else:
             rois = self._followed
         t1 = time.perf_counter()
         self.timings["person"] = (t1 - t0) * 1e3
         people: list[Person] = []
         for roi in rois:
-            person = self._body_landmarks(rgb, roi)
+            person = self._body_landmarks(image_bgr, roi)
             if person is not None and not any(_same_person(person, q) for q in people):
                 people.append(person)
         self.timings["body"] = (time.perf_counter() - t1) * 1e3
         for person in people:
             if self._hand is not None:
                 t = time.perf_counter()
-                self._add_hands(rgb, person)
+                self._add_hands(image_bgr, person)
                 self.timings["hands"] += (time.perf_counter() - t) * 1e3
             if self._face is not None:
                 t = time.perf_counter()
-                self._add_face(rgb, person)
+                self._add_face(image_bgr, person)
                 self.timings["face"] += (time.perf_counter() - t) * 1e3
         self._followed = [bp.pose_roi(p.landmarks[33:35]) for p in people]
         self.frames += 1
         return people
 
-    def person_rois(self, rgb: np.ndarray) -> list[bp.Roi]:
+    def person_rois(self, image: np.ndarray) -> list[bp.Roi]:
         """Body-landmark ROIs of the people the person detector finds in the whole image (and in
         tiles of it, when tile_size is set), merged by weighted NMS in pixels."""
         cfg = self.config
-        h, w = rgb.shape[:2]
+        h, w = image.shape[:2]
         boxes, keypoints, scores = [], [], []
         for region in [bp.image_roi(w, h), *bp.tiles(w, h, cfg.tile_size)]:
-            out = self._person(crop(rgb, region, self._person.size, (-1.0, 1.0)))
+            out = self._person(crop(image, region, self._person.size, (-1.0, 1.0)))
             b, k, s = bp.decode_detections(out["Identity"], out["Identity_1"], self._anchors,
                                            self._person.size, cfg.min_person_score)
             boxes.append(bp.roi_to_image(b.reshape(-1, 2, 2), region).reshape(-1, 4))
@@ -173,8 +173,8 @@ class WholeBodyDetector:
                                 cfg.nms_iou, cfg.max_people)
         return [bp.pose_roi(k) for _, k, _ in found]
 
-    def _body_landmarks(self, rgb: np.ndarray, roi: bp.Roi) -> Person | None:
-        out = self._body(crop(rgb, roi, self._body.size, (0.0, 1.0)))
+    def _body_landmarks(self, image: np.ndarray, roi: bp.Roi) -> Person | None:
+        out = self._body(crop(image, roi, self._body.size, (0.0, 1.0)))
         presence = float(out["Identity_1"].reshape(-1)[0])
         if presence < self.config.min_pose_presence:
             return None
@@ -183,7 +183,7 @@ class WholeBodyDetector:
         confidence = bp.sigmoid(raw[:, 3]) * presence
         if confidence[:33].mean() < self.config.min_body_confidence:
             return None
-        h, w = rgb.shape[:2]
+        h, w = image.shape[:2]
         kp = np.zeros((wb.NUM_KEYPOINTS, 3))
         kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, (w, h))
         seen = kp[wb.BODY][kp[wb.BODY][:, 2] > 0, :2]
@@ -192,26 +192,26 @@ class WholeBodyDetector:
         box = np.concatenate([seen.min(0), seen.max(0)])
         return Person(kp, box, presence, points)
 
-    def _add_hands(self, rgb: np.ndarray, person: Person) -> None:
-        h, w = rgb.shape[:2]
+    def _add_hands(self, image: np.ndarray, person: Person) -> None:
+        h, w = image.shape[:2]
         for side, part in (("left", wb.LEFT_HAND), ("right", wb.RIGHT_HAND)):
             wrist, pinky, index = (person.landmarks[i] for i in bp.BLAZEPOSE_HAND_POINTS[side])
             roi = bp.hand_roi_from_pose(wrist, pinky, index, self.config.hand_scale)
             if roi.width < 8:
                 continue
-            out = self._hand(crop(rgb, roi, self._hand.size, (0.0, 1.0)))
+            out = self._hand(crop(image, roi, self._hand.size, (0.0, 1.0)))
             presence = float(out["Identity_1"].reshape(-1)[0])
             if presence < self.config.min_hand_presence:
                 continue
             pts = bp.roi_to_image(out["Identity"].reshape(21, 3)[:, :2] / self._hand.size, roi)
             person.keypoints[part] = _inside(pts, presence, w, h)
 
-    def _add_face(self, rgb: np.ndarray, person: Person) -> None:
-        h, w = rgb.shape[:2]
+    def _add_face(self, image: np.ndarray, person: Person) -> None:
+        h, w = image.shape[:2]
         roi = bp.face_roi_from_pose(person.landmarks, self.config.face_scale)
         if roi.width < 8:
             return
-        out = self._face(crop(rgb, roi, self._face.size, (0.0, 1.0)))
+        out = self._face(crop(image, roi, self._face.size, (0.0, 1.0)))
         presence = float(bp.sigmoid(out["conv2d_31"].reshape(-1)[0]))
         if presence < self.config.min_face_presence:
             return

@@ -8,7 +8,7 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                  keeps its calibration order; an unknown name is an error listing the cameras)
                openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
                video: path (folder or glob of videos), calibration, fps (0 = the videos'),
-                 hands, face (true: whole body), redetect_every, tile_size, max_people, hand_model (detector)
+                 hands, face (true: whole body), redetect_every, tile_size, max_people, hand_model, threads (detector)
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
                studio: scene, views, people, frames, seed, detector (realistic | clean)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s

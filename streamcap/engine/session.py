@@ -139,7 +139,7 @@ def detector_config(src: dict):
         if src["hand_model"] not in ("full", "lite"):
             raise ConfigError(f"source.hand_model: expected 'full' or 'lite', got {src['hand_model']!r}")
         options["hand_model"] = src["hand_model"]
-    for key, least in (("redetect_every", 1), ("max_people", 1), ("tile_size", 0)):
+    for key, least in (("redetect_every", 1), ("max_people", 1), ("tile_size", 0), ("threads", 1)):
         if key in src:
             value = src[key]
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
