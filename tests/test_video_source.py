@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import cv2
@@ -164,3 +165,25 @@ def test_bad_detector_options_name_the_key(clips):
         config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--set", option])
         with pytest.raises(ConfigError, match=message):
             build_source(config)
+
+
+def test_closing_a_source_read_part_way_stops_its_workers(clips):
+    import asyncio
+    import threading
+
+    from streamcap.detect.detector import DetectorConfig
+
+    folder, _, calibration = clips
+    source = video_source(folder, calibration, cameras=["cam_01", "cam_03"], detector=DetectorConfig(hands=False, face=False))
+
+    async def first_frame():
+        async for item in source:
+            await source.aclose()
+            return item.frame
+
+    frame = asyncio.run(first_frame())
+    assert frame.index == 0 and frame.views["cam_01"]
+    deadline = time.monotonic() + 20
+    while any(t.name.startswith("streamcap-video-") for t in threading.enumerate()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(t.name.startswith("streamcap-video-") for t in threading.enumerate())

@@ -87,6 +87,7 @@ class FrameSource:
         pace: float | None = None,
         step: Callable[[], Awaitable[bool]] | None = None,
         videos: "VideoFrames | None" = None,
+        on_close: Callable[[], None] | None = None,
     ) -> None:
         if pace is not None and pace <= 0:
             raise SourceError(f"{description}: speed must be > 0, got {pace}")
@@ -97,6 +98,7 @@ class FrameSource:
         self.pace = pace
         self.step = step
         self.videos = videos
+        self._on_close = on_close
         self._reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="streamcap-source")
 
     def __aiter__(self):
@@ -130,6 +132,8 @@ class FrameSource:
         self._reader.shutdown(wait=False, cancel_futures=True)
         if self.videos is not None:
             self.videos.close()
+        if self._on_close is not None:
+            self._on_close()
 
 
 class VideoFrames:
@@ -205,7 +209,7 @@ def video_source(spec: str | Path, calibration: str | Path, fps: float = 0.0, ca
         frames = VideoDetections(match_videos(find_videos(spec), rig.names), detector, fps=fps)
     except VideoError as e:
         raise SourceError(f"video:{spec}: {e}") from None
-    return FrameSource(rig, frames, f"video:{spec}" + _cameras_note(cameras, rig), total=len(frames))
+    return FrameSource(rig, frames, f"video:{spec}" + _cameras_note(cameras, rig), total=len(frames), on_close=frames.close)
 
 
 def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str] | None = None) -> FrameSource:

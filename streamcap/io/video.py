@@ -158,9 +158,14 @@ class VideoDetections:
         self._detectors = {cam: WholeBodyDetector(self._config) for cam in self.videos}
         self.stats = VideoStats()
         self.ended: dict[str, int] = {}
+        self._stop = threading.Event()
 
     def __len__(self) -> int:
         return self.total
+
+    def close(self) -> None:
+        """Stop the decoding workers of a pass that was not read to its end."""
+        self._stop.set()
 
     def _worker(self, cam: str, out: queue.Queue, stop: threading.Event) -> None:
         detector = self._detectors[cam]
@@ -186,7 +191,7 @@ class VideoDetections:
 
     def __iter__(self) -> Iterator[MultiViewFrame]:
         self.stats = VideoStats(missing=dict.fromkeys(self.videos, 0), rejected=dict.fromkeys(self.videos, 0))
-        stop = threading.Event()
+        stop = self._stop = threading.Event()
         queues = {cam: queue.Queue(_QUEUE_FRAMES) for cam in self.videos}
         threads = [threading.Thread(target=self._worker, args=(cam, queues[cam], stop), daemon=True,
                                     name=f"streamcap-video-{cam}") for cam in self.videos]
