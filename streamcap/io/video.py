@@ -126,6 +126,16 @@ def _put(q: queue.Queue, item, stop: threading.Event) -> bool:
     return False
 
 
+def _get(q: queue.Queue, stop: threading.Event):
+    """The next item, or _END once the pass is stopped (close() while waiting)."""
+    while not stop.is_set():
+        try:
+            return q.get(timeout=0.2)
+        except queue.Empty:
+            continue
+    return _END
+
+
 class VideoDetections:
     """Iterable of MultiViewFrame over one video per camera (see the module docstring).
 
@@ -211,7 +221,7 @@ class VideoDetections:
                                         f"{-self.frame_shifts[cam]} frames later (time offset)")
                         self.stats.missing[cam] += 1
                         continue
-                    item = _END if cam in ended else q.get()
+                    item = _END if cam in ended else _get(q, stop)
                     if item is _END:
                         ended.setdefault(cam, index)
                         views[cam] = []
@@ -223,7 +233,7 @@ class VideoDetections:
                         log.warning("rejected view: %s", reason)
                     if image is not None:
                         images[cam] = image
-                if len(ended) == len(self.videos):
+                if len(ended) == len(self.videos) or stop.is_set():
                     break
                 for cam, at in ended.items():
                     rejected.append(f"{cam}: video missing frame {index}: {self.videos[cam]} ended after {at} frames")
