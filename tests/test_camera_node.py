@@ -41,6 +41,8 @@ def test_camera_node_publishes_detections_on_the_input_key(pose2sim_dir, tmp_pat
 def test_camera_node_input_that_does_not_open_names_the_camera(tmp_path, capsys):
     with pytest.raises(CameraInputError, match="camera 'cam_02': input file .*missing.mp4 not found"):
         run_camera_node(str(tmp_path / "missing.mp4"), "cam_02", "s1")
+    with pytest.raises(CameraInputError, match=r"camera 'cam_04': cannot open input '97' \(device not available\)"):
+        run_camera_node("97", "cam_04", "s1")  # no such capture device
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"not a video")
     assert main(["camera", "--input", str(bad), "--name", "cam_03", "--session", "s1"]) == 1
