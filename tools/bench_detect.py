@@ -220,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=25, help="frames per camera for the accuracy part (of 100)")
     p.add_argument("--repeats", type=int, default=10, help="timed runs per speed row")
     p.add_argument("--ours", metavar="DIR", help="our detections as OpenPose folders (streamcap detect ... --out DIR)")
+    p.add_argument("--redetect-every", type=int, default=1,
+                   help="accuracy part: find people every N frames and follow them in between (use with --frames 100)")
     p.add_argument("--skip-speed", action="store_true")
     p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--json", metavar="PATH")
@@ -227,14 +229,15 @@ def main(argv: list[str] | None = None) -> int:
     if not DEMO.is_dir():
         print(f"Pose2Sim demo not found at {DEMO}", file=sys.stderr)
         return 1
-    result = {} if args.skip_accuracy else {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False))}
+    result = {} if args.skip_accuracy else {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False,
+                                                                                          redetect_every=args.redetect_every))}
     if args.ours:
         with tempfile.TemporaryDirectory() as tmp:
             result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
     if not args.skip_speed:
         result["speed"] = speed(args.repeats)
     if "accuracy" in result:
-        print_accuracy(result["accuracy"], args.frames)
+        print_accuracy(result["accuracy"], args.frames, args.redetect_every)
     if "engine" in result:
         print_engine(result["engine"])
     if "speed" in result:
@@ -244,8 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def print_accuracy(acc: dict, frames: int) -> None:
-    print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {frames} frames x 4 cameras: "
+def print_accuracy(acc: dict, frames: int, redetect_every: int) -> None:
+    print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {frames} frames x 4 cameras, people found every "
+          f"{redetect_every} frame(s): "
           f"{acc['found']} of {acc['reference_people']} OpenPose people found; median box {acc['median_box_px']:.0f} px")
     print(f"{'joint':16s} {'median px':>9s} {'PCK@5%':>7s} {'PCK@10%':>8s} {'n':>4s}")
     for name, j in acc["joints"].items():
