@@ -1,0 +1,287 @@
+"""The built-in detector on real video: accuracy against OpenPose and speed per stage.
+
+Accuracy (item 5 of issue 11): on the Pose2Sim demo (../shared/data/pose2sim-demo, 4 views,
+real person + bystander, OpenPose BODY_25B JSON beside the videos), per BODY_25 joint the median
+pixel distance between our keypoints and OpenPose's and PCK at 5 % and 10 % of OpenPose's person
+box (longer side). People are paired by box IoU; OpenPose people we do not find count as misses.
+
+Engine (item 5, 3D): the engine (no fit: triangulated BODY_25) on our detections and on
+OpenPose's, through the same `openpose:` source: per camera the median reprojection error of the
+main person's 3D keypoints against that camera's own 2D input, and per limb bone the median
+length and its frame-to-frame spread (std, mm). Needs our detections as OpenPose folders
+(`streamcap detect <videos> --out DIR`, or --ours DIR); without --ours this part is skipped.
+
+Speed (item 6): milliseconds per image by stage (person detection, body, hands, face) on one core
+(one TFLite thread), body-only and whole-body, for images holding 1, 2 and 4 people (copies of the
+demo subject in a 1280 x 720 image), and frames/s per camera (one core each).
+
+    python tools/bench_detect.py [--frames N] [--ours DIR] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import tempfile
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from streamcap.detect.detector import DetectorConfig, WholeBodyDetector  # noqa: E402
+from streamcap.detect.evaluate import body_distances, pair_people, pck  # noqa: E402
+from streamcap.io.openpose import parse_openpose_json  # noqa: E402
+from streamcap.keypoints.wholebody135 import BODY_25_NAMES  # noqa: E402
+
+DEMO = Path(os.environ.get("STREAMCAP_SHARED_DATA", REPO.parent / "shared" / "data")) / "pose2sim-demo" / "single_person_balancing"
+CAMERAS = ("cam01", "cam02", "cam03", "cam04")
+CALIBRATION = DEMO.parent / "calibration" / "Calib_qualisys.toml"
+
+
+def read_frames(video: Path, step: int, count: int) -> list[tuple[int, np.ndarray]]:
+    cap = cv2.VideoCapture(str(video))
+    out, index = [], 0
+    while len(out) < count:
+        ok, image = cap.read()
+        if not ok:
+            break
+        if index % step == 0:
+            out.append((index, image))
+        index += 1
+    cap.release()
+    return out
+
+
+def accuracy(frames_per_camera: int, config: DetectorConfig) -> dict:
+    distances, sizes = [], []
+    reference_people = found = 0
+    for cam in CAMERAS:
+        detector = WholeBodyDetector(config)
+        for index, image in read_frames(DEMO / "videos" / f"{cam}.mp4", max(1, 100 // frames_per_camera), frames_per_camera):
+            ours = detector.detect(image)
+            reference = parse_openpose_json(DEMO / "pose" / f"{cam}_json" / f"{cam}.{index:04d}.json", "body25b")
+            reference_people += len(reference)
+            for i, j in pair_people(ours, reference):
+                d, size = body_distances(ours[i].keypoints, reference[j].keypoints)
+                distances.append(d)
+                sizes.append(size)
+                found += 1
+    d, s = np.array(distances), np.array(sizes)
+    joints = {}
+    for k, name in enumerate(BODY_25_NAMES):
+        col = d[:, k][~np.isnan(d[:, k])]
+        if len(col):
+            joints[name] = {"median_px": float(np.median(col)), "pck05": float(pck(d[:, k:k + 1], s, 0.05)[0]),
+                            "pck10": float(pck(d[:, k:k + 1], s, 0.10)[0]), "samples": int(len(col))}
+    every = d[~np.isnan(d)]
+    return {"reference_people": reference_people, "found": found, "joints": joints,
+            "all": {"median_px": float(np.median(every)),
+                    "pck05": float(np.nanmean(np.where(np.isnan(d), np.nan, d <= 0.05 * s[:, None]))),
+                    "pck10": float(np.nanmean(np.where(np.isnan(d), np.nan, d <= 0.10 * s[:, None])))},
+            "median_box_px": float(np.median(s))}
+
+
+BONES = {"right upper arm": ("right_shoulder", "right_elbow"), "right forearm": ("right_elbow", "right_wrist"),
+         "left upper arm": ("left_shoulder", "left_elbow"), "left forearm": ("left_elbow", "left_wrist"),
+         "right thigh": ("right_hip", "right_knee"), "right shank": ("right_knee", "right_ankle"),
+         "left thigh": ("left_hip", "left_knee"), "left shank": ("left_knee", "left_ankle"),
+         "shoulders": ("right_shoulder", "left_shoulder"), "hips": ("right_hip", "left_hip")}
+
+
+def engine_run(folder: Path, layout: str, out: Path) -> dict[int, np.ndarray]:
+    """The engine (triangulated, no fit) on an OpenPose folder tree -> {frame: (135, 4) main person}."""
+    from streamcap.cli import config_for_run
+    from streamcap.engine.session import run_session_async
+
+    config = config_for_run(["--source", f"openpose:{folder}", "--calibration", str(CALIBRATION), "--layout", layout,
+                             "--no-fit", "--jsonl", str(out), "--quiet", "--set", "source.fps=60"])
+    asyncio.run(run_session_async(config, handle_signals=False))
+    frames: dict[int, dict[int, np.ndarray]] = {}
+    for line in out.read_text().splitlines():
+        row = json.loads(line)
+        frames[row["frame"]] = {p["id"]: np.array([k if k is not None else [np.nan] * 3 + [0.0] for k in p["keypoints3d"]])
+                                for p in row["people"]}  # null: a missing keypoint
+    counts: dict[int, int] = {}
+    for people in frames.values():
+        for t in people:
+            counts[t] = counts.get(t, 0) + 1
+    main = max(counts, key=counts.get)
+    return {f: people[main] for f, people in frames.items() if main in people}
+
+
+def engine_comparison(ours: Path, tmp: Path) -> dict:
+    from streamcap.cameras.calibration import load_calibration
+    from streamcap.io.openpose import read_openpose_folder
+
+    rig = load_calibration(CALIBRATION)
+    idx = {n: i for i, n in enumerate(BODY_25_NAMES)}
+    result = {}
+    for name, folder, layout in (("ours", ours, "body25"), ("openpose", DEMO / "pose", "body25b")):
+        track = engine_run(folder, layout, tmp / f"{name}.jsonl")
+        seq = read_openpose_folder(folder, rig, layout=layout, fps=60)
+        reprojection = {cam: [] for cam in rig.names}
+        for frame in seq:
+            X = track.get(frame.index)
+            if X is None:
+                continue
+            body = X[:25]
+            ok = np.isfinite(body[:, :3]).all(1) & (body[:, 3] > 0)
+            for cam in rig.names:
+                dets = frame.views.get(cam) or []
+                if not dets or not ok.any():
+                    continue
+                uv = rig[cam].project(body[ok, :3])
+                errors = []
+                for d in dets:
+                    kp = d.keypoints[:25][ok]
+                    seen = kp[:, 2] > 0
+                    if seen.sum() >= 5:
+                        errors.append(float(np.median(np.linalg.norm(uv[seen] - kp[seen, :2], axis=1))))
+                if errors:
+                    reprojection[cam].append(min(errors))  # the input detection of this person
+        bones = {}
+        for bone, (a, b) in BONES.items():
+            lengths = [float(np.linalg.norm(X[idx[a], :3] - X[idx[b], :3])) * 1000 for X in track.values()
+                       if X[idx[a], 3] > 0 and X[idx[b], 3] > 0]
+            if lengths:
+                bones[bone] = {"median_mm": float(np.median(lengths)), "std_mm": float(np.std(lengths)), "frames": len(lengths)}
+        result[name] = {"frames_with_main_person": len(track),
+                        "reprojection_px": {c: float(np.median(v)) for c, v in reprojection.items() if v},
+                        "bones": bones}
+    return result
+
+
+def people_image(image: np.ndarray, people: int) -> np.ndarray:
+    """A 1280 x 720 image of `people` copies of the demo subject (cam01 frame 50, head to feet),
+    side by side (1, 2) or in a 2 x 2 grid (4), each scaled to fit its cell with its aspect kept."""
+    person = image[300:1300, 100:820]
+    rows = 2 if people > 2 else 1
+    cols = -(-people // rows)
+    cell_w, cell_h = 1280 // cols, 720 // rows
+    scale = min(cell_w / person.shape[1], cell_h / person.shape[0])
+    tile = cv2.resize(person, (int(person.shape[1] * scale), int(person.shape[0] * scale)))
+    canvas = np.full((720, 1280, 3), 200, np.uint8)
+    for k in range(people):
+        r, c = divmod(k, cols)
+        y = r * cell_h + (cell_h - tile.shape[0]) // 2
+        x = c * cell_w + (cell_w - tile.shape[1]) // 2
+        canvas[y:y + tile.shape[0], x:x + tile.shape[1]] = tile
+    return canvas
+
+
+VARIANTS = {  # name: detector options
+    "body": dict(hands=False, face=False),
+    "body, follow": dict(hands=False, face=False, redetect_every=1_000_000),
+    "whole": dict(),
+    "whole, follow": dict(redetect_every=1_000_000),
+    "whole lite": dict(hand_model="lite", redetect_every=1_000_000),
+}
+
+
+def speed(repeats: int) -> list[dict]:
+    cv2.setNumThreads(1)  # one core: OpenCV's own worker threads would escape the CPU-time count
+    frame = read_frames(DEMO / "videos" / "cam01.mp4", 1, 51)[-1][1]
+    rows = []
+    for people in (1, 2, 4):
+        image = people_image(frame, people)
+        # 4 people of 360 px in a 720 px image are too small for the whole-image detector (it finds
+        # none): the 4-person rows also search 640 px tiles (6 more detector runs)
+        tiles = 640 if people == 4 else 0
+        for variant, options in VARIANTS.items():
+            detector = WholeBodyDetector(DetectorConfig(**options, tile_size=tiles))
+            detector.detect(image)
+            stages = {k: [] for k in detector.timings}
+            totals, cpu, found = [], [], 0
+            for _ in range(repeats):
+                t, c = time.perf_counter(), time.thread_time()
+                found = len(detector.detect(image))
+                totals.append((time.perf_counter() - t) * 1e3)
+                cpu.append((time.thread_time() - c) * 1e3)
+                for k, v in detector.timings.items():
+                    stages[k].append(v)
+            rows.append({"people": people, "found": found, "variant": variant, "tile_size": tiles,
+                         **{f"{k}_ms": float(np.median(v)) for k, v in stages.items()},
+                         "total_ms": float(np.median(totals)), "fps": 1000.0 / float(np.median(totals)),
+                         "cpu_ms": float(np.median(cpu)), "fps_per_core": 1000.0 / float(np.median(cpu))})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=25, help="frames per camera for the accuracy part (of 100)")
+    p.add_argument("--repeats", type=int, default=10, help="timed runs per speed row")
+    p.add_argument("--ours", metavar="DIR", help="our detections as OpenPose folders (streamcap detect ... --out DIR)")
+    p.add_argument("--redetect-every", type=int, default=1,
+                   help="accuracy part: find people every N frames and follow them in between (use with --frames 100)")
+    p.add_argument("--skip-speed", action="store_true")
+    p.add_argument("--skip-accuracy", action="store_true")
+    p.add_argument("--json", metavar="PATH")
+    args = p.parse_args(argv)
+    if not DEMO.is_dir():
+        print(f"Pose2Sim demo not found at {DEMO}", file=sys.stderr)
+        return 1
+    result = {} if args.skip_accuracy else {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False,
+                                                                                          redetect_every=args.redetect_every))}
+    if args.ours:
+        with tempfile.TemporaryDirectory() as tmp:
+            result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
+    if not args.skip_speed:
+        result["speed"] = speed(args.repeats)
+    if "accuracy" in result:
+        print_accuracy(result["accuracy"], args.frames, args.redetect_every)
+    if "engine" in result:
+        print_engine(result["engine"])
+    if "speed" in result:
+        print_speed(result["speed"])
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def print_accuracy(acc: dict, frames: int, redetect_every: int) -> None:
+    print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {frames} frames x 4 cameras, people found every "
+          f"{redetect_every} frame(s): "
+          f"{acc['found']} of {acc['reference_people']} OpenPose people found; median box {acc['median_box_px']:.0f} px")
+    print(f"{'joint':16s} {'median px':>9s} {'PCK@5%':>7s} {'PCK@10%':>8s} {'n':>4s}")
+    for name, j in acc["joints"].items():
+        print(f"{name:16s} {j['median_px']:9.1f} {j['pck05']:7.2f} {j['pck10']:8.2f} {j['samples']:4d}")
+    a = acc["all"]
+    print(f"{'all':16s} {a['median_px']:9.1f} {a['pck05']:7.2f} {a['pck10']:8.2f}")
+
+
+def print_engine(e: dict) -> None:
+    print("\nengine (triangulated BODY_25, main person) on our detections vs OpenPose's")
+    print("reprojection px (median) per camera: " + "; ".join(
+        f"{n}: " + ", ".join(f"{c} {v:.1f}" for c, v in e[n]["reprojection_px"].items()) for n in e))
+    print(f"{'bone':16s} {'ours median/std mm':>19s} {'OpenPose median/std mm':>23s}")
+
+    def fmt(b):
+        return f"{b['median_mm']:.0f} / {b['std_mm']:.1f}" if b else "-"
+
+    for bone in BONES:
+        print(f"{bone:16s} {fmt(e['ours']['bones'].get(bone)):>19s} {fmt(e['openpose']['bones'].get(bone)):>23s}")
+
+
+def print_speed(rows: list[dict]) -> None:
+    print("\nspeed, one TFLite thread, 1280x720 images, median ms per image: wall clock by stage, and the")
+    print("thread's CPU time (what one free core would take; the wall clock includes waiting for a busy machine);")
+    print("'follow': people followed from their landmarks, no person detection (redetect_every large); "
+          "'lite': the lite hand model, following")
+    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>16s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
+          f"{'cpu':>7s} {'fps/core':>8s}")
+    for r in rows:
+        print(f"{r['people']:6d} {r['found']:5d} {r['tile_size']:5d} {r['variant']:>16s} {r['person_ms']:7.1f} {r['body_ms']:6.1f} "
+              f"{r['hands_ms']:6.1f} {r['face_ms']:6.1f} {r['total_ms']:7.1f} {r['cpu_ms']:7.1f} {r['fps_per_core']:8.1f}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
