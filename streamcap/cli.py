@@ -30,20 +30,27 @@ from collections import Counter
 from pathlib import Path
 
 from streamcap import __version__
+from streamcap.console import exit_code_for_signal, run_guarded
 
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> None:
+def _add_debug_option(p: argparse.ArgumentParser) -> None:
+    # SUPPRESS: a sub-command's default must not undo `streamcap --debug <command>`
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks and debug logs")
+
+
+def _add_engine_options(p: argparse.ArgumentParser, zenoh_help: str = "publish body streams on Zenoh") -> None:
     p.add_argument("--body-model", help="default | <SMPLX_*.npz/.pkl path>")
     p.add_argument("--no-fit", action="store_true", help="publish triangulated keypoints, no body-model fit")
     p.add_argument("--solver", choices=("streaming", "paper"), help="fitting solver (default streaming)")
     p.add_argument("--mcap", metavar="OUT", help="write the MCAP recording here")
     p.add_argument("--jsonl", metavar="OUT", help="write 3D keypoints as JSON Lines here")
     p.add_argument("--npz", metavar="DIR", help="write one .npz of model parameters per track into DIR")
-    if zenoh_flag:
-        p.add_argument("--zenoh", action="store_true", help="publish body streams on Zenoh")
+    zenoh = p.add_mutually_exclusive_group()
+    zenoh.add_argument("--zenoh", action="store_true", help=zenoh_help)
+    zenoh.add_argument("--no-zenoh", action="store_true", help="do not publish on Zenoh (overrides a pipeline's sinks.zenoh)")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
                    help="listen there (peer mode, no multicast), e.g. tcp/127.0.0.1:7447; implies --zenoh")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
@@ -54,6 +61,7 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
                    help="snapshot data (frames unrelated in time): the tracker and the fitter keep no state across frames")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a pipeline option")
     p.add_argument("--quiet", action="store_true", help="no progress bar or status line")
+    _add_debug_option(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -76,11 +84,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the built-in synthetic scene end to end (no files needed)")
     demo.add_argument("--scene", default="hug")
-    demo.add_argument("--frames", type=int, default=90)
+    demo.add_argument("--frames", type=int, default=120, help="frames of the scene (default 120, as pipelines/demo.toml)")
     demo.add_argument("--views", type=int, default=8)
     demo.add_argument("--people", type=int, default=2)
-    demo.add_argument("--no-zenoh", action="store_true", help="do not publish on Zenoh")
-    _add_engine_options(demo, zenoh_flag=False)
+    demo.add_argument("--cameras", metavar="A,B,C", help="use only these of the scene's cameras (cam00, cam01, ...)")
+    demo.add_argument("--fast", action="store_true",
+                      help="as fast as the engine goes (default when publishing on Zenoh: paced at the scene's 30 frames/s)")
+    _add_engine_options(demo, zenoh_help="publish body streams on Zenoh (the default; tcp/127.0.0.1:7447)")
 
     replay = sub.add_parser("replay", help="replay a recording's inputs through the engine")
     replay.add_argument("recording")
@@ -94,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     inspect = sub.add_parser("inspect", help="summarise a recording: sessions, people, frames, drops, latency")
     inspect.add_argument("recording")
     inspect.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_debug_option(inspect)
 
     cams = sub.add_parser("cameras", help="publish a recording's inputs as live per-camera Zenoh messages")
     cams.add_argument("recording")
@@ -102,12 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     cams.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
     cams.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     cams.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the engine to subscribe")
+    _add_debug_option(cams)
     return parser
 
 
 def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
     """Command-line flags on top of a configuration (flags win over the TOML)."""
-    from streamcap.engine.config import apply_set, merge
+    from streamcap.engine.config import ConfigError, apply_set, merge
 
     over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}, "source": {}}
     if getattr(args, "body_model", None):
@@ -120,7 +132,11 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
         if getattr(args, name, None):
             over["sinks"][name] = {"path": getattr(args, name)}
     listen, connect = getattr(args, "zenoh_listen", []), getattr(args, "zenoh_connect", [])
-    if getattr(args, "zenoh", False) or listen or connect:
+    if getattr(args, "no_zenoh", False):
+        if listen or connect:
+            raise ConfigError("--no-zenoh contradicts --zenoh-listen/--zenoh-connect: give one or the other")
+        over["sinks"]["zenoh"] = {"enabled": False}
+    elif getattr(args, "zenoh", False) or listen or connect:
         z = over["sinks"]["zenoh"] = {"enabled": True}
         if listen:
             z["listen"] = listen
@@ -171,7 +187,7 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
     return src
 
 
-def _run_with_progress(config: dict, quiet: bool, step=None):
+def _run_with_progress(config: dict, quiet: bool, step=None, on_frame=None):
     from streamcap.engine.session import print_status, run_session_async
 
     live = config["source"]["kind"] == "zenoh"
@@ -205,6 +221,8 @@ def _run_with_progress(config: dict, quiet: bool, step=None):
 
             callbacks.update(on_start=on_start, on_frame=on_frame)
             bar = state
+    if on_frame is not None:
+        callbacks["on_frame"] = on_frame
     try:
         outcome = asyncio.run(run_session_async(config, step=step, **callbacks))
     finally:
@@ -227,7 +245,7 @@ def _report(outcome) -> None:
     if dropped or m["rejected"]:
         print(f"  dropped: {dropped or 'none'}  rejected: {m['rejected'] or 'none'}")
     if outcome.mcap_path:
-        print(f"  MCAP recording: {outcome.mcap_path}  (streamcap inspect {outcome.mcap_path}; opens in Foxglove)")
+        print(f"  MCAP recording: {outcome.mcap_path}  ({command_name()} inspect {outcome.mcap_path}; opens in Foxglove)")
     if outcome.jsonl_path:
         print(f"  JSON Lines: {outcome.jsonl_path}")
     if outcome.npz_path:
@@ -239,6 +257,21 @@ def _report(outcome) -> None:
               f"history {k.history}  liveliness {k.alive()}")
     if outcome.stopped_by_signal:
         print("  stopped by signal; recordings closed")
+
+
+def command_name() -> str:
+    """How to run streamcap again from this shell: the entry point as invoked (e.g.
+    .venv/bin/streamcap, which works without activating the venv) or `<python> -m streamcap.cli`."""
+    argv0 = Path(sys.argv[0])
+    if argv0.name == "streamcap":
+        return os.path.relpath(argv0) if argv0.is_absolute() and argv0.is_relative_to(Path.cwd()) else str(argv0)
+    python = Path(sys.executable)
+    return f"{os.path.relpath(python) if python.is_relative_to(Path.cwd()) else python} -m streamcap.cli"
+
+
+def exit_code(outcome) -> int:
+    """0, or the shell's code for the signal that stopped the session (SIGINT 130, SIGTERM 143)."""
+    return exit_code_for_signal(outcome.stop_signal) if outcome.stopped_by_signal else 0
 
 
 def run_config(args: argparse.Namespace) -> dict:
@@ -264,9 +297,10 @@ def config_for_run(argv: list[str]) -> dict:
 
 def cmd_run(args) -> int:
     config = run_config(args)
-    step = _stdin_step() if config["source"].get("step") else None
-    _report(_run_with_progress(config, args.quiet, step))
-    return 0
+    step, on_frame = _stdin_step(config["source"]["path"]) if config["source"].get("step") else (None, None)
+    outcome = _run_with_progress(config, args.quiet, step, on_frame)
+    _report(outcome)
+    return exit_code(outcome)
 
 
 def cmd_demo(args) -> int:
@@ -274,7 +308,8 @@ def cmd_demo(args) -> int:
 
     base = merge(DEFAULTS, {
         "session": {"id": "demo"},
-        "source": {"kind": "studio", "scene": args.scene, "frames": args.frames, "views": args.views, "people": args.people},
+        "source": {"kind": "studio", "scene": args.scene, "frames": args.frames, "views": args.views, "people": args.people,
+                   "speed": 0.0 if args.fast or args.no_zenoh else 1.0},
         "sinks": {"mcap": {"path": DEMO_MCAP}},
     })
     if not args.no_zenoh:
@@ -293,19 +328,40 @@ def cmd_demo(args) -> int:
         outcome = _run_with_progress(config, args.quiet)
     _report(outcome)
     if outcome.zenoh_keys is not None:
-        print(f"  (the session has ended; `streamcap replay {outcome.mcap_path} --speed 1 --zenoh-listen {DEMO_ENDPOINT}` "
-              f"publishes it again for a client)")
-    return 0
+        print(f"  (the session has ended; `{command_name()} replay {outcome.mcap_path} --speed 1 --zenoh-listen {DEMO_ENDPOINT}` "
+              f"publishes it again, as session {outcome.session_id}, for a client)")
+    return exit_code(outcome)
 
 
-def _stdin_step():
+def _stdin_step(recording: str):
+    """--step: (step, on_frame). Each Enter lets one frame through; the next prompt waits for that
+    frame's line: index, t (seconds since the recording's first input frame), people, fit statuses."""
+    from streamcap.io import recording as R
+
+    with R.RecordingReader(recording) as reader:
+        first = next(iter(reader.messages(R.TOPIC_INPUT_FRAMES)), None)
+    origin_ns = first.message.timestamp_ns if first is not None else 0
+    steps = {"asked": 0, "shown": 0}
+
     async def step() -> bool:
+        deadline = time.monotonic() + 60.0  # a frame the engine never finishes must not hang the prompt
+        while steps["shown"] < steps["asked"] and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
         sys.stderr.write("[Enter: next frame, q: quit] ")
         sys.stderr.flush()
         line = await asyncio.to_thread(sys.stdin.readline)
+        steps["asked"] += 1
         return bool(line) and line.strip().lower() != "q"
 
-    return step
+    def on_frame(result, metrics) -> None:
+        statuses = Counter(getattr(p.status, "value", p.status) for p in result.people)
+        fit = ", ".join(f"{n} {s}" for s, n in sorted(statuses.items())) or "nobody"
+        sys.stderr.write(f"frame {result.frame.index}  t {(result.frame.timestamp_ns - origin_ns) / 1e9:.3f} s  "
+                         f"people {len(result.people)}  fit: {fit}\n")
+        sys.stderr.flush()
+        steps["shown"] += 1
+
+    return step, on_frame
 
 
 def cmd_replay(args) -> int:
@@ -313,9 +369,13 @@ def cmd_replay(args) -> int:
 
     src = {"kind": "mcap", "path": args.recording, "speed": args.speed or 0.0, "step": bool(args.step), "start_s": args.start_s}
     config = _config_from_args(args, merge(DEFAULTS, {"source": src}))
-    step = _stdin_step() if args.step else None
-    _report(_run_with_progress(config, args.quiet or args.step, step))
-    return 0
+    step, on_frame = _stdin_step(args.recording) if args.step else (None, None)
+    outcome = _run_with_progress(config, args.quiet or args.step, step, on_frame)
+    if outcome.metrics.frames_out == 0 and not outcome.stopped_by_signal:
+        why = "stdin ended before the first Enter" if args.step else "its input frames yielded nothing"
+        raise RuntimeError(f"nothing replayed from {args.recording} ({why})")
+    _report(outcome)
+    return exit_code(outcome)
 
 
 def inspect_recording(path: str | Path) -> dict:
@@ -416,18 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    try:
-        return COMMANDS[args.command](args)
-    except KeyboardInterrupt:
-        print("streamcap: interrupted", file=sys.stderr)
-        return 130
-    except Exception as e:
-        if args.debug:
-            raise
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        print(f"streamcap {args.command}: error: {reason}", file=sys.stderr)
-        return 1
-
+    return run_guarded(f"streamcap {args.command}", lambda: COMMANDS[args.command](args), debug=args.debug)
 
 if __name__ == "__main__":
     sys.exit(main())

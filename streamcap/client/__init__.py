@@ -12,11 +12,21 @@ Live streams: the subscriber is declared first, then the engine's history querya
 what was published since `since` (frame index), and the two are merged without duplicates, so a
 client that restarts with `since=<last frame it had> + 1` loses nothing still in the engine's
 history window. The skeleton definition and session info come from queryables (late joiners
-get them). Iteration ends after `idle_timeout_s` without a message (None: never).
+get them).
+
+Waiting and ending (live): the client asks for the session for up to `wait_s` seconds (default
+10), so it may start before the engine; one that had to wait also fetches the history from frame
+0, so it gets the whole take. No engine answering within `wait_s` raises `StreamError`. Iteration
+ends when the engine ends the session (a DELETE on streamcap/<s>/session) or after
+`idle_timeout_s` without a message (None: never); when the engine's liveliness token
+(streamcap/<s>/engine) goes away without that end, e.g. the engine was killed, iteration raises
+`EngineLost`. A truncated recording reads up to its last complete chunk: `stream.truncated` and
+`stream.recovery_note` say so (and a warning is logged).
 """
 
 from __future__ import annotations
 
+import logging
 import queue
 import time
 from collections import Counter
@@ -31,7 +41,21 @@ from google.protobuf.message import DecodeError
 from streamcap.io.convert import body_frame_arrays, skeleton_arrays
 from streamcap.io.schema import pb
 
-__all__ = ["BodySample", "BodyStream", "open_recording", "open_stream", "subscribe"]
+__all__ = ["BodySample", "BodyStream", "EngineLost", "StreamError", "open_recording", "open_stream", "subscribe"]
+
+log = logging.getLogger(__name__)
+
+# after the engine's liveliness token goes, how long its end-of-session marker may still take to
+# arrive (the two travel on different Zenoh channels, so their order is not guaranteed)
+END_MARKER_GRACE_S = 1.0
+
+
+class StreamError(RuntimeError):
+    """The stream cannot be opened: a malformed URI, or no engine answered for the session."""
+
+
+class EngineLost(RuntimeError):
+    """The engine's liveliness went away without it ending the session (killed, disconnected)."""
 
 
 @dataclass
@@ -145,6 +169,11 @@ class RecordingBodyStream(BodyStream):
         self.path = Path(path)
         self._reader = R.RecordingReader(self.path)
         self.since = since
+        self.truncated = self._reader.truncated
+        self.recovery_note = self._reader.summary().recovery_note if self.truncated else ""
+        if self.truncated:
+            log.warning("%s is truncated (the writer did not finish): reading up to its last complete chunk (%s)",
+                        self.path, self.recovery_note)
         self.session_info = self._reader.session_info()
         for m in self._reader.messages(R.TOPIC_SKELETON):
             self._add_skeleton(m.message)
@@ -163,7 +192,7 @@ class ZenohBodyStream(BodyStream):
     """A live session's body streams over Zenoh (see the module docstring)."""
 
     def __init__(self, session_id: str, *, connect=(), listen=(), since: int | None = None,
-                 idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 0.0) -> None:
+                 idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 10.0) -> None:
         import zenoh
 
         from streamcap.io.zenoh_transport import Keys, zenoh_config
@@ -173,11 +202,19 @@ class ZenohBodyStream(BodyStream):
         self.keys = Keys(session_id)
         self.rejected: Counter = Counter()  # reason -> count of live messages that could not be used
         self.idle_timeout_s = idle_timeout_s
-        self._queue: queue.Queue[tuple[int, int, pb.BodyFrame]] = queue.Queue()
+        self.where = ", ".join([*connect, *listen]) or "this process"
+        # ("body", BodyFrame) | ("end", None): the engine ended the session | ("lost", None): its token went
+        self._queue: queue.Queue[tuple[str, pb.BodyFrame | None]] = queue.Queue()
         self._session = zenoh.open(zenoh_config(listen=listen, connect=connect))
         try:
-            self._subscriber = self._session.declare_subscriber(self.keys.body(), self._on_sample)
-            self._fetch_metadata(query_timeout_s, wait_s)
+            self._subscribers = [
+                self._session.declare_subscriber(self.keys.body(), self._on_sample),
+                self._session.declare_subscriber(self.keys.session, self._on_session_sample),
+                self._session.liveliness().declare_subscriber(self.keys.engine, self._on_engine_token, history=True),
+            ]
+            waited = self._fetch_metadata(query_timeout_s, wait_s)
+            if since is None and waited:
+                since = 0  # the engine came up after us: its history holds the whole take so far
             self._backlog = self._fetch_history(since, query_timeout_s) if since is not None else []
         except BaseException:
             self._session.close()
@@ -191,7 +228,15 @@ class ZenohBodyStream(BodyStream):
         except DecodeError:  # counted and skipped: one bad message must not end the stream
             self.rejected[f"{sample.key_expr}: undecodable BodyFrame"] += 1
             return
-        self._queue.put((msg.frame_index, msg.track_id, msg))
+        self._queue.put(("body", msg))
+
+    def _on_session_sample(self, sample) -> None:  # zenoh thread
+        if sample.kind == self._zenoh.SampleKind.DELETE:
+            self._queue.put(("end", None))
+
+    def _on_engine_token(self, sample) -> None:  # zenoh thread
+        if sample.kind == self._zenoh.SampleKind.DELETE:
+            self._queue.put(("lost", None))
 
     def _sample(self, msg: pb.BodyFrame, where: str) -> BodySample | None:
         try:
@@ -212,25 +257,31 @@ class ZenohBodyStream(BodyStream):
                 raise RuntimeError(f"zenoh query {selector}: {reply.err.payload.to_bytes().decode(errors='replace')}")
         return out
 
-    def _fetch_metadata(self, timeout_s: float, wait_s: float) -> None:
+    def _fetch_metadata(self, timeout_s: float, wait_s: float) -> bool:
+        """Session info and skeletons; True when the engine was not up at the first ask."""
         deadline = time.monotonic() + wait_s
+        asks = 0
         while True:  # the engine may be starting up: retry until it answers or wait_s runs out
-            infos = self._query(self.keys.session, timeout_s)
-            if infos or time.monotonic() >= deadline:
+            infos = self._query(self.keys.session, min(timeout_s, max(0.2, deadline - time.monotonic())))
+            asks += 1
+            if infos:
                 break
+            if time.monotonic() >= deadline:
+                raise StreamError(f"no engine answered for session {self.keys.session_id!r} at {self.where} "
+                                  f"within {wait_s:g} s (is it running, with that session id and endpoint?)")
             time.sleep(0.05)
-        if infos:
-            self.session_info = pb.SessionInfo.FromString(infos[0])
+        self.session_info = pb.SessionInfo.FromString(infos[0])
         self.refresh_skeletons(timeout_s)
+        return asks > 1
 
     def refresh_skeletons(self, timeout_s: float = 2.0) -> None:
         """Ask again for skeleton definitions (per-track ones appear as tracks are confirmed)."""
         for payload in self._query(self.keys.skeleton, timeout_s):
             self._add_skeleton(pb.SkeletonDefinition.FromString(payload))
 
-    def _fetch_history(self, since: int, timeout_s: float) -> list[tuple[int, int, pb.BodyFrame]]:
+    def _fetch_history(self, since: int, timeout_s: float) -> list[pb.BodyFrame]:
         items = [pb.BodyFrame.FromString(p) for p in self._query(self.keys.history, timeout_s, f"since={int(since)}")]
-        return sorted(((m.frame_index, m.track_id, m) for m in items), key=lambda x: (x[0], x[1]))
+        return sorted(items, key=lambda m: (m.frame_index, m.track_id))
 
     def alive_tracks(self, timeout_s: float = 1.0) -> list[int]:
         """Track ids whose liveliness token is up now."""
@@ -253,42 +304,78 @@ class ZenohBodyStream(BodyStream):
     def __iter__(self) -> Iterator[BodySample]:
         where = self.keys.body()
         while self._backlog:
-            f, t, msg = self._backlog.pop(0)
-            if self._accept(f, t) and (body := self._sample(msg, where)) is not None:
+            msg = self._backlog.pop(0)
+            if self._accept(msg.frame_index, msg.track_id) and (body := self._sample(msg, where)) is not None:
                 yield body
+        lost_at = None  # monotonic time the engine's token went, while waiting for its end marker
         while True:
+            timeout = self.idle_timeout_s if lost_at is None else max(0.0, lost_at + END_MARKER_GRACE_S - time.monotonic())
             try:
-                f, t, msg = self._queue.get(timeout=self.idle_timeout_s)
+                kind, msg = self._queue.get(timeout=timeout)
             except queue.Empty:
-                return
-            if self._accept(f, t) and (body := self._sample(msg, where)) is not None:
+                if lost_at is None:
+                    return  # idle timeout
+                raise EngineLost(f"session {self.keys.session_id!r}: the engine at {self.where} went away after frame "
+                                 f"{self._last_frame} without ending the session (killed or disconnected)") from None
+            if kind == "end":
+                # frames published before the end arrived before it (one channel): deliver what is queued
+                while True:
+                    try:
+                        kind, msg = self._queue.get_nowait()
+                    except queue.Empty:
+                        return
+                    if kind == "body" and self._accept(msg.frame_index, msg.track_id) and (body := self._sample(msg, where)) is not None:
+                        yield body
+            if kind == "lost":
+                lost_at = time.monotonic() if lost_at is None else lost_at
+            elif self._accept(msg.frame_index, msg.track_id) and (body := self._sample(msg, where)) is not None:
                 yield body
 
     def close(self) -> None:
         if self._session is not None:
-            self._subscriber.undeclare()
+            for sub in self._subscribers:
+                sub.undeclare()
             self._session.close()
             self._session = None
 
 
 def open_recording(path: str | Path, since: int = 0) -> BodyStream:
-    """Body frames of a streamcap MCAP recording."""
+    """Body frames of a streamcap MCAP recording (FileNotFoundError when there is none)."""
     return RecordingBodyStream(path, since=since)
 
 
 def subscribe(session_id: str, *, connect=(), listen=(), since: int | None = None,
-              idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 0.0) -> BodyStream:
+              idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 10.0) -> BodyStream:
     """A live session's body streams. connect/listen: Zenoh endpoints (e.g. the engine's
     --zenoh-listen endpoint); since: also fetch frames >= since from the engine's history;
-    wait_s: keep asking for the session this long when the engine is not up yet."""
+    wait_s: keep asking for the session this long when the engine is not up yet (then StreamError);
+    idle_timeout_s: end the iteration after this long without a message (None: never). Ends and
+    EngineLost: see the module docstring."""
     return ZenohBodyStream(session_id, connect=connect, listen=listen, since=since,
                            idle_timeout_s=idle_timeout_s, query_timeout_s=query_timeout_s, wait_s=wait_s)
 
 
 def open_stream(uri: str, **kwargs) -> BodyStream:
-    """"zenoh://<session>@<endpoint>[,<endpoint>...]" (connects there) or a recording path."""
-    if uri.startswith("zenoh://"):
-        rest = uri[len("zenoh://"):]
-        session_id, _, endpoints = rest.partition("@")
-        return subscribe(session_id, connect=[e for e in endpoints.split(",") if e], **kwargs)
+    """"zenoh://<session>@<endpoint>[,<endpoint>...]" (connects there) or a recording path;
+    StreamError for a malformed zenoh URI."""
+    if uri.startswith("zenoh:"):
+        session_id, endpoints = parse_zenoh_uri(uri)
+        return subscribe(session_id, connect=endpoints, **kwargs)
     return open_recording(uri, **kwargs)
+
+
+def parse_zenoh_uri(uri: str) -> tuple[str, list[str]]:
+    """"zenoh://<session>@<endpoint>[,<endpoint>...]" -> (session id, endpoints); StreamError otherwise."""
+    from streamcap.io.zenoh_transport import Keys, zenoh_config
+
+    expected = "expected zenoh://<session>@<endpoint>[,<endpoint>...], e.g. zenoh://demo@tcp/127.0.0.1:7447"
+    session_id, at, rest = uri.removeprefix("zenoh://").partition("@")
+    endpoints = [e for e in rest.split(",") if e]
+    if not uri.startswith("zenoh://") or not at or not session_id or not endpoints:
+        raise StreamError(f"{uri!r}: {expected}")
+    try:
+        Keys(session_id)
+        zenoh_config(connect=endpoints)
+    except ValueError as e:
+        raise StreamError(f"{uri!r}: {e}") from None
+    return session_id, endpoints

@@ -8,7 +8,8 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                  keeps its calibration order; an unknown name is an error listing the cameras)
                openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
-               studio: scene, views, people, frames, seed, detector (realistic | clean)
+               studio: scene, views, people, frames, seed, detector (realistic | clean),
+                 speed (0 = as fast as possible, 1 = the scene's frame rate, like a live take)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s
     [engine]   policy = "replay" | "live" (default: live for zenoh, replay otherwise), queue_size,
                max_frames (0 = all), stats_every,

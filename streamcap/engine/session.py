@@ -42,6 +42,7 @@ class SessionOutcome:
     zenoh_endpoints: list[str] = field(default_factory=list)
     stats: pb.PipelineStats | None = None
     stopped_by_signal: bool = False
+    stop_signal: int = 0  # the signal that stopped it (SIGINT, SIGTERM), 0 when none did
 
 
 def skeleton_template(body_model: str, num_betas: int | None = None, num_expression: int | None = None
@@ -100,7 +101,8 @@ def build_source(config: dict, zenoh_session=None, step=None):
     if kind == "studio":
         return sources.studio_source(scene=src["scene"], views=int(src["views"]), people=int(src["people"]),
                                      frames=int(src["frames"]), seed=int(src["seed"]), fps=fps or 30.0,
-                                     detector=src.get("detector", "realistic"), cameras=cameras)
+                                     detector=src.get("detector", "realistic"), cameras=cameras,
+                                     speed=float(src.get("speed") or 0) or None)
     if kind == "openpose":
         return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
                                        fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras)
@@ -122,7 +124,17 @@ def build_source(config: dict, zenoh_session=None, step=None):
 
 
 def default_session_id(config: dict) -> str:
-    return config["session"].get("id") or f"{config['source']['kind']}-{time.strftime('%Y%m%dT%H%M%S')}"
+    """session.id, else a replayed recording's own session id (so its clients' URIs still work),
+    else <source kind>-<local time>."""
+    if config["session"].get("id"):
+        return config["session"]["id"]
+    src = config["source"]
+    if src["kind"] == "mcap" and Path(src.get("path") or "").is_file():
+        from streamcap.io.recording import RecordingReader
+
+        with RecordingReader(src["path"]) as reader:
+            return reader.session_info().session_id
+    return f"{src['kind']}-{time.strftime('%Y%m%dT%H%M%S')}"
 
 
 async def run_session_async(
@@ -193,6 +205,7 @@ async def run_session_async(
         if handle_signals:
             def stop(sig):
                 outcome.stopped_by_signal = True
+                outcome.stop_signal = int(sig)
                 pipeline.request_stop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 try:

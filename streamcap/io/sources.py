@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import logging
 from collections.abc import Awaitable, Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -32,6 +33,8 @@ from streamcap.engine.pipeline import SourceItem
 from streamcap.frames import MultiViewFrame
 
 SOURCE_KINDS = ("openpose", "4da", "mcap", "studio", "zenoh")
+
+log = logging.getLogger(__name__)
 
 
 class SourceError(ValueError):
@@ -199,16 +202,18 @@ def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str
 
 
 def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: int = 120, seed: int = 0,
-                  fps: float = 30.0, detector: str = "realistic", cameras: Sequence[str] | None = None) -> FrameSource:
+                  fps: float = 30.0, detector: str = "realistic", cameras: Sequence[str] | None = None,
+                  speed: float | None = None) -> FrameSource:
     """The synthetic studio (streamcap.studio.render_scene): a simulated take, no files needed.
-    cameras: only these of its `views` cameras (cam00, cam01, ...)."""
+    cameras: only these of its `views` cameras (cam00, cam01, ...); speed: None = as fast as
+    possible, else the scene's frame rate times `speed` (1.0: a live take)."""
     from streamcap.studio import render_scene
 
     capture = render_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed, detector=detector)
     rig = select_cameras(capture.rig, cameras, f"studio:{scene}: source.cameras")
     description = f"studio:{scene}:{people}p{views}v:seed{seed}" + _cameras_note(cameras, rig)
     frames_ = list(only_views(capture.frames, rig.names)) if cameras else capture.frames
-    return FrameSource(rig, frames_, description, total=len(frames_))
+    return FrameSource(rig, frames_, description, total=len(frames_), pace=speed)
 
 
 def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFrame]:
@@ -242,10 +247,16 @@ def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[
     total = summary.message_counts.get(TOPIC_INPUT_FRAMES, 0)
     if total == 0:
         raise SourceError(f"replay: {path} has no {TOPIC_INPUT_FRAMES} messages to replay")
+    if summary.truncated:
+        log.warning("%s is truncated (the writer did not finish): replaying its %d complete input frames (%s)",
+                    path, total, summary.recovery_note)
     start_ns = None
     if start_s:
         first = next(reader.messages(TOPIC_INPUT_FRAMES)).log_time_ns
         start_ns = first + int(start_s * 1e9)
+        if start_ns > summary.end_ns:  # the last frame's log time ends the recording
+            raise SourceError(f"replay: --from {start_s:g} s is past the end of {path} "
+                              f"(its input frames span {(summary.end_ns - first) / 1e9:.2f} s)")
     frames = recorded_frames(reader, start_ns)
     source = FrameSource(rig, only_views(frames, rig.names) if cameras else frames, f"replay:{path}" + _cameras_note(cameras, rig), total=total,
                          pace=speed, step=step)

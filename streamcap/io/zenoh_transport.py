@@ -11,6 +11,9 @@ Key space of a session `<s>` (all payloads are streamcap.v1 protobuf messages):
     streamcap/<s>/history          queryable: BodyFrames still in the engine's history window,
                                    selector parameter `since=<frame_index>` (inclusive)
     streamcap/<s>/alive/<track_id> liveliness token while the person is tracked
+    streamcap/<s>/engine           liveliness token while the engine publishes the session; before
+                                   withdrawing it at a clean end the engine puts a DELETE on
+                                   streamcap/<s>/session (so a client tells an end from a crash)
 
 Sessions are peer mode with multicast and gossip scouting off and explicit endpoints only (the
 zenoh default scouts the network and listens on every interface); every session is closed by a
@@ -55,6 +58,10 @@ class Keys:
 
     def alive(self, track_id: int | str = "*") -> str:
         return f"{self.root}/alive/{track_id}"
+
+    @property
+    def engine(self) -> str:
+        return f"{self.root}/engine"
 
     @property
     def stats(self) -> str:
@@ -145,6 +152,7 @@ class BodyStreamPublisher:
             session.declare_queryable(self.keys.skeleton, self._reply_skeleton),
             session.declare_queryable(self.keys.history, self._reply_history),
         ]
+        self._engine_token = session.liveliness().declare_token(self.keys.engine)
 
     # queryable callbacks run on zenoh threads
     def _reply_session(self, query: zenoh.Query) -> None:
@@ -197,8 +205,11 @@ class BodyStreamPublisher:
         self._stats_pub.put(stats.SerializeToString())
 
     def close(self) -> None:
+        """End the session cleanly: the end marker, then every token, publisher and queryable."""
+        self._session.delete(self.keys.session)
         for token in self._tokens.values():
             token.undeclare()
+        self._engine_token.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
         for q in self._queryables:
