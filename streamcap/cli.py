@@ -406,7 +406,7 @@ def inspect_recording(path: str | Path) -> dict:
         "body_frames_by_status": dict(statuses),
     }
     if last_stats is not None:
-        out["frames_processed"] = last_stats.frames_processed
+        out["frames_processed"] = out["stats_as_of_frame"] = last_stats.frames_processed
         out["dropped"] = {r.reason: r.count for r in last_stats.dropped_by_reason}
         out["rejected"] = {r.reason: r.count for r in last_stats.rejected_by_reason}
         out["latency_ms"] = {s.stage: {"p50": s.p50_ns / 1e6, "p99": s.p99_ns / 1e6, "max": s.max_ns / 1e6} for s in last_stats.latency}
@@ -422,11 +422,14 @@ def cmd_inspect(args) -> int:
     print(f"{info['path']}{'  (TRUNCATED: ' + info['recovery_note'] + ')' if info['truncated'] else ''}")
     for s in info["sessions"]:
         print(f"session {s['id']}: source {s['source']}, body model {s['body_model']}, cameras {', '.join(s['cameras'])}")
-    print(f"frames: {info['frames']} over {info['duration_s']:.2f} s")
+    print(f"frames recorded: {info['frames']} over {info['duration_s']:.2f} s")
     print("people: " + (", ".join(f"track {t}: {n} frames" for t, n in info["people"].items()) or "none"))
     if info["body_frames_by_status"]:
         print(f"body frames by status: {info['body_frames_by_status']}")
     if "dropped" in info:
+        if info["stats_as_of_frame"] != info["frames"]:  # statistics go out every few frames: say which
+            print(f"statistics as of frame {info['stats_as_of_frame']} (the last statistics message"
+                  f"{'; the recording was cut off after it' if info['truncated'] else ''}):")
         print(f"processed {info['frames_processed']} frames at {info['frames_per_second']} frames/s; "
               f"dropped: {info['dropped'] or 'none'}; rejected: {info['rejected'] or 'none'}")
         print("latency ms (p50 / p99 / max): " + ", ".join(

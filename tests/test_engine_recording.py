@@ -109,7 +109,7 @@ def test_sigterm_and_sigkill_mid_recording(recording, tmp_path):
         for p in (term, kill):
             if p.poll() is None:
                 p.kill()
-    assert term.returncode == 0, stderr
+    assert term.returncode == 143, stderr  # interrupted is never success (SIGINT: 130)
     assert "stopped by signal" in stdout
     with RecordingReader(term_out) as r:
         s = r.summary()

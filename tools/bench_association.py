@@ -34,6 +34,7 @@ sys.path.insert(0, str(REPO))
 from streamcap.studio import render_scene  # noqa: E402
 from streamcap.association import AssociationConfig  # noqa: E402
 from streamcap.tracking import Tracker, TrackerConfig  # noqa: E402
+from streamcap.console import run_tool  # noqa: E402
 
 
 def evaluate(capture, results) -> dict:
@@ -155,4 +156,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/bench_association.py", main))

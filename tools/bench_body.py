@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from streamcap.body import BodyModel, load_model
+from streamcap.console import run_tool
 
 REPO = Path(__file__).resolve().parents[1]
 BATCHES = (1, 2, 8)
@@ -110,4 +111,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/bench_body.py", main))

@@ -20,6 +20,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import sys
 import itertools  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
@@ -30,6 +31,7 @@ from streamcap.cameras import Camera, Rig  # noqa: E402
 from streamcap.cameras.camera import distort_normalized  # noqa: E402
 from streamcap.cameras.geometry import epipolar_distance_undistorted, fundamental_matrix, line_distance  # noqa: E402
 from streamcap.cameras.triangulation import triangulate  # noqa: E402
+from streamcap.console import run_tool  # noqa: E402
 
 JOINTS = 135
 ALTERNATIVES = {"triangulate (same, 30% of views unseen = zeros)"}  # rows not counted in the per-frame total
@@ -312,4 +314,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/bench_cameras.py", main))

@@ -41,6 +41,7 @@ from streamcap.engine.stages import create_fitter, create_tracker
 from streamcap.io.convert import session_info_to_proto
 from streamcap.io.sinks import Fanout, McapSink, ZenohSink
 from streamcap.io.sources import FrameSource
+from streamcap.console import run_tool
 
 
 def ping_pong(frames, n: int, fps: float):
@@ -180,4 +181,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/bench_engine.py", main))

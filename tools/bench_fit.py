@@ -46,6 +46,7 @@ from streamcap.cameras.triangulation import triangulate  # noqa: E402
 from streamcap.fitting import FitterConfig, MultiPersonFitter, PersonObservation  # noqa: E402
 from streamcap.keypoints import wholebody135 as wb  # noqa: E402
 from streamcap.studio import render_scene  # noqa: E402
+from streamcap.console import run_tool  # noqa: E402
 
 PARTS = {"body": wb.BODY, "hands": slice(wb.LEFT_HAND.start, wb.RIGHT_HAND.stop), "face": wb.FACE}
 BONES = [(1, 8), (2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (13, 14), (2, 5), (9, 12)]
@@ -422,4 +423,4 @@ def _print_row(row: dict) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/bench_fit.py", main))

@@ -61,6 +61,7 @@ from learn_pose_prior import Bvh, bvh_forward_kinematics, bvh_local_rotations, r
 
 from streamcap.fitting.initialise import min_rotation  # noqa: E402
 from streamcap.keypoints import wholebody135 as wb  # noqa: E402
+from streamcap.console import run_tool  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("STREAMCAP_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -693,4 +694,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/bench_fit_real_motion.py", main))

@@ -59,6 +59,7 @@ from scipy.optimize import linear_sum_assignment
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from streamcap.console import run_tool  # noqa: E402
 
 DEFAULT_DATA = REPO.parent / "shared" / "data"
 DEFAULT_BENCH = REPO.parent / "shared" / "bench"
@@ -568,4 +569,4 @@ def _json_default(o):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/bench_realdata.py", main))

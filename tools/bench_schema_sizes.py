@@ -13,6 +13,7 @@ indexes and summary included).
 from __future__ import annotations
 
 import argparse
+import sys
 import json
 import tempfile
 from pathlib import Path
@@ -23,6 +24,7 @@ from streamcap.cameras import Camera, Rig
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.io import convert
 from streamcap.io import recording as rec
+from streamcap.console import run_tool
 
 
 def ring_rig(views: int, radius: float = 4.0, height: float = 1.5) -> Rig:
@@ -126,4 +128,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/bench_schema_sizes.py", main))

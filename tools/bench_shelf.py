@@ -36,6 +36,7 @@ from streamcap.association import AssociationConfig  # noqa: E402
 from streamcap.io.fourdassoc import load_fourdassoc_dataset, read_skeleton_file  # noqa: E402
 from streamcap.io.jsonl import write_keypoints_jsonl  # noqa: E402
 from streamcap.tracking import Tracker, TrackerConfig  # noqa: E402
+from streamcap.console import run_tool  # noqa: E402
 
 # SHELF15 limbs (4DA skel.h SHELF15 pafDict): L/R upper arm, L/R lower arm, L/R upper leg, L/R lower leg, head, torso
 LIMBS = ((9, 10), (8, 7), (10, 11), (7, 6), (3, 4), (2, 1), (4, 5), (1, 0), (12, 13), (12, 14))
@@ -169,4 +170,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/bench_shelf.py", main))

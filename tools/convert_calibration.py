@@ -14,6 +14,7 @@ import argparse
 import sys
 
 from streamcap.cameras.calibration import FORMATS, CalibrationError, load_calibration, save_calibration
+from streamcap.console import run_tool
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,4 +37,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/convert_calibration.py", main))

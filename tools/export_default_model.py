@@ -48,6 +48,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 from streamcap.body.skeleton import JOINT_NAMES, PARENTS  # noqa: E402
 from streamcap.keypoints import wholebody135 as wb  # noqa: E402
+from streamcap.console import run_tool  # noqa: E402
 
 DATA_DIR = REPO / "streamcap" / "body" / "data"
 J = {n: i for i, n in enumerate(JOINT_NAMES)}
@@ -570,4 +571,4 @@ def write_provenance(path: Path, provenance: str, metrics: dict, args) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/export_default_model.py", main))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from streamcap.console import run_tool
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "streamcap" / "io" / "schema"
 PROTO = SCHEMA_DIR / "streamcap.proto"
@@ -50,4 +51,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/gen_proto.py", main))

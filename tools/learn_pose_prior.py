@@ -70,6 +70,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 from streamcap.body.skeleton import JOINT_NAMES, PARENTS  # noqa: E402
 from streamcap.fitting.initialise import min_rotation  # noqa: E402
+from streamcap.console import run_tool  # noqa: E402
 
 OUT = REPO / "streamcap" / "body" / "data" / "pose_prior.npz"
 DATA = REPO.parent / "shared" / "data" / "motion-prior"
@@ -832,4 +833,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/learn_pose_prior.py", main))

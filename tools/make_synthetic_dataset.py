@@ -16,6 +16,7 @@ import sys
 import time
 
 from streamcap.studio import PRESETS, make_rig, render_scene, write_dataset
+from streamcap.console import run_tool
 
 
 def main(argv=None) -> int:
@@ -46,4 +47,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/make_synthetic_dataset.py", main))

@@ -26,6 +26,7 @@ import types
 from pathlib import Path
 
 import numpy as np
+from streamcap.console import run_tool
 
 NUM_VERTICES = 10475
 NUM_FACES = 20908
@@ -459,4 +460,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_tool("tools/make_synthetic_smplx.py", main))

@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from streamcap.console import run_tool
 
 # BODY_25 skeleton for keypoint retargeting: (joint, keypoint index, parent joint, rest direction
 # in the BVH frame: y up, subject facing +z, subject's left +x). Leaves become End Sites.
@@ -206,7 +208,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="out/bvh", help="output folder")
     p.add_argument("--since", type=int, default=None, help="live: also fetch frames >= N from the engine's history")
     p.add_argument("--idle-timeout", type=float, default=5.0, help="live: stop after this many seconds without a frame")
-    p.add_argument("--wait", type=float, default=10.0, help="live: seconds to wait for the engine")
+    p.add_argument("--wait", type=float, default=30.0, help="live: seconds to wait for the engine")
     p.add_argument("--up", choices=("z", "y"), default="z", help="world up axis when the session does not say")
     p.add_argument("--scale", type=float, default=100.0, help="BVH units per metre (100: centimetres)")
     p.add_argument("--min-frames", type=int, default=10, help="skip tracks with fewer frames")
@@ -215,19 +217,24 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from streamcap.client import open_stream
 
-    live = args.uri.startswith("zenoh://")
+    live = args.uri.startswith("zenoh:")
     kwargs = {"since": args.since, "idle_timeout_s": args.idle_timeout, "wait_s": args.wait} if live else {}
     tracks: dict[int, list] = {}
+    received, shown_at = 0, 0.0
     with open_stream(args.uri, **kwargs) as stream:
         info = stream.session_info
-        if info is None:
-            raise SystemExit(f"retarget_bvh: no session found at {args.uri}")
         up = np.asarray(info.world_up) if len(info.world_up) == 3 else args.up
         for body in stream:
             tracks.setdefault(body.track_id, []).append(body)
-            if live and sum(map(len, tracks.values())) % 100 == 0:
-                print(f"\rreceived {sum(map(len, tracks.values()))} body frames from {len(tracks)} people", end="", file=sys.stderr)
+            received += 1
+            if live and time.monotonic() - shown_at >= 0.5:  # a status line while the session runs
+                shown_at = time.monotonic()
+                print(f"\rreceived {received} body frames from {len(tracks)} people", end="", file=sys.stderr, flush=True)
         skeletons = {t: stream.skeleton(t) for t in tracks}
+    if live and shown_at:
+        print(f"\rreceived {received} body frames from {len(tracks)} people", file=sys.stderr)  # the final count, then a new line
+    if not tracks:
+        raise RuntimeError(f"no body frames from {args.uri}")
     w2b = world_to_bvh(up)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -244,4 +251,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_tool("tools/retarget_bvh.py", main))

@@ -15,7 +15,7 @@ history window. The skeleton definition and session info come from queryables (l
 get them).
 
 Waiting and ending (live): the client asks for the session for up to `wait_s` seconds (default
-10), so it may start before the engine; one that had to wait also fetches the history from frame
+30), so it may start before the engine; one that had to wait also fetches the history from frame
 0, so it gets the whole take. No engine answering within `wait_s` raises `StreamError`. Iteration
 ends when the engine ends the session (a DELETE on streamcap/<s>/session) or after
 `idle_timeout_s` without a message (None: never); when the engine's liveliness token
@@ -192,7 +192,7 @@ class ZenohBodyStream(BodyStream):
     """A live session's body streams over Zenoh (see the module docstring)."""
 
     def __init__(self, session_id: str, *, connect=(), listen=(), since: int | None = None,
-                 idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 10.0) -> None:
+                 idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 30.0) -> None:
         import zenoh
 
         from streamcap.io.zenoh_transport import Keys, zenoh_config
@@ -345,7 +345,7 @@ def open_recording(path: str | Path, since: int = 0) -> BodyStream:
 
 
 def subscribe(session_id: str, *, connect=(), listen=(), since: int | None = None,
-              idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 10.0) -> BodyStream:
+              idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 30.0) -> BodyStream:
     """A live session's body streams. connect/listen: Zenoh endpoints (e.g. the engine's
     --zenoh-listen endpoint); since: also fetch frames >= since from the engine's history;
     wait_s: keep asking for the session this long when the engine is not up yet (then StreamError);

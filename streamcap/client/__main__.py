@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("uri")
     p.add_argument("--since", type=int, default=None, help="also fetch frames >= N from the engine's history (live)")
     p.add_argument("--idle-timeout", type=float, default=5.0, help="stop after this many seconds without a frame (live)")
-    p.add_argument("--wait", type=float, default=10.0,
+    p.add_argument("--wait", type=float, default=30.0,
                    help="seconds to wait for the engine to come up (live; a client that waited gets the take from frame 0)")
     p.add_argument("--no-keypoints", action="store_true", help="leave keypoints3d out of the lines")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
