@@ -1,6 +1,8 @@
 # One-command set-up: every target creates the virtual environment and installs the project first.
 VENV ?= .venv
 PY := $(VENV)/bin/python
+# the project alone (what `make demo` needs) and, on top, its test extra (what `make test` needs)
+RUNTIME_STAMP := $(VENV)/.installed-runtime-stamp
 STAMP := $(VENV)/.installed-stamp
 # A second, non-Python MCAP reader (TypeScript @mcap/core) for the recording cross-check test;
 # optional: without node/npm the test skips with its reason.
@@ -9,13 +11,17 @@ NODE_STAMP := $(NODE_DIR)/.installed-stamp
 
 .PHONY: demo test bench clean
 
-$(STAMP): pyproject.toml
+$(RUNTIME_STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $(RUNTIME_STAMP)
+
+$(STAMP): $(RUNTIME_STAMP)
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(RUNTIME_STAMP)
 	$(VENV)/bin/streamcap demo
 
 $(NODE_STAMP):

@@ -21,6 +21,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import sys
@@ -28,6 +29,8 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from streamcap import __version__
 from streamcap.console import exit_code_for_signal, run_guarded
@@ -223,14 +226,17 @@ def _run_with_progress(config: dict, quiet: bool, step=None, on_frame=None):
             bar = state
     if on_frame is not None:
         callbacks["on_frame"] = on_frame
-    try:
-        outcome = asyncio.run(run_session_async(config, step=step, **callbacks))
-    finally:
-        slow_start.cancel()
-        if bar and "bar" in bar:
-            bar["bar"].close()
-        if live and not quiet:
-            sys.stderr.write("\n")
+    # warnings (e.g. a rejected input file, named) go above the progress bar, not into it
+    with logging_redirect_tqdm() if bar is not None else contextlib.nullcontext():
+        try:
+            outcome = asyncio.run(run_session_async(config, step=step, **callbacks))
+        finally:
+            slow_start.cancel()
+            if bar and "bar" in bar:
+                bar["bar"].refresh()  # tqdm skips drawing updates that come fast: show the final count
+                bar["bar"].close()
+            if live and not quiet:
+                sys.stderr.write("\n")
     return outcome
 
 

@@ -116,9 +116,9 @@ def validate(config: dict, where: str = "configuration") -> dict:
     if src.get("kind") not in SOURCE_KINDS:
         raise ConfigError(f"{where}: source.kind: expected one of {SOURCE_KINDS}, got {src.get('kind')!r}")
     if src["kind"] in ("openpose", "4da", "mcap") and not src.get("path"):
-        raise ConfigError(f"{where}: source.path: a {src['kind']} source needs a path")
+        raise ConfigError(f"{where}: source.path: source kind {src['kind']!r} needs a path")
     if src["kind"] in ("openpose", "zenoh") and not src.get("calibration"):
-        raise ConfigError(f"{where}: source.calibration: a {src['kind']} source needs a calibration file or folder")
+        raise ConfigError(f"{where}: source.calibration: source kind {src['kind']!r} needs a calibration file or folder")
     src["cameras"] = _camera_list(src.get("cameras"), where)
     eng = config["engine"]
     if not isinstance(eng.get("independent_frames", False), bool):
