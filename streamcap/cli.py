@@ -275,6 +275,12 @@ def command_name() -> str:
     return f"{os.path.relpath(python) if python.is_relative_to(Path.cwd()) else python} -m streamcap.cli"
 
 
+def _require_frames(outcome, why: str) -> None:
+    """A session that processed nothing (and was not interrupted) failed: say why instead of a summary of nothing."""
+    if outcome.metrics.frames_out == 0 and not outcome.stopped_by_signal:
+        raise RuntimeError(f"nothing processed from {outcome.source} ({why})")
+
+
 def exit_code(outcome) -> int:
     """0, or the shell's code for the signal that stopped the session (SIGINT 130, SIGTERM 143)."""
     return exit_code_for_signal(outcome.stop_signal) if outcome.stopped_by_signal else 0
@@ -305,6 +311,7 @@ def cmd_run(args) -> int:
     config = run_config(args)
     step, on_frame = _stdin_step(config["source"]["path"]) if config["source"].get("step") else (None, None)
     outcome = _run_with_progress(config, args.quiet, step, on_frame)
+    _require_frames(outcome, "--step: stdin ended or q before the first frame" if step else "the source yielded no frames")
     _report(outcome)
     return exit_code(outcome)
 
@@ -377,9 +384,7 @@ def cmd_replay(args) -> int:
     config = _config_from_args(args, merge(DEFAULTS, {"source": src}))
     step, on_frame = _stdin_step(args.recording) if args.step else (None, None)
     outcome = _run_with_progress(config, args.quiet or args.step, step, on_frame)
-    if outcome.metrics.frames_out == 0 and not outcome.stopped_by_signal:
-        why = "stdin ended before the first Enter" if args.step else "its input frames yielded nothing"
-        raise RuntimeError(f"nothing replayed from {args.recording} ({why})")
+    _require_frames(outcome, "--step: stdin ended or q before the first frame" if step else "its input frames yielded nothing")
     _report(outcome)
     return exit_code(outcome)
 

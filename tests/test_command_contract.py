@@ -197,7 +197,8 @@ def test_replay_past_the_end_or_without_a_step_fails_with_a_reason(capsys, monke
     monkeypatch.setattr(sys, "stdin", io.StringIO(""))
     assert main(["replay", rec, "--step", "--no-fit"]) == 1
     captured = capsys.readouterr()
-    assert "nothing replayed" in captured.err and "nan" not in captured.out
+    assert "nothing processed from replay:" in captured.err and "before the first frame" in captured.err
+    assert "nan" not in captured.out
 
 
 def test_step_shows_each_frame(tmp_path, capsys, monkeypatch):
