@@ -8,7 +8,9 @@
     streamcap inspect <REC.mcap>
     streamcap cameras <REC.mcap> --session S [--zenoh-connect EP]   (replay inputs as live cameras)
 
-Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
+Exit status (streamcap.console): 0 done; 1 failed, with a one-line reason on stderr (`--debug`, before
+or after the sub-command, shows the traceback); 130 / 143 interrupted by SIGINT / SIGTERM, recordings
+closed; 141 when the reader closed stdout (`| head`).
 """
 
 from __future__ import annotations
@@ -71,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="streamcap",
         description="Streaming multi-person full-body (SMPL-X) markerless motion capture.",
+        epilog="Exit status: 0 done; 1 failed (one-line reason on stderr; --debug for the traceback); "
+               "130 / 143 interrupted by Ctrl-C / SIGTERM (recordings closed); 141 stdout closed by its reader.",
     )
     parser.add_argument("--version", action="version", version=f"streamcap {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
@@ -417,7 +421,7 @@ def inspect_recording(path: str | Path) -> dict:
         "body_frames_by_status": dict(statuses),
     }
     if last_stats is not None:
-        out["frames_processed"] = out["stats_as_of_frame"] = last_stats.frames_processed
+        out["frames_processed"] = last_stats.frames_processed
         out["dropped"] = {r.reason: r.count for r in last_stats.dropped_by_reason}
         out["rejected"] = {r.reason: r.count for r in last_stats.rejected_by_reason}
         out["latency_ms"] = {s.stage: {"p50": s.p50_ns / 1e6, "p99": s.p99_ns / 1e6, "max": s.max_ns / 1e6} for s in last_stats.latency}
@@ -438,8 +442,8 @@ def cmd_inspect(args) -> int:
     if info["body_frames_by_status"]:
         print(f"body frames by status: {info['body_frames_by_status']}")
     if "dropped" in info:
-        if info["stats_as_of_frame"] != info["frames"]:  # statistics go out every few frames: say which
-            print(f"statistics as of frame {info['stats_as_of_frame']} (the last statistics message"
+        if info["frames_processed"] != info["frames"]:  # statistics go out every few frames: say when these were
+            print(f"statistics after {info['frames_processed']} frames (the last statistics message"
                   f"{'; the recording was cut off after it' if info['truncated'] else ''}):")
         print(f"processed {info['frames_processed']} frames at {info['frames_per_second']} frames/s; "
               f"dropped: {info['dropped'] or 'none'}; rejected: {info['rejected'] or 'none'}")
@@ -491,6 +495,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     return run_guarded(f"streamcap {args.command}", lambda: COMMANDS[args.command](args), debug=args.debug)
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -23,7 +23,7 @@ import zenoh
 
 from conftest import free_port, ring_rig
 from engine_scene import cached_recording
-from streamcap.cli import build_parser, config_for_run, inspect_recording, main
+from streamcap.cli import build_parser, command_name, config_for_run, inspect_recording, main
 from streamcap.client import StreamError, open_recording, open_stream, subscribe
 from streamcap.io.convert import body_frame_to_proto, session_info_to_proto, skeleton_to_proto
 from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
@@ -234,8 +234,8 @@ def test_a_truncated_recording_is_said_by_replay_client_and_inspect(tmp_path, ca
     text = capsys.readouterr().out
     assert "TRUNCATED" in text and f"frames recorded: {complete}" in text
     info = inspect_recording(cut)
-    assert info["stats_as_of_frame"] < complete  # the last statistics message came before the cut
-    assert f"statistics as of frame {info['stats_as_of_frame']}" in text
+    assert info["frames_processed"] < complete  # the last statistics message came before the cut
+    assert f"statistics after {info['frames_processed']} frames" in text and "cut off" in text
 
 
 # ---------------------------------------------------------------------------------------------
@@ -272,3 +272,15 @@ def test_demo_is_paced_like_a_live_take_and_its_frame_counts_agree():
     wall = (got[-1][0] - got[0][0]) / 1e9
     take = (got[-1][1] - got[0][1]) / 1e9
     assert take == pytest.approx(9 / 30) and wall >= take - 0.005  # never faster than the scene's frame rate
+
+
+def test_printed_hints_run_in_a_fresh_shell(monkeypatch):
+    """The summary's `... inspect X` hint names the entry point as invoked (no activated venv needed)."""
+    monkeypatch.chdir(REPO)
+    monkeypatch.setattr(sys, "argv", [str(REPO / ".venv" / "bin" / "streamcap"), "demo"])
+    assert command_name() == os.path.join(".venv", "bin", "streamcap")
+    monkeypatch.setattr(sys, "argv", [str(REPO / "streamcap" / "cli.py"), "demo"])
+    name = command_name()
+    assert name.endswith(" -m streamcap.cli")
+    res = subprocess.run([*name.split(" -m ")[0].split(), "-m", "streamcap.cli", "--version"], cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 0 and res.stdout.startswith("streamcap ")
