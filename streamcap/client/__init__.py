@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 
 # after the engine's liveliness token goes, how long its end-of-session marker may still take to
 # arrive (the two travel on different Zenoh channels, so their order is not guaranteed)
-END_MARKER_GRACE_S = 1.0
+END_MARKER_GRACE_S = 2.0
 
 
 class StreamError(RuntimeError):
