@@ -284,3 +284,22 @@ def test_printed_hints_run_in_a_fresh_shell(monkeypatch):
     assert name.endswith(" -m streamcap.cli")
     res = subprocess.run([*name.split(" -m ")[0].split(), "-m", "streamcap.cli", "--version"], cwd=REPO, capture_output=True, text=True)
     assert res.returncode == 0 and res.stdout.startswith("streamcap ")
+
+
+def test_a_waiting_client_interrupted_exits_130_or_143():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config(listen=[endpoint])) as session:  # a peer, but no engine: the clients wait
+        clients = {sig: start(*CLIENT, f"zenoh://nobody@{endpoint}", "--wait", "300") for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            wait_for(lambda: len(list(session.info.peers_zid())) == 2, 120, "both clients to connect")
+            for sig, p in clients.items():
+                p.send_signal(sig)
+            results = {sig: p.communicate(timeout=60) for sig, p in clients.items()}
+        finally:
+            for p in clients.values():
+                if p.poll() is None:
+                    p.kill()
+    assert clients[signal.SIGINT].returncode == 130, results[signal.SIGINT]
+    assert stderr_lines(results[signal.SIGINT][1]) == ["python -m streamcap.client: interrupted"]
+    assert clients[signal.SIGTERM].returncode == 143, results[signal.SIGTERM]
+    assert stderr_lines(results[signal.SIGTERM][1]) == ["python -m streamcap.client: terminated"]
