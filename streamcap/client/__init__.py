@@ -202,7 +202,7 @@ class ZenohBodyStream(BodyStream):
         self.keys = Keys(session_id)
         self.rejected: Counter = Counter()  # reason -> count of live messages that could not be used
         self.idle_timeout_s = idle_timeout_s
-        self.where = ", ".join([*connect, *listen]) or "this process"
+        self.endpoints = [*connect, *listen]
         # ("body", BodyFrame) | ("end", None): the engine ended the session | ("lost", None): its token went
         self._queue: queue.Queue[tuple[str, pb.BodyFrame | None]] = queue.Queue()
         self._session = zenoh.open(zenoh_config(listen=listen, connect=connect))
@@ -267,7 +267,7 @@ class ZenohBodyStream(BodyStream):
             if infos:
                 break
             if time.monotonic() >= deadline:
-                raise StreamError(f"no engine answered for session {self.keys.session_id!r} at {self.where} "
+                raise StreamError(f"no engine answered for session {self.keys.session_id!r} at {self._endpoints_text()} "
                                   f"within {wait_s:g} s (is it running, with that session id and endpoint?)")
             time.sleep(0.05)
         self.session_info = pb.SessionInfo.FromString(infos[0])
@@ -291,6 +291,13 @@ class ZenohBodyStream(BodyStream):
                 ids.append(int(str(reply.ok.key_expr).rsplit("/", 1)[-1]))
         return sorted(ids)
 
+    def _endpoints_text(self) -> str:
+        return ", ".join(self.endpoints) or "this process"
+
+    def _deliverable(self, msg: pb.BodyFrame, where: str) -> BodySample | None:
+        """The message as a BodySample, or None when already delivered, out of order or unusable."""
+        return self._sample(msg, where) if self._accept(msg.frame_index, msg.track_id) else None
+
     def _accept(self, frame_index: int, track_id: int) -> bool:
         key = (frame_index, track_id)
         if key in self._delivered or frame_index < self._last_frame:
@@ -304,8 +311,7 @@ class ZenohBodyStream(BodyStream):
     def __iter__(self) -> Iterator[BodySample]:
         where = self.keys.body()
         while self._backlog:
-            msg = self._backlog.pop(0)
-            if self._accept(msg.frame_index, msg.track_id) and (body := self._sample(msg, where)) is not None:
+            if (body := self._deliverable(self._backlog.pop(0), where)) is not None:
                 yield body
         lost_at = None  # monotonic time the engine's token went, while waiting for its end marker
         while True:
@@ -315,8 +321,9 @@ class ZenohBodyStream(BodyStream):
             except queue.Empty:
                 if lost_at is None:
                     return  # idle timeout
-                raise EngineLost(f"session {self.keys.session_id!r}: the engine at {self.where} went away after frame "
-                                 f"{self._last_frame} without ending the session (killed or disconnected)") from None
+                when = f"after frame {self._last_frame}" if self._last_frame >= 0 else "before any frame"
+                raise EngineLost(f"session {self.keys.session_id!r}: the engine at {self._endpoints_text()} went away {when} "
+                                 "without ending the session (killed or disconnected)") from None
             if kind == "end":
                 # frames published before the end arrived before it (one channel): deliver what is queued
                 while True:
@@ -324,11 +331,11 @@ class ZenohBodyStream(BodyStream):
                         kind, msg = self._queue.get_nowait()
                     except queue.Empty:
                         return
-                    if kind == "body" and self._accept(msg.frame_index, msg.track_id) and (body := self._sample(msg, where)) is not None:
+                    if kind == "body" and (body := self._deliverable(msg, where)) is not None:
                         yield body
             if kind == "lost":
                 lost_at = time.monotonic() if lost_at is None else lost_at
-            elif self._accept(msg.frame_index, msg.track_id) and (body := self._sample(msg, where)) is not None:
+            elif (body := self._deliverable(msg, where)) is not None:
                 yield body
 
     def close(self) -> None:
