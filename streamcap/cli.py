@@ -466,6 +466,9 @@ def cmd_cameras(args) -> int:
 
     with R.RecordingReader(args.recording) as reader, \
             zenoh.open(zenoh_config(listen=args.zenoh_listen, connect=args.zenoh_connect)) as session:
+        if reader.truncated:
+            logging.getLogger(__name__).warning("%s is truncated (the writer did not finish): publishing its complete part (%s)",
+                                                args.recording, reader.summary().recovery_note)
         cameras = [c.name for c in reader.session_info().rig.cameras]
         pub = CameraPublisher(session, args.session, cameras)
         if not pub.wait_for_subscriber(args.wait):
