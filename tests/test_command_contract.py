@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from conftest import free_port, ring_rig
-from engine_scene import cached_recording
+from engine_scene import cached_recording, write_openpose_dataset
 from streamcap.cli import build_parser, command_name, config_for_run, inspect_recording, main
 from streamcap.client import StreamError, open_recording, open_stream, subscribe
 from streamcap.io.convert import body_frame_to_proto, session_info_to_proto, skeleton_to_proto
@@ -303,3 +303,16 @@ def test_a_waiting_client_interrupted_exits_130_or_143():
     assert stderr_lines(results[signal.SIGINT][1]) == ["python -m streamcap.client: interrupted"]
     assert clients[signal.SIGTERM].returncode == 143, results[signal.SIGTERM]
     assert stderr_lines(results[signal.SIGTERM][1]) == ["python -m streamcap.client: terminated"]
+
+
+def test_a_rejected_input_file_is_named_on_its_own_line_beside_the_progress_bar(tmp_path):
+    pose, calib = write_openpose_dataset(tmp_path, num_frames=6, num_views=3)
+    broken = sorted((pose / "cam1").glob("*.json"))[2]
+    broken.write_text(broken.read_text()[:40])  # a truncated OpenPose JSON
+    res = subprocess.run([*STREAMCAP, "run", "--source", f"openpose:{pose}", "--calibration", str(calib), "--no-fit"],
+                         cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    segments = re.split(r"[\r\n]", res.stderr)  # the bar redraws with \r: a warning must start a segment of its own
+    assert any(seg.startswith(f"streamcap: WARNING: rejected view: {broken}: malformed JSON") for seg in segments), res.stderr
+    assert re.search(r"6/6 \[", res.stderr)  # the bar's last drawing shows every frame
+    assert "rejected: {'cam1: invalid': 1}" in res.stdout
