@@ -38,7 +38,8 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO)}  # tools/ scripts import this chec
 
 def start(*cmd: str, **kw) -> subprocess.Popen:
     kw.setdefault("stdout", subprocess.PIPE)
-    return subprocess.Popen(cmd, cwd=REPO, env=ENV, stderr=subprocess.PIPE, text=True, **kw)
+    kw.setdefault("stderr", subprocess.PIPE)
+    return subprocess.Popen(cmd, cwd=REPO, env=ENV, text=True, **kw)
 
 
 def stderr_lines(text: str) -> list[str]:
@@ -98,40 +99,56 @@ def test_a_closed_stdout_ends_commands_quietly():
 
 
 def test_live_clients_wait_for_the_engine_and_tell_an_end_from_a_kill(tmp_path):
-    """Two engines on loopback, each with a client started before it. The first replays a
+    """Two engines on loopback, each with clients started before it. The first replays a
     recording under its recorded session id: its client gets every body frame the engine wrote,
-    in order, and exits 0 at the session's end (its idle timeout is far away). The second engine is
-    killed mid-take: its client exits 1 saying the engine went away."""
+    in order, and exits 0 at the session's end (its idle timeout is far away), and so does the BVH
+    tool, whose status line ends on its final count. The second engine is killed mid-take: its
+    client exits 1 saying the engine went away."""
     rec = cached_recording(45)
     with RecordingReader(rec) as r:
         recorded_id = r.session_info().session_id
     ep_end, ep_kill = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     client_args = ["--no-keypoints", "--wait", "120", "--idle-timeout", "600"]
-    ends = start(*CLIENT, f"zenoh://{recorded_id}@{ep_end}", *client_args)
-    killed_out = tmp_path / "killed.jsonl"
-    killed_client = start(*CLIENT, f"zenoh://doomed@{ep_kill}", *client_args, stdout=open(killed_out, "w"))
-    logged = tmp_path / "engine.mcap"
-    engine = start(*STREAMCAP, "replay", str(rec), "--speed", "1", "--no-fit", "--quiet", "--zenoh-listen", ep_end, "--mcap", str(logged))
-    doomed = start(*STREAMCAP, "replay", str(rec), "--speed", "0.25", "--no-fit", "--quiet", "--session", "doomed",
-                   "--zenoh-listen", ep_kill)
+    ends_err, killed_out, logged = tmp_path / "ends.err", tmp_path / "killed.jsonl", tmp_path / "engine.mcap"
+    procs = []
     try:
-        wait_for(lambda: killed_out.exists() and len(frame_lines(killed_out.read_text().rsplit("\n", 1)[0])) >= 6,
+        with open(ends_err, "w") as err_file:
+            ends = start(*CLIENT, f"zenoh://{recorded_id}@{ep_end}", *client_args, "--debug", stderr=err_file)
+        bvh = start(sys.executable, "tools/retarget_bvh.py", f"zenoh://{recorded_id}@{ep_end}", "--out", str(tmp_path / "bvh"),
+                    "--wait", "120", "--idle-timeout", "600")
+        with open(killed_out, "w") as out_file:
+            killed_client = start(*CLIENT, f"zenoh://doomed@{ep_kill}", *client_args, stdout=out_file)
+        procs += [ends, bvh, killed_client]
+        wait_for(lambda: "no engine answers for session" in ends_err.read_text(), 120, "the first client to ask for its session")
+        engine = start(*STREAMCAP, "replay", str(rec), "--speed", "1", "--no-fit", "--quiet", "--zenoh-listen", ep_end,
+                       "--mcap", str(logged))
+        doomed = start(*STREAMCAP, "replay", str(rec), "--speed", "0.1", "--no-fit", "--quiet", "--session", "doomed",
+                       "--zenoh-listen", ep_kill)
+        procs += [engine, doomed]
+        wait_for(lambda: len(frame_lines(killed_out.read_text().rsplit("\n", 1)[0])) >= 6,
                  180, "the doomed engine's first frames at its client")
         doomed.kill()
         _, killed_err = killed_client.communicate(timeout=120)
-        out, err = ends.communicate(timeout=180)
+        out, _ = ends.communicate(timeout=180)
+        bvh_out, bvh_err = bvh.communicate(timeout=120)
         e_out, e_err = engine.communicate(timeout=60)
     finally:
-        for p in (ends, killed_client, engine, doomed):
+        for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.communicate()
     assert engine.returncode == 0, e_err
     assert f"session {recorded_id}:" in e_out  # replay kept the recorded session id
-    assert ends.returncode == 0, err
+    assert ends.returncode == 0, ends_err.read_text()
     got = [(x["frame"], x["track"]) for x in frame_lines(out)]
     written = [(b.frame_index, b.track_id) for b in open_recording(logged)]
     assert got == written and got[0][0] == 0 and len(got) >= 80  # the whole take, from before the engine was up
+    assert bvh.returncode == 0, bvh_err
+    tracks = sorted({t for _, t in written})
+    per_track = {int(t): int(n) for t, n in re.findall(r"track (\d+): (\d+) frames ->", bvh_out)}
+    assert sorted(per_track) == tracks and sorted(p.name for p in (tmp_path / "bvh").iterdir()) == [f"track_{t}.bvh" for t in tracks]
+    # (text mode reads the status line's \r as a line end) the last status is the final count, then a new line
+    assert bvh_err.endswith(f"\nreceived {sum(per_track.values())} body frames from {len(tracks)} people\n"), bvh_err
     assert killed_client.returncode == 1, killed_err
     last = stderr_lines(killed_err)
     assert len(last) == 1 and "went away" in last[0] and "doomed" in last[0], killed_err

@@ -266,6 +266,9 @@ class ZenohBodyStream(BodyStream):
             asks += 1
             if infos:
                 break
+            if asks == 1:
+                log.info("no engine answers for session %r at %s yet: waiting up to %g s",
+                         self.keys.session_id, self._endpoints_text(), wait_s)
             if time.monotonic() >= deadline:
                 raise StreamError(f"no engine answered for session {self.keys.session_id!r} at {self._endpoints_text()} "
                                   f"within {wait_s:g} s (is it running, with that session id and endpoint?)")
