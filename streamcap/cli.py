@@ -14,7 +14,9 @@
     streamcap detect <VIDEOS...> --out <DIR> [--body-only]   (OpenPose JSON folders from videos)
     streamcap camera --input <INDEX|FILE|URL> --name CAM --session S --zenoh-connect EP   (a live camera node)
 
-Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
+Exit status (streamcap.console): 0 done; 1 failed, with a one-line reason on stderr (`--debug`, before
+or after the sub-command, shows the traceback); 130 / 143 interrupted by SIGINT / SIGTERM, recordings
+closed; 141 when the reader closed stdout (`| head`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import math
@@ -36,14 +39,22 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from tqdm.contrib.logging import logging_redirect_tqdm
+
 from streamcap import __version__
+from streamcap.console import exit_code_for_signal, run_guarded
 
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
 ZENOH_MODES = ("peer", "client")
 
 
-def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> None:
+def _add_debug_option(p: argparse.ArgumentParser) -> None:
+    # SUPPRESS: a sub-command's default must not undo `streamcap --debug <command>`
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks and debug logs")
+
+
+def _add_engine_options(p: argparse.ArgumentParser, zenoh_help: str = "publish body streams on Zenoh") -> None:
     p.add_argument("--body-model", help="default | <SMPLX_*.npz/.pkl path>")
     p.add_argument("--no-fit", action="store_true", help="publish triangulated keypoints, no body-model fit")
     p.add_argument("--solver", choices=("streaming", "paper"), help="fitting solver (default streaming)")
@@ -52,8 +63,9 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
                    help="the recording also keeps camera images (JPEG) with 2D detections and reprojected fit, when the source has video")
     p.add_argument("--jsonl", metavar="OUT", help="write 3D keypoints as JSON Lines here")
     p.add_argument("--npz", metavar="DIR", help="write one .npz of model parameters per track into DIR")
-    if zenoh_flag:
-        p.add_argument("--zenoh", action="store_true", help="publish body streams on Zenoh")
+    zenoh = p.add_mutually_exclusive_group()
+    zenoh.add_argument("--zenoh", action="store_true", help=zenoh_help)
+    zenoh.add_argument("--no-zenoh", action="store_true", help="do not publish on Zenoh (overrides a pipeline's sinks.zenoh)")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
                    help="listen there (peer mode, no multicast), e.g. tcp/127.0.0.1:7447; implies --zenoh")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
@@ -72,6 +84,7 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
                    help="snapshot data (frames unrelated in time): the tracker and the fitter keep no state across frames")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a pipeline option")
     p.add_argument("--quiet", action="store_true", help="no progress bar or status line")
+    _add_debug_option(p)
 
 
 def _add_detector_options(p: argparse.ArgumentParser) -> None:
@@ -88,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="streamcap",
         description="Streaming multi-person full-body (SMPL-X) markerless motion capture.",
+        epilog="Exit status: 0 done; 1 failed (one-line reason on stderr; --debug for the traceback); "
+               "130 / 143 interrupted by Ctrl-C / SIGTERM (recordings closed); 141 stdout closed by its reader.",
     )
     parser.add_argument("--version", action="version", version=f"streamcap {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
@@ -105,11 +120,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the built-in synthetic scene end to end (no files needed)")
     demo.add_argument("--scene", default="hug")
-    demo.add_argument("--frames", type=int, default=90)
+    demo.add_argument("--frames", type=int, default=120, help="frames of the scene (default 120, as pipelines/demo.toml)")
     demo.add_argument("--views", type=int, default=8)
     demo.add_argument("--people", type=int, default=2)
-    demo.add_argument("--no-zenoh", action="store_true", help="do not publish on Zenoh")
-    _add_engine_options(demo, zenoh_flag=False)
+    demo.add_argument("--cameras", metavar="A,B,C", help="use only these of the scene's cameras (cam00, cam01, ...)")
+    demo.add_argument("--fast", action="store_true",
+                      help="as fast as the engine goes (default when publishing on Zenoh: paced at the scene's 30 frames/s)")
+    _add_engine_options(demo, zenoh_help="publish body streams on Zenoh (the default; tcp/127.0.0.1:7447)")
 
     replay = sub.add_parser("replay", help="replay a recording's inputs through the engine")
     replay.add_argument("recording")
@@ -123,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     inspect = sub.add_parser("inspect", help="summarise a recording: sessions, people, frames, drops, latency")
     inspect.add_argument("recording")
     inspect.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_debug_option(inspect)
     inspect.add_argument("--plot", metavar="OUT.png", help="also plot people over time, per-stage latency and fit quality")
 
     render = sub.add_parser("render", help="draw a recording's 2D detections and reprojected fit per camera (PNG or MP4)")
@@ -135,6 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--width", type=int, default=480, metavar="PX", help="width of each camera's view (default 480)")
     render.add_argument("--zoom", action="store_true", help="each view shows only where the people are")
     render.add_argument("--max-frames", type=int, metavar="N", help="MP4: at most N frames")
+    _add_debug_option(render)
 
     cams = sub.add_parser("cameras", help="publish a recording's inputs as live per-camera Zenoh messages")
     cams.add_argument("recording")
@@ -149,11 +168,13 @@ def build_parser() -> argparse.ArgumentParser:
     cams.add_argument("--frames", type=int, default=0, metavar="N", help="publish N frames, looping the take (default: the take once)")
     cams.add_argument("--start-at", type=float, metavar="UNIX_S",
                       help="the rig's first tick (Unix seconds): camera nodes given the same one publish in step")
+    _add_debug_option(cams)
 
     router = sub.add_parser("router", help="run a Zenoh router in this process until interrupted")
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="listen there, e.g. tls/0.0.0.0:7447 (repeatable; or listen/endpoints in --config)")
     router.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="connect to another router there")
+    _add_debug_option(router)
     router.add_argument("--config", metavar="FILE", help="a Zenoh JSON5 config (TLS, authentication, access control...)")
 
     certs = sub.add_parser("certs", help="make a test certificate authority and TLS certificates (openssl)")
@@ -163,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     certs.add_argument("--client", action="append", default=[], metavar="NAME",
                        help="a client certificate with this common name (repeatable; default: client)")
     certs.add_argument("--days", type=int, default=365)
+    _add_debug_option(certs)
 
     detect = sub.add_parser("detect", help="detect 2D keypoints in videos with the built-in detector -> OpenPose JSON folders")
     detect.add_argument("videos", nargs="+", help="video files (or folders of videos)")
@@ -170,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--layout", choices=("body25", "body25b"), default="body25", help="pose_keypoints_2d layout")
     detect.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_detector_options(detect)
+    _add_debug_option(detect)
 
     camera = sub.add_parser("camera", help="a live camera node: capture, detect, publish on streamcap/<session>/input/<name>")
     camera.add_argument("--input", required=True, metavar="INDEX|FILE|URL", help="device index, video file or rtsp/http URL")
@@ -182,12 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
     camera.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames")
     camera.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the engine to subscribe")
     _add_detector_options(camera)
+    _add_debug_option(camera)
     return parser
 
 
 def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
     """Command-line flags on top of a configuration (flags win over the TOML)."""
-    from streamcap.engine.config import apply_set, merge
+    from streamcap.engine.config import ConfigError, apply_set, merge
 
     over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}, "source": {}}
     if getattr(args, "body_model", None):
@@ -203,7 +227,11 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
         over["sinks"].setdefault("mcap", {})["images"] = True
     listen, connect = getattr(args, "zenoh_listen", []), getattr(args, "zenoh_connect", [])
     zenoh_file, zenoh_mode = getattr(args, "zenoh_config", None), getattr(args, "zenoh_mode", None)
-    if getattr(args, "zenoh", False) or listen or connect or zenoh_file or zenoh_mode:
+    if getattr(args, "no_zenoh", False):
+        if listen or connect:
+            raise ConfigError("--no-zenoh contradicts --zenoh-listen/--zenoh-connect: give one or the other")
+        over["sinks"]["zenoh"] = {"enabled": False}
+    elif getattr(args, "zenoh", False) or listen or connect or zenoh_file or zenoh_mode:
         z = over["sinks"]["zenoh"] = {"enabled": True}
         if listen:
             z["listen"] = listen
@@ -282,7 +310,7 @@ def _detector_options(args: argparse.Namespace) -> dict:
     return out
 
 
-def _run_with_progress(config: dict, quiet: bool, step=None):
+def _run_with_progress(config: dict, quiet: bool, step=None, step_feedback=None):
     from streamcap.engine.session import print_status, run_session_async
 
     live = config["source"]["kind"] == "zenoh"
@@ -325,14 +353,19 @@ def _run_with_progress(config: dict, quiet: bool, step=None):
         if "on_start" in callbacks:
             callbacks["on_start"](outcome, pipeline)
 
-    try:
-        outcome = asyncio.run(run_session_async(config, step=step, **{**callbacks, "on_start": announce}))
-    finally:
-        slow_start.cancel()
-        if bar and "bar" in bar:
-            bar["bar"].close()
-        if live and not quiet:
-            sys.stderr.write("\n")
+    if step_feedback is not None:  # a stepped replay prints each frame's line instead of a progress bar
+        callbacks["on_frame"] = step_feedback
+    # warnings (e.g. a rejected input file, named) go above the progress bar, not into it
+    with logging_redirect_tqdm() if bar is not None else contextlib.nullcontext():
+        try:
+            outcome = asyncio.run(run_session_async(config, step=step, **{**callbacks, "on_start": announce}))
+        finally:
+            slow_start.cancel()
+            if bar and "bar" in bar:
+                bar["bar"].refresh()  # tqdm skips drawing updates that come fast: show the final count
+                bar["bar"].close()
+            if live and not quiet:
+                sys.stderr.write("\n")
     return outcome
 
 
@@ -347,7 +380,7 @@ def _report(outcome) -> None:
     if dropped or m["rejected"]:
         print(f"  dropped: {dropped or 'none'}  rejected: {m['rejected'] or 'none'}")
     if outcome.mcap_path:
-        print(f"  MCAP recording: {outcome.mcap_path}  (streamcap inspect {outcome.mcap_path}; opens in Foxglove)")
+        print(f"  MCAP recording: {outcome.mcap_path}  ({command_name()} inspect {outcome.mcap_path}; opens in Foxglove)")
     if outcome.jsonl_path:
         print(f"  JSON Lines: {outcome.jsonl_path}")
     if outcome.npz_path:
@@ -363,6 +396,27 @@ def _report(outcome) -> None:
         print(f"  VMC (OSC/UDP): {outcome.vmc_targets}")
     if outcome.stopped_by_signal:
         print("  stopped by signal; recordings closed")
+
+
+def command_name() -> str:
+    """How to run streamcap again from this shell: the entry point as invoked (e.g.
+    .venv/bin/streamcap, which works without activating the venv) or `<python> -m streamcap.cli`."""
+    argv0 = Path(sys.argv[0])
+    if argv0.name == "streamcap":
+        return os.path.relpath(argv0) if argv0.is_absolute() and argv0.is_relative_to(Path.cwd()) else str(argv0)
+    python = Path(sys.executable)
+    return f"{os.path.relpath(python) if python.is_relative_to(Path.cwd()) else python} -m streamcap.cli"
+
+
+def _require_frames(outcome, why: str) -> None:
+    """A session that processed nothing (and was not interrupted) failed: say why instead of a summary of nothing."""
+    if outcome.metrics.frames_out == 0 and not outcome.stopped_by_signal:
+        raise RuntimeError(f"nothing processed from {outcome.source} ({why})")
+
+
+def exit_code(outcome) -> int:
+    """0, or the shell's code for the signal that stopped the session (SIGINT 130, SIGTERM 143)."""
+    return exit_code_for_signal(outcome.stop_signal) if outcome.stopped_by_signal else 0
 
 
 def run_config(args: argparse.Namespace) -> dict:
@@ -388,9 +442,11 @@ def config_for_run(argv: list[str]) -> dict:
 
 def cmd_run(args) -> int:
     config = run_config(args)
-    step = _stdin_step() if config["source"].get("step") else None
-    _report(_run_with_progress(config, args.quiet, step))
-    return 0
+    step, step_feedback = _stdin_step(config["source"]["path"]) if config["source"].get("step") else (None, None)
+    outcome = _run_with_progress(config, args.quiet, step, step_feedback)
+    _require_frames(outcome, "--step: stdin ended or q before the first frame" if step else "the source yielded no frames")
+    _report(outcome)
+    return exit_code(outcome)
 
 
 def demo_config(args: argparse.Namespace) -> dict:
@@ -399,7 +455,8 @@ def demo_config(args: argparse.Namespace) -> dict:
 
     base = merge(DEFAULTS, {
         "session": {"id": "demo"},
-        "source": {"kind": "studio", "scene": args.scene, "frames": args.frames, "views": args.views, "people": args.people},
+        "source": {"kind": "studio", "scene": args.scene, "frames": args.frames, "views": args.views, "people": args.people,
+                   "speed": 0.0 if args.fast or args.no_zenoh else 1.0},
         "sinks": {"mcap": {"path": DEMO_MCAP}},
     })
     if not args.no_zenoh:
@@ -416,19 +473,40 @@ def cmd_demo(args) -> int:
     outcome = _run_with_progress(config, args.quiet)
     _report(outcome)
     if outcome.zenoh_keys is not None:
-        print(f"  (the session has ended; `streamcap replay {outcome.mcap_path} --speed 1 --zenoh-listen {DEMO_ENDPOINT}` "
-              f"publishes it again for a client)")
-    return 0
+        print(f"  (the session has ended; `{command_name()} replay {outcome.mcap_path} --speed 1 --zenoh-listen {DEMO_ENDPOINT}` "
+              f"publishes it again, as session {outcome.session_id}, for a client)")
+    return exit_code(outcome)
 
 
-def _stdin_step():
+def _stdin_step(recording: str):
+    """--step: (step, on_frame). Each Enter lets one frame through; the next prompt waits for that
+    frame's line: index, t (seconds since the recording's first input frame), people, fit statuses."""
+    from streamcap.io import recording as R
+
+    with R.RecordingReader(recording) as reader:
+        first = next(iter(reader.messages(R.TOPIC_INPUT_FRAMES)), None)
+    origin_ns = first.message.timestamp_ns if first is not None else 0
+    steps = {"asked": 0, "shown": 0}
+
     async def step() -> bool:
+        deadline = time.monotonic() + 60.0  # a frame the engine never finishes must not hang the prompt
+        while steps["shown"] < steps["asked"] and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
         sys.stderr.write("[Enter: next frame, q: quit] ")
         sys.stderr.flush()
         line = await asyncio.to_thread(sys.stdin.readline)
+        steps["asked"] += 1
         return bool(line) and line.strip().lower() != "q"
 
-    return step
+    def on_frame(result, metrics) -> None:
+        statuses = Counter(getattr(p.status, "value", p.status) for p in result.people)
+        fit = ", ".join(f"{n} {s}" for s, n in sorted(statuses.items())) or "nobody"
+        sys.stderr.write(f"frame {result.frame.index}  t {(result.frame.timestamp_ns - origin_ns) / 1e9:.3f} s  "
+                         f"people {len(result.people)}  fit: {fit}\n")
+        sys.stderr.flush()
+        steps["shown"] += 1
+
+    return step, on_frame
 
 
 def cmd_replay(args) -> int:
@@ -436,9 +514,11 @@ def cmd_replay(args) -> int:
 
     src = {"kind": "mcap", "path": args.recording, "speed": args.speed or 0.0, "step": bool(args.step), "start_s": args.start_s}
     config = _config_from_args(args, merge(DEFAULTS, {"source": src}))
-    step = _stdin_step() if args.step else None
-    _report(_run_with_progress(config, args.quiet or args.step, step))
-    return 0
+    step, step_feedback = _stdin_step(args.recording) if args.step else (None, None)
+    outcome = _run_with_progress(config, args.quiet or args.step, step, step_feedback)
+    _require_frames(outcome, "--step: stdin ended or q before the first frame" if step else "its input frames yielded nothing")
+    _report(outcome)
+    return exit_code(outcome)
 
 
 def inspect_recording(path: str | Path) -> dict:
@@ -489,11 +569,14 @@ def cmd_inspect(args) -> int:
     print(f"{info['path']}{'  (TRUNCATED: ' + info['recovery_note'] + ')' if info['truncated'] else ''}")
     for s in info["sessions"]:
         print(f"session {s['id']}: source {s['source']}, body model {s['body_model']}, cameras {', '.join(s['cameras'])}")
-    print(f"frames: {info['frames']} over {info['duration_s']:.2f} s")
+    print(f"frames recorded: {info['frames']} over {info['duration_s']:.2f} s")
     print("people: " + (", ".join(f"track {t}: {n} frames" for t, n in info["people"].items()) or "none"))
     if info["body_frames_by_status"]:
         print(f"body frames by status: {info['body_frames_by_status']}")
     if "dropped" in info:
+        if info["frames_processed"] != info["frames"]:  # statistics go out every few frames: say when these were
+            print(f"statistics after {info['frames_processed']} frames (the last statistics message"
+                  f"{'; the recording was cut off after it' if info['truncated'] else ''}):")
         print(f"processed {info['frames_processed']} frames at {info['frames_per_second']} frames/s; "
               f"dropped: {info['dropped'] or 'none'}; rejected: {info['rejected'] or 'none'}")
         print("latency ms (p50 / p99 / max): " + ", ".join(
@@ -528,6 +611,9 @@ def cmd_cameras(args) -> int:
 
     cfg = zenoh_config(listen=args.zenoh_listen, connect=args.zenoh_connect, mode=args.zenoh_mode, config_file=args.zenoh_config)
     with R.RecordingReader(args.recording) as reader, open_session(cfg) as session:
+        if reader.truncated:
+            logging.getLogger(__name__).warning("%s is truncated (the writer did not finish): publishing its complete part (%s)",
+                                                args.recording, reader.summary().recovery_note)
         cameras = [c.name for c in reader.session_info().rig.cameras]
         if args.cameras:
             wanted = _camera_names(args.cameras)
@@ -636,17 +722,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    try:
-        return COMMANDS[args.command](args)
-    except KeyboardInterrupt:
-        print("streamcap: interrupted", file=sys.stderr)
-        return 130
-    except Exception as e:
-        if args.debug:
-            raise
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        print(f"streamcap {args.command}: error: {reason}", file=sys.stderr)
-        return 1
+    return run_guarded(f"streamcap {args.command}", lambda: COMMANDS[args.command](args), debug=args.debug)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,8 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                video: path (folder or glob of videos), calibration, fps (0 = the videos'),
                  hands, face (true: whole body), redetect_every, tile_size, max_people, hand_model, threads (detector)
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
-               studio: scene, views, people, frames, seed, detector (realistic | clean)
+               studio: scene, views, people, frames, seed, detector (realistic | clean),
+                 speed (0 = as fast as possible, 1 = the scene's frame rate, like a live take)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s
     [engine]   policy = "replay" | "live" (default: live for zenoh, replay otherwise), queue_size,
                max_frames (0 = all), stats_every,
@@ -126,9 +127,9 @@ def validate(config: dict, where: str = "configuration") -> dict:
     if src.get("kind") not in SOURCE_KINDS:
         raise ConfigError(f"{where}: source.kind: expected one of {SOURCE_KINDS}, got {src.get('kind')!r}")
     if src["kind"] in ("openpose", "video", "4da", "mcap") and not src.get("path"):
-        raise ConfigError(f"{where}: source.path: a {src['kind']} source needs a path")
+        raise ConfigError(f"{where}: source.path: source kind {src['kind']!r} needs a path")
     if src["kind"] in ("openpose", "video", "zenoh") and not src.get("calibration"):
-        raise ConfigError(f"{where}: source.calibration: a {src['kind']} source needs a calibration file or folder")
+        raise ConfigError(f"{where}: source.calibration: source kind {src['kind']!r} needs a calibration file or folder")
     src["cameras"] = _camera_list(src.get("cameras"), where)
     eng = config["engine"]
     if not isinstance(eng.get("independent_frames", False), bool):
