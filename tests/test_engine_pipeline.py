@@ -75,7 +75,8 @@ def run(pipeline):
 
 def test_replay_processes_every_frame_in_order_with_timings():
     sink, tracker = MemorySink(), CountingTracker()
-    m = run(Pipeline(ListSource(40), tracker, TriangulatedPassThrough(), [sink], policy="replay", queue_size=2, stats_every=10))
+    m = run(Pipeline(ListSource(40), tracker, TriangulatedPassThrough(), [sink], policy="replay", queue_size=2, stats_every=10,
+                     stats_interval_s=3600))
     assert [r.frame.index for r in sink.results] == list(range(40))
     assert [r.sequence for r in sink.results] == list(range(40))
     assert m.frames_in == m.frames_out == 40 and not m.dropped

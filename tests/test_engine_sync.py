@@ -84,7 +84,7 @@ def test_unknown_camera_and_garbage_counted():
     sync = make()
     assert sync.push(msg("zz", 5)) == []
     sync.count_garbage("a")
-    assert sync.stats.dropped["unknown_camera:zz"] == 1 and sync.stats.dropped["garbage:a"] == 1
+    assert sync.stats.dropped["unknown_camera:other"] == 1 and sync.stats.dropped["garbage:a"] == 1
 
 
 def test_one_camera_clock_jump_is_dropped_and_counted_others_continue():
@@ -113,7 +113,7 @@ def test_all_cameras_jump_restarts_the_synchroniser():
         out += sync.push(msg(cam, t2, arrival=t0 + 2 * PERIOD))
     assert [g.timestamp_ns for g in out][-1] == t2
     assert all(sorted(g.views) == CAMS for g in out[-1:])
-    assert sync.stats.dropped["clock_jump:a"] >= 1 and sync.stats.dropped["clock_jump:c"] >= 1
+    assert sync.stats.dropped["clock_jump:a"] >= 1 and sync.stats.dropped["clock_jump:b"] >= 1  # the first two to jump; the restart accepts c
 
 
 def test_groups_leave_in_timestamp_order_when_a_newer_one_completes_first():
@@ -125,3 +125,62 @@ def test_groups_leave_in_timestamp_order_when_a_newer_one_completes_first():
     assert [g.timestamp_ns for g in out] == [t0, t1]
     assert out[0].missing == ["c"] and not out[1].missing
     assert np.all(np.diff([g.timestamp_ns for g in out]) > 0)
+
+
+def run_steady(sync, t0, frames, skip=(), stamp=None):
+    """Every camera at every period from t0 (arrival = timestamp); stamp(cam, f, ts) may restamp."""
+    out = []
+    for f in range(frames):
+        ts = t0 + f * PERIOD
+        for cam in CAMS:
+            if (cam, f) in skip:
+                continue
+            out += sync.push(msg(cam, ts if stamp is None else stamp(cam, f, ts), arrival=ts))
+        out += sync.poll(ts + PERIOD - 1)
+    return out
+
+
+def test_a_camera_stamped_an_hour_ahead_first_cannot_move_the_watermark():
+    sync = make()
+    t0 = 10_000 * MS
+    hour = 3_600_000 * MS
+    out = run_steady(sync, t0, 30, stamp=lambda cam, f, ts: ts + hour if cam == "a" else ts)
+    # a's first message came first and was accepted; b and c agree, outvote it, and the session runs at their time
+    real = [g for g in out if g.timestamp_ns < t0 + hour]
+    assert len(real) >= 28 and all(sorted(g.views) == ["b", "c"] for g in real[1:])
+    assert all(g.timestamp_ns < t0 + 30 * PERIOD for g in out[1:])
+    assert sync.stats.dropped["clock_jump:a"] >= 28
+    assert sync.stats.dropped["late:b"] + sync.stats.dropped["late:c"] <= 1
+
+
+def test_frames_an_hour_off_mid_session_are_dropped_and_counted_then_the_camera_recovers():
+    sync = make()
+    t0 = 10_000 * MS
+    hour = 3_600_000 * MS
+    off = {10: hour, 11: hour, 12: hour, 20: -hour, 21: -hour}
+    out = run_steady(sync, t0, 40, stamp=lambda cam, f, ts: ts + off.get(f, 0) if cam == "c" else ts)
+    stamps = [g.timestamp_ns for g in out]
+    assert max(stamps) - min(stamps) < 40 * PERIOD  # nothing an hour away was emitted
+    assert np.all(np.diff(stamps) > 0) and len(out) == 40
+    assert sync.stats.dropped["clock_jump:c"] == len(off)
+    assert sorted(out[-1].views) == CAMS  # c is back once its clock agrees again
+
+
+def test_an_outage_of_every_camera_is_counted_in_frames():
+    sync = make(period_ns=PERIOD)
+    t0 = 10_000 * MS
+    gap = {(cam, f) for cam in CAMS for f in range(10, 10 + 210)}  # 7 s of nothing at 30 fps
+    out = run_steady(sync, t0, 240, skip=gap)
+    assert len(out) == 30
+    for cam in CAMS:
+        assert 205 <= sync.stats.dropped[f"missing:{cam}"] <= 215
+    assert sum(v for k, v in sync.stats.dropped.items() if k.startswith(("late", "clock_jump"))) == 0
+
+
+def test_counters_stay_bounded_for_many_unknown_keys():
+    sync = make()
+    for i in range(5000):
+        sync.push(msg(f"spoof{i}", 1000 * MS))
+        sync.count_garbage(f"junk{i}")
+    snap = sync.stats.snapshot()
+    assert snap == {"unknown_camera:other": 5000, "garbage:other": 5000}

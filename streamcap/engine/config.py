@@ -9,16 +9,20 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
                studio: scene, views, people, frames, seed, detector (realistic | clean)
-               zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s
+               zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s, max_clock_offset_s
+                 (a camera message stamped further than this from the engine's clock is dropped)
     [engine]   policy = "replay" | "live" (default: live for zenoh, replay otherwise), queue_size,
-               max_frames (0 = all), stats_every,
+               max_frames (0 = all), stats_every, stats_interval_s (statistics also on this timer),
+               input caps (streamcap.engine.limits): max_people_per_view, max_detections_per_frame,
+               max_input_bytes (one file or camera message), image_margin,
                independent_frames (snapshot data: frames unrelated in time; the tracker and the
                fitter keep no state across frames; CLI --independent-frames)
     [tracking] options of streamcap.tracking.TrackerConfig (independent_frames is engine.independent_frames)
     [fit]      enabled, solver = "streaming" | "paper", body_model = "default" | path
     [sinks.mcap]  path ("" = off), scene
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
-    [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion
+    [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion,
+                  alive_grace_s (a person's liveliness token goes this long after its last frame)
 """
 
 from __future__ import annotations
@@ -36,15 +40,19 @@ class ConfigError(ValueError):
 DEFAULTS: dict[str, Any] = {
     "session": {"id": ""},
     "source": {"kind": "studio", "scene": "hug", "views": 8, "people": 2, "frames": 120, "seed": 0, "detector": "realistic",
-               "layout": "body25", "fps": 0.0, "speed": 0.0, "step": False, "start_s": 0.0, "cameras": []},
-    "engine": {"policy": "", "queue_size": 4, "max_frames": 0, "stats_every": 30, "independent_frames": False},
+               "layout": "body25", "fps": 0.0, "speed": 0.0, "step": False, "start_s": 0.0, "cameras": [],
+               "max_clock_offset_s": 10.0},
+    "engine": {"policy": "", "queue_size": 4, "max_frames": 0, "stats_every": 30, "independent_frames": False,
+               "stats_interval_s": 1.0, "max_people_per_view": 64, "max_detections_per_frame": 512,
+               "max_input_bytes": 4 * 1024 * 1024, "image_margin": 0.5},
     "tracking": {},
     "fit": {"enabled": True, "solver": "streaming", "body_model": "default"},
     "sinks": {
         "mcap": {"path": "", "scene": True},
         "jsonl": {"path": ""},
         "npz": {"path": ""},
-        "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": ""},
+        "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": "",
+                  "alive_grace_s": 2.0},
     },
 }
 SOURCE_KINDS = ("studio", "openpose", "4da", "mcap", "zenoh")
@@ -133,9 +141,15 @@ def validate(config: dict, where: str = "configuration") -> dict:
         eng["policy"] = "live" if src["kind"] == "zenoh" else "replay"
     if eng["policy"] not in ("live", "replay"):
         raise ConfigError(f"{where}: engine.policy: expected 'live' or 'replay', got {eng['policy']!r}")
-    for key in ("queue_size", "stats_every"):
+    for key in ("stats_interval_s", "max_people_per_view", "max_detections_per_frame", "max_input_bytes", "image_margin"):
+        eng.setdefault(key, DEFAULTS["engine"][key])  # configurations written before these keys existed
+    src.setdefault("max_clock_offset_s", DEFAULTS["source"]["max_clock_offset_s"])
+    for key in ("queue_size", "stats_every", "max_people_per_view", "max_detections_per_frame", "max_input_bytes"):
         if not isinstance(eng.get(key), int) or eng[key] < 1:
             raise ConfigError(f"{where}: engine.{key}: expected an integer >= 1, got {eng.get(key)!r}")
+    for key in ("stats_interval_s", "image_margin"):
+        if isinstance(eng.get(key), bool) or not isinstance(eng.get(key), (int, float)) or not eng[key] > 0:
+            raise ConfigError(f"{where}: engine.{key}: expected a number > 0, got {eng.get(key)!r}")
     if not isinstance(eng.get("max_frames"), int) or eng["max_frames"] < 0:
         raise ConfigError(f"{where}: engine.max_frames: expected an integer >= 0 (0 = all), got {eng.get('max_frames')!r}")
     fit = config["fit"]

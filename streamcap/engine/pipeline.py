@@ -31,6 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+from streamcap.engine.limits import OVER_CAP, InputLimits, cap_frame
 from streamcap.engine.metrics import FrameTiming, SessionMetrics, now_ns
 from streamcap.engine.stages import FrameResult, Fitter, Tracker, TriangulatedPassThrough, is_published
 from streamcap.frames import MultiViewFrame
@@ -62,10 +63,14 @@ class SourceItem:
 
 
 def rejection_key(reason: str) -> str:
-    """A reader's "<camera>: <what happened>" message -> a countable key "<camera>: missing" or
-    "<camera>: invalid" (the full messages stay in the frame and the log)."""
+    """A reader's "<camera>: <what happened>" message -> a countable key "<camera>: missing",
+    "<camera>: over_cap" (streamcap.engine.limits) or "<camera>: invalid" (the full messages stay
+    in the frame and the log)."""
     where, _, what = reason.partition(":")
-    kind = "missing" if ("no file" in what or "missing" in what) else "invalid"
+    if OVER_CAP in what:
+        kind = "over_cap"
+    else:
+        kind = "missing" if ("no file" in what or "missing" in what) else "invalid"
     return f"{where.strip()}: {kind}"
 
 
@@ -111,7 +116,10 @@ class Pipeline:
     """source: an async iterator of `SourceItem`s (streamcap.io.sources); tracker: association +
     tracking; fitter: `Fitter`; sinks: `FrameSink`s; policy: "replay" or "live"; queue_size:
     capacity of every inter-stage queue; stats_every: frames between statistics messages;
-    on_frame: optional callback after each published frame (progress bars, status lines)."""
+    stats_interval_s: a statistics message also goes out when this long passed without one, frames
+    or not (an outage or garbage-only input is reported while it lasts); limits: the input caps
+    (`streamcap.engine.limits`), applied to every frame before tracking; on_frame: optional
+    callback after each published frame (progress bars, status lines)."""
 
     def __init__(
         self,
@@ -124,6 +132,8 @@ class Pipeline:
         queue_size: int = 4,
         max_frames: int | None = None,
         stats_every: int = 30,
+        stats_interval_s: float = 1.0,
+        limits: InputLimits | None = None,
         on_frame: Callable[[FrameResult, SessionMetrics], None] | None = None,
     ) -> None:
         if policy not in POLICIES:
@@ -138,7 +148,10 @@ class Pipeline:
         self.queue_size = queue_size
         self.max_frames = max_frames
         self.stats_every = max(1, stats_every)
+        self.stats_interval_s = float(stats_interval_s)
+        self.limits = limits or InputLimits()
         self.on_frame = on_frame
+        self._last_stats_ns = now_ns()
         self.metrics = SessionMetrics()
         self._stop = asyncio.Event()
         self._queues: dict[str, Any] = {}
@@ -169,12 +182,14 @@ class Pipeline:
         # frozen, the cyclic collector's full passes skip it instead of stalling a frame for ~0.1 s
         # about once a minute. (No gc.collect() first: it would stall the start by as much.)
         gc.freeze()
+        ticker = None
         try:
             workers = [
                 asyncio.create_task(self._stage(name, stage_fns[name], executors[name], nxt))
                 for name, nxt in zip(STAGES, (*STAGES[1:], None))
             ]
             feeder = asyncio.create_task(self._feed())
+            ticker = asyncio.create_task(self._stats_timer(executors["publish"]))
             stopper = asyncio.create_task(self._stop.wait())
             done, _ = await asyncio.wait({feeder, stopper, *workers}, return_when=asyncio.FIRST_COMPLETED)
             if stopper in done:  # stop requested: stop reading, finish what is inside
@@ -189,6 +204,8 @@ class Pipeline:
                 await asyncio.gather(*pending, feeder, return_exceptions=True)
                 raise failed[0].exception()
         finally:
+            if ticker is not None:
+                ticker.cancel()
             gc.unfreeze()
             await asyncio.get_running_loop().run_in_executor(executors["publish"], self._close_sinks)
             for ex in executors.values():
@@ -205,6 +222,7 @@ class Pipeline:
                 self.metrics.frames_in += 1
                 timing = FrameTiming(received_ns=item.received_ns)
                 timing.stage_ms["sync"] = item.sync_ms
+                item.frame = cap_frame(item.frame, self.limits)
                 for reason in item.frame.rejected:
                     self.metrics.rejected[rejection_key(reason)] += 1
                 timing.queue_depth["track"] = queue.qsize()
@@ -287,7 +305,17 @@ class Pipeline:
             sink.write(result)
         result.timing.published_ns = now_ns()
 
+    async def _stats_timer(self, executor: ThreadPoolExecutor) -> None:
+        """Statistics every stats_interval_s even when no frame comes (run on the publish thread,
+        like the per-frame ones)."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(self.stats_interval_s)
+            if (now_ns() - self._last_stats_ns) / 1e9 >= self.stats_interval_s:
+                await loop.run_in_executor(executor, self._write_stats)
+
     def _write_stats(self) -> None:
+        self._last_stats_ns = now_ns()
         queues = self.queue_depths()
         for sink in self.sinks:
             sink.write_stats(self.metrics, queues)

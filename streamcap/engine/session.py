@@ -19,6 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from streamcap.engine.config import validate
+from streamcap.engine.limits import InputLimits
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.stages import FrameResult, create_fitter, create_tracker
@@ -94,6 +95,7 @@ def build_source(config: dict, zenoh_session=None, step=None):
     from streamcap.io import sources
 
     src = config["source"]
+    limits = InputLimits.from_config(config["engine"])
     kind = src["kind"]
     fps = float(src.get("fps") or 0)
     cameras = list(src.get("cameras") or []) or None
@@ -103,7 +105,7 @@ def build_source(config: dict, zenoh_session=None, step=None):
                                      detector=src.get("detector", "realistic"), cameras=cameras)
     if kind == "openpose":
         return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
-                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras)
+                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras, limits=limits)
     if kind == "4da":
         return sources.fourdassoc_source(src["path"], fps=fps or 25.0, cameras=cameras)
     if kind == "mcap":
@@ -117,7 +119,8 @@ def build_source(config: dict, zenoh_session=None, step=None):
         idle = src.get("idle_timeout_s")
         return ZenohCameraSource(rig, zenoh_session, config["session"]["id"], fps=fps or 30.0,
                                  tolerance_s=src.get("tolerance_s"), max_wait_s=src.get("max_wait_s"),
-                                 idle_timeout_s=float(idle) if idle else None)
+                                 idle_timeout_s=float(idle) if idle else None, limits=limits,
+                                 max_clock_offset_s=float(src["max_clock_offset_s"]))
     raise ValueError(f"source.kind: unknown {kind!r}")
 
 
@@ -175,7 +178,8 @@ async def run_session_async(
             if zcfg.get("enabled"):
                 congestion = zcfg.get("congestion") or ("drop" if policy == "live" else "block")
                 encoded_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton,
-                                                 history_size=int(zcfg["history_size"]), congestion=congestion))
+                                                 history_size=int(zcfg["history_size"]), congestion=congestion,
+                                                 alive_grace_s=float(zcfg.get("alive_grace_s", 2.0))))
                 outcome.zenoh_keys = Keys(session_id)
                 outcome.zenoh_endpoints = list(zcfg["listen"]) + list(zcfg["connect"])
         except BaseException:
@@ -184,10 +188,12 @@ async def run_session_async(
             raise
         synchronizer = getattr(source, "synchronizer", None)
         fanout = S.Fanout(encoded_sinks, session_id, source.rig.names, template=skeleton,
-                          extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.dropped.items()}) if synchronizer else None)
+                          extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.snapshot().items()}) if synchronizer else None)
         max_frames = int(config["engine"]["max_frames"]) or None
         pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=int(config["engine"]["queue_size"]),
-                            max_frames=max_frames, stats_every=int(config["engine"]["stats_every"]), on_frame=on_frame)
+                            max_frames=max_frames, stats_every=int(config["engine"]["stats_every"]),
+                            stats_interval_s=float(config["engine"]["stats_interval_s"]),
+                            limits=InputLimits.from_config(config["engine"]), on_frame=on_frame)
         loop = asyncio.get_running_loop()
         signals_installed = []
         if handle_signals:

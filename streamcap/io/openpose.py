@@ -6,7 +6,9 @@ Frame number n has timestamp n / fps (default 60 Hz, the rate of the Pose2Sim de
 carry no time). A file that is missing, malformed, has a wrong number of values, NaN/inf or a
 negative confidence rejects that view of that frame only: the view is read as no detections, the
 reason (file, field, expectation) goes to `MultiViewFrame.rejected` and the log, and it is counted
-in `OpenPoseSequence.stats`. Face points: 70 (OpenPose; the 2 pupils are dropped) or 68.
+in `OpenPoseSequence.stats`. So does a file over the input caps (streamcap.engine.limits: bytes
+per file, checked before reading; people per file; JSON nested too deep to parse): such a view is
+counted "<camera>: over_cap". Face points: 70 (OpenPose; the 2 pupils are dropped) or 68.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from streamcap.engine.limits import OVER_CAP, InputLimits
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints import wholebody135 as wb
 from streamcap.keypoints.maps import from_wholebody135, get_layout, to_wholebody135
@@ -131,19 +134,34 @@ def _values(person: dict, key: str, path: Path, person_index: int, allowed_point
     return kp
 
 
-def parse_openpose_json(path: str | Path, layout: str = "body25", text: str | None = None) -> list[Detection2D]:
+def parse_openpose_json(path: str | Path, layout: str = "body25", text: str | None = None,
+                        limits: InputLimits | None = None) -> list[Detection2D]:
     """One OpenPose JSON file -> its people as Detection2D (wholebody135). Raises OpenPoseFormatError.
 
     People with no confident keypoint are skipped; source_index is the position in `people`.
+    limits: max_input_bytes (the file's size, checked before it is read) and max_people_per_view.
     """
     path = Path(path)
     lay = get_layout(layout)
+    limits = limits or InputLimits()
+    if text is None:
+        size = path.stat().st_size
+        if size > limits.max_input_bytes:
+            raise OpenPoseFormatError(f"{path}: {OVER_CAP}: file size {size} bytes > engine.max_input_bytes = "
+                                      f"{limits.max_input_bytes} (not read)")
+    elif len(text) > limits.max_input_bytes:
+        raise OpenPoseFormatError(f"{path}: {OVER_CAP}: {len(text)} characters > engine.max_input_bytes = {limits.max_input_bytes}")
     try:
-        data = json.loads(path.read_text() if text is None else text)
+        data = json.loads(path.read_text(encoding="utf-8") if text is None else text)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise OpenPoseFormatError(f"{path}: malformed JSON ({e})") from None
+    except RecursionError:
+        raise OpenPoseFormatError(f"{path}: {OVER_CAP}: JSON nested too deep to parse") from None
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise OpenPoseFormatError(f"{path}: people: expected an object with a 'people' list")
+    if len(data["people"]) > limits.max_people_per_view:
+        raise OpenPoseFormatError(f"{path}: people: {OVER_CAP}: {len(data['people'])} people > "
+                                  f"engine.max_people_per_view = {limits.max_people_per_view}")
     detections = []
     for i, person in enumerate(data["people"]):
         if not isinstance(person, dict):
@@ -171,8 +189,9 @@ class OpenPoseSequence:
     frame_numbers: sorted union over cameras; stats: OpenPoseStats of the latest pass.
     """
 
-    def __init__(self, folders: dict[str, Path], layout: str, fps: float):
+    def __init__(self, folders: dict[str, Path], layout: str, fps: float, limits: InputLimits | None = None):
         self.folders = folders
+        self.limits = limits or InputLimits()
         self.layout = get_layout(layout).name
         self.fps = float(fps)
         self.files: dict[str, dict[int, Path]] = {}
@@ -205,7 +224,7 @@ class OpenPoseSequence:
                 rejected.append(f"{cam}: no file for frame {number} in {self.folders[cam]}")
                 continue
             try:
-                views[cam] = parse_openpose_json(path, self.layout)
+                views[cam] = parse_openpose_json(path, self.layout, limits=self.limits)
                 self.stats.views_read += 1
                 self.stats.detections += len(views[cam])
             except (OpenPoseFormatError, OSError) as e:
@@ -226,12 +245,13 @@ class OpenPoseSequence:
 
 
 def read_openpose_folder(
-    root: str | Path, rig_or_camera_names, layout: str = "body25", fps: float = 60.0
+    root: str | Path, rig_or_camera_names, layout: str = "body25", fps: float = 60.0, limits: InputLimits | None = None
 ) -> OpenPoseSequence:
     """OpenPose JSON folder tree -> OpenPoseSequence of MultiViewFrame keyed by calibration camera name.
 
     root: folder whose subfolders holding *.json files are the cameras; rig_or_camera_names: a Rig
-    or camera names (rig order); layout: "body25", "body25b", ... (pose_keypoints_2d layout).
+    or camera names (rig order); layout: "body25", "body25b", ... (pose_keypoints_2d layout);
+    limits: the input caps (streamcap.engine.limits; default InputLimits()).
     Folder-level problems (no frame number in a file name, two files with one number, fewer folders
     than cameras, or more folders than cameras without a name match for each camera) raise at once;
     problems inside a file reject only that view of that frame. Only the matched folders are read.
@@ -242,7 +262,7 @@ def read_openpose_folder(
         raise FileNotFoundError(f"{root}: OpenPose root folder not found")
     subfolders = sorted(p.name for p in root.iterdir() if p.is_dir() and any(p.glob("*.json")))
     pairs = match_camera_folders(subfolders, names)
-    return OpenPoseSequence({cam: root / pairs[cam] for cam in names}, layout, fps)
+    return OpenPoseSequence({cam: root / pairs[cam] for cam in names}, layout, fps, limits)
 
 
 def _flat(kp: np.ndarray) -> list[float]:

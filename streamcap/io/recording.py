@@ -135,6 +135,8 @@ class RecordingWriter:
         expected = TOPIC_TYPES.get(topic)
         if expected is not None and type_name != expected:
             raise TypeError(f"RecordingWriter({self.path}): topic {topic} carries {expected}, got {type_name}")
+        if not 0 <= int(log_time_ns) < 2**63:
+            raise ValueError(f"RecordingWriter({self.path}): topic {topic}: log time {log_time_ns} ns: expected 0 <= t < 2**63")
         data = message.SerializeToString()
         with self._lock:
             if self._closed:

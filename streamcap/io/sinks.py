@@ -264,11 +264,11 @@ class ZenohSink:
     to the caller, who may share it with a live Zenoh source)."""
 
     def __init__(self, session, session_id: str, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition, *,
-                 history_size: int = 4096, congestion: str = "block") -> None:
+                 history_size: int = 4096, congestion: str = "block", alive_grace_s: float = 2.0) -> None:
         from streamcap.io.zenoh_transport import BodyStreamPublisher
 
-        self._publisher = BodyStreamPublisher(session, session_id, session_info, skeleton,
-                                              history_size=history_size, congestion=congestion)
+        self._publisher = BodyStreamPublisher(session, session_id, session_info, skeleton, history_size=history_size,
+                                              congestion=congestion, alive_grace_s=alive_grace_s)
         self.keys = self._publisher.keys
 
     def write(self, result: FrameResult, encoded: EncodedFrame) -> None:

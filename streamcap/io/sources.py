@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from streamcap.cameras.camera import Rig
+from streamcap.engine.limits import InputLimits
 from streamcap.engine.metrics import now_ns
 from streamcap.engine.pipeline import SourceItem
 from streamcap.frames import MultiViewFrame
@@ -172,8 +173,10 @@ class VideoFrames:
 
 
 def openpose_source(root: str | Path, calibration: str | Path, layout: str = "body25", fps: float = 30.0,
-                    videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None) -> FrameSource:
+                    videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None,
+                    limits: InputLimits | None = None) -> FrameSource:
     """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder.
+    limits: the input caps on file size and people per file (streamcap.engine.limits).
 
     cameras: only these calibration cameras; the folder tree may then hold more camera folders
     (each selected camera must match one folder by name); videos of other cameras are ignored."""
@@ -185,7 +188,7 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "bo
     rig = select_cameras(load_calibration(calibration), cameras, f"openpose:{root}: source.cameras")
     if cameras and videos:
         videos = {c: v for c, v in videos.items() if c in rig.names}
-    seq = read_openpose_folder(root, rig, layout=layout, fps=fps)
+    seq = read_openpose_folder(root, rig, layout=layout, fps=fps, limits=limits)
     return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig), total=len(seq),
                        videos=VideoFrames(videos) if videos else None)
 

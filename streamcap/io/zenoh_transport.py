@@ -28,6 +28,7 @@ from collections.abc import Iterable, Sequence
 
 import zenoh
 
+from streamcap.engine.limits import InputLimits, outside_image
 from streamcap.engine.metrics import now_ns
 from streamcap.engine.pipeline import SourceItem
 from streamcap.engine.sync import CameraMessage, FrameSynchronizer
@@ -112,7 +113,10 @@ class BodyStreamPublisher:
     history_size: BodyFrames kept for the history queryable (a client that restarts asks for
     what it missed; memory stays bounded). congestion: "block" (replay: never drop) or "drop"
     (live: a slow subscriber must not stall the engine; it recovers from the history).
-    alive_grace: frames a track may be absent before its liveliness token is withdrawn.
+    alive_grace: frames a track may be absent before its liveliness token is withdrawn;
+    alive_grace_s: seconds without a frame of the track after which `withdraw_stale()` (called
+    with every statistics message, which go out on a timer) withdraws it too, so liveliness
+    follows the evidence when frames stop coming at all (every camera gone).
     """
 
     def __init__(
@@ -125,6 +129,7 @@ class BodyStreamPublisher:
         history_size: int = 4096,
         congestion: str = "block",
         alive_grace: int = 30,
+        alive_grace_s: float = 2.0,
     ) -> None:
         if congestion not in ("block", "drop"):
             raise ValueError(f"zenoh congestion: expected 'block' or 'drop', got {congestion!r}")
@@ -138,7 +143,9 @@ class BodyStreamPublisher:
         self._publishers: dict[int, zenoh.Publisher] = {}
         self._tokens: dict[int, zenoh.LivelinessToken] = {}
         self._last_seen: dict[int, int] = {}
+        self._last_seen_ns: dict[int, int] = {}
         self._alive_grace = alive_grace
+        self._alive_grace_ns = int(alive_grace_s * 1e9)
         self._stats_pub = session.declare_publisher(self.keys.stats, congestion_control=self._congestion)
         self._queryables = [
             session.declare_queryable(self.keys.session, self._reply_session),
@@ -187,14 +194,26 @@ class BodyStreamPublisher:
                 self._tokens[track_id] = self._session.liveliness().declare_token(self.keys.alive(track_id))
             pub.put(payload)
             self._last_seen[track_id] = frame_index
+            self._last_seen_ns[track_id] = now_ns()
         for track_id, last in list(self._last_seen.items()):
             if frame_index - last > self._alive_grace:
-                self._tokens.pop(track_id).undeclare()
-                self._publishers.pop(track_id).undeclare()
-                del self._last_seen[track_id]
+                self._withdraw(track_id)
+
+    def withdraw_stale(self) -> None:
+        """Withdraw the tokens of tracks without a frame for alive_grace_s (frames or not)."""
+        now = now_ns()
+        for track_id, seen in list(self._last_seen_ns.items()):
+            if now - seen > self._alive_grace_ns:
+                self._withdraw(track_id)
+
+    def _withdraw(self, track_id: int) -> None:
+        self._tokens.pop(track_id).undeclare()
+        self._publishers.pop(track_id).undeclare()
+        del self._last_seen[track_id], self._last_seen_ns[track_id]
 
     def publish_stats(self, stats: pb.PipelineStats) -> None:
         self._stats_pub.put(stats.SerializeToString())
+        self.withdraw_stale()
 
     def close(self) -> None:
         for token in self._tokens.values():
@@ -252,6 +271,14 @@ class ZenohCameraSource:
     duplicate and clock-jumped messages are counted in `synchronizer.stats` and never stop the
     session. Frames are numbered in emission order; a frame's timestamp is its group's earliest.
 
+    A message is checked before it reaches the synchroniser, and dropped with its reason counted:
+    ``oversize`` (more than limits.max_input_bytes, not decoded), ``garbage`` (not a one-view
+    MultiViewFrame of the key's camera), ``too_many_detections`` (over limits.max_people_per_view),
+    ``bad_timestamp`` (not a positive int64), ``implausible_clock`` (further than
+    max_clock_offset_s from this host's Unix clock: live cameras stamp Unix-epoch times),
+    ``out_of_image`` (a confident keypoint more than limits.image_margin image sizes outside the
+    camera's image: spoofed or broken coordinates).
+
     idle_timeout_s: end the session after this long without any camera message (None: run until
     stopped).
     """
@@ -270,6 +297,8 @@ class ZenohCameraSource:
         max_wait_s: float | None = None,
         jump_s: float = 2.0,
         idle_timeout_s: float | None = None,
+        limits: InputLimits | None = None,
+        max_clock_offset_s: float = 10.0,
     ) -> None:
         period = 1.0 / fps
         self.rig = rig
@@ -281,7 +310,11 @@ class ZenohCameraSource:
             tolerance_ns=int((tolerance_s if tolerance_s is not None else period / 3) * 1e9),
             max_wait_ns=int((max_wait_s if max_wait_s is not None else 2 * period) * 1e9),
             jump_ns=int(jump_s * 1e9),
+            period_ns=int(period * 1e9),
         )
+        self.limits = limits or InputLimits()
+        self._max_clock_offset_ns = int(max_clock_offset_s * 1e9)
+        self._image_sizes = {c.name: c.size for c in rig}
         self._session = session
         self._poll_s = min(period / 4, 0.01)
         self._idle_timeout_s = idle_timeout_s
@@ -296,19 +329,40 @@ class ZenohCameraSource:
         arrival = now_ns()
         key_camera = str(sample.key_expr).rsplit("/", 1)[-1]
         self._last_message_ns = arrival
-        try:
-            msg = pb.MultiViewFrame.FromString(sample.payload.to_bytes())
-            if len(msg.views) != 1 or msg.views[0].camera != key_camera:
-                raise ValueError(f"expected one view for camera {key_camera!r}")
-            frame = frame_from_proto(msg, where=str(sample.key_expr))
-            detections = frame.views[key_camera]
-        except Exception:
-            with self._lock:
-                self.synchronizer.count_garbage(key_camera)
+        checked = self._check(key_camera, sample.payload)
+        if isinstance(checked, str):
+            self.synchronizer.stats.count(checked, key_camera)
             return
+        msg, detections = checked
         with self._lock:
             groups = self.synchronizer.push(CameraMessage(key_camera, msg.timestamp_ns, arrival, detections))
         self._deliver(groups)
+
+    def _check(self, camera: str, payload: zenoh.ZBytes):
+        """(message, detections) of a valid camera message, else the reason it is dropped."""
+        if camera not in self._image_sizes:
+            return "unknown_camera"
+        if len(payload) > self.limits.max_input_bytes:
+            return "oversize"
+        try:
+            msg = pb.MultiViewFrame.FromString(payload.to_bytes())
+        except Exception:
+            return "garbage"
+        if len(msg.views) != 1 or msg.views[0].camera != camera:
+            return "garbage"
+        if len(msg.views[0].detections) > self.limits.max_people_per_view:
+            return "too_many_detections"
+        if msg.timestamp_ns <= 0:
+            return "bad_timestamp"
+        if abs(msg.timestamp_ns - time.time_ns()) > self._max_clock_offset_ns:
+            return "implausible_clock"
+        try:
+            detections = frame_from_proto(msg).views[camera]
+        except Exception:
+            return "garbage"
+        if outside_image(detections, self._image_sizes[camera], self.limits.image_margin):
+            return "out_of_image"
+        return msg, detections
 
     def _deliver(self, groups) -> None:
         if groups and self._loop is not None:

@@ -1,0 +1,173 @@
+"""A hostile or broken peer against the live engine, on real Zenoh (loopback) and real MCAP files:
+garbage on many keys, negative and implausible timestamps, spoofed coordinates, oversized
+messages, an outage of every camera (issue 15, "Measured on main")."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from conftest import free_port
+from engine_scene import capture
+from streamcap.cameras.calibration import save_calibration
+from streamcap.client import subscribe
+from streamcap.engine import DEFAULTS, merge, run_session_async
+from streamcap.engine.limits import InputLimits
+from streamcap.frames import Detection2D
+from streamcap.io.schema import pb
+from streamcap.io.recording import TOPIC_BODY, TOPIC_INPUT_FRAMES, TOPIC_STATS, RecordingReader
+from streamcap.io.zenoh_transport import CameraPublisher, Keys, ZenohCameraSource, camera_message, wait_until, zenoh_config
+
+HOUR_NS = 3600 * 10**9
+
+
+def test_hostile_camera_messages_are_counted_by_reason_and_never_reach_a_frame():
+    rig, frames = capture(num_frames=12, num_views=3)
+    keys = Keys("hostile")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    spoof = Detection2D(np.column_stack([np.full(135, 3e38), np.full(135, 3e38), np.ones(135)]))
+    crowd = [frames[0].views["cam0"][0]] * 5
+    limits = InputLimits(max_people_per_view=4, max_input_bytes=64 * 1024)
+    snapshots_failed = []
+
+    def read_stats_while_counting(src, stop):
+        while not stop.is_set():  # what the publish stage does while Zenoh threads count
+            try:
+                src.synchronizer.stats.snapshot()
+            except RuntimeError as e:
+                snapshots_failed.append(e)
+
+    async def main(engine_session, camera_session):
+        src = ZenohCameraSource(rig, engine_session, "hostile", fps=30, idle_timeout_s=0.5, limits=limits)
+        cams = CameraPublisher(camera_session, "hostile", rig.names)
+        got = []
+
+        async def consume():
+            async for item in src:
+                got.append(item)
+
+        task = asyncio.create_task(consume())
+        stop = threading.Event()
+        reader = threading.Thread(target=read_stats_while_counting, args=(src, stop))
+        reader.start()
+        assert await asyncio.to_thread(cams.wait_for_subscriber, 5.0)
+        t0 = time.time_ns()
+        for f, frame in enumerate(frames):
+            ts = t0 + f * 33_333_333
+            for i in range(200):  # garbage on many distinct camera keys
+                camera_session.put(keys.input(f"spoof{f}_{i}"), b"\x00junk")
+            for cam, dets in frame.views.items():
+                if cam == "cam0" and f == 3:
+                    cams.publish(cam, camera_message(cam, f, -5, dets))  # a negative capture time
+                elif cam == "cam1" and f in (4, 5):
+                    cams.publish(cam, camera_message(cam, f, ts + HOUR_NS, dets))  # a clock an hour ahead
+                elif cam == "cam2" and f == 6:
+                    cams.publish(cam, camera_message(cam, f, ts, [spoof]))  # spoofed, sent before the real one
+                    cams.publish(cam, camera_message(cam, f, ts, dets))
+                elif cam == "cam0" and f == 7:
+                    cams.publish(cam, b"\x00" * (65 * 1024))  # over max_input_bytes
+                elif cam == "cam1" and f == 8:
+                    cams.publish(cam, camera_message(cam, f, ts, crowd))  # over max_people_per_view
+                else:
+                    cams.publish(cam, camera_message(cam, f, ts, dets))
+            await asyncio.sleep(0.033)
+        await asyncio.wait_for(task, 20)
+        stop.set()
+        reader.join()
+        cams.close()
+        return src, got
+
+    with zenoh.open(zenoh_config(listen=[endpoint])) as a, zenoh.open(zenoh_config(connect=[endpoint])) as b:
+        src, got = asyncio.run(main(a, b))
+    dropped = src.synchronizer.stats.snapshot()
+    assert not snapshots_failed
+    assert dropped["unknown_camera:other"] == 12 * 200  # every spoofed key, in one counter
+    assert all(k.rsplit(":", 1)[1] in {"cam0", "cam1", "cam2", "other"} for k in dropped)
+    assert dropped["bad_timestamp:cam0"] == 1
+    assert dropped["implausible_clock:cam1"] == 2
+    assert dropped["out_of_image:cam2"] == 1 and "duplicate:cam2" not in dropped
+    assert dropped["oversize:cam0"] == 1
+    assert dropped["too_many_detections:cam1"] == 1
+    assert [i.frame.index for i in got] == list(range(12))
+    stamps = [i.frame.timestamp_ns for i in got]
+    assert np.all(np.diff(stamps) > 0) and stamps[-1] - stamps[0] < 10**9  # no frame an hour off, none negative
+    assert sorted(got[6].frame.views) == ["cam0", "cam1", "cam2"]
+    assert np.abs(got[6].frame.views["cam2"][0].keypoints[:, :2]).max() < 1e4  # the real camera's detections
+    assert "cam1" not in got[4].frame.views and "cam0" not in got[3].frame.views
+
+
+def test_live_engine_survives_hostile_peers_reports_an_outage_and_records_every_frame(tmp_path):
+    rig, frames = capture(num_frames=75, num_views=4)
+    calib = tmp_path / "rig.toml"
+    save_calibration(rig, calib, "pose2sim")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "live.mcap"
+    config = merge(DEFAULTS, {
+        "session": {"id": "hostile"},
+        "source": {"kind": "zenoh", "calibration": str(calib), "fps": 30.0, "max_wait_s": 0.05, "idle_timeout_s": 3.0},
+        "engine": {"policy": "live", "stats_interval_s": 0.2},
+        "fit": {"enabled": False},
+        "sinks": {"mcap": {"path": str(out)}, "zenoh": {"enabled": True, "listen": [endpoint], "alive_grace_s": 0.3}},
+    })
+    keys = Keys("hostile")
+    outage = range(30, 75 - 15)  # frames 30..59: 1 s with no camera at all
+    during_outage = {"stats": [], "alive": []}
+
+    def cameras():
+        with zenoh.open(zenoh_config(connect=[endpoint])) as session, subscribe("hostile", connect=[endpoint], idle_timeout_s=None) as client:
+            stats = []
+            stats_sub = session.declare_subscriber(keys.stats, lambda s: stats.append((time.monotonic(), s.payload.to_bytes())))
+            pub = CameraPublisher(session, "hostile", rig.names)
+            assert pub.wait_for_subscriber(60.0)
+            t0 = time.time_ns()
+            for f, frame in enumerate(frames):
+                ts = t0 + f * 33_333_333
+                if f == outage.start:
+                    assert wait_until(lambda: client.alive_tracks(timeout_s=0.3) != [], 3.0)  # people tracked before
+                    outage_started = time.monotonic()
+                if f in outage:
+                    if f == outage.stop - 1:  # the end of the outage: what the session said meanwhile
+                        during_outage["stats"] = [n for t, n in stats if t > outage_started + 0.1]
+                        during_outage["alive"] = client.alive_tracks(timeout_s=0.3)
+                else:
+                    for i in range(100):  # garbage on ever new keys while the stats go out
+                        session.put(keys.input(f"junk{f}_{i}"), b"\xff")
+                    for cam, dets in frame.views.items():
+                        stamp = -ts if (cam == "cam1" and f == 20) else ts  # a negative capture time
+                        pub.publish(cam, camera_message(cam, f, stamp, dets))
+                time.sleep(max(0.0, (t0 + (f + 1) * 33_333_333 - time.time_ns()) / 1e9))
+            pub.close()
+            stats_sub.undeclare()
+
+    async def main():
+        engine = asyncio.create_task(run_session_async(config, handle_signals=False))
+        cams = asyncio.create_task(asyncio.to_thread(cameras))
+        await asyncio.wait({engine, cams}, return_when=asyncio.FIRST_EXCEPTION)
+        if engine.done() and engine.exception() is not None:
+            raise engine.exception()
+        await cams
+        return await asyncio.wait_for(engine, 30)
+
+    outcome = asyncio.run(main())
+    m = outcome.metrics
+    dropped = {r.reason: r.count for r in outcome.stats.dropped_by_reason}
+    assert dropped["sync_unknown_camera:other"] == 100 * (75 - len(outage))
+    assert dropped["sync_bad_timestamp:cam1"] == 1
+    for cam in rig.names:  # the outage in frames (30 periods without any camera), not a clock jump
+        assert 28 <= dropped[f"sync_missing:{cam}"] - (1 if cam == "cam1" else 0) <= 32
+    assert not any(k.startswith(("sync_clock_jump", "sync_late")) for k in dropped)
+    assert len(during_outage["stats"]) >= 2  # statistics kept coming with no frame at all
+    last = pb.PipelineStats.FromString(during_outage["stats"][-1])
+    assert len(last.dropped_by_reason) <= 4 * 3 + 2  # bounded whatever keys were used
+    assert during_outage["alive"] == []  # nobody is alive with every camera gone
+    with RecordingReader(out) as r:
+        s = r.summary()
+        stats = [x.message for x in r.messages(TOPIC_STATS)]
+        bodies = [x.message for x in r.messages(TOPIC_BODY)]
+    assert not s.truncated
+    assert s.message_counts[TOPIC_INPUT_FRAMES] == m.frames_out == stats[-1].frames_processed  # every processed frame
+    assert m.frames_out >= 40 and {b.frame_index for b in bodies}
