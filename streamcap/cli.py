@@ -6,6 +6,7 @@
     streamcap demo [options]
     streamcap replay <REC.mcap> [--speed X | --step] [--from T] [--zenoh] [--zenoh-listen EP]
     streamcap inspect <REC.mcap>
+    streamcap repair <REC.mcap> [--out FIXED.mcap]   (a killed recording -> a complete MCAP file)
     streamcap cameras <REC.mcap> --session S [--zenoh-connect EP]   (replay inputs as live cameras)
 
 Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
@@ -40,6 +41,9 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> 
     p.add_argument("--no-fit", action="store_true", help="publish triangulated keypoints, no body-model fit")
     p.add_argument("--solver", choices=("streaming", "paper"), help="fitting solver (default streaming)")
     p.add_argument("--mcap", metavar="OUT", help="write the MCAP recording here")
+    p.add_argument("--mcap-split", metavar="SIZE|DURATION",
+                   help="rotate the recording into OUT-000.mcap, OUT-001.mcap, ... every SIZE (e.g. 1GB, 500MB) "
+                        "or DURATION of capture time (e.g. 10min, 30s, 1h)")
     p.add_argument("--jsonl", metavar="OUT", help="write 3D keypoints as JSON Lines here")
     p.add_argument("--npz", metavar="DIR", help="write one .npz of model parameters per track into DIR")
     if zenoh_flag:
@@ -95,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("recording")
     inspect.add_argument("--json", action="store_true", help="print the summary as JSON")
 
+    repair = sub.add_parser("repair", help="rewrite a killed recording (no summary) as a complete MCAP file")
+    repair.add_argument("recording")
+    repair.add_argument("--out", metavar="FIXED.mcap", help="default: <REC>.repaired.mcap beside it")
+
     cams = sub.add_parser("cameras", help="publish a recording's inputs as live per-camera Zenoh messages")
     cams.add_argument("recording")
     cams.add_argument("--session", required=True, metavar="ID")
@@ -119,6 +127,8 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
     for name in ("mcap", "jsonl", "npz"):
         if getattr(args, name, None):
             over["sinks"][name] = {"path": getattr(args, name)}
+    if getattr(args, "mcap_split", None):
+        over["sinks"].setdefault("mcap", {})["split"] = args.mcap_split
     listen, connect = getattr(args, "zenoh_listen", []), getattr(args, "zenoh_connect", [])
     if getattr(args, "zenoh", False) or listen or connect:
         z = over["sinks"]["zenoh"] = {"enabled": True}
@@ -226,8 +236,10 @@ def _report(outcome) -> None:
     dropped = {**m["dropped"], **({r.reason: r.count for r in outcome.stats.dropped_by_reason} if outcome.stats else {})}
     if dropped or m["rejected"]:
         print(f"  dropped: {dropped or 'none'}  rejected: {m['rejected'] or 'none'}")
-    if outcome.mcap_path:
-        print(f"  MCAP recording: {outcome.mcap_path}  (streamcap inspect {outcome.mcap_path}; opens in Foxglove)")
+    if len(outcome.mcap_paths) > 1:
+        print(f"  MCAP recording in {len(outcome.mcap_paths)} files: {outcome.mcap_paths[0]} ... {outcome.mcap_paths[-1]}")
+    elif outcome.mcap_paths:
+        print(f"  MCAP recording: {outcome.mcap_paths[0]}  (streamcap inspect {outcome.mcap_paths[0]}; opens in Foxglove)")
     if outcome.jsonl_path:
         print(f"  JSON Lines: {outcome.jsonl_path}")
     if outcome.npz_path:
@@ -293,7 +305,7 @@ def cmd_demo(args) -> int:
         outcome = _run_with_progress(config, args.quiet)
     _report(outcome)
     if outcome.zenoh_keys is not None:
-        print(f"  (the session has ended; `streamcap replay {outcome.mcap_path} --speed 1 --zenoh-listen {DEMO_ENDPOINT}` "
+        print(f"  (the session has ended; `streamcap replay {outcome.mcap_paths[0]} --speed 1 --zenoh-listen {DEMO_ENDPOINT}` "
               f"publishes it again for a client)")
     return 0
 
@@ -377,6 +389,17 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def cmd_repair(args) -> int:
+    from streamcap.io.recording import repair_recording
+
+    src = Path(args.recording)
+    out = Path(args.out) if args.out else src.with_name(src.stem + ".repaired.mcap")
+    summary = repair_recording(src, out)
+    frames = summary.message_counts.get("/streamcap/input/frames", 0)
+    print(f"{out}: {summary.message_count} messages ({frames} frames) in {summary.chunk_count} chunks, with summary and indexes")
+    return 0
+
+
 def cmd_cameras(args) -> int:
     """Publish a recording's input frames per camera on streamcap/<session>/input/<camera>, paced at
     --fps, stamped with the wall clock: a live camera rig for `run pipelines/live_zenoh.toml`."""
@@ -406,7 +429,8 @@ def cmd_cameras(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras}
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "repair": cmd_repair,
+            "cameras": cmd_cameras}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,8 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                fitter keep no state across frames; CLI --independent-frames)
     [tracking] options of streamcap.tracking.TrackerConfig (independent_frames is engine.independent_frames)
     [fit]      enabled, solver = "streaming" | "paper", body_model = "default" | path
-    [sinks.mcap]  path ("" = off), scene
+    [sinks.mcap]  path ("" = off), scene, split ("" = one file; "1GB", "10min": rotate into
+                  <stem>-000.mcap, <stem>-001.mcap, ...; CLI --mcap-split)
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
     [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion,
                   alive_grace_s (a person's liveliness token goes this long after its last frame)
@@ -48,7 +49,7 @@ DEFAULTS: dict[str, Any] = {
     "tracking": {},
     "fit": {"enabled": True, "solver": "streaming", "body_model": "default"},
     "sinks": {
-        "mcap": {"path": "", "scene": True},
+        "mcap": {"path": "", "scene": True, "split": ""},
         "jsonl": {"path": ""},
         "npz": {"path": ""},
         "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": "",

@@ -37,6 +37,7 @@ class SessionOutcome:
     fitter: str
     skeleton_note: str
     mcap_path: Path | None = None
+    mcap_paths: list[Path] = field(default_factory=list)  # the files of a split recording (sinks.mcap.split), else [mcap_path]
     jsonl_path: Path | None = None
     npz_path: Path | None = None
     zenoh_keys: Any = None  # streamcap.io.zenoh_transport.Keys when publishing on Zenoh
@@ -168,7 +169,10 @@ async def run_session_async(
             sc = config["sinks"]
             if sc["mcap"].get("path"):
                 outcome.mcap_path = Path(sc["mcap"]["path"])
-                encoded_sinks.append(S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(sc["mcap"].get("scene", True))))
+                mcap_sink = S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(sc["mcap"].get("scene", True)),
+                                       split=str(sc["mcap"].get("split") or ""))
+                encoded_sinks.append(mcap_sink)
+                outcome.mcap_paths = mcap_sink.paths
             if sc["jsonl"].get("path"):
                 outcome.jsonl_path = Path(sc["jsonl"]["path"])
                 encoded_sinks.append(S.JsonlSink(outcome.jsonl_path))

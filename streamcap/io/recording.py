@@ -9,7 +9,9 @@ order); publish times are the wall clock when the message was written.
 Crash safety: the writer cuts a chunk every `chunk_size` bytes of messages or `flush_interval_s`
 seconds, and hands each finished chunk (with its message indexes) to the OS at once, so a
 process killed at any point leaves a file readable up to its last complete chunk. Such a file has
-no summary or footer; `RecordingReader` then streams the complete chunks (`truncated` is True).
+no summary or footer; `RecordingReader` then streams the complete chunks (`truncated` is True),
+and `repair_recording` (CLI `streamcap repair`) copies them into a complete file (summary, chunk
+and message indexes, footer) that any MCAP reader opens with its defaults.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC, CompressionType
@@ -155,6 +157,12 @@ class RecordingWriter:
             self._pending_bytes += len(data) + _RECORD_OVERHEAD
             if self._pending_bytes >= self.chunk_size or time.monotonic() - self._last_flush >= self.flush_interval_s:
                 self._flush_locked()
+
+    @property
+    def bytes_written(self) -> int:
+        """The file's size so far plus the message bytes in the chunk in progress (uncompressed)."""
+        with self._lock:
+            return self._file.tell() + self._pending_bytes
 
     def _channel(self, topic: str, message_class: type) -> int:
         type_name = message_class.DESCRIPTOR.full_name
@@ -373,6 +381,7 @@ class _StreamScan:
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.records: list[Message] = []
+        self.metadata: list[Metadata] = []
         self.chunk_count = 0
         size = os.path.getsize(path)
         with open(path, "rb") as f:
@@ -410,6 +419,8 @@ class _StreamScan:
             self._take([Channel.read(stream)])
         elif opcode == Opcode.MESSAGE:
             self._take([Message.read(stream, len(body))])
+        elif opcode == Opcode.METADATA:
+            self.metadata.append(Metadata.read(stream))
         return opcode == Opcode.FOOTER
 
     def _take(self, records: Iterable[Any]) -> None:
@@ -444,8 +455,62 @@ class _StreamScan:
         )
 
 
+_SIZE_UNITS = {"B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30}
+_DURATION_UNITS = {"S": 1, "MIN": 60, "H": 3600}
+
+
+def parse_split(text: str) -> tuple[int | None, int | None]:
+    """A recording rotation limit, "1GB" / "500MB" (bytes) or "10min" / "30s" / "1h" (capture time)
+    -> (max bytes, max duration ns), one of them None; ("", None) -> (None, None)."""
+    spec = str(text or "").strip().upper().replace(" ", "")
+    if not spec:
+        return None, None
+    number = spec.rstrip("ABCDEFGHIJKLMNOPQRSTUVWXYZ")
+    unit = spec[len(number):]
+    try:
+        value = float(number)
+    except ValueError:
+        value = -1.0
+    if value > 0 and unit in _SIZE_UNITS:
+        return int(value * _SIZE_UNITS[unit]), None
+    if value > 0 and unit in _DURATION_UNITS:
+        return None, int(value * _DURATION_UNITS[unit] * 1e9)
+    raise ValueError(f"recording split {text!r}: expected a size (e.g. 1GB, 500MB) or a duration of capture time "
+                     f"(e.g. 10min, 30s, 1h)")
+
+
+def repair_recording(path: str | os.PathLike, out: str | os.PathLike, compression: str = "zstd") -> RecordingSummary:
+    """Copy every message that `RecordingReader` recovers from `path` (a recording whose writer was
+    killed: complete chunks, no summary) into `out`, a complete MCAP file with summary, indexes and
+    footer; the messages' bytes, log/publish times and sequence numbers are kept. Returns the
+    summary of `out`. `path` itself is not changed; `out` must be another file."""
+    path, out = Path(path), Path(out)
+    if out.resolve() == path.resolve():
+        raise ValueError(f"repair {path}: the output must be another file than the input")
+    scan = _StreamScan(path)
+    compressions = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    tmp = out.with_name(out.name + ".partial")
+    with open(tmp, "wb") as f:
+        writer = McapWriter(f, chunk_size=DEFAULT_CHUNK_SIZE, compression=compressions[compression])
+        writer.start(profile=PROFILE, library=f"streamcap {streamcap.__version__} (repair)")
+        for m in scan.metadata:
+            writer.add_metadata(m.name, dict(m.metadata))
+        schema_ids = {sid: writer.register_schema(name=sch.name, encoding=sch.encoding, data=sch.data)
+                      for sid, sch in scan.schemas.items()}
+        channel_ids = {cid: writer.register_channel(topic=ch.topic, message_encoding=ch.message_encoding,
+                                                    schema_id=schema_ids.get(ch.schema_id, 0), metadata=dict(ch.metadata))
+                       for cid, ch in scan.channels.items()}
+        for m in scan.records:
+            writer.add_message(channel_id=channel_ids[m.channel_id], log_time=m.log_time, data=m.data,
+                               publish_time=m.publish_time, sequence=m.sequence)
+        writer.finish()
+    os.replace(tmp, out)
+    with RecordingReader(out) as reader:
+        return reader.summary()
+
+
 __all__ = [
     "DEFAULT_CHUNK_SIZE", "DEFAULT_FLUSH_INTERVAL_S", "RecordedMessage", "RecordingError", "RecordingReader",
     "RecordingSummary", "RecordingWriter", "TOPIC_ASSOCIATIONS", "TOPIC_BODY", "TOPIC_INPUT_FRAMES", "TOPIC_RIG",
-    "TOPIC_SCENE", "TOPIC_SESSION", "TOPIC_SKELETON", "TOPIC_STATS", "TOPIC_TYPES",
+    "TOPIC_SCENE", "TOPIC_SESSION", "TOPIC_SKELETON", "TOPIC_STATS", "TOPIC_TYPES", "parse_split", "repair_recording",
 ]

@@ -226,24 +226,58 @@ class Fanout:
 class McapSink:
     """The recording, through streamcap.io.recording.RecordingWriter (zstd chunks, schemas
     registered, complete chunks on disk as it goes). Per-frame messages are logged at the frame's
-    capture timestamp; statistics at the timestamp of the last frame written."""
+    capture timestamp; statistics at the timestamp of the last frame written.
+
+    split: "" (one file) or a rotation limit (`recording.parse_split`: "1GB", "10min"): the
+    recording is then `<stem>-000.mcap`, `<stem>-001.mcap`, ... (`paths`), a new file starting at
+    the first frame past the limit; each file is complete on its own (session info, rig, the
+    template and every per-track skeleton so far)."""
 
     def __init__(self, path: str | Path, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition,
-                 scene: bool = True) -> None:
+                 scene: bool = True, split: str = "") -> None:
         from streamcap.io import recording
 
         self._topics = recording
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = recording.RecordingWriter(self.path, session_info)
-        self._writer.write(recording.TOPIC_SKELETON, skeleton, session_info.start_time_ns)
+        self._split_bytes, self._split_ns = recording.parse_split(split)
+        self._splitting = bool(split)
+        self._info = session_info
+        self._skeletons: dict[int | None, pb.SkeletonDefinition] = {None: skeleton}
         self._scene = scene
         self._last_ts = session_info.start_time_ns
+        self.paths: list[Path] = []
+        self._part_start_ts: int | None = None
+        self._writer = self._open_part()
+
+    def _open_part(self):
+        t = self._topics
+        path = self.path.with_name(f"{self.path.stem}-{len(self.paths):03d}{self.path.suffix}") if self._splitting else self.path
+        writer = t.RecordingWriter(path, self._info)
+        for track_id, skeleton in self._skeletons.items():
+            writer.write(t.TOPIC_SKELETON, skeleton, self._info.start_time_ns if track_id is None else self._last_ts)
+        self.paths.append(path)
+        self._part_start_ts = None
+        return writer
+
+    def _rotate_if_due(self, ts: int) -> None:
+        if self._part_start_ts is None:
+            self._part_start_ts = ts
+            return
+        if ((self._split_bytes is not None and self._writer.bytes_written >= self._split_bytes)
+                or (self._split_ns is not None and ts - self._part_start_ts >= self._split_ns)):
+            self._writer.close()
+            self._writer = self._open_part()
+            self._part_start_ts = ts
 
     def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
-        t, w, ts = self._topics, self._writer, encoded.timestamp_ns
+        t, ts = self._topics, encoded.timestamp_ns
+        if self._splitting:
+            self._rotate_if_due(ts)
+        w = self._writer
         for skeleton in encoded.skeletons:
             w.write(t.TOPIC_SKELETON, skeleton, ts)
+            self._skeletons[skeleton.track_id] = skeleton
         w.write(t.TOPIC_INPUT_FRAMES, encoded.input, ts)
         w.write(t.TOPIC_ASSOCIATIONS, encoded.associations, ts)
         for body in encoded.bodies:
