@@ -13,7 +13,6 @@ from streamcap.engine import DEFAULTS, merge, run_session
 from streamcap.io.recording import (
     TOPIC_INPUT_FRAMES, TOPIC_SESSION, TOPIC_SKELETON, RecordingReader, RecordingWriter, parse_split, repair_recording,
 )
-from streamcap.io.schema import pb
 
 
 def killed_copy(tmp_path):

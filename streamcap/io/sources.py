@@ -203,15 +203,16 @@ def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str
 
 def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: int = 120, seed: int = 0,
                   fps: float = 30.0, detector: str = "realistic", cameras: Sequence[str] | None = None) -> FrameSource:
-    """The synthetic studio (streamcap.studio.render_scene): a simulated take, no files needed.
-    cameras: only these of its `views` cameras (cam00, cam01, ...)."""
-    from streamcap.studio import render_scene
+    """The synthetic studio (streamcap.studio.stream_scene): a simulated take, no files needed,
+    simulated while it is read (the first frame comes after at most studio.STREAM_TAKE_FRAMES
+    frames of motion, whatever `frames`). cameras: only these of its `views` cameras (cam00, ...)."""
+    from streamcap.studio import stream_scene
 
-    capture = render_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed, detector=detector)
-    rig = select_cameras(capture.rig, cameras, f"studio:{scene}: source.cameras")
+    studio_rig, stream = stream_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed,
+                                      detector=detector)
+    rig = select_cameras(studio_rig, cameras, f"studio:{scene}: source.cameras")
     description = f"studio:{scene}:{people}p{views}v:seed{seed}" + _cameras_note(cameras, rig)
-    frames_ = list(only_views(capture.frames, rig.names)) if cameras else capture.frames
-    return FrameSource(rig, frames_, description, total=len(frames_))
+    return FrameSource(rig, only_views(stream, rig.names) if cameras else stream, description, total=frames)
 
 
 def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFrame]:

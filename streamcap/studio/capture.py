@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import os
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from streamcap.studio.rig import make_rig
 from streamcap.studio.silhouette import render_silhouettes
 
 CHUNK_FRAMES = 64  # frames simulated by the detector at once (bounds memory for big scenes)
+# Frames of motion `stream_scene` simulates before its first frame; longer takes replay that motion
+# forward and back with fresh detector noise, so memory and start-up stay bounded however long.
+STREAM_TAKE_FRAMES = 300
 
 
 @dataclass
@@ -157,3 +160,43 @@ def render_scene(preset: str = "walk", num_people: int = 2, num_views: int = 8, 
                 people_f[p] = PersonTruth(kp, params, visible[:, p, i])
             truth.append(FrameTruth(f, ts, people_f, lab))
     return SyntheticCapture(preset, fps, seed, rig, frames, truth, people, colors, signatures)
+
+
+def stream_scene(preset: str = "walk", num_people: int = 2, num_views: int = 8, num_frames: int = 120,
+                 fps: float = 30.0, seed: int = 0, detector: DetectorModel | str = "realistic",
+                 take_frames: int = STREAM_TAKE_FRAMES) -> tuple[Rig, Iterator[MultiViewFrame]]:
+    """The rig and a lazy stream of `num_frames` frames, for live-like sources (`streamcap demo`).
+
+    The first min(num_frames, take_frames) frames are `render_scene`'s with the same arguments;
+    after them the same motion plays backward, then forward again, and so on (positions stay
+    continuous), each pass with new detector noise (seeded by (seed, pass)), simulated
+    CHUNK_FRAMES at a time while the stream is read. Frame indices and timestamps keep counting."""
+    if take_frames < 2:
+        raise ValueError(f"stream_scene: take_frames must be >= 2 (motion to play back and forth), got {take_frames}")
+    take = render_scene(preset, num_people=num_people, num_views=num_views, num_frames=min(num_frames, take_frames),
+                        fps=fps, seed=seed, detector=detector)
+    take_detector = detector  # render_scene has checked it
+    if isinstance(detector, str):
+        take_detector = DetectorModel.clean() if detector == "clean" else DetectorModel()
+
+    def frames() -> Iterator[MultiViewFrame]:
+        yield from take.frames
+        n = len(take.frames)
+        f, passes = n, 1
+        people = take.people
+        while f < num_frames:
+            order = np.arange(n - 2, -1, -1) if passes % 2 else np.arange(1, n)  # turn without repeating a frame
+            rng = np.random.default_rng([seed, passes])
+            for start in range(0, len(order), CHUNK_FRAMES):
+                idx = order[start:start + CHUNK_FRAMES][: num_frames - f]
+                if not len(idx):
+                    return
+                geo = visibility(take.rig, people.keypoints[:, idx], people.joints[:, idx], people.present[:, idx],
+                                 people.keypoint_valid)
+                views, _ = synthesize_detections(take.rig, geo, take_detector, rng)
+                for v in views:
+                    yield MultiViewFrame(index=f, timestamp_ns=timestamp_ns(f, fps), views=v)
+                    f += 1
+            passes += 1
+
+    return take.rig, frames()
