@@ -5,10 +5,14 @@ messages, an outage of every camera (issue 15, "Measured on main")."""
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from conftest import free_port
@@ -171,3 +175,44 @@ def test_live_engine_survives_hostile_peers_reports_an_outage_and_records_every_
     assert not s.truncated
     assert s.message_counts[TOPIC_INPUT_FRAMES] == m.frames_out == stats[-1].frames_processed  # every processed frame
     assert m.frames_out >= 40 and {b.frame_index for b in bodies}
+
+
+CAMERA_NODE = """
+import sys
+import numpy as np
+import zenoh
+from streamcap.frames import Detection2D
+from streamcap.io.zenoh_transport import CameraPublisher, camera_message, zenoh_config
+import time
+with zenoh.open(zenoh_config(connect=[sys.argv[1]])) as s:
+    pub = CameraPublisher(s, "restarts", ["cam0"])
+    assert pub.wait_for_subscriber(60)
+    for f in range(5):
+        pub.publish("cam0", camera_message("cam0", f, time.time_ns(), [Detection2D(np.ones((135, 3)))]))
+    pub.close()
+"""
+
+
+def zenoh_shared_memory_mappings() -> int:
+    with open("/proc/self/maps") as f:
+        return sum(".zenoh" in line for line in f)
+
+
+def test_a_restarting_camera_node_leaves_nothing_mapped_in_the_engine(tmp_path):
+    """A camera publisher restarted on the same host: the engine used to map each new process's
+    16 MB Zenoh shared-memory segment and keep it (+20 MB RSS per restart)."""
+    if not Path("/proc/self/maps").exists():
+        pytest.skip("needs /proc/self/maps (Linux)")
+    rig, _ = capture(num_frames=1, num_views=1)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    received = []
+    node = tmp_path / "camera_node.py"
+    node.write_text(CAMERA_NODE)
+    with zenoh.open(zenoh_config(listen=[endpoint])) as engine:
+        sub = engine.declare_subscriber(Keys("restarts").input(), lambda s: received.append(len(s.payload)))
+        for restart in range(3):
+            subprocess.run([sys.executable, str(node), endpoint], check=True, timeout=120,
+                           cwd=Path(__file__).resolve().parents[1])
+            assert wait_until(lambda: len(received) == 5 * (restart + 1), 10.0)
+            assert zenoh_shared_memory_mappings() == 0
+        sub.undeclare()

@@ -12,8 +12,8 @@ Key space of a session `<s>` (all payloads are streamcap.v1 protobuf messages):
                                    selector parameter `since=<frame_index>` (inclusive)
     streamcap/<s>/alive/<track_id> liveliness token while the person is tracked
 
-Sessions are peer mode with multicast and gossip scouting off and explicit endpoints only (the
-zenoh default scouts the network and listens on every interface); every session is closed by a
+Sessions are peer mode with multicast and gossip scouting off, shared memory off, and explicit
+endpoints only (the zenoh default scouts the network and listens on every interface); every session is closed by a
 context manager, because a callback subscriber still declared at interpreter exit hangs it.
 """
 
@@ -87,6 +87,10 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
+    # Shared memory off: a peer maps every other local peer's 16 MB segment and keeps it mapped after
+    # that peer is gone (measured: +20 MB engine RSS per camera publisher restart); streamcap's
+    # messages are kilobytes, so copying them costs nothing measurable.
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return cfg
