@@ -1,14 +1,17 @@
 """Engine benchmark: frames/s, latency and memory for the demo scene (2 people x 8 views).
 
     .venv/bin/python tools/bench_engine.py [--frames 300] [--live-frames 300] [--memory-frames 10000]
-                                           [--fit both|off|on] [--json out/bench_engine.json]
+                                           [--soak-restarts 4] [--fit both|off|on] [--json out/bench_engine.json]
 
 1. throughput: the replay policy, as fast as possible, MCAP + Zenoh sinks, with and without fitting;
 2. latency: a live session over Zenoh on loopback — one publisher per camera at --fps, the
    engine's synchroniser, the live policy — measured from the last camera message of a frame to its
    published body frames (p50 / p99), with the frames the live policy dropped;
 3. memory: resident set size while --memory-frames frames go through the engine (no fit, MCAP +
-   Zenoh sinks): it must stay flat (bounded queues, history and metric windows).
+   Zenoh sinks): it must stay flat (bounded queues, history and metric windows);
+4. soak with restarts: a live engine (no fit) while a camera node (`streamcap cameras`, its own
+   process) publishes the take and exits, --soak-restarts times: the engine's RSS after each
+   restart must stay flat (it grew ~20 MB per restart while Zenoh shared memory was on).
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
 "with fitting" uses `streamcap.fitting.create_fitter` when it exists; otherwise that row says the
@@ -26,6 +29,7 @@ import argparse
 import asyncio
 import json
 import socket
+import subprocess
 import sys
 import tempfile
 import threading
@@ -122,7 +126,7 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
         source = ZenohCameraSource(capture.rig, session, "benchlive", fps=fps, idle_timeout_s=1.0)
         sinks = [ZenohSink(session, "benchlive", info, skeleton, congestion="drop")]
         pipeline = Pipeline(source, create_tracker(capture.rig), fitter,
-                            [Fanout(sinks, "benchlive", capture.rig.names, lambda: dict(source.synchronizer.stats.dropped))],
+                            [Fanout(sinks, "benchlive", capture.rig.names, source.synchronizer.stats.snapshot)],
                             policy="live", queue_size=2, on_frame=on_frame)
         cam_thread = threading.Thread(target=cameras, args=(frames,))
         cam_thread.start()
@@ -130,8 +134,52 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
         cam_thread.join()
     lat = np.asarray(latencies[10:] or latencies)  # the first frames include warm-up (imports, allocation)
     return {"fit": note, "fps_in": fps, "frames_in": n, "frames_out": m.frames_out,
-            "dropped": dict(m.dropped) | {f"sync_{k}": v for k, v in source.synchronizer.stats.dropped.items()},
+            "dropped": dict(m.dropped) | {f"sync_{k}": v for k, v in source.synchronizer.stats.snapshot().items()},
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 2), "latency_ms_p99": round(float(np.percentile(lat, 99)), 2)}
+
+
+def soak_restarts(capture, restarts: int, fps: float) -> dict:
+    """Live engine (no fit, Zenoh + MCAP sinks); a `streamcap cameras` process publishes the take
+    `restarts` times, one process after the other; engine RSS sampled after each."""
+    import zenoh
+
+    from streamcap.io.convert import frame_to_proto
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingWriter
+    from streamcap.io.zenoh_transport import ZenohCameraSource, zenoh_config
+
+    fitter, note = create_fitter("streaming", "default", enabled=False, rig=capture.rig)
+    skeleton, _ = skeleton_template("default")
+    info = session_info_to_proto("soak", 0, capture.rig, source="bench")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    samples = []
+    with tempfile.TemporaryDirectory() as d:
+        take = Path(d) / "take.mcap"
+        with RecordingWriter(take, info) as w:
+            for f in capture.frames:
+                w.write(TOPIC_INPUT_FRAMES, frame_to_proto(f), f.timestamp_ns)
+        with zenoh.open(zenoh_config(listen=[endpoint])) as session:
+            source = ZenohCameraSource(capture.rig, session, "soak", fps=fps)
+            sinks = [McapSink(Path(d) / "soak.mcap", info, skeleton), ZenohSink(session, "soak", info, skeleton, congestion="drop")]
+            pipeline = Pipeline(source, create_tracker(capture.rig), fitter, [Fanout(sinks, "soak", capture.rig.names)],
+                                policy="live", queue_size=2)
+
+            def cameras():
+                try:
+                    for _ in range(restarts):
+                        subprocess.run([sys.executable, "-m", "streamcap.cli", "cameras", str(take), "--session", "soak",
+                                        "--fps", str(fps), "--zenoh-connect", endpoint, "--wait", "60"],
+                                       check=True, stdout=subprocess.DEVNULL)
+                        samples.append(round(rss_mb(), 1))
+                finally:
+                    pipeline.request_stop()
+
+            cam_thread = threading.Thread(target=cameras)
+            cam_thread.start()
+            m = asyncio.run(pipeline.run())
+            cam_thread.join()
+    growth = round((samples[-1] - samples[0]) / max(1, len(samples) - 1), 2) if samples else float("nan")
+    return {"restarts": restarts, "frames_out": m.frames_out, "rss_mb_after_each_restart": samples,
+            "rss_growth_mb_per_restart": growth}
 
 
 def main(argv=None) -> int:
@@ -139,6 +187,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=300, help="frames per throughput run")
     p.add_argument("--live-frames", type=int, default=300, help="frames per live latency run")
     p.add_argument("--memory-frames", type=int, default=10_000, help="frames of the memory run (0: skip)")
+    p.add_argument("--soak-restarts", type=int, default=4, help="camera node restarts of the soak (0: skip)")
     p.add_argument("--fps", type=float, default=30.0, help="camera rate of the live run")
     p.add_argument("--fit", choices=("both", "off", "on"), default="both", help="which fit settings to run")
     p.add_argument("--json", default="out/bench_engine.json")
@@ -156,6 +205,8 @@ def main(argv=None) -> int:
         results["live"].append(live_run(capture, args.live_frames, fit, args.fps))
     if args.memory_frames:
         results["memory"] = offline_run(capture, args.memory_frames, False, args.fps, every=max(1, args.memory_frames // 10))
+    if args.soak_restarts:
+        results["soak"] = soak_restarts(capture, args.soak_restarts, args.fps)
 
     print(f"\nstreamcap engine benchmark — {results['scene']}")
     print(f"{'run':38s} {'frames/s':>9s} {'p50 ms':>8s} {'p99 ms':>8s}  notes")
@@ -172,6 +223,10 @@ def main(argv=None) -> int:
             later = [v for _, v in mem[len(mem) // 3:]]
             results["memory_growth_mb_after_first_third"] = round(max(later) - min(later), 1)
             print(f"RSS growth after the first third: {results['memory_growth_mb_after_first_third']} MB")
+    if "soak" in results:
+        soak = results["soak"]
+        print(f"soak, camera node restarted {soak['restarts']} times ({soak['frames_out']} frames): RSS MB after each "
+              f"{soak['rss_mb_after_each_restart']}, growth {soak['rss_growth_mb_per_restart']} MB per restart")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
