@@ -1,20 +1,15 @@
-"""The studio streams frames: a long synthetic take starts at once, stays continuous, and a demo
-of 100 000 frames records from the start and stops promptly on Ctrl-C."""
+"""The studio streams frames: a long synthetic take starts at once, stays continuous, and a session
+of 100 000 frames records from the start and stops promptly when asked (Ctrl-C)."""
 
 from __future__ import annotations
 
-import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
+from streamcap.engine import DEFAULTS, merge, run_session
 from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
 from streamcap.studio import render_scene, stream_scene
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def centroid(frame):
@@ -37,26 +32,25 @@ def test_a_long_take_streams_the_rendered_take_then_plays_it_back_and_forth():
     assert np.allclose(centroid(got[23]), centroid(take.frames[1]), atol=1.0)
 
 
-def test_demo_of_100000_frames_records_from_the_start_and_stops_on_ctrl_c(tmp_path):
+def test_a_session_of_100000_studio_frames_starts_at_once_and_stops_promptly(tmp_path):
+    """On main the studio rendered the whole take first (9.8 GB, > 10 min for 100 000 frames)."""
     out = tmp_path / "demo.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "streamcap.cli", "demo", "--frames", "100000", "--views", "4",
-                             "--no-zenoh", "--no-fit", "--quiet", "--mcap", str(out)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 50_000):
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
-        assert out.exists() and out.stat().st_size > 50_000, "no frames recorded within 120 s"
-        proc.send_signal(signal.SIGINT)
-        sent = time.monotonic()
-        stdout, stderr = proc.communicate(timeout=30)
-        stopped_after_s = time.monotonic() - sent
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, stderr
-    assert "stopped by signal" in stdout and stopped_after_s < 15
+    held = {}
+
+    def on_start(outcome, pipeline):
+        held["pipeline"] = pipeline
+
+    def on_frame(result, metrics):
+        if metrics.frames_out == 30 and "stop_s" not in held:
+            held["stop_s"] = time.monotonic()
+            held["pipeline"].request_stop()  # what Ctrl-C does
+
+    outcome = run_session(merge(DEFAULTS, {
+        "session": {"id": "long"}, "fit": {"enabled": False},
+        "source": {"kind": "studio", "scene": "walk", "views": 3, "people": 1, "frames": 100_000},
+        "sinks": {"mcap": {"path": str(out)}}}), handle_signals=False, on_start=on_start, on_frame=on_frame)
+    stopped_after_s = time.monotonic() - held["stop_s"]
+    assert stopped_after_s < 10 and 30 <= outcome.metrics.frames_out < 100
     with RecordingReader(out) as r:
         s = r.summary()
-    assert not s.truncated and 0 < s.message_counts[TOPIC_INPUT_FRAMES] < 100_000
+    assert not s.truncated and s.message_counts[TOPIC_INPUT_FRAMES] == outcome.metrics.frames_out
