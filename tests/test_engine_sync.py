@@ -177,6 +177,14 @@ def test_an_outage_of_every_camera_is_counted_in_frames():
     assert sum(v for k, v in sync.stats.dropped.items() if k.startswith(("late", "clock_jump"))) == 0
 
 
+def test_every_clock_stepping_an_hour_restarts_without_counting_an_outage():
+    sync = make(period_ns=PERIOD)
+    t0 = 10_000 * MS
+    out = run_steady(sync, t0, 40, stamp=lambda cam, f, ts: ts + 3_600_000 * MS if f >= 20 else ts)
+    assert len(out) >= 38 and out[-1].timestamp_ns == t0 + 39 * PERIOD + 3_600_000 * MS
+    assert sum(v for k, v in sync.stats.dropped.items() if k.startswith("missing")) <= 3
+
+
 def test_counters_stay_bounded_for_many_unknown_keys():
     sync = make()
     for i in range(5000):

@@ -106,7 +106,7 @@ class FrameSynchronizer:
         self.stats = SyncStats(cameras=frozenset(self.cameras))
         self._open: list[SyncedGroup] = []  # sorted by timestamp
         self._watermark_ns: int | None = None  # timestamp of the last emitted group
-        self._last_emitted_ns: int | None = None  # survives a restart, to count an outage's frames
+        self._last_emitted_ns: int | None = None  # to count an outage's frames
         self._accepted_ts: dict[str, tuple[int, int]] = {}  # camera -> (timestamp, arrival) of its latest message that agreed
         self._jumped: dict[str, int] = {}  # camera -> its latest timestamp that did not
         self._missing_streak: Counter = Counter()
@@ -176,6 +176,7 @@ class FrameSynchronizer:
                 self.stats.count("clock_jump", cam)
         self._open.clear()
         self._watermark_ns = None
+        self._last_emitted_ns = None  # a new clock: the step is no outage
         self._accepted_ts.clear()
         self._jumped.clear()
 
