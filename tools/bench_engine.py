@@ -9,7 +9,10 @@
    published body frames (p50 / p99), with the frames the live policy dropped;
 3. memory: resident set size while --memory-frames frames go through the engine (no fit, MCAP +
    Zenoh sinks): it must stay flat (bounded queues, history and metric windows);
-4. soak with restarts: a live engine (no fit) while a camera node (`streamcap cameras`, its own
+4. input caps: one tracker step on a frame with N detections per view (copies of the scene's
+   detections shifted by up to 100 px), N = 2, 32 and 64 (engine.max_people_per_view; 8 x 32 =
+   engine.max_detections_per_frame): what a frame at the caps costs;
+5. soak with restarts: a live engine (no fit) while a camera node (`streamcap cameras`, its own
    process) publishes the take and exits, --soak-restarts times: the engine's RSS after each
    restart must stay flat (it grew ~20 MB per restart while Zenoh shared memory was on).
 
@@ -138,6 +141,28 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 2), "latency_ms_p99": round(float(np.percentile(lat, 99)), 2)}
 
 
+def cap_cost(capture, per_view: int, steps: int = 3) -> dict:
+    """ms and peak RSS of a tracker step with `per_view` detections in every view."""
+    from streamcap.frames import Detection2D
+
+    rng = np.random.default_rng(0)
+    tracker = create_tracker(capture.rig)
+    tracker.step(capture.frames[0])  # warm-up (compiled kernels)
+    times = []
+    for i in range(1, steps + 1):
+        frame = capture.frames[i]
+        views = {}
+        for cam, dets in frame.views.items():
+            copies = [dets[k % len(dets)] for k in range(per_view)] if dets else []
+            views[cam] = [Detection2D(np.column_stack([d.keypoints[:, :2] + rng.uniform(-100, 100, 2), d.keypoints[:, 2]]))
+                          for d in copies]
+        t0 = time.perf_counter()
+        tracker.step(replace(frame, views=views))
+        times.append((time.perf_counter() - t0) * 1000)
+    return {"detections_per_view": per_view, "views": len(capture.rig), "ms_per_step": round(float(np.median(times)), 1),
+            "rss_mb": round(rss_mb(), 1)}
+
+
 def soak_restarts(capture, restarts: int, fps: float) -> dict:
     """Live engine (no fit, Zenoh + MCAP sinks); a `streamcap cameras` process publishes the take
     `restarts` times, one process after the other; engine RSS sampled after each."""
@@ -187,6 +212,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=300, help="frames per throughput run")
     p.add_argument("--live-frames", type=int, default=300, help="frames per live latency run")
     p.add_argument("--memory-frames", type=int, default=10_000, help="frames of the memory run (0: skip)")
+    p.add_argument("--no-caps", action="store_true", help="skip the input-cap cost run")
     p.add_argument("--soak-restarts", type=int, default=4, help="camera node restarts of the soak (0: skip)")
     p.add_argument("--fps", type=float, default=30.0, help="camera rate of the live run")
     p.add_argument("--fit", choices=("both", "off", "on"), default="both", help="which fit settings to run")
@@ -205,6 +231,8 @@ def main(argv=None) -> int:
         results["live"].append(live_run(capture, args.live_frames, fit, args.fps))
     if args.memory_frames:
         results["memory"] = offline_run(capture, args.memory_frames, False, args.fps, every=max(1, args.memory_frames // 10))
+    if not args.no_caps:
+        results["caps"] = [cap_cost(capture, n) for n in (2, 32, 64)]
     if args.soak_restarts:
         results["soak"] = soak_restarts(capture, args.soak_restarts, args.fps)
 
@@ -223,6 +251,9 @@ def main(argv=None) -> int:
             later = [v for _, v in mem[len(mem) // 3:]]
             results["memory_growth_mb_after_first_third"] = round(max(later) - min(later), 1)
             print(f"RSS growth after the first third: {results['memory_growth_mb_after_first_third']} MB")
+    for r in results.get("caps", []):
+        print(f"tracker step, {r['detections_per_view']} detections/view x {r['views']} views: {r['ms_per_step']} ms "
+              f"(RSS {r['rss_mb']} MB)")
     if "soak" in results:
         soak = results["soak"]
         print(f"soak, camera node restarted {soak['restarts']} times ({soak['frames_out']} frames): RSS MB after each "

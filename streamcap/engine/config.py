@@ -44,7 +44,7 @@ DEFAULTS: dict[str, Any] = {
                "layout": "body25", "fps": 0.0, "speed": 0.0, "step": False, "start_s": 0.0, "cameras": [],
                "max_clock_offset_s": 10.0},
     "engine": {"policy": "", "queue_size": 4, "max_frames": 0, "stats_every": 30, "independent_frames": False,
-               "stats_interval_s": 1.0, "max_people_per_view": 64, "max_detections_per_frame": 512,
+               "stats_interval_s": 1.0, "max_people_per_view": 64, "max_detections_per_frame": 256,
                "max_input_bytes": 4 * 1024 * 1024, "image_margin": 0.5},
     "tracking": {},
     "fit": {"enabled": True, "solver": "streaming", "body_model": "default"},

@@ -28,7 +28,7 @@ class InputLimits:
     confident keypoint may lie in a live camera message."""
 
     max_people_per_view: int = 64
-    max_detections_per_frame: int = 512
+    max_detections_per_frame: int = 256
     max_input_bytes: int = 4 * 1024 * 1024
     image_margin: float = 0.5
 
