@@ -1,6 +1,7 @@
 """A hostile or broken peer against the live engine, on real Zenoh (loopback) and real MCAP files:
 garbage on many keys, negative and implausible timestamps, spoofed coordinates, oversized
-messages, an outage of every camera (issue 15, "Measured on main")."""
+messages, an outage of every camera, a restarting camera node, inputs over the caps (issue 15,
+"Measured on main")."""
 
 from __future__ import annotations
 
@@ -16,14 +17,16 @@ import pytest
 import zenoh
 
 from conftest import free_port
-from engine_scene import capture
+from engine_scene import capture, write_openpose_dataset
 from streamcap.cameras.calibration import save_calibration
 from streamcap.client import subscribe
-from streamcap.engine import DEFAULTS, merge, run_session_async
+from streamcap.engine import DEFAULTS, merge, run_session, run_session_async
+from streamcap.engine.config import ConfigError, validate
 from streamcap.engine.limits import InputLimits
 from streamcap.frames import Detection2D
-from streamcap.io.schema import pb
+from streamcap.io.openpose import write_openpose_json
 from streamcap.io.recording import TOPIC_BODY, TOPIC_INPUT_FRAMES, TOPIC_STATS, RecordingReader
+from streamcap.io.schema import pb
 from streamcap.io.zenoh_transport import CameraPublisher, Keys, ZenohCameraSource, camera_message, wait_until, zenoh_config
 
 HOUR_NS = 3600 * 10**9
@@ -221,10 +224,6 @@ def test_a_restarting_camera_node_leaves_nothing_mapped_in_the_engine(tmp_path):
 
 
 def test_inputs_over_the_caps_reject_one_view_each_and_the_offline_run_goes_on(tmp_path):
-    from engine_scene import write_openpose_dataset
-    from streamcap.engine import run_session
-    from streamcap.io.openpose import write_openpose_json
-
     pose, calib = write_openpose_dataset(tmp_path / "data", num_frames=12)
     rig, frames = capture(num_frames=12)
     one = frames[3].views["cam0"][0]
@@ -251,3 +250,17 @@ def test_inputs_over_the_caps_reject_one_view_each_and_the_offline_run_goes_on(t
     assert any("nested too deep" in reason for reason in inputs[5].rejected)
     views6 = {v.camera: len(v.detections) for v in inputs[6].views}
     assert views6["cam3"] == 0 and sum(views6.values()) <= 45
+
+
+def test_the_new_limits_are_validated_with_the_key_named():
+    for key, value in (("engine.max_people_per_view", 0), ("engine.max_input_bytes", "4MB"), ("engine.stats_interval_s", 0),
+                       ("engine.image_margin", -1), ("sinks.zenoh.alive_grace_s", "soon")):
+        table, _, name = key.rpartition(".")
+        override: dict = {}
+        node = override
+        for part in table.split("."):
+            node = node.setdefault(part, {})
+        node[name] = value
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            validate(merge(DEFAULTS, override))
+    assert InputLimits.from_config(validate(merge(DEFAULTS, {}))["engine"]) == InputLimits()

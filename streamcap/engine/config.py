@@ -160,6 +160,9 @@ def validate(config: dict, where: str = "configuration") -> dict:
     for key in ("listen", "connect"):
         if isinstance(z.get(key), str):
             z[key] = [z[key]] if z[key] else []
+    z.setdefault("alive_grace_s", DEFAULTS["sinks"]["zenoh"]["alive_grace_s"])
+    if isinstance(z["alive_grace_s"], bool) or not isinstance(z["alive_grace_s"], (int, float)) or not z["alive_grace_s"] > 0:
+        raise ConfigError(f"{where}: sinks.zenoh.alive_grace_s: expected a number of seconds > 0, got {z['alive_grace_s']!r}")
     if z.get("congestion") not in ("", "block", "drop"):
         raise ConfigError(f"{where}: sinks.zenoh.congestion: expected 'block' or 'drop', got {z.get('congestion')!r}")
     return config

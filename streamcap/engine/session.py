@@ -183,7 +183,7 @@ async def run_session_async(
                 congestion = zcfg.get("congestion") or ("drop" if policy == "live" else "block")
                 encoded_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton,
                                                  history_size=int(zcfg["history_size"]), congestion=congestion,
-                                                 alive_grace_s=float(zcfg.get("alive_grace_s", 2.0))))
+                                                 alive_grace_s=float(zcfg["alive_grace_s"])))
                 outcome.zenoh_keys = Keys(session_id)
                 outcome.zenoh_endpoints = list(zcfg["listen"]) + list(zcfg["connect"])
         except BaseException:
