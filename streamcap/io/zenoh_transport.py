@@ -13,8 +13,9 @@ Key space of a session `<s>` (all payloads are streamcap.v1 protobuf messages):
     streamcap/<s>/alive/<track_id> liveliness token while the person is tracked
 
 Sessions are peer mode with multicast and gossip scouting off, shared memory off, and explicit
-endpoints only (the zenoh default scouts the network and listens on every interface); every session is closed by a
-context manager, because a callback subscriber still declared at interpreter exit hangs it.
+endpoints only (the zenoh default scouts the network and listens on every interface); every
+session is closed by a context manager, because a callback subscriber still declared at
+interpreter exit hangs it.
 """
 
 from __future__ import annotations
