@@ -70,8 +70,8 @@ def test_hostile_camera_messages_are_counted_by_reason_and_never_reach_a_frame()
             for cam, dets in frame.views.items():
                 if cam == "cam0" and f == 3:
                     cams.publish(cam, camera_message(cam, f, -5, dets))  # a negative capture time
-                elif cam == "cam1" and f in (4, 5):
-                    cams.publish(cam, camera_message(cam, f, ts + HOUR_NS, dets))  # a clock an hour ahead
+                elif (cam == "cam1" and f in (4, 5)) or (cam == "cam0" and f == 0):
+                    cams.publish(cam, camera_message(cam, f, ts + HOUR_NS, dets))  # a clock an hour ahead, also first
                 elif cam == "cam2" and f == 6:
                     cams.publish(cam, camera_message(cam, f, ts, [spoof]))  # spoofed, sent before the real one
                     cams.publish(cam, camera_message(cam, f, ts, dets))
@@ -95,7 +95,7 @@ def test_hostile_camera_messages_are_counted_by_reason_and_never_reach_a_frame()
     assert dropped["unknown_camera:other"] == 12 * 200  # every spoofed key, in one counter
     assert all(k.rsplit(":", 1)[1] in {"cam0", "cam1", "cam2", "other"} for k in dropped)
     assert dropped["bad_timestamp:cam0"] == 1
-    assert dropped["implausible_clock:cam1"] == 2
+    assert dropped["implausible_clock:cam1"] == 2 and dropped["implausible_clock:cam0"] == 1
     assert dropped["out_of_image:cam2"] == 1 and "duplicate:cam2" not in dropped
     assert dropped["oversize:cam0"] == 1
     assert dropped["too_many_detections:cam1"] == 1
