@@ -1,7 +1,7 @@
 """Engine benchmark: frames/s, latency and memory for the demo scene (2 people x 8 views).
 
     .venv/bin/python tools/bench_engine.py [--frames 300] [--live-frames 300] [--memory-frames 10000]
-                                           [--fit both|off|on] [--outputs-frames 150] [--only-outputs]
+                                           [--soak-restarts 4] [--fit both|off|on] [--outputs-frames 150] [--only-outputs]
                                            [--json out/bench_engine.json]
     .venv/bin/python tools/bench_engine.py --multihost [--live-frames 300] [--fit off] [--json out/bench_multihost.json]
 
@@ -15,6 +15,12 @@
    client on loopback subscribed to every topic and reading) and VMC (a UDP receiver on loopback),
    alternated in this process (--outputs-frames each, 0: skip): the publish stage's p50 and mean
    difference (the budget: 1 ms per frame), the outputs' own write time per frame, frames/s.
+5. input caps: one tracker step on a frame with N detections per view (copies of the scene's
+   detections shifted by up to 100 px), N = 2, 32 and 64 (engine.max_people_per_view; 8 x 32 =
+   engine.max_detections_per_frame): what a frame at the caps costs;
+6. soak with restarts: a live engine (no fit) while a camera node (`streamcap cameras`, its own
+   process) publishes the take and exits, --soak-restarts times: the engine's RSS after each
+   restart must stay flat (it grew ~20 MB per restart while Zenoh shared memory was on).
 --multihost instead: 8 camera nodes -> engine -> 3 clients, each its own process, through one
 `streamcap router` with TLS on every link: frames/s delivered per client, camera -> client latency
 p50/p99, payload bytes per frame per link, router CPU (see multihost_run).
@@ -35,6 +41,7 @@ import argparse
 import asyncio
 import json
 import socket
+import subprocess
 import sys
 import tempfile
 import threading
@@ -132,7 +139,7 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
         source = ZenohCameraSource(capture.rig, session, "benchlive", fps=fps, idle_timeout_s=1.0)
         sinks = [ZenohSink(session, "benchlive", info, skeleton, congestion="drop")]
         pipeline = Pipeline(source, create_tracker(capture.rig), fitter,
-                            [Fanout(sinks, "benchlive", capture.rig.names, lambda: dict(source.synchronizer.stats.dropped))],
+                            [Fanout(sinks, "benchlive", capture.rig.names, source.synchronizer.stats.snapshot)],
                             policy="live", queue_size=2, on_frame=on_frame)
         cam_thread = threading.Thread(target=cameras, args=(frames,))
         cam_thread.start()
@@ -140,7 +147,7 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
         cam_thread.join()
     lat = np.asarray(latencies[10:] or latencies)  # the first frames include warm-up (imports, allocation)
     return {"fit": note, "fps_in": fps, "frames_in": n, "frames_out": m.frames_out,
-            "dropped": dict(m.dropped) | {f"sync_{k}": v for k, v in source.synchronizer.stats.dropped.items()},
+            "dropped": dict(m.dropped) | {f"sync_{k}": v for k, v in source.synchronizer.stats.snapshot().items()},
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 2), "latency_ms_p99": round(float(np.percentile(lat, 99)), 2)}
 
 
@@ -429,11 +436,79 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             "router_cpu_percent_of_a_core": round(100 * router_cpu, 1)}
 
 
+def cap_cost(capture, per_view: int, steps: int = 3) -> dict:
+    """ms and peak RSS of a tracker step with `per_view` detections in every view."""
+    from streamcap.frames import Detection2D
+
+    rng = np.random.default_rng(0)
+    tracker = create_tracker(capture.rig)
+    tracker.step(capture.frames[0])  # warm-up (compiled kernels)
+    times = []
+    for i in range(1, steps + 1):
+        frame = capture.frames[i]
+        views = {}
+        for cam, dets in frame.views.items():
+            copies = [dets[k % len(dets)] for k in range(per_view)] if dets else []
+            views[cam] = [Detection2D(np.column_stack([d.keypoints[:, :2] + rng.uniform(-100, 100, 2), d.keypoints[:, 2]]))
+                          for d in copies]
+        t0 = time.perf_counter()
+        tracker.step(replace(frame, views=views))
+        times.append((time.perf_counter() - t0) * 1000)
+    return {"detections_per_view": per_view, "views": len(capture.rig), "ms_per_step": round(float(np.median(times)), 1),
+            "rss_mb": round(rss_mb(), 1)}
+
+
+def soak_restarts(capture, restarts: int, fps: float) -> dict:
+    """Live engine (no fit, Zenoh + MCAP sinks); a `streamcap cameras` process publishes the take
+    `restarts` times, one process after the other; engine RSS sampled after each."""
+    import zenoh
+
+    from streamcap.io.convert import frame_to_proto
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingWriter
+    from streamcap.io.zenoh_transport import ZenohCameraSource, zenoh_config
+
+    fitter, note = create_fitter("streaming", "default", enabled=False, rig=capture.rig)
+    skeleton, _ = skeleton_template("default")
+    info = session_info_to_proto("soak", 0, capture.rig, source="bench")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    samples = []
+    with tempfile.TemporaryDirectory() as d:
+        take = Path(d) / "take.mcap"
+        with RecordingWriter(take, info) as w:
+            for f in capture.frames:
+                w.write(TOPIC_INPUT_FRAMES, frame_to_proto(f), f.timestamp_ns)
+        with zenoh.open(zenoh_config(listen=[endpoint])) as session:
+            source = ZenohCameraSource(capture.rig, session, "soak", fps=fps)
+            sinks = [McapSink(Path(d) / "soak.mcap", info, skeleton), ZenohSink(session, "soak", info, skeleton, congestion="drop")]
+            pipeline = Pipeline(source, create_tracker(capture.rig), fitter, [Fanout(sinks, "soak", capture.rig.names)],
+                                policy="live", queue_size=2)
+
+            def cameras():
+                try:
+                    for _ in range(restarts):
+                        subprocess.run([sys.executable, "-m", "streamcap.cli", "cameras", str(take), "--session", "soak",
+                                        "--fps", str(fps), "--zenoh-connect", endpoint, "--wait", "60"],
+                                       check=True, stdout=subprocess.DEVNULL)
+                        samples.append(round(rss_mb(), 1))
+                finally:
+                    pipeline.request_stop()
+
+            cam_thread = threading.Thread(target=cameras)
+            cam_thread.start()
+            m = asyncio.run(pipeline.run())
+            cam_thread.join()
+    growth = round((samples[-1] - samples[0]) / max(1, len(samples) - 1), 2) if samples else float("nan")
+    return {"restarts": restarts, "frames_out": m.frames_out, "rss_mb_after_each_restart": samples,
+            "rss_growth_mb_per_restart": growth}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=300, help="frames per throughput run")
     p.add_argument("--live-frames", type=int, default=300, help="frames per live latency run")
     p.add_argument("--memory-frames", type=int, default=10_000, help="frames of the memory run (0: skip)")
+    p.add_argument("--no-caps", action="store_true", help="skip the input-cap cost run")
+    p.add_argument("--soak-restarts", type=int, default=4, help="camera node restarts of the soak (0: skip)")
     p.add_argument("--fps", type=float, default=30.0, help="camera rate of the live run")
     p.add_argument("--fit", choices=("both", "off", "on"), default="both", help="which fit settings to run")
     p.add_argument("--outputs-frames", type=int, default=150, help="frames per live-outputs overhead run (0: skip)")
@@ -469,6 +544,10 @@ def main(argv=None) -> int:
         }
     if args.memory_frames and not args.only_outputs:
         results["memory"] = offline_run(capture, args.memory_frames, False, args.fps, every=max(1, args.memory_frames // 10))
+    if not args.no_caps and not args.only_outputs:
+        results["caps"] = [cap_cost(capture, n) for n in (2, 32, 64)]
+    if args.soak_restarts and not args.only_outputs:
+        results["soak"] = soak_restarts(capture, args.soak_restarts, args.fps)
 
     print(f"\nstreamcap engine benchmark — {results['scene']}")
     print(f"{'run':38s} {'frames/s':>9s} {'p50 ms':>8s} {'p99 ms':>8s}  notes")
@@ -499,6 +578,13 @@ def main(argv=None) -> int:
                   f"{r['publish_ms_mean']:16.3f}  {r.get('write_cpu_ms_per_frame', '')} {r.get('received', '')}")
         print(f"added per frame: publish p50 {o['publish_ms_p50_added']:+.3f} ms, mean {o['publish_ms_mean_added']:+.3f} ms "
               f"(budget 1 ms); frames/s ratio {o['fps_ratio']}")
+    for r in results.get("caps", []):
+        print(f"tracker step, {r['detections_per_view']} detections/view x {r['views']} views: {r['ms_per_step']} ms "
+              f"(RSS {r['rss_mb']} MB)")
+    if "soak" in results:
+        soak = results["soak"]
+        print(f"soak, camera node restarted {soak['restarts']} times ({soak['frames_out']} frames): RSS MB after each "
+              f"{soak['rss_mb_after_each_restart']}, growth {soak['rss_growth_mb_per_restart']} MB per restart")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))

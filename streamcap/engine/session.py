@@ -19,6 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from streamcap.engine.config import parse_host_port, validate
+from streamcap.engine.limits import InputLimits
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.stages import FrameResult, create_fitter, create_tracker
@@ -36,6 +37,7 @@ class SessionOutcome:
     fitter: str
     skeleton_note: str
     mcap_path: Path | None = None
+    mcap_paths: list[Path] = field(default_factory=list)  # the files of a split recording (sinks.mcap.split), else [mcap_path]
     jsonl_path: Path | None = None
     npz_path: Path | None = None
     zenoh_keys: Any = None  # streamcap.io.zenoh_transport.Keys when publishing on Zenoh
@@ -97,6 +99,7 @@ def build_source(config: dict, zenoh_session=None, step=None):
     from streamcap.io import sources
 
     src = config["source"]
+    limits = InputLimits.from_config(config["engine"])
     kind = src["kind"]
     fps = float(src.get("fps") or 0)
     cameras = list(src.get("cameras") or []) or None
@@ -107,7 +110,7 @@ def build_source(config: dict, zenoh_session=None, step=None):
                                      speed=float(src.get("speed") or 0) or None)
     if kind == "openpose":
         return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
-                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras)
+                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras, limits=limits)
     if kind == "video":
         return sources.video_source(src["path"], src["calibration"], fps=fps, cameras=cameras,
                                     detector=detector_config(src))
@@ -124,7 +127,8 @@ def build_source(config: dict, zenoh_session=None, step=None):
         idle = src.get("idle_timeout_s")
         return ZenohCameraSource(rig, zenoh_session, config["session"]["id"], fps=fps or 30.0,
                                  tolerance_s=src.get("tolerance_s"), max_wait_s=src.get("max_wait_s"),
-                                 idle_timeout_s=float(idle) if idle else None)
+                                 idle_timeout_s=float(idle) if idle else None, limits=limits,
+                                 max_clock_offset_s=float(src["max_clock_offset_s"]))
     raise ValueError(f"source.kind: unknown {kind!r}")
 
 
@@ -209,7 +213,10 @@ async def run_session_async(
                 m = sc["mcap"]
                 images = S.ImageOptions(fps=float(m["image_fps"]), width=int(m["image_width"]), quality=int(m["image_quality"])) \
                     if m.get("images") else None
-                encoded_sinks.append(S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(m.get("scene", True)), images=images))
+                mcap_sink = S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(m.get("scene", True)), images=images,
+                                       split=str(m.get("split") or ""))
+                encoded_sinks.append(mcap_sink)
+                outcome.mcap_paths = mcap_sink.paths
             if sc["jsonl"].get("path"):
                 outcome.jsonl_path = Path(sc["jsonl"]["path"])
                 encoded_sinks.append(S.JsonlSink(outcome.jsonl_path))
@@ -219,7 +226,8 @@ async def run_session_async(
             if zcfg.get("enabled"):
                 congestion = zcfg.get("congestion") or ("drop" if policy == "live" else "block")
                 encoded_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton,
-                                                 history_size=int(zcfg["history_size"]), congestion=congestion))
+                                                 history_size=int(zcfg["history_size"]), congestion=congestion,
+                                                 alive_grace_s=float(zcfg["alive_grace_s"])))
                 outcome.zenoh_keys = Keys(session_id)
                 outcome.zenoh_endpoints = list(zcfg["listen"]) + list(zcfg["connect"])
             fox = sc["foxglove"]
@@ -244,10 +252,12 @@ async def run_session_async(
             raise
         synchronizer = getattr(source, "synchronizer", None)
         fanout = S.Fanout(encoded_sinks, session_id, source.rig.names, template=skeleton,
-                          extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.dropped.items()}) if synchronizer else None)
+                          extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.snapshot().items()}) if synchronizer else None)
         max_frames = int(config["engine"]["max_frames"]) or None
         pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=int(config["engine"]["queue_size"]),
-                            max_frames=max_frames, stats_every=int(config["engine"]["stats_every"]), on_frame=on_frame)
+                            max_frames=max_frames, stats_every=int(config["engine"]["stats_every"]),
+                            stats_interval_s=float(config["engine"]["stats_interval_s"]),
+                            limits=InputLimits.from_config(config["engine"]), on_frame=on_frame)
         loop = asyncio.get_running_loop()
         signals_installed = []
         if handle_signals:

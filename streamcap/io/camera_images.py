@@ -153,8 +153,8 @@ class CameraImageRecorder:
         self.options = options
         self._cameras = {c.name: c for c in rig}
         self._scale = {c.name: stored_scale(c, options.width) for c in rig}
-        for c in rig:
-            writer.write(calibration_topic(c.name), camera_calibration(c, self._scale[c.name], start_ns), start_ns)
+        self._rig = rig
+        self.write_calibrations(writer, start_ns)
         self._queue: queue.Queue[ImageFrame | None] = queue.Queue(maxsize=max(1, options.queue))
         self._next_ns: int | None = None
         self.written = 0  # frames whose images are in the recording
@@ -162,6 +162,11 @@ class CameraImageRecorder:
         self.failed = 0  # camera images that did not encode
         self._thread = threading.Thread(target=self._run, name="streamcap-images", daemon=True)
         self._thread.start()
+
+    def write_calibrations(self, writer, timestamp_ns: int) -> None:
+        """Each camera's CameraCalibration (scaled to the stored images): once per recording file."""
+        for c in self._rig:
+            writer.write(calibration_topic(c.name), camera_calibration(c, self._scale[c.name], timestamp_ns), timestamp_ns)
 
     def due(self, timestamp_ns: int) -> bool:
         """Whether a frame at this capture time is kept by the rate (checked before building its ImageFrame)."""

@@ -18,6 +18,7 @@ position = MISSING), so the recording, the stream, JSON Lines and npz say the sa
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -232,27 +233,68 @@ class Fanout:
 class McapSink:
     """The recording, through streamcap.io.recording.RecordingWriter (zstd chunks, schemas
     registered, complete chunks on disk as it goes). Per-frame messages are logged at the frame's
-    capture timestamp; statistics at the timestamp of the last frame written. images: keep the
-    frames' camera images with overlays (streamcap.io.camera_images, its own thread), None = not."""
+    capture timestamp; statistics at the timestamp of the last frame written.
+
+    split: "" (one file) or a rotation limit (`recording.parse_split`: "1GB", "10min"): the
+    recording is then `<stem>-000.mcap`, `<stem>-001.mcap`, ... (`paths`), a new file starting at
+    the first frame past the limit; each file is complete on its own (session info, rig, the
+    template, every per-track skeleton so far and, with images, the cameras' calibrations).
+    images: keep the frames' camera images with overlays (streamcap.io.camera_images, its own
+    thread, writing through `_CurrentPart`), None = not."""
 
     def __init__(self, path: str | Path, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition,
-                 scene: bool = True, images: ImageOptions | None = None) -> None:
+                 scene: bool = True, images: ImageOptions | None = None, split: str = "") -> None:
         from streamcap.io import recording
 
         self._topics = recording
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = recording.RecordingWriter(self.path, session_info)
-        self._writer.write(recording.TOPIC_SKELETON, skeleton, session_info.start_time_ns)
+        self._split_bytes, self._split_ns = recording.parse_split(split)
+        self._splitting = bool(split)
+        self._info = session_info
+        self._skeletons: dict[int | None, pb.SkeletonDefinition] = {None: skeleton}
         self._scene = scene
         self._last_ts = session_info.start_time_ns
-        self.images = None if images is None else CameraImageRecorder(
-            self._writer, rig_from_proto(session_info.rig, str(self.path)), images, session_info.start_time_ns)
+        self.paths: list[Path] = []
+        self._part_start_ts: int | None = None
+        self._part_lock = threading.Lock()  # rotation swaps the file the image thread writes to
+        self.images = None
+        self._writer = self._open_part()
+        if images is not None:
+            self.images = CameraImageRecorder(_CurrentPart(self), rig_from_proto(session_info.rig, str(self.path)), images,
+                                              session_info.start_time_ns)
+
+    def _open_part(self):
+        t = self._topics
+        path = self.path.with_name(f"{self.path.stem}-{len(self.paths):03d}{self.path.suffix}") if self._splitting else self.path
+        writer = t.RecordingWriter(path, self._info)
+        for track_id, skeleton in self._skeletons.items():
+            writer.write(t.TOPIC_SKELETON, skeleton, self._info.start_time_ns if track_id is None else self._last_ts)
+        if self.images is not None:
+            self.images.write_calibrations(writer, self._last_ts)
+        self.paths.append(path)
+        self._part_start_ts = None
+        return writer
+
+    def _rotate_if_due(self, ts: int) -> None:
+        if self._part_start_ts is None:
+            self._part_start_ts = ts
+            return
+        if ((self._split_bytes is not None and self._writer.bytes_written >= self._split_bytes)
+                or (self._split_ns is not None and ts - self._part_start_ts >= self._split_ns)):
+            with self._part_lock:
+                self._writer.close()
+                self._writer = self._open_part()
+            self._part_start_ts = ts
 
     def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
-        t, w, ts = self._topics, self._writer, encoded.timestamp_ns
+        t, ts = self._topics, encoded.timestamp_ns
+        if self._splitting:
+            self._rotate_if_due(ts)
+        w = self._writer
         for skeleton in encoded.skeletons:
             w.write(t.TOPIC_SKELETON, skeleton, ts)
+            self._skeletons[skeleton.track_id] = skeleton
         w.write(t.TOPIC_INPUT_FRAMES, encoded.input, ts)
         w.write(t.TOPIC_ASSOCIATIONS, encoded.associations, ts)
         for body in encoded.bodies:
@@ -272,6 +314,17 @@ class McapSink:
                 self.images.close()
         finally:
             self._writer.close()
+
+
+class _CurrentPart:
+    """The file an McapSink writes now, for the image thread (rotation swaps it under the sink's lock)."""
+
+    def __init__(self, sink: McapSink) -> None:
+        self._sink = sink
+
+    def write(self, topic: str, message, log_time_ns: int) -> None:
+        with self._sink._part_lock:
+            self._sink._writer.write(topic, message, log_time_ns)
 
 
 def image_frame(result: FrameResult) -> ImageFrame:
@@ -296,11 +349,11 @@ class ZenohSink:
     to the caller, who may share it with a live Zenoh source)."""
 
     def __init__(self, session, session_id: str, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition, *,
-                 history_size: int = 4096, congestion: str = "block") -> None:
+                 history_size: int = 4096, congestion: str = "block", alive_grace_s: float = 2.0) -> None:
         from streamcap.io.zenoh_transport import BodyStreamPublisher
 
-        self._publisher = BodyStreamPublisher(session, session_id, session_info, skeleton,
-                                              history_size=history_size, congestion=congestion)
+        self._publisher = BodyStreamPublisher(session, session_id, session_info, skeleton, history_size=history_size,
+                                              congestion=congestion, alive_grace_s=alive_grace_s)
         self.keys = self._publisher.keys
 
     def write(self, result: FrameResult, encoded: EncodedFrame) -> None:

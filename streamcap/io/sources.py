@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from streamcap.cameras.camera import Rig
+from streamcap.engine.limits import InputLimits
 from streamcap.engine.metrics import now_ns
 from streamcap.engine.pipeline import SourceItem
 from streamcap.frames import MultiViewFrame
@@ -179,8 +180,10 @@ class VideoFrames:
 
 
 def openpose_source(root: str | Path, calibration: str | Path, layout: str = "body25", fps: float = 30.0,
-                    videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None) -> FrameSource:
+                    videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None,
+                    limits: InputLimits | None = None) -> FrameSource:
     """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder.
+    limits: the input caps on file size and people per file (streamcap.engine.limits).
 
     cameras: only these calibration cameras; the folder tree may then hold more camera folders
     (each selected camera must match one folder by name); videos of other cameras are ignored."""
@@ -192,7 +195,7 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "bo
     rig = select_cameras(load_calibration(calibration), cameras, f"openpose:{root}: source.cameras")
     if cameras and videos:
         videos = {c: v for c, v in videos.items() if c in rig.names}
-    seq = read_openpose_folder(root, rig, layout=layout, fps=fps)
+    seq = read_openpose_folder(root, rig, layout=layout, fps=fps, limits=limits)
     return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig), total=len(seq),
                        videos=VideoFrames(videos) if videos else None)
 
@@ -226,16 +229,17 @@ def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str
 def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: int = 120, seed: int = 0,
                   fps: float = 30.0, detector: str = "realistic", cameras: Sequence[str] | None = None,
                   speed: float | None = None) -> FrameSource:
-    """The synthetic studio (streamcap.studio.render_scene): a simulated take, no files needed.
-    cameras: only these of its `views` cameras (cam00, cam01, ...); speed: None = as fast as
+    """The synthetic studio (streamcap.studio.stream_scene): a simulated take, no files needed,
+    simulated while it is read (the first frame comes after at most studio.STREAM_TAKE_FRAMES
+    frames of motion, whatever `frames`). cameras: only these of its `views` cameras (cam00, cam01, ...); speed: None = as fast as
     possible, else the scene's frame rate times `speed` (1.0: a live take)."""
-    from streamcap.studio import render_scene
+    from streamcap.studio import stream_scene
 
-    capture = render_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed, detector=detector)
-    rig = select_cameras(capture.rig, cameras, f"studio:{scene}: source.cameras")
+    studio_rig, stream = stream_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed,
+                                      detector=detector)
+    rig = select_cameras(studio_rig, cameras, f"studio:{scene}: source.cameras")
     description = f"studio:{scene}:{people}p{views}v:seed{seed}" + _cameras_note(cameras, rig)
-    frames_ = list(only_views(capture.frames, rig.names)) if cameras else capture.frames
-    return FrameSource(rig, frames_, description, total=len(frames_), pace=speed)
+    return FrameSource(rig, only_views(stream, rig.names) if cameras else stream, description, total=frames, pace=speed)
 
 
 def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFrame]:
