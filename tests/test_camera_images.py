@@ -162,3 +162,22 @@ def test_the_image_rate_and_a_bad_image():
     rec.submit(_frame(75 * period, np.zeros((480, 640, 3), np.uint8)))
     rec.close()
     assert rec.failed == 1 and rec.written == 6 and disk.topics.count("/streamcap/camera/c0/image") == 6
+
+
+def test_a_rotated_recording_keeps_images_and_calibrations_in_every_file(tmp_path, pose2sim_dir):
+    """--mcap-images with --mcap-split: each file is complete on its own, calibrations included, and
+    together the files hold every recorded image once (the image thread follows the rotation)."""
+    out = _pose2sim_run(tmp_path, "--mcap-images", "--set", "sinks.mcap.image_fps=0", "--set", "sinks.mcap.image_width=160",
+                        "--mcap-split", "0.03s")
+    parts = sorted(tmp_path.glob("p2s-*.mcap"))
+    assert len(parts) >= 2 and not out.exists()
+    images, inputs = 0, 0
+    for part in parts:
+        with R.RecordingReader(part) as reader:
+            assert not reader.truncated
+            rig = rig_from_proto(reader.session_info().rig)
+            counts = reader.summary().message_counts
+            assert all(counts.get(calibration_topic(c.name), 0) >= 1 for c in rig), (part, counts)
+            images += sum(counts.get(R.camera_image_topic(c.name), 0) for c in rig)
+            inputs += counts.get(R.TOPIC_INPUT_FRAMES, 0)
+    assert inputs == FRAMES and images == FRAMES * len(rig)
