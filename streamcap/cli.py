@@ -105,9 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
-    """Command-line flags on top of a configuration (flags win over the TOML)."""
-    from streamcap.engine.config import apply_set, merge
+def _config_from_args(args: argparse.Namespace, base):
+    """Command-line flags, then --set, on top of a PipelineConfig (flags win over the TOML)."""
+    from streamcap.engine.config import apply_set, from_dict
 
     over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}, "source": {}}
     if getattr(args, "body_model", None):
@@ -134,7 +134,7 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
         over["engine"]["independent_frames"] = True
     if getattr(args, "cameras", None) is not None:
         over["source"]["cameras"] = _camera_names(args.cameras)
-    config = merge(base, over)
+    config = from_dict(over, "command line", base=base)
     for a in getattr(args, "set", []):
         config = apply_set(config, a)
     return config
@@ -171,10 +171,10 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
     return src
 
 
-def _run_with_progress(config: dict, quiet: bool, step=None):
+def _run_with_progress(config, quiet: bool, step=None):
     from streamcap.engine.session import print_status, run_session_async
 
-    live = config["source"]["kind"] == "zenoh"
+    live = config.source.kind == "zenoh"
     bar = None
     callbacks = {}
     # the only slow part of start-up is a first run's kernel compilation: say so if the wait is long
@@ -241,45 +241,45 @@ def _report(outcome) -> None:
         print("  stopped by signal; recordings closed")
 
 
-def run_config(args: argparse.Namespace) -> dict:
+def run_config(args: argparse.Namespace):
     """The validated configuration `streamcap run` builds from its parsed arguments (what
     tools/bench_realdata.py runs too, so that a benchmark and the command line cannot differ)."""
-    from streamcap.engine.config import DEFAULTS, ConfigError, load_pipeline, merge, validate
+    from streamcap.engine.config import ConfigError, from_dict, load_pipeline, validate
 
     if args.pipeline and args.source:
         raise ConfigError("give either a pipeline TOML or --source, not both")
     if args.pipeline:
         base = load_pipeline(args.pipeline)
     elif args.source:
-        base = merge(DEFAULTS, {"source": _source_config(args.source, args)})
+        base = from_dict({"source": _source_config(args.source, args)}, f"--source {args.source}")
     else:
         raise ConfigError("run: expected a pipeline TOML or --source openpose:<DIR> | 4da:<DIR> | mcap:<REC> | studio | zenoh")
     return validate(_config_from_args(args, base), args.pipeline or "command line")
 
 
-def config_for_run(argv: list[str]) -> dict:
+def config_for_run(argv: list[str]):
     """`streamcap run ARGV...` -> the configuration it runs (parses like the command line)."""
     return run_config(build_parser().parse_args(["run", *argv]))
 
 
 def cmd_run(args) -> int:
     config = run_config(args)
-    step = _stdin_step() if config["source"].get("step") else None
+    step = _stdin_step() if config.source.step else None
     _report(_run_with_progress(config, args.quiet, step))
     return 0
 
 
 def cmd_demo(args) -> int:
-    from streamcap.engine.config import DEFAULTS, merge
+    from streamcap.engine.config import from_dict
 
-    base = merge(DEFAULTS, {
+    base = from_dict({
         "session": {"id": "demo"},
         "source": {"kind": "studio", "scene": args.scene, "frames": args.frames, "views": args.views, "people": args.people},
         "sinks": {"mcap": {"path": DEMO_MCAP}},
-    })
+    }, "streamcap demo")
     if not args.no_zenoh:
-        base = merge(base, {"sinks": {"zenoh": {"enabled": True, "listen": args.zenoh_listen or [DEMO_ENDPOINT],
-                                                "connect": args.zenoh_connect}}})
+        base = from_dict({"sinks": {"zenoh": {"enabled": True, "listen": args.zenoh_listen or [DEMO_ENDPOINT],
+                                              "connect": args.zenoh_connect}}}, "streamcap demo", base=base)
     args.zenoh_listen, args.zenoh_connect = [], []
     config = _config_from_args(args, base)
     try:
@@ -287,9 +287,9 @@ def cmd_demo(args) -> int:
     except Exception as e:
         if args.no_zenoh or "zenoh" not in f"{type(e).__module__} {e}".lower():
             raise
-        print(f"streamcap demo: Zenoh could not listen on {config['sinks']['zenoh']['listen']} ({e}); running without Zenoh",
+        print(f"streamcap demo: Zenoh could not listen on {config.sinks.zenoh.listen} ({e}); running without Zenoh",
               file=sys.stderr)
-        config["sinks"]["zenoh"]["enabled"] = False
+        config.sinks.zenoh.enabled = False
         outcome = _run_with_progress(config, args.quiet)
     _report(outcome)
     if outcome.zenoh_keys is not None:
@@ -309,10 +309,10 @@ def _stdin_step():
 
 
 def cmd_replay(args) -> int:
-    from streamcap.engine.config import DEFAULTS, merge
+    from streamcap.engine.config import from_dict
 
     src = {"kind": "mcap", "path": args.recording, "speed": args.speed or 0.0, "step": bool(args.step), "start_s": args.start_s}
-    config = _config_from_args(args, merge(DEFAULTS, {"source": src}))
+    config = _config_from_args(args, from_dict({"source": src}, "streamcap replay"))
     step = _stdin_step() if args.step else None
     _report(_run_with_progress(config, args.quiet or args.step, step))
     return 0

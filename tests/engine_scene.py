@@ -79,14 +79,14 @@ def cached_recording(num_frames: int = 45) -> Path:
         import shutil
         import tempfile
 
-        from streamcap.engine import DEFAULTS, merge, run_session
+        from streamcap.engine import run_session
 
         d = Path(tempfile.mkdtemp(prefix="streamcap-engine-test-"))
         atexit.register(shutil.rmtree, d, True)
         pose, calib = write_openpose_dataset(d, num_frames=num_frames)
         out = d / "session.mcap"
-        run_session(merge(DEFAULTS, {"session": {"id": "rec"}, "fit": {"enabled": False}, "engine": {"stats_every": 10},
-                                     "source": {"kind": "openpose", "path": str(pose), "calibration": str(calib)},
-                                     "sinks": {"mcap": {"path": str(out)}}}), handle_signals=False)
+        run_session({"session": {"id": "rec"}, "fit": {"enabled": False}, "engine": {"stats_every": 10},
+                     "source": {"kind": "openpose", "path": str(pose), "calibration": str(calib)},
+                     "sinks": {"mcap": {"path": str(out)}}}, handle_signals=False)
         _RECORDINGS[num_frames] = out
     return _RECORDINGS[num_frames]

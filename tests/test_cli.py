@@ -13,7 +13,7 @@ import pytest
 from conftest import free_port
 from engine_scene import cached_recording
 from streamcap.cli import inspect_recording, main
-from streamcap.engine.config import ConfigError, apply_set, load_pipeline
+from streamcap.engine.config import ConfigError, apply_set, from_dict, load_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -42,17 +42,17 @@ def test_demo_runs_end_to_end_and_says_where_to_look(tmp_path, capsys):
 @pytest.mark.parametrize("name", ["demo", "openpose", "shelf", "live_zenoh", "replay"])
 def test_pipeline_files_load_and_validate(name):
     config = load_pipeline(REPO / "pipelines" / f"{name}.toml", ["engine.max_frames=5"])
-    assert config["engine"]["max_frames"] == 5
-    assert config["engine"]["policy"] == ("live" if name == "live_zenoh" else "replay")
+    assert config.engine.max_frames == 5
+    assert config.engine.policy == ("live" if name == "live_zenoh" else "replay")
 
 
 def test_set_overrides_parse_toml_values_and_reject_nonsense(tmp_path):
-    c = apply_set({"source": {"frames": 1}}, "source.frames=60")
-    assert c["source"]["frames"] == 60
-    assert apply_set({}, "sinks.zenoh.listen=['tcp/127.0.0.1:1']")["sinks"]["zenoh"]["listen"] == ["tcp/127.0.0.1:1"]
-    assert apply_set({}, "fit.body_model=/a/b.npz")["fit"]["body_model"] == "/a/b.npz"
+    c = apply_set(from_dict({"source": {"frames": 1}}), "source.frames=60")
+    assert c.source.frames == 60
+    assert apply_set(c, "sinks.zenoh.listen=['tcp/127.0.0.1:1']").sinks.zenoh.listen == ["tcp/127.0.0.1:1"]
+    assert apply_set(c, "fit.body_model=/a/b.npz").fit.body_model == "/a/b.npz"
     with pytest.raises(ConfigError, match="key=value"):
-        apply_set({}, "source.frames")
+        apply_set(c, "source.frames")
     bad = tmp_path / "bad.toml"
     bad.write_text('[source]\nkind = "webcam"\n')
     with pytest.raises(ConfigError, match="source.kind"):

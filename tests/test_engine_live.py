@@ -10,7 +10,7 @@ import zenoh
 from conftest import free_port
 from engine_scene import capture
 from streamcap.cameras.calibration import save_calibration
-from streamcap.engine import DEFAULTS, merge, run_session_async
+from streamcap.engine import run_session_async
 from streamcap.io.recording import TOPIC_BODY, TOPIC_STATS, RecordingReader
 from streamcap.io.zenoh_transport import CameraPublisher, camera_message, zenoh_config
 
@@ -21,13 +21,13 @@ def test_bad_live_input_is_counted_and_the_session_keeps_running(tmp_path):
     save_calibration(rig, calib, "pose2sim")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "live.mcap"
-    config = merge(DEFAULTS, {
+    config = {
         "session": {"id": "badlive"},
         "source": {"kind": "zenoh", "calibration": str(calib), "fps": 30.0, "max_wait_s": 0.05, "idle_timeout_s": 1.0},
         "engine": {"policy": "live", "stats_every": 10},
         "fit": {"enabled": False},
         "sinks": {"mcap": {"path": str(out)}, "zenoh": {"listen": [endpoint]}},
-    })
+    }
 
     def cameras():
         with zenoh.open(zenoh_config(connect=[endpoint])) as session:

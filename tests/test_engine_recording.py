@@ -13,13 +13,13 @@ from pathlib import Path
 import pytest
 
 from engine_scene import cached_recording
-from streamcap.engine import DEFAULTS, merge, run_session
+from streamcap.engine import PipelineConfig, from_dict, run_session
 from streamcap.io.recording import TOPIC_BODY, TOPIC_INPUT_FRAMES, TOPIC_STATS, RecordingReader
 
 REPO = Path(__file__).resolve().parents[1]
 STREAMCAP = [sys.executable, "-m", "streamcap.cli"]
-def session_config(**over) -> dict:
-    return merge(DEFAULTS, merge({"session": {"id": "rec"}, "fit": {"enabled": False}}, over))
+def session_config(**over) -> PipelineConfig:
+    return from_dict(over, base=from_dict({"session": {"id": "rec"}, "fit": {"enabled": False}}))
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,11 @@ import pytest
 from conftest import ring_rig, shared_path
 from engine_scene import cached_recording, write_openpose_dataset
 from streamcap.cli import config_for_run
-from streamcap.engine.config import DEFAULTS, ConfigError, load_pipeline, merge, validate
+from streamcap.engine.config import ConfigError, FitConfig, PipelineConfig, from_dict, load_pipeline, validate
 from streamcap.engine.session import build_source, run_session_async
 from streamcap.engine.stages import create_fitter, create_tracker
+from streamcap.tracking import TrackerConfig
+from streamcap.association import AssociationConfig
 from streamcap.io.openpose import match_camera_folders
 from streamcap.io.sources import SourceError, select_cameras
 
@@ -41,33 +43,36 @@ def run_and_capture(argv: list[str]) -> tuple[object, list]:
 # --- configuration -------------------------------------------------------------------------------
 
 def test_defaults_and_validation_of_the_new_keys():
-    assert DEFAULTS["engine"]["independent_frames"] is False and DEFAULTS["source"]["cameras"] == []
-    ok = validate(merge(DEFAULTS, {"engine": {"independent_frames": True}, "source": {"cameras": "cam1, cam3"}}))
-    assert ok["engine"]["independent_frames"] is True and ok["source"]["cameras"] == ["cam1", "cam3"]
-    for bad in (1, "yes", None):
+    defaults = PipelineConfig()
+    assert defaults.engine.independent_frames is False and defaults.source.cameras == []
+    ok = validate({"engine": {"independent_frames": True}, "source": {"cameras": "cam1, cam3"}})
+    assert ok.engine.independent_frames is True and ok.source.cameras == ["cam1", "cam3"]
+    for bad in (1, "yes"):
         with pytest.raises(ConfigError, match="engine.independent_frames: expected true or false"):
-            validate(merge(DEFAULTS, {"engine": {"independent_frames": bad}}))
-    with pytest.raises(ConfigError, match="tracking.independent_frames: set engine.independent_frames instead"):
-        validate(merge(DEFAULTS, {"tracking": {"independent_frames": True}}))
-    for bad, reason in ((42, "list of camera names"), (["a", ""], "list of camera names"), ([1], "list of camera names"),
-                        (["a", "b", "a"], r"\['a'\] named more than once")):
-        with pytest.raises(ConfigError, match=f"source.cameras: .*{reason}"):
-            validate(merge(DEFAULTS, {"source": {"cameras": bad}}))
+            validate({"engine": {"independent_frames": bad}})
+    for table in ("tracking", "fit"):
+        with pytest.raises(ConfigError, match=f"{table}.independent_frames: set engine.independent_frames instead"):
+            validate({table: {"independent_frames": True}})
+    for bad, reason in ((42, r"source.cameras: expected a list of str"), (["a", ""], "source.cameras: expected a list of camera names"),
+                        ([1], r"source.cameras\[0\]: expected a string"),
+                        (["a", "b", "a"], r"source.cameras: camera\(s\) \['a'\] named more than once")):
+        with pytest.raises(ConfigError, match=reason):
+            validate({"source": {"cameras": bad}})
 
 
 def test_pipeline_toml_keys_and_command_line_flags(tmp_path):
     toml = tmp_path / "p.toml"
     toml.write_text('[source]\nkind = "studio"\ncameras = ["cam01", "cam03"]\n[engine]\nindependent_frames = true\n')
     c = load_pipeline(toml)
-    assert c["engine"]["independent_frames"] is True and c["source"]["cameras"] == ["cam01", "cam03"]
+    assert c.engine.independent_frames is True and c.source.cameras == ["cam01", "cam03"]
     toml.write_text('[engine]\nindependent_frames = "true"\n')
     with pytest.raises(ConfigError, match=f"{toml}: engine.independent_frames"):
         load_pipeline(toml)
     c = config_for_run(["--source", "studio", "--independent-frames", "--cameras", "cam02,cam00"])
-    assert c["engine"]["independent_frames"] is True and c["source"]["cameras"] == ["cam02", "cam00"]
-    assert config_for_run(["--source", "studio"])["engine"]["independent_frames"] is False
+    assert c.engine.independent_frames is True and c.source.cameras == ["cam02", "cam00"]
+    assert config_for_run(["--source", "studio"]).engine.independent_frames is False
     c = config_for_run([str(REPO / "pipelines" / "panoptic.toml"), "--cameras", "00_06,00_12"])
-    assert c["engine"]["independent_frames"] is True and c["source"]["cameras"] == ["00_06", "00_12"]
+    assert c.engine.independent_frames is True and c.source.cameras == ["00_06", "00_12"]
     for bad in ("", "a,,b"):
         with pytest.raises(ConfigError, match="--cameras"):
             config_for_run(["--source", "studio", "--cameras", bad])
@@ -87,13 +92,13 @@ def test_unknown_camera_fails_with_one_line_naming_it_and_the_cameras():
 def test_create_tracker_and_fitter_take_independent_frames():
     rig = ring_rig(3)
     assert create_tracker(rig, None).config.independent_frames is False
-    t = create_tracker(rig, {"min_views": 3, "association": {"matching": "reference"}}, independent_frames=True)
+    t = create_tracker(rig, TrackerConfig(min_views=3, association=AssociationConfig(matching="reference")), independent_frames=True)
     assert t.config.independent_frames is True and t.config.min_views == 3
     assert t.config.association.matching == "reference"
-    fitter, note = create_fitter("streaming", "default", True, rig=None, independent_frames=True)
+    fitter, note = create_fitter(FitConfig(), rig=None, independent_frames=True)
     assert fitter.config.independent_frames is True and fitter.config.solver == "streaming" and "independent" in note
-    fitter, _ = create_fitter("paper", "default", True, rig=None)
-    assert fitter.config.independent_frames is False and fitter.config.solver == "paper"
+    fitter, _ = create_fitter(FitConfig(solver="paper", iterations=3), rig=None)
+    assert fitter.config.independent_frames is False and fitter.config.solver == "paper" and fitter.config.iterations == 3
 
 
 def test_independent_frames_reaches_the_sessions_tracker_and_fitter():
@@ -142,7 +147,7 @@ def test_studio_and_recording_sources_drop_the_other_views():
                                          "--no-fit", "--cameras", "cam03,cam00"])
     assert pipeline.source.rig.names == ["cam00", "cam03"]
     assert all(sorted(r.frame.views) == ["cam00", "cam03"] for r in results) and len(results) == 2
-    config = validate(merge(DEFAULTS, {"source": {"kind": "mcap", "path": str(cached_recording(45)), "cameras": ["cam5", "cam0"]}}))
+    config = validate({"source": {"kind": "mcap", "path": str(cached_recording(45)), "cameras": ["cam5", "cam0"]}})
     src = build_source(config)
     assert src.rig.names == ["cam0", "cam5"]
     frame = next(iter(src._frames))

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from streamcap.engine.config import FitConfig
 from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.session import skeleton_template
 from streamcap.engine.stages import create_fitter, create_tracker
@@ -68,7 +69,7 @@ def offline_run(capture, n: int, fit: bool, fps: float, every: int = 0) -> dict:
 
     from streamcap.io.zenoh_transport import zenoh_config
 
-    fitter, note = create_fitter("streaming", "default", enabled=fit, rig=capture.rig)
+    fitter, note = create_fitter(FitConfig(enabled=fit), rig=capture.rig)
     skeleton, _ = skeleton_template("default")
     info = session_info_to_proto("bench", 0, capture.rig, source="bench")
     samples = []
@@ -96,7 +97,7 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
 
     from streamcap.io.zenoh_transport import CameraPublisher, ZenohCameraSource, camera_message, zenoh_config
 
-    fitter, note = create_fitter("streaming", "default", enabled=fit, rig=capture.rig)
+    fitter, note = create_fitter(FitConfig(enabled=fit), rig=capture.rig)
     skeleton, _ = skeleton_template("default")
     info = session_info_to_proto("benchlive", 0, capture.rig, source="bench")
     endpoint = f"tcp/127.0.0.1:{free_port()}"

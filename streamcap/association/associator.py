@@ -13,6 +13,7 @@ holds no per-person state; the tracker does.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numba
 import numpy as np
@@ -71,7 +72,7 @@ class AssociationConfig:
     appearance_steepness: float = 0.05
     embedding_midpoint: float = 0.25
     embedding_steepness: float = 0.05
-    matching: str = "multiway"
+    matching: Literal["multiway", "reference"] = "multiway"
 
     def __post_init__(self) -> None:
         if self.matching not in ("multiway", "reference"):

@@ -1,65 +1,155 @@
-"""Pipeline configuration: TOML files in pipelines/, `--set key=value` overrides, defaults.
+"""Pipeline configuration: one typed model (`PipelineConfig`) for TOML files, the CLI and the API.
 
-A configuration is a nested dict with these tables (every key optional; DEFAULTS shows all):
+A pipeline TOML, a `--set dotted.key=value` and a dict given to `run_session` all go through the
+same dataclasses below. An unknown key anywhere is an error naming where it came from (the file,
+the --set, the flag) and the closest valid key; a value of the wrong type names the expected type.
 
-    [session]  id, name
+    [session]  id
     [source]   kind = "studio" | "openpose" | "4da" | "mcap" | "zenoh", plus per-kind keys:
                cameras = ["A", "B"]: only these cameras of the rig (any kind; [] = all; the rig
                  keeps its calibration order; an unknown name is an error listing the cameras)
                openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
-               studio: scene, views, people, frames, seed, detector (realistic | clean)
+               studio: scene, views, people, frames, seed, fps, detector (realistic | clean)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s
     [engine]   policy = "replay" | "live" (default: live for zenoh, replay otherwise), queue_size,
                max_frames (0 = all), stats_every,
                independent_frames (snapshot data: frames unrelated in time; the tracker and the
                fitter keep no state across frames; CLI --independent-frames)
-    [tracking] options of streamcap.tracking.TrackerConfig (independent_frames is engine.independent_frames)
-    [fit]      enabled, solver = "streaming" | "paper", body_model = "default" | path
+    [tracking] streamcap.tracking.TrackerConfig ([tracking.association]: AssociationConfig)
+    [fit]      enabled, body_model = "default" | path, and streamcap.fitting.FitterConfig
+               (solver = "streaming" | "paper", iterations, ...; [fit.priors]: PriorWeights)
     [sinks.mcap]  path ("" = off), scene
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
     [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion
+
+Adding an option is one line: a typed field with its default in the table's dataclass below (a new
+table: a new dataclass and one field holding it in its parent). Reading it: `config.sinks.mcap.path`.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import difflib
+import functools
 import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from streamcap.fitting.fitter import FitterConfig
+from streamcap.tracking.tracker import TrackerConfig
 
 
 class ConfigError(ValueError):
     """A configuration that cannot run: the message names the file or option and what was expected."""
 
 
-DEFAULTS: dict[str, Any] = {
-    "session": {"id": ""},
-    "source": {"kind": "studio", "scene": "hug", "views": 8, "people": 2, "frames": 120, "seed": 0, "detector": "realistic",
-               "layout": "body25", "fps": 0.0, "speed": 0.0, "step": False, "start_s": 0.0, "cameras": []},
-    "engine": {"policy": "", "queue_size": 4, "max_frames": 0, "stats_every": 30, "independent_frames": False},
-    "tracking": {},
-    "fit": {"enabled": True, "solver": "streaming", "body_model": "default"},
-    "sinks": {
-        "mcap": {"path": "", "scene": True},
-        "jsonl": {"path": ""},
-        "npz": {"path": ""},
-        "zenoh": {"enabled": False, "listen": [], "connect": [], "history_size": 4096, "congestion": ""},
-    },
-}
-SOURCE_KINDS = ("studio", "openpose", "4da", "mcap", "zenoh")
-SOLVERS = ("streaming", "paper")
+@dataclass
+class SessionConfig:
+    id: str = ""  # "" = <source kind>-<local time>
 
 
-def merge(base: dict, override: dict) -> dict:
-    """Recursive dict merge (override wins), copying."""
-    out = copy.deepcopy(base)
-    for k, v in override.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+@dataclass
+class SourceConfig:
+    kind: Literal["studio", "openpose", "4da", "mcap", "zenoh"] = "studio"
+    cameras: list[str] = field(default_factory=list)  # [] = all; "A,B" is read as ["A", "B"]
+    path: str = ""
+    calibration: str = ""
+    layout: Literal["body25", "body25b"] = "body25"
+    fps: float = 0.0  # 0 = the data's own rate where it says, else the kind's default
+    videos: dict[str, str] = field(default_factory=dict)
+    speed: float = 0.0
+    step: bool = False
+    start_s: float = 0.0
+    scene: str = "hug"
+    views: int = 8
+    people: int = 2
+    frames: int = 120
+    seed: int = 0
+    detector: Literal["realistic", "clean"] = "realistic"
+    tolerance_s: float | None = None
+    max_wait_s: float | None = None
+    idle_timeout_s: float = 0.0  # 0 = never
+
+
+@dataclass
+class EngineConfig:
+    policy: Literal["", "live", "replay"] = ""  # "" = live for a zenoh source, replay otherwise
+    queue_size: int = 4
+    max_frames: int = 0  # 0 = all
+    stats_every: int = 30
+    independent_frames: bool = False
+
+
+@dataclass
+class FitConfig(FitterConfig):
+    """[fit]: whether to fit, the body model, and the fitter's own options (FitterConfig's fields)."""
+
+    enabled: bool = True
+    body_model: str = "default"
+
+
+@dataclass
+class McapSinkConfig:
+    path: str = ""  # "" = off
+    scene: bool = True
+
+
+@dataclass
+class JsonlSinkConfig:
+    path: str = ""
+
+
+@dataclass
+class NpzSinkConfig:
+    path: str = ""  # a folder
+
+
+@dataclass
+class ZenohSinkConfig:
+    enabled: bool = False
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    history_size: int = 4096
+    congestion: Literal["", "block", "drop"] = ""  # "" = drop under the live policy, block otherwise
+
+
+@dataclass
+class SinksConfig:
+    mcap: McapSinkConfig = field(default_factory=McapSinkConfig)
+    jsonl: JsonlSinkConfig = field(default_factory=JsonlSinkConfig)
+    npz: NpzSinkConfig = field(default_factory=NpzSinkConfig)
+    zenoh: ZenohSinkConfig = field(default_factory=ZenohSinkConfig)
+
+
+@dataclass
+class PipelineConfig:
+    session: SessionConfig = field(default_factory=SessionConfig)
+    source: SourceConfig = field(default_factory=SourceConfig)
+    engine: EngineConfig = field(default_factory=EngineConfig)
+    tracking: TrackerConfig = field(default_factory=TrackerConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    sinks: SinksConfig = field(default_factory=SinksConfig)
+
+    def to_dict(self) -> dict:
+        """The configuration as nested dicts (TOML-shaped; what SessionInfo.config_json records)."""
+        return dataclasses.asdict(self)
+
+
+# keys of the tracker's and fitter's own configs that the pipeline sets from one place
+SET_ELSEWHERE = {"tracking.independent_frames": "engine.independent_frames", "fit.independent_frames": "engine.independent_frames"}
+
+
+def from_dict(data: dict, where: str = "configuration", base: PipelineConfig | None = None) -> PipelineConfig:
+    """A nested dict (TOML-shaped, every key optional) over `base` (default: the defaults) ->
+    PipelineConfig. ConfigError names `where`, the key and what was expected."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table of pipeline options, got {data!r}")
+    return _build(PipelineConfig, data, where, "", copy.deepcopy(base) if base is not None else PipelineConfig())
 
 
 def parse_value(text: str) -> Any:
@@ -70,8 +160,8 @@ def parse_value(text: str) -> Any:
         return text
 
 
-def apply_set(config: dict, assignment: str) -> dict:
-    """Apply one `--set dotted.key=value` override (returns a new dict)."""
+def apply_set(config: PipelineConfig, assignment: str) -> PipelineConfig:
+    """Apply one `--set dotted.key=value` override (returns a new configuration)."""
     if "=" not in assignment:
         raise ConfigError(f"--set {assignment!r}: expected key=value, e.g. source.frames=60")
     key, value = assignment.split("=", 1)
@@ -83,11 +173,11 @@ def apply_set(config: dict, assignment: str) -> dict:
     for p in parts[:-1]:
         node = node.setdefault(p, {})
     node[parts[-1]] = parse_value(value.strip())
-    return merge(config, override)
+    return from_dict(override, f"--set {assignment}", base=config)
 
 
-def load_pipeline(path: str | Path, overrides: list[str] = ()) -> dict:
-    """Read a pipeline TOML, merge it over DEFAULTS, apply --set overrides, validate.
+def load_pipeline(path: str | Path, overrides: list[str] = ()) -> PipelineConfig:
+    """Read a pipeline TOML over the defaults, apply --set overrides, validate.
 
     Relative paths inside the file are taken relative to the current directory (run from the
     repository root, as the pipelines/ files expect).
@@ -99,67 +189,120 @@ def load_pipeline(path: str | Path, overrides: list[str] = ()) -> dict:
         raise ConfigError(f"pipeline file not found: {path}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    config = merge(DEFAULTS, data)
+    config = from_dict(data, str(path))
     for a in overrides:
         config = apply_set(config, a)
     return validate(config, str(path))
 
 
-def validate(config: dict, where: str = "configuration") -> dict:
-    """Check kinds and value ranges; fill the policy default. Returns the config."""
-    known = set(DEFAULTS)
-    unknown = set(config) - known
-    if unknown:
-        raise ConfigError(f"{where}: unknown table(s) {sorted(unknown)}; expected some of {sorted(known)}")
-    src = config["source"]
-    if src.get("kind") not in SOURCE_KINDS:
-        raise ConfigError(f"{where}: source.kind: expected one of {SOURCE_KINDS}, got {src.get('kind')!r}")
-    if src["kind"] in ("openpose", "4da", "mcap") and not src.get("path"):
-        raise ConfigError(f"{where}: source.path: a {src['kind']} source needs a path")
-    if src["kind"] in ("openpose", "zenoh") and not src.get("calibration"):
-        raise ConfigError(f"{where}: source.calibration: a {src['kind']} source needs a calibration file or folder")
-    src["cameras"] = _camera_list(src.get("cameras"), where)
-    eng = config["engine"]
-    if not isinstance(eng.get("independent_frames", False), bool):
-        raise ConfigError(f"{where}: engine.independent_frames: expected true or false, got {eng.get('independent_frames')!r}")
-    eng.setdefault("independent_frames", False)
-    tracking = config["tracking"] = config.get("tracking") or {}
-    if not isinstance(tracking, dict):
-        raise ConfigError(f"{where}: tracking: expected a table of streamcap.tracking.TrackerConfig options, got {tracking!r}")
-    if "independent_frames" in tracking:
-        raise ConfigError(f"{where}: tracking.independent_frames: set engine.independent_frames instead "
-                          "(it switches the tracker and the fitter together)")
-    if not eng.get("policy"):
-        eng["policy"] = "live" if src["kind"] == "zenoh" else "replay"
-    if eng["policy"] not in ("live", "replay"):
-        raise ConfigError(f"{where}: engine.policy: expected 'live' or 'replay', got {eng['policy']!r}")
+def validate(config: PipelineConfig | dict, where: str = "configuration") -> PipelineConfig:
+    """Check what the types alone cannot (paths a kind needs, value ranges) and fill the policy
+    default. A dict is read with `from_dict` first. Returns a new PipelineConfig."""
+    config = copy.deepcopy(config) if isinstance(config, PipelineConfig) else from_dict(config, where)
+    src, eng = config.source, config.engine
+    if src.kind in ("openpose", "4da", "mcap") and not src.path:
+        raise ConfigError(f"{where}: source.path: a {src.kind} source needs a path")
+    if src.kind in ("openpose", "zenoh") and not src.calibration:
+        raise ConfigError(f"{where}: source.calibration: a {src.kind} source needs a calibration file or folder")
+    src.cameras = [c.strip() for c in src.cameras]
+    if not all(src.cameras):
+        raise ConfigError(f"{where}: source.cameras: expected a list of camera names, e.g. [\"cam_01\", \"cam_02\"], got {src.cameras!r}")
+    dup = sorted({n for n in src.cameras if src.cameras.count(n) > 1})
+    if dup:
+        raise ConfigError(f"{where}: source.cameras: camera(s) {dup} named more than once in {src.cameras}")
+    if src.fps < 0:
+        raise ConfigError(f"{where}: source.fps: expected a frame rate > 0 (or 0 = the data's own), got {src.fps!r}")
+    if not eng.policy:
+        eng.policy = "live" if src.kind == "zenoh" else "replay"
     for key in ("queue_size", "stats_every"):
-        if not isinstance(eng.get(key), int) or eng[key] < 1:
-            raise ConfigError(f"{where}: engine.{key}: expected an integer >= 1, got {eng.get(key)!r}")
-    if not isinstance(eng.get("max_frames"), int) or eng["max_frames"] < 0:
-        raise ConfigError(f"{where}: engine.max_frames: expected an integer >= 0 (0 = all), got {eng.get('max_frames')!r}")
-    fit = config["fit"]
-    if fit.get("solver") not in SOLVERS:
-        raise ConfigError(f"{where}: fit.solver: expected one of {SOLVERS}, got {fit.get('solver')!r}")
-    z = config["sinks"]["zenoh"]
-    for key in ("listen", "connect"):
-        if isinstance(z.get(key), str):
-            z[key] = [z[key]] if z[key] else []
-    if z.get("congestion") not in ("", "block", "drop"):
-        raise ConfigError(f"{where}: sinks.zenoh.congestion: expected 'block' or 'drop', got {z.get('congestion')!r}")
+        if getattr(eng, key) < 1:
+            raise ConfigError(f"{where}: engine.{key}: expected an integer >= 1, got {getattr(eng, key)!r}")
+    if eng.max_frames < 0:
+        raise ConfigError(f"{where}: engine.max_frames: expected an integer >= 0 (0 = all), got {eng.max_frames!r}")
     return config
 
 
-def _camera_list(value: Any, where: str) -> list[str]:
-    """source.cameras: a list of distinct non-empty names, or a comma-separated string ("A,B")."""
-    if value is None or value == "":
-        return []
-    if isinstance(value, str):
-        value = [v.strip() for v in value.split(",")]
-    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v.strip() for v in value):
-        raise ConfigError(f"{where}: source.cameras: expected a list of camera names, e.g. [\"cam_01\", \"cam_02\"], got {value!r}")
-    names = [v.strip() for v in value]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise ConfigError(f"{where}: source.cameras: camera(s) {dup} named more than once in {names}")
-    return names
+# --- the typed reader -------------------------------------------------------------------------
+
+@functools.cache
+def _fields(cls: type) -> dict[str, Any]:
+    """A dataclass's init fields -> their resolved types."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.init}
+
+
+def _build(cls: type, data: dict, where: str, prefix: str, base: Any) -> Any:
+    known = _fields(cls)
+    values = {name: getattr(base, name) for name in known}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if name in SET_ELSEWHERE:
+            raise ConfigError(f"{where}: {name}: set {SET_ELSEWHERE[name]} instead (it switches the tracker and the fitter together)")
+        if key not in known:
+            valid = [k for k in known if f"{prefix}{k}" not in SET_ELSEWHERE]
+            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
+            hint = f"did you mean {prefix + close[0]!r}?" if close else f"valid keys: {', '.join(valid)}"
+            table = f"[{prefix[:-1]}]" if prefix else "the top level"
+            raise ConfigError(f"{where}: unknown key {name!r} in {table}; {hint}")
+        values[key] = _convert(value, known[key], where, name, values[key])
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as e:  # a dataclass's own __post_init__ check
+        raise ConfigError(f"{where}: {prefix[:-1] or 'configuration'}: {e}") from None
+
+
+def _convert(value: Any, typ: Any, where: str, name: str, current: Any) -> Any:
+    origin, args = typing.get_origin(typ), typing.get_args(typ)
+
+    def fail(expected: str) -> typing.NoReturn:
+        raise ConfigError(f"{where}: {name}: expected {expected}, got {value!r} ({type(value).__name__})")
+
+    if dataclasses.is_dataclass(typ):
+        if not isinstance(value, dict):
+            fail(f"a table of {typ.__name__} options")
+        return _build(typ, value, where, f"{name}.", current)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(value, inner, where, name, current)
+    if origin is Literal:
+        if value not in args:
+            close = difflib.get_close_matches(str(value), [str(a) for a in args], n=1)
+            fail(f"one of {', '.join(repr(a) for a in args)}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        return value
+    if typ is bool:
+        if not isinstance(value, bool):
+            fail("true or false")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail("an integer")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail("a number")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            fail("a string (in quotes in TOML)")
+        return value
+    if origin is list:
+        if isinstance(value, str) and args == (str,):  # "A,B" on the command line
+            value = [v.strip() for v in value.split(",")] if value.strip() else []
+        if not isinstance(value, list):
+            fail(f"a list of {args[0].__name__}")
+        return [_convert(v, args[0], where, f"{name}[{i}]", None) for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            fail(f"a table of {args[1].__name__} values")
+        return {str(k): _convert(v, args[1], where, f"{name}.{k}", None) for k, v in value.items()}
+    if typ is tuple or origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            fail("an array")
+        return _as_tuple(value)
+    raise TypeError(f"configuration field {name}: type {typ!r} has no reader")
+
+
+def _as_tuple(value: Any) -> Any:
+    return tuple(_as_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value

@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from streamcap.engine.config import validate
+from streamcap.engine.config import PipelineConfig, validate
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.stages import FrameResult, create_fitter, create_tracker
@@ -88,96 +88,92 @@ def load_rig(path: str | Path):
     return load_calibration(path)
 
 
-def build_source(config: dict, zenoh_session=None, step=None):
+def build_source(config: PipelineConfig, zenoh_session=None, step=None):
     """The configured source (streamcap.io.sources / zenoh_transport), restricted to
     source.cameras when that is given (every kind; the rig keeps its calibration order)."""
     from streamcap.io import sources
 
-    src = config["source"]
-    kind = src["kind"]
-    fps = float(src.get("fps") or 0)
-    cameras = list(src.get("cameras") or []) or None
+    src = config.source
+    kind = src.kind
+    fps = src.fps
+    cameras = list(src.cameras) or None
     if kind == "studio":
-        return sources.studio_source(scene=src["scene"], views=int(src["views"]), people=int(src["people"]),
-                                     frames=int(src["frames"]), seed=int(src["seed"]), fps=fps or 30.0,
-                                     detector=src.get("detector", "realistic"), cameras=cameras)
+        return sources.studio_source(scene=src.scene, views=src.views, people=src.people, frames=src.frames, seed=src.seed,
+                                     fps=fps or 30.0, detector=src.detector, cameras=cameras)
     if kind == "openpose":
-        return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
-                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras)
+        return sources.openpose_source(src.path, src.calibration, layout=src.layout, fps=fps or 30.0,
+                                       videos=src.videos or None, cameras=cameras)
     if kind == "4da":
-        return sources.fourdassoc_source(src["path"], fps=fps or 25.0, cameras=cameras)
+        return sources.fourdassoc_source(src.path, fps=fps or 25.0, cameras=cameras)
     if kind == "mcap":
-        speed = float(src.get("speed") or 0)
-        return sources.mcap_source(src["path"], speed=speed or None, step=step, start_s=float(src.get("start_s") or 0),
-                                   cameras=cameras)
+        return sources.mcap_source(src.path, speed=src.speed or None, step=step, start_s=src.start_s, cameras=cameras)
     if kind == "zenoh":
         from streamcap.io.zenoh_transport import ZenohCameraSource
 
-        rig = sources.select_cameras(load_rig(src["calibration"]), cameras, f"zenoh:{src['calibration']}: source.cameras")
-        idle = src.get("idle_timeout_s")
-        return ZenohCameraSource(rig, zenoh_session, config["session"]["id"], fps=fps or 30.0,
-                                 tolerance_s=src.get("tolerance_s"), max_wait_s=src.get("max_wait_s"),
-                                 idle_timeout_s=float(idle) if idle else None)
+        rig = sources.select_cameras(load_rig(src.calibration), cameras, f"zenoh:{src.calibration}: source.cameras")
+        return ZenohCameraSource(rig, zenoh_session, config.session.id, fps=fps or 30.0,
+                                 tolerance_s=src.tolerance_s, max_wait_s=src.max_wait_s,
+                                 idle_timeout_s=src.idle_timeout_s or None)
     raise ValueError(f"source.kind: unknown {kind!r}")
 
 
-def default_session_id(config: dict) -> str:
-    return config["session"].get("id") or f"{config['source']['kind']}-{time.strftime('%Y%m%dT%H%M%S')}"
+def default_session_id(config: PipelineConfig) -> str:
+    return config.session.id or f"{config.source.kind}-{time.strftime('%Y%m%dT%H%M%S')}"
 
 
 async def run_session_async(
-    config: dict,
+    config: PipelineConfig | dict,
     *,
     on_frame: Callable[[FrameResult, SessionMetrics], None] | None = None,
     step=None,
     handle_signals: bool = True,
     on_start: Callable[[SessionOutcome, Any], None] | None = None,
 ) -> SessionOutcome:
-    """Run one session to its end (source exhausted, max_frames, or SIGINT/SIGTERM)."""
+    """Run one session to its end (source exhausted, max_frames, or SIGINT/SIGTERM). `config`: a
+    PipelineConfig, or a TOML-shaped dict of the options that differ from the defaults."""
     import zenoh
 
     from streamcap.io import sinks as S
     from streamcap.io.zenoh_transport import Keys, zenoh_config
 
     config = validate(config)
-    config["session"]["id"] = session_id = default_session_id(config)
-    zcfg = config["sinks"]["zenoh"]
-    use_zenoh = bool(zcfg.get("enabled")) or config["source"]["kind"] == "zenoh"
-    policy = config["engine"]["policy"]
+    config.session.id = session_id = default_session_id(config)
+    zcfg = config.sinks.zenoh
+    use_zenoh = zcfg.enabled or config.source.kind == "zenoh"
+    policy = config.engine.policy
     async with contextlib.AsyncExitStack() as stack:
         zsession = None
         if use_zenoh:
-            zsession = stack.enter_context(zenoh.open(zenoh_config(listen=zcfg["listen"], connect=zcfg["connect"])))
+            zsession = stack.enter_context(zenoh.open(zenoh_config(listen=zcfg.listen, connect=zcfg.connect)))
         source = build_source(config, zsession, step)
-        independent = bool(config["engine"]["independent_frames"])
-        fitter, fitter_note = create_fitter(config["fit"]["solver"], config["fit"]["body_model"], bool(config["fit"]["enabled"]),
-                                          rig=source.rig, independent_frames=independent)
-        tracker = create_tracker(source.rig, config.get("tracking") or None, independent_frames=independent)
+        independent = config.engine.independent_frames
+        fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent)
+        tracker = create_tracker(source.rig, config.tracking, independent_frames=independent)
         # a fitter may fit fewer shape/expression coefficients than the model has
-        skeleton, skeleton_note = skeleton_template(config["fit"]["body_model"], getattr(fitter, "num_betas", None),
+        skeleton, skeleton_note = skeleton_template(config.fit.body_model, getattr(fitter, "num_betas", None),
                                                     getattr(fitter, "num_expression", None))
-        info = session_info_to_proto(session_id, getattr(source, "clock_start_ns", 0), source.rig, body_model=config["fit"]["body_model"],
-                                     config=config, source=source.description)
+        info = session_info_to_proto(session_id, getattr(source, "clock_start_ns", 0), source.rig, body_model=config.fit.body_model,
+                                     config=config.to_dict(), source=source.description)
         outcome = SessionOutcome(session_id=session_id, metrics=None, source=source.description, fitter=fitter_note,
                                  skeleton_note=skeleton_note)
         encoded_sinks = []
         try:
-            sc = config["sinks"]
-            if sc["mcap"].get("path"):
-                outcome.mcap_path = Path(sc["mcap"]["path"])
-                encoded_sinks.append(S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(sc["mcap"].get("scene", True))))
-            if sc["jsonl"].get("path"):
-                outcome.jsonl_path = Path(sc["jsonl"]["path"])
+            sc = config.sinks
+            if sc.mcap.path:
+                outcome.mcap_path = Path(sc.mcap.path)
+                encoded_sinks.append(S.McapSink(outcome.mcap_path, info, skeleton, scene=sc.mcap.scene))
+            if sc.jsonl.path:
+                outcome.jsonl_path = Path(sc.jsonl.path)
                 encoded_sinks.append(S.JsonlSink(outcome.jsonl_path))
-            if sc["npz"].get("path"):
-                outcome.npz_path = Path(sc["npz"]["path"])
+            if sc.npz.path:
+                outcome.npz_path = Path(sc.npz.path)
                 encoded_sinks.append(S.NpzSink(outcome.npz_path))
-            if zcfg.get("enabled"):
-                congestion = zcfg.get("congestion") or ("drop" if policy == "live" else "block")
+            if zcfg.enabled:
+                congestion = zcfg.congestion or ("drop" if policy == "live" else "block")
                 encoded_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton,
-                                                 history_size=int(zcfg["history_size"]), congestion=congestion))
+                                                 history_size=zcfg.history_size, congestion=congestion))
                 outcome.zenoh_keys = Keys(session_id)
-                outcome.zenoh_endpoints = list(zcfg["listen"]) + list(zcfg["connect"])
+                outcome.zenoh_endpoints = list(zcfg.listen) + list(zcfg.connect)
         except BaseException:
             for s in encoded_sinks:
                 s.close()
@@ -185,9 +181,9 @@ async def run_session_async(
         synchronizer = getattr(source, "synchronizer", None)
         fanout = S.Fanout(encoded_sinks, session_id, source.rig.names, template=skeleton,
                           extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.dropped.items()}) if synchronizer else None)
-        max_frames = int(config["engine"]["max_frames"]) or None
-        pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=int(config["engine"]["queue_size"]),
-                            max_frames=max_frames, stats_every=int(config["engine"]["stats_every"]), on_frame=on_frame)
+        pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=config.engine.queue_size,
+                            max_frames=config.engine.max_frames or None, stats_every=config.engine.stats_every,
+                            on_frame=on_frame)
         loop = asyncio.get_running_loop()
         signals_installed = []
         if handle_signals:
@@ -211,7 +207,7 @@ async def run_session_async(
     return outcome
 
 
-def run_session(config: dict, **kwargs) -> SessionOutcome:
+def run_session(config: PipelineConfig | dict, **kwargs) -> SessionOutcome:
     """Synchronous wrapper of `run_session_async` (one event loop for the session)."""
     return asyncio.run(run_session_async(config, **kwargs))
 

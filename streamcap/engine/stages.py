@@ -17,13 +17,17 @@ from __future__ import annotations
 
 import enum
 import logging
-from dataclasses import dataclass, field
-from typing import Any, Protocol, Sequence
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Protocol, Sequence
 
 import numpy as np
 
 from streamcap.engine.metrics import FrameTiming
 from streamcap.frames import MultiViewFrame
+
+if TYPE_CHECKING:  # engine.config imports streamcap.fitting, which imports this module
+    from streamcap.engine.config import FitConfig
+    from streamcap.tracking import TrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -135,43 +139,32 @@ class TriangulatedPassThrough:
         return out
 
 
-def create_fitter(solver: str = "streaming", body_model: str = "default", enabled: bool = True,
-                  rig=None, independent_frames: bool = False) -> tuple[Fitter, str]:
-    """The configured fitter and a one-line description of it.
+def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False) -> tuple[Fitter, str]:
+    """The fitter the pipeline's `[fit]` table (streamcap.engine.config.FitConfig) asks for, and a
+    one-line description of it.
 
     `enabled=False` (CLI `--no-fit`) selects the pass-through explicitly. Otherwise the fitter
-    comes from `streamcap.fitting.create_fitter(solver, body_model)` and gets the session's rig
-    through its `set_rig(rig)`. `independent_frames` (engine.independent_frames, CLI
-    --independent-frames) builds it with `FitterConfig(independent_frames=True)`: every person is
+    comes from `streamcap.fitting.create_fitter(solver, body_model, config)` with the table's
+    FitterConfig options and gets the session's rig through its `set_rig(rig)`.
+    `independent_frames` (engine.independent_frames, CLI --independent-frames): every person is
     fitted from scratch in every frame. Imported here, not at module level, so a `--no-fit` session
-    never loads torch.
+    never builds the fitter.
     """
-    if not enabled:
+    if not config.enabled:
         return TriangulatedPassThrough(), "no fit (triangulated keypoints)"
     from streamcap.fitting import create_fitter as create_body_fitter
 
-    if independent_frames:
-        from streamcap.fitting import FitterConfig
-
-        fitter = create_body_fitter(solver, body_model, config=FitterConfig(solver=solver, independent_frames=True))
-    else:
-        fitter = create_body_fitter(solver, body_model)
+    options = replace(config, independent_frames=independent_frames)
+    fitter = create_body_fitter(config.solver, config.body_model, config=options)
     if rig is not None:
         fitter.set_rig(rig)
-    return fitter, f"{solver} solver, body model {body_model}" + (", independent frames" if independent_frames else "")
+    return fitter, f"{config.solver} solver, body model {config.body_model}" + (", independent frames" if independent_frames else "")
 
 
-def create_tracker(rig, config: dict | None = None, independent_frames: bool = False) -> Tracker:
-    """`streamcap.tracking.Tracker(rig, config)` with the pipeline's `[tracking]` options (a nested
-    `association` table becomes an AssociationConfig); `independent_frames` (engine.independent_frames)
-    is merged into them as `TrackerConfig(independent_frames=True)`."""
-    from streamcap.tracking import Tracker as _Tracker, TrackerConfig
+def create_tracker(rig, config: TrackerConfig | None = None, independent_frames: bool = False) -> Tracker:
+    """`streamcap.tracking.Tracker(rig, config)` with the pipeline's `[tracking]` options;
+    `independent_frames` (engine.independent_frames) is set in them."""
+    from streamcap.tracking import Tracker as _Tracker, TrackerConfig as _TrackerConfig
 
-    options = dict(config or {})
-    if isinstance(options.get("association"), dict):
-        from streamcap.association import AssociationConfig
-
-        options["association"] = AssociationConfig(**options["association"])
-    if independent_frames:
-        options["independent_frames"] = True
-    return _Tracker(rig, TrackerConfig(**options)) if options else _Tracker(rig)
+    config = replace(config or _TrackerConfig(), independent_frames=independent_frames)
+    return _Tracker(rig, config)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -62,7 +63,7 @@ class FitterConfig:
     stages: (body, hands, face) gamma, prior scale, collision weight of the three annealing stages.
     """
 
-    solver: str = "streaming"
+    solver: Literal["streaming", "paper"] = "streaming"
     sigma: float | None = None  # Geman-McClure sigma, px; None: 100 (the paper's) for "paper", 30 for "streaming"
     stages: tuple = (((1.0, 0.0, 0.0), 10.0, 10.0), ((1.0, 0.1, 0.0), 3.0, 30.0), ((1.0, 2.0, 2.0), 1.0, 100.0))
     priors: PriorWeights = field(default_factory=lambda: PriorWeights().scaled(0.1))
