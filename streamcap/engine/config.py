@@ -136,8 +136,13 @@ class PipelineConfig:
     sinks: SinksConfig = field(default_factory=SinksConfig)
 
     def to_dict(self) -> dict:
-        """The configuration as nested dicts (TOML-shaped; what SessionInfo.config_json records)."""
-        return dataclasses.asdict(self)
+        """The configuration as nested dicts (TOML-shaped, what `from_dict` reads back; what
+        SessionInfo.config_json records)."""
+        out = dataclasses.asdict(self)
+        for key in SET_ELSEWHERE:
+            table, name = key.split(".")
+            del out[table][name]
+        return out
 
 
 # keys of the tracker's and fitter's own configs that the pipeline sets from one place
