@@ -69,9 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("pipeline", nargs="?", help="pipelines/NAME.toml")
     run.add_argument("--source", help="openpose:<DIR> | 4da:<DIR> | mcap:<REC> | studio[:<SCENE>] | zenoh")
     run.add_argument("--calibration", metavar="FILE|DIR")
-    run.add_argument("--layout", choices=("body25", "body25b"), help="OpenPose keypoint layout")
+    run.add_argument("--layout", choices=("auto", "body25", "body25b"),
+                     help="OpenPose keypoint layout (default auto: the one the keypoints fit; a named layout they contradict is warned about)")
     run.add_argument("--cameras", metavar="A,B,C",
                      help="use only these calibration cameras (comma-separated names; the rig keeps calibration order)")
+    run.add_argument("--fps", type=float, metavar="RATE",
+                     help="the input's frame rate (source.fps; default: the videos' rate, else 30 for OpenPose, 25 for 4DA)")
     _add_engine_options(run)
 
     demo = sub.add_parser("demo", help="run the built-in synthetic scene end to end (no files needed)")
@@ -134,6 +137,8 @@ def _config_from_args(args: argparse.Namespace, base):
         over["engine"]["independent_frames"] = True
     if getattr(args, "cameras", None) is not None:
         over["source"]["cameras"] = _camera_names(args.cameras)
+    if getattr(args, "fps", None) is not None:
+        over["source"]["fps"] = args.fps
     config = from_dict(over, "command line", base=base)
     for a in getattr(args, "set", []):
         config = apply_set(config, a)
@@ -218,11 +223,12 @@ def _run_with_progress(config, quiet: bool, step=None):
 
 def _report(outcome) -> None:
     m = outcome.metrics.summary()
-    lat = m["latency_ms"]
     print(f"session {outcome.session_id}: {m['frames_out']} frames, {m['bodies_out']} body frames, "
-          f"{m['fps']:.1f} frames/s, latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms")
-    print(f"  source: {outcome.source}")
+          f"{m['fps']:.1f} frames/s processed")
+    print(f"  source: {outcome.source} at {outcome.fps:g} frames/s ({outcome.fps_origin})")
     print(f"  fit: {outcome.fitter}")
+    for line in summary_lines(m, outcome.policy):
+        print(f"  {line}")
     dropped = {**m["dropped"], **({r.reason: r.count for r in outcome.stats.dropped_by_reason} if outcome.stats else {})}
     if dropped or m["rejected"]:
         print(f"  dropped: {dropped or 'none'}  rejected: {m['rejected'] or 'none'}")
@@ -239,6 +245,30 @@ def _report(outcome) -> None:
               f"history {k.history}  liveliness {k.alive()}")
     if outcome.stopped_by_signal:
         print("  stopped by signal; recordings closed")
+
+
+def summary_lines(metrics: dict, policy: str) -> list[str]:
+    """The summary's lines on bodies by fit status, latency and per-stage times (SessionMetrics.summary())."""
+    from streamcap.engine.stages import FitStatus
+
+    by_status = metrics["bodies_by_status"]
+    counts = ", ".join(f"{s.value.replace('_', ' ')} {by_status[s.value]}" for s in FitStatus if by_status.get(s.value))
+    lines = [f"body frames by status: {counts or 'none'}  (what each means: docs/OUTPUTS.md)"]
+    fitted = by_status.get(FitStatus.FITTED.value, 0) + by_status.get(FitStatus.INCONSISTENT.value, 0)
+    to_fit = metrics["bodies_out"] - by_status.get(FitStatus.TRIANGULATED.value, 0)
+    if to_fit and fitted < to_fit / 2:
+        lines.append(f"WARNING: only {fitted} of {to_fit} body frames were fitted: check the keypoint layout (--layout), "
+                     "the calibration and the cameras")
+    lat = metrics["latency_ms"]
+    if policy == "live":
+        lines.append(f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms (last camera message -> bodies published)")
+    else:
+        lines.append(f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms, queueing included (an offline source reads "
+                     "ahead and frames wait in the stage queues; live latency: tools/bench_engine.py)")
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in metrics["stage_ms_p50"].items())
+    queues = ", ".join(f"{k} {v:.1f}" for k, v in metrics["queue_ms_p50"].items())
+    lines.append(f"per stage p50 ms: compute {stages or 'none'}; waiting in queue {queues or 'none'}")
+    return lines
 
 
 def run_config(args: argparse.Namespace):

@@ -59,7 +59,7 @@ class SourceConfig:
     cameras: list[str] = field(default_factory=list)  # [] = all; "A,B" is read as ["A", "B"]
     path: str = ""
     calibration: str = ""
-    layout: Literal["body25", "body25b"] = "body25"
+    layout: Literal["auto", "body25", "body25b"] = "auto"  # auto: the one the keypoints fit (OpenPose files do not say)
     fps: float = 0.0  # 0 = the data's own rate where it says, else the kind's default
     videos: dict[str, str] = field(default_factory=dict)
     speed: float = 0.0

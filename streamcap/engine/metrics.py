@@ -70,6 +70,8 @@ class SessionMetrics:
 
     dropped: reason -> count, e.g. "live_queue_full" (the live policy dropped the oldest pending
     frame), "sync_late:cam_01" (a camera message arrived after its group was emitted).
+    bodies_by_status: fit status ("fitted", "predicted", ...) -> published body frames.
+    stage: stage name -> compute time percentiles; queue: stage name -> time waited in its queue.
     """
 
     frames_in: int = 0
@@ -78,19 +80,25 @@ class SessionMetrics:
     bodies_out: int = 0
     dropped: Counter = field(default_factory=Counter)
     rejected: Counter = field(default_factory=Counter)
+    bodies_by_status: Counter = field(default_factory=Counter)
     end_to_end: RollingPercentiles = field(default_factory=RollingPercentiles)
     stage: dict[str, RollingPercentiles] = field(default_factory=dict)
+    queue: dict[str, RollingPercentiles] = field(default_factory=dict)
     max_queue_depth: dict[str, int] = field(default_factory=dict)
     started_ns: int = field(default_factory=now_ns)
 
-    def record(self, timing: FrameTiming, num_people: int) -> None:
+    def record(self, timing: FrameTiming, statuses: list[str]) -> None:
+        """One published frame: its timing and the fit status of each body in it."""
         self.frames_out += 1
-        self.bodies_out += num_people
-        if num_people == 0:
+        self.bodies_out += len(statuses)
+        self.bodies_by_status.update(statuses)
+        if not statuses:
             self.frames_empty += 1
         self.end_to_end.add(timing.end_to_end_ms)
         for name, ms in timing.stage_ms.items():
             self.stage.setdefault(name, RollingPercentiles()).add(ms)
+        for name, ms in timing.queue_ms.items():
+            self.queue.setdefault(name, RollingPercentiles()).add(ms)
         for name, depth in timing.queue_depth.items():
             self.max_queue_depth[name] = max(self.max_queue_depth.get(name, 0), depth)
 
@@ -110,12 +118,14 @@ class SessionMetrics:
             "frames_out": self.frames_out,
             "frames_empty": self.frames_empty,
             "bodies_out": self.bodies_out,
+            "bodies_by_status": dict(self.bodies_by_status),
             "fps": round(self.fps, 2),
             "dropped": dict(self.dropped),
             "rejected": dict(self.rejected),
             "latency_ms": {"p50": self.end_to_end.percentile(50), "p99": self.end_to_end.percentile(99)},
             "stage_ms_p50": {k: v.percentile(50) for k, v in self.stage.items()},
             "stage_ms_p99": {k: v.percentile(99) for k, v in self.stage.items()},
+            "queue_ms_p50": {k: v.percentile(50) for k, v in self.queue.items()},
             "max_queue_depth": dict(self.max_queue_depth),
         }
 

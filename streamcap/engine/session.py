@@ -42,6 +42,9 @@ class SessionOutcome:
     zenoh_endpoints: list[str] = field(default_factory=list)
     stats: pb.PipelineStats | None = None
     stopped_by_signal: bool = False
+    policy: str = ""  # "live" | "replay" (engine.policy)
+    fps: float = 0.0  # the source's frame rate
+    fps_origin: str = ""  # where that rate came from: "source.fps", "the videos", "assumed: ..."
 
 
 def skeleton_template(body_model: str, num_betas: int | None = None, num_expression: int | None = None
@@ -99,12 +102,12 @@ def build_source(config: PipelineConfig, zenoh_session=None, step=None):
     cameras = list(src.cameras) or None
     if kind == "studio":
         return sources.studio_source(scene=src.scene, views=src.views, people=src.people, frames=src.frames, seed=src.seed,
-                                     fps=fps or 30.0, detector=src.detector, cameras=cameras)
+                                     fps=fps, detector=src.detector, cameras=cameras)
     if kind == "openpose":
-        return sources.openpose_source(src.path, src.calibration, layout=src.layout, fps=fps or 30.0,
+        return sources.openpose_source(src.path, src.calibration, layout=src.layout, fps=fps,
                                        videos=src.videos or None, cameras=cameras)
     if kind == "4da":
-        return sources.fourdassoc_source(src.path, fps=fps or 25.0, cameras=cameras)
+        return sources.fourdassoc_source(src.path, fps=fps, cameras=cameras)
     if kind == "mcap":
         return sources.mcap_source(src.path, speed=src.speed or None, step=step, start_s=src.start_s, cameras=cameras)
     if kind == "zenoh":
@@ -134,6 +137,7 @@ async def run_session_async(
     import zenoh
 
     from streamcap.io import sinks as S
+    from streamcap.io import sources
     from streamcap.io.zenoh_transport import Keys, zenoh_config
 
     config = validate(config)
@@ -155,7 +159,11 @@ async def run_session_async(
         info = session_info_to_proto(session_id, getattr(source, "clock_start_ns", 0), source.rig, body_model=config.fit.body_model,
                                      config=config.to_dict(), source=source.description)
         outcome = SessionOutcome(session_id=session_id, metrics=None, source=source.description, fitter=fitter_note,
-                                 skeleton_note=skeleton_note)
+                                 skeleton_note=skeleton_note, policy=policy)
+        if config.source.kind == "zenoh":
+            outcome.fps, outcome.fps_origin = config.source.fps or 30.0, "source.fps" if config.source.fps else sources.ASSUMED
+        else:
+            outcome.fps, outcome.fps_origin = getattr(source, "fps", 0.0), getattr(source, "fps_origin", "")
         encoded_sinks = []
         try:
             sc = config.sinks

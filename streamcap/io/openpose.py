@@ -24,11 +24,14 @@ import numpy as np
 
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints import wholebody135 as wb
-from streamcap.keypoints.maps import from_wholebody135, get_layout, to_wholebody135
+from streamcap.keypoints.maps import from_wholebody135, get_layout, layout_misfit, to_wholebody135
 
 log = logging.getLogger(__name__)
 
 FACE_POINTS_ACCEPTED = (70, 68)
+# the 25-point OpenPose layouts: the files do not say which, the keypoints' geometry does
+BODY25_LAYOUTS = ("body25", "body25b")
+LAYOUT_MARGIN = 1.3  # one layout is recognised when it fits this many times better than the other
 HAND_POINTS = 21
 _HAND_KEYS = (("hand_left_keypoints_2d", wb.LEFT_HAND), ("hand_right_keypoints_2d", wb.RIGHT_HAND))
 
@@ -173,7 +176,6 @@ class OpenPoseSequence:
 
     def __init__(self, folders: dict[str, Path], layout: str, fps: float):
         self.folders = folders
-        self.layout = get_layout(layout).name
         self.fps = float(fps)
         self.files: dict[str, dict[int, Path]] = {}
         for cam, folder in folders.items():
@@ -185,7 +187,25 @@ class OpenPoseSequence:
                 numbered[n] = p
             self.files[cam] = numbered
         self.frame_numbers = sorted(set().union(*(f.keys() for f in self.files.values())))
+        self.layout, self.layout_note = self._choose_layout(layout)
         self.stats = self._fresh_stats()
+
+    def _choose_layout(self, layout: str) -> tuple[str, str]:
+        """layout "auto": the 25-point layout the keypoints fit (body25 when they do not tell);
+        a named 25-point layout the keypoints contradict is used, with a warning."""
+        if layout != "auto" and get_layout(layout).num_keypoints != 25:
+            return get_layout(layout).name, f"layout {layout}"
+        found, scores = detect_layout([p for f in self.files.values() for p in f.values()])
+        fits = ", ".join(f"{k} {v:.2f}" for k, v in scores.items())
+        if layout == "auto":
+            if found is None:
+                return "body25", f"layout body25 (assumed: the keypoints do not tell body25 from body25b, misfit {fits})"
+            return found, f"layout {found} (detected from the keypoints, misfit {fits})"
+        if found is not None and found != layout:
+            log.warning("OpenPose folders under %s: the keypoints fit layout %s, not %s (misfit %s): expect garbage; "
+                        "pass --layout %s or --layout auto", next(iter(self.folders.values())).parent, found, layout, fits, found)
+            return layout, f"layout {layout} (the keypoints look like {found}: misfit {fits})"
+        return layout, f"layout {layout}"
 
     def _fresh_stats(self) -> OpenPoseStats:
         missing = {cam: sum(n not in f for n in self.frame_numbers) for cam, f in self.files.items()}
@@ -225,13 +245,36 @@ class OpenPoseSequence:
             log.warning("OpenPose folders under %s: %s", next(iter(self.folders.values())).parent, self.stats.summary())
 
 
+def detect_layout(files: Sequence[Path], sample: int = 60) -> tuple[str | None, dict[str, float]]:
+    """Which 25-point layout (BODY25_LAYOUTS) the people of `sample` files spread over `files` fit
+    (keypoints.maps.layout_misfit), or None when neither fits LAYOUT_MARGIN times better; and the
+    misfit of each. Unreadable files are skipped (reading them later rejects them, with reasons)."""
+    picked = files[:: max(1, len(files) // sample)][:sample]
+    bodies = []
+    for path in picked:
+        try:
+            people = json.loads(Path(path).read_text()).get("people") or []
+            bodies += [np.asarray(p["pose_keypoints_2d"], dtype=np.float64).reshape(25, 3) for p in people
+                       if isinstance(p, dict) and len(p.get("pose_keypoints_2d") or ()) == 75]
+        except (OSError, ValueError, TypeError, AttributeError, KeyError):
+            continue
+    if not bodies:
+        return None, {}
+    scores = {name: layout_misfit(np.stack(bodies), name) for name in BODY25_LAYOUTS}
+    best, other = sorted(scores, key=lambda k: scores[k])
+    if not np.isfinite(scores[best]) or not scores[best] * LAYOUT_MARGIN < scores[other]:
+        return None, scores
+    return best, scores
+
+
 def read_openpose_folder(
     root: str | Path, rig_or_camera_names, layout: str = "body25", fps: float = 60.0
 ) -> OpenPoseSequence:
     """OpenPose JSON folder tree -> OpenPoseSequence of MultiViewFrame keyed by calibration camera name.
 
     root: folder whose subfolders holding *.json files are the cameras; rig_or_camera_names: a Rig
-    or camera names (rig order); layout: "body25", "body25b", ... (pose_keypoints_2d layout).
+    or camera names (rig order); layout: "body25", "body25b", ... (pose_keypoints_2d layout) or
+    "auto" (the 25-point layout the keypoints fit, detect_layout; the sequence's layout_note says).
     Folder-level problems (no frame number in a file name, two files with one number, fewer folders
     than cameras, or more folders than cameras without a name match for each camera) raise at once;
     problems inside a file reject only that view of that frame. Only the matched folders are read.

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import logging
 from collections.abc import Awaitable, Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -31,6 +32,7 @@ from streamcap.engine.metrics import now_ns
 from streamcap.engine.pipeline import SourceItem
 from streamcap.frames import MultiViewFrame
 
+log = logging.getLogger(__name__)
 SOURCE_KINDS = ("openpose", "4da", "mcap", "studio", "zenoh")
 
 
@@ -72,7 +74,8 @@ class FrameSource:
 
     pace: None (as fast as the engine takes them) or a speed factor (1.0 = recorded pace, by the
     frames' timestamps); step: optional coroutine function awaited before each frame (frame by
-    frame replay); videos: optional `VideoFrames` whose images are attached to each frame.
+    frame replay); videos: optional `VideoFrames` whose images are attached to each frame;
+    fps: the frames' rate and fps_origin where that number came from (printed in the summary).
     """
 
     live = False
@@ -87,6 +90,8 @@ class FrameSource:
         pace: float | None = None,
         step: Callable[[], Awaitable[bool]] | None = None,
         videos: "VideoFrames | None" = None,
+        fps: float = 0.0,
+        fps_origin: str = "",
     ) -> None:
         if pace is not None and pace <= 0:
             raise SourceError(f"{description}: speed must be > 0, got {pace}")
@@ -97,6 +102,8 @@ class FrameSource:
         self.pace = pace
         self.step = step
         self.videos = videos
+        self.fps = fps
+        self.fps_origin = fps_origin
         self._reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="streamcap-source")
 
     def __aiter__(self):
@@ -166,14 +173,38 @@ class VideoFrames:
                 self.missing[cam] = self.missing.get(cam, 0) + 1
         return images
 
+    @property
+    def fps(self) -> float:
+        """The videos' frame rate (0 when their headers do not say)."""
+        rates = [cap.get(self._cv2.CAP_PROP_FPS) for cap in self._caps.values()]
+        return float(max(rates, default=0.0))
+
     def close(self) -> None:
         for cap in self._caps.values():
             cap.release()
 
 
-def openpose_source(root: str | Path, calibration: str | Path, layout: str = "body25", fps: float = 30.0,
+ASSUMED = "assumed: the data does not say; --fps / source.fps sets it"
+
+
+def resolve_fps(configured: float, found: float, found_origin: str, default: float, where: str) -> tuple[float, str]:
+    """The frame rate to use and where it came from: source.fps when set (a warning when the data
+    says otherwise), else what the data says (`found` > 0), else `default`, marked assumed."""
+    if configured:
+        if found and abs(configured - found) > 0.01 * found:
+            log.warning("%s: source.fps %g differs from %g in %s; using %g", where, configured, found, found_origin, configured)
+        return configured, "source.fps"
+    if found:
+        return found, found_origin
+    return default, ASSUMED
+
+
+def openpose_source(root: str | Path, calibration: str | Path, layout: str = "auto", fps: float = 0.0,
                     videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None) -> FrameSource:
     """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder.
+
+    fps: the frames' rate; 0 = the videos' rate when there are videos, else 30 (assumed).
+    layout: "auto" = the 25-point layout the keypoints fit (read_openpose_folder).
 
     cameras: only these calibration cameras; the folder tree may then hold more camera folders
     (each selected camera must match one folder by name); videos of other cameras are ignored."""
@@ -185,30 +216,36 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "bo
     rig = select_cameras(load_calibration(calibration), cameras, f"openpose:{root}: source.cameras")
     if cameras and videos:
         videos = {c: v for c, v in videos.items() if c in rig.names}
+    video_frames = VideoFrames(videos) if videos else None
+    fps, origin = resolve_fps(fps, video_frames.fps if video_frames else 0.0, "the videos", 30.0, f"openpose:{root}")
     seq = read_openpose_folder(root, rig, layout=layout, fps=fps)
-    return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig), total=len(seq),
-                       videos=VideoFrames(videos) if videos else None)
+    return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig) + f", {seq.layout_note}", total=len(seq),
+                       videos=video_frames, fps=fps, fps_origin=origin)
 
 
-def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str] | None = None) -> FrameSource:
-    """A folder laid out like shelf-4dassoc (calibration.json + detection/); cameras: only these views."""
+def fourdassoc_source(root: str | Path, fps: float = 0.0, cameras: Sequence[str] | None = None) -> FrameSource:
+    """A folder laid out like shelf-4dassoc (calibration.json + detection/); cameras: only these views.
+    fps: 0 = 25 (Shelf's rate; the files do not say)."""
     from streamcap.io.fourdassoc import load_fourdassoc_dataset
 
+    fps, origin = resolve_fps(fps, 0.0, "", 25.0, f"4da:{root}")
     rig, frames = load_fourdassoc_dataset(root, fps=fps, cameras=cameras)
-    return FrameSource(rig, frames, f"4da:{root}" + _cameras_note(cameras, rig), total=len(frames))
+    return FrameSource(rig, frames, f"4da:{root}" + _cameras_note(cameras, rig), total=len(frames), fps=fps, fps_origin=origin)
 
 
 def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: int = 120, seed: int = 0,
-                  fps: float = 30.0, detector: str = "realistic", cameras: Sequence[str] | None = None) -> FrameSource:
+                  fps: float = 0.0, detector: str = "realistic", cameras: Sequence[str] | None = None) -> FrameSource:
     """The synthetic studio (streamcap.studio.render_scene): a simulated take, no files needed.
-    cameras: only these of its `views` cameras (cam00, cam01, ...)."""
+    cameras: only these of its `views` cameras (cam00, cam01, ...); fps: the rate it renders at (0 = 30)."""
     from streamcap.studio import render_scene
 
+    origin = "source.fps" if fps else "the studio's default"
+    fps = fps or 30.0
     capture = render_scene(scene, num_people=people, num_views=views, num_frames=frames, fps=fps, seed=seed, detector=detector)
     rig = select_cameras(capture.rig, cameras, f"studio:{scene}: source.cameras")
     description = f"studio:{scene}:{people}p{views}v:seed{seed}" + _cameras_note(cameras, rig)
     frames_ = list(only_views(capture.frames, rig.names)) if cameras else capture.frames
-    return FrameSource(rig, frames_, description, total=len(frames_))
+    return FrameSource(rig, frames_, description, total=len(frames_), fps=fps, fps_origin=origin)
 
 
 def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFrame]:
@@ -223,6 +260,17 @@ def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFr
         except ValueError as e:  # a malformed recorded frame is replayed empty, with the reason counted
             yield MultiViewFrame(index=int(m.message.frame_index), timestamp_ns=int(m.message.timestamp_ns),
                                  views={}, rejected=[f"{where}: invalid frame: {e}"])
+
+
+def recorded_fps(reader, frames: int = 31) -> float:
+    """The frame rate of a recording's input frames: the median interval of the first `frames`
+    timestamps (0 when fewer than two frames)."""
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES
+
+    stamps = [m.message.timestamp_ns for _, m in zip(range(frames), reader.messages(TOPIC_INPUT_FRAMES))]
+    intervals = np.diff(np.asarray(stamps, dtype=np.float64))
+    intervals = intervals[intervals > 0]
+    return round(1e9 / float(np.median(intervals)), 3) if intervals.size else 0.0
 
 
 def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[[], Awaitable[bool]] | None = None,
@@ -248,6 +296,6 @@ def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[
         start_ns = first + int(start_s * 1e9)
     frames = recorded_frames(reader, start_ns)
     source = FrameSource(rig, only_views(frames, rig.names) if cameras else frames, f"replay:{path}" + _cameras_note(cameras, rig), total=total,
-                         pace=speed, step=step)
+                         pace=speed, step=step, fps=recorded_fps(reader), fps_origin="the recording's timestamps")
     source.clock_start_ns = info.start_time_ns
     return source

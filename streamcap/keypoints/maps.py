@@ -200,3 +200,32 @@ def from_wholebody135(kp: np.ndarray, layout: str | Layout) -> np.ndarray:
     for i, rule in lay.derived.items():
         out[..., i, :] = _head_point(kp, rule)
     return out
+
+
+# left/right limbs of equal length on any person, compared in the image
+_MIRROR_LIMBS = tuple(
+    ((wb.index(f"left_{a}"), wb.index(f"left_{b}")), (wb.index(f"right_{a}"), wb.index(f"right_{b}")))
+    for a, b in (("shoulder", "elbow"), ("elbow", "wrist"), ("hip", "knee"), ("knee", "ankle"))
+)
+
+
+def layout_misfit(keypoints: np.ndarray, layout: str | Layout, min_confidence: float = 0.3) -> float:
+    """How badly (N, K, 3) 2D body keypoints read in `layout` fit a human skeleton: over detections,
+    the median of the mean |log(left / right)| length of the mirror limbs and the neck's distance
+    from mid-shoulders over the shoulder width. About 0.15-0.25 for real detections read in their
+    own layout, 0.45-0.6 for BODY_25 read as BODY_25B or back; NaN when no detection shows the points."""
+    w = to_wholebody135(np.asarray(keypoints, dtype=np.float64).reshape(-1, get_layout(layout).num_keypoints, 3), layout)
+    xy, ok = w[..., :2], w[..., 2] > min_confidence
+
+    def length(a: int, b: int) -> np.ndarray:
+        return np.where(ok[:, a] & ok[:, b], np.linalg.norm(xy[:, a] - xy[:, b], axis=-1), np.nan)
+
+    terms = [np.abs(np.log((length(*left) + 1e-6) / (length(*right) + 1e-6))) for left, right in _MIRROR_LIMBS]
+    ls, rs, neck = wb.index("left_shoulder"), wb.index("right_shoulder"), wb.index("neck")
+    off = np.linalg.norm(xy[:, neck] - (xy[:, ls] + xy[:, rs]) / 2, axis=-1) / (length(ls, rs) + 1e-6)
+    terms.append(np.where(ok[:, neck], off, np.nan))
+    terms = np.stack(terms, axis=1)
+    seen = np.isfinite(terms).any(axis=1)
+    if not seen.any():
+        return float("nan")
+    return float(np.median(np.nanmean(terms[seen], axis=1)))
