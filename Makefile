@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 NODE_DIR := .cache/node
 NODE_STAMP := $(NODE_DIR)/.installed-stamp
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-stress bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -27,6 +27,14 @@ $(NODE_STAMP):
 
 test: $(STAMP) $(NODE_STAMP)
 	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q
+
+# The whole suite with two CPU-burning processes beside it, as on a busy 2-core machine: tests wait
+# on events and conditions with generous deadlines, never on fixed sleeps, so it must pass too.
+# PYTEST_ARGS narrows it, e.g. make test-stress PYTEST_ARGS=tests/test_client_live.py
+test-stress: $(STAMP) $(NODE_STAMP)
+	@$(PY) -c 'while True: pass' & b1=$$!; $(PY) -c 'while True: pass' & b2=$$!; \
+	trap 'kill $$b1 $$b2' EXIT; \
+	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

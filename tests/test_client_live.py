@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -13,7 +14,8 @@ import pytest
 
 from conftest import free_port
 from engine_scene import cached_recording
-from streamcap.client import open_recording
+from streamcap.client import open_recording, subscribe
+from streamcap.io.zenoh_transport import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,7 +26,7 @@ def recording() -> Path:
 
 
 def client(uri: str, out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "streamcap.client", uri, "--idle-timeout", "2", "--wait", "30", *extra],
+    return subprocess.Popen([sys.executable, "-m", "streamcap.client", uri, "--idle-timeout", "5", "--wait", "60", *extra],
                             cwd=REPO, stdout=open(out, "w"), stderr=subprocess.PIPE, text=True)
 
 
@@ -38,7 +40,7 @@ def lines(path: Path) -> list[dict]:
     return out
 
 
-def wait_for_lines(path: Path, n: int, proc: subprocess.Popen, timeout_s: float = 30) -> None:
+def wait_for_lines(path: Path, n: int, proc: subprocess.Popen, timeout_s: float = 120) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if sum(1 for x in lines(path) if "frame" in x) >= n:
@@ -52,24 +54,38 @@ def test_engine_and_restarting_client_on_loopback(recording, tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     logged = tmp_path / "engine.mcap"
-    engine = subprocess.Popen([sys.executable, "-m", "streamcap.cli", "replay", str(recording), "--speed", "0.3", "--no-fit",
+    # stepped: the engine publishes one frame per line on its stdin, so the test (not the machine's
+    # load) decides what is published before, between and after the two clients
+    engine = subprocess.Popen([sys.executable, "-m", "streamcap.cli", "replay", str(recording), "--step", "--no-fit",
                                "--quiet", "--session", "live", "--zenoh-listen", endpoint, "--mcap", str(logged)],
-                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def publish(frames: int) -> None:
+        engine.stdin.write("\n" * frames)
+        engine.stdin.flush()
+
     uri = f"zenoh://live@{endpoint}"
+    published: list[int] = []  # frame indices an in-process observer received, all along
     try:
         first_out, second_out = tmp_path / "c1.jsonl", tmp_path / "c2.jsonl"
         first = client(uri, first_out, "--since", "0")
-        wait_for_lines(first_out, 12, first)
-        first.kill()  # a crash, not a clean exit
-        first.communicate()
-        got_first = [x for x in lines(first_out) if "frame" in x]
-        time.sleep(1.0)  # frames published while no client is connected
-        resume = got_first[-1]["frame"]  # resume at the last frame seen (it may be incomplete)
-        second = client(uri, second_out, "--since", str(resume))
-        _, err = second.communicate(timeout=60)
-        assert second.returncode == 0, err
-        e_out, e_err = engine.communicate(timeout=60)
-        assert engine.returncode == 0, e_err
+        with subscribe("live", connect=[endpoint], since=0, idle_timeout_s=None, wait_s=120) as observer:
+            threading.Thread(target=lambda: published.extend(b.frame_index for b in observer), daemon=True).start()
+            publish(20)
+            wait_for_lines(first_out, 12, first)
+            first.kill()  # a crash, not a clean exit
+            first.communicate()
+            got_first = [x for x in lines(first_out) if "frame" in x]
+            resume = got_first[-1]["frame"]  # resume at the last frame seen (it may be incomplete)
+            publish(15)  # frames published while no client is connected
+            assert wait_until(lambda: published and published[-1] >= 30, 120), published[-3:]
+            second = client(uri, second_out, "--since", str(resume))
+            wait_for_lines(second_out, 1, second)  # connected: it has the history from `resume`
+            publish(10)  # the rest of the 45 frames
+            engine.stdin.close()  # end of input: the stepped replay ends after them
+            _, err = second.communicate(timeout=120)
+            assert second.returncode == 0, err
+            assert engine.wait(timeout=120) == 0, engine.stderr.read()
     finally:
         for p in (engine,):
             if p.poll() is None:

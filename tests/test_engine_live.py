@@ -61,11 +61,14 @@ def test_bad_live_input_is_counted_and_the_session_keeps_running(tmp_path):
     assert dropped["sync_garbage:cam1"] == 5
     assert dropped["sync_missing:cam5"] >= 28  # 30 frames without it (the first ones may merge with jitter)
     assert dropped["sync_clock_jump:cam2"] >= 1
-    assert m.frames_empty >= 5
+    # the live policy may drop frames on a busy machine: every frame is published or counted as dropped
+    live_dropped = sum(n for reason, n in m.dropped.items() if reason.startswith("live_queue_full"))
+    assert m.frames_out + live_dropped == m.frames_in >= 55  # the session kept running through all of it
+    assert m.frames_out >= 30 and m.frames_empty >= 5 - live_dropped
     assert m.rejected["cam5: missing"] >= 28 and m.rejected["cam1: missing"] == 5  # garbage leaves the view out
-    assert m.frames_out >= 55  # the session kept running through all of it
     with RecordingReader(out) as r:
         stats = [x.message for x in r.messages(TOPIC_STATS)]
-        late_bodies = [x.message for x in r.messages(TOPIC_BODY) if x.message.frame_index >= m.frames_out - 5]
+        bodies = [x.message for x in r.messages(TOPIC_BODY)]
+    late_bodies = [b for b in bodies if b.frame_index >= max(b.frame_index for b in bodies) - 5]
     assert {x.reason for x in stats[-1].dropped_by_reason} >= {"sync_garbage:cam1", "sync_missing:cam5"}
     assert {b.track_id for b in late_bodies} and len({b.track_id for b in late_bodies}) == 2  # both people tracked again

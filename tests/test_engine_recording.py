@@ -78,12 +78,12 @@ def test_typescript_mcap_reader_reads_the_recording(recording, node_modules):
 
 
 def _start_slow_replay(recording: Path, out: Path) -> subprocess.Popen:
-    # paced at a quarter of recorded speed so the kill lands mid-recording
-    return subprocess.Popen([*STREAMCAP, "replay", str(recording), "--speed", "0.25", "--no-fit", "--quiet", "--mcap", str(out)],
+    # paced at 0.15 x recorded speed (10 s) so the kill lands mid-recording even on a busy machine
+    return subprocess.Popen([*STREAMCAP, "replay", str(recording), "--speed", "0.15", "--no-fit", "--quiet", "--mcap", str(out)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for_frames(out: Path, proc: subprocess.Popen, min_bytes: int = 20_000, timeout_s: float = 30) -> None:
+def _wait_for_frames(out: Path, proc: subprocess.Popen, min_bytes: int = 20_000, timeout_s: float = 120) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if out.exists() and out.stat().st_size > min_bytes:

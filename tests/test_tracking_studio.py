@@ -8,9 +8,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-studio = pytest.importorskip("streamcap.studio")
-
-from streamcap.tracking import Tracker  # noqa: E402
+from streamcap import studio
+from streamcap.tracking import Tracker
 
 
 @pytest.mark.parametrize("preset", ["hug", "crossing"])

@@ -50,6 +50,15 @@ def engine_side():
         pub.close()
 
 
+def wait_for_body_subscriber(pub: BodyStreamPublisher, timeout_s: float = 30.0) -> None:
+    """Until the client's body subscription has reached the engine side (a probe publisher there matches it)."""
+    probe = pub._session.declare_publisher("streamcap/s/body/probe")
+    try:
+        assert wait_until(lambda: probe.matching_status.matching, timeout_s), "the body subscription never reached the engine"
+    finally:
+        probe.undeclare()
+
+
 def test_endpoint_and_session_id_are_validated():
     with pytest.raises(ValueError, match="endpoint"):
         zenoh_config(listen=["127.0.0.1:7447"])
@@ -64,9 +73,7 @@ def test_live_subscriber_gets_every_frame_in_order_and_metadata(engine_side):
         sk = stream.skeleton()
         assert sk["model_name"] == "test-model" and len(sk["joint_names"]) == 55
         np.testing.assert_allclose(sk["rest_joints"], np.arange(165).reshape(55, 3) / 100, atol=1e-6)
-        probe = stream._session.declare_publisher("streamcap/s/body/probe")  # subscriber side is up once this matches locally
-        probe.undeclare()
-        time.sleep(0.3)  # let the subscription propagate to the engine side
+        wait_for_body_subscriber(pub)
         for f in range(30):
             pub.publish_frame(f, [(0, body(0, f)), (1, body(1, f))])
         got = [(b.frame_index, b.track_id) for b in stream]
@@ -146,9 +153,7 @@ def test_camera_source_synchronises_and_counts_garbage():
 def test_subscriber_counts_and_skips_garbage_body_messages(engine_side):
     endpoint, pub = engine_side
     with subscribe("s", connect=[endpoint], idle_timeout_s=1.0) as stream:
-        probe = stream._session.declare_publisher("streamcap/s/body/probe")
-        probe.undeclare()
-        time.sleep(0.3)  # let the subscription propagate to the engine side
+        wait_for_body_subscriber(pub)
         short = body_frame_to_proto(track_id=2, frame_index=1, timestamp_ns=10, session_id="s",
                                     keypoints3d=np.zeros((135, 4), np.float32), quality={"status": "triangulated"})
         del short.keypoints3d[-4:]  # 134 keypoints: decodes, but its arrays are the wrong size
