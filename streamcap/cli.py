@@ -21,10 +21,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import asyncio
+import atexit
+import contextlib
 import json
 import logging
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -177,27 +178,20 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
 
 
 def _run_with_progress(config, quiet: bool, step=None):
-    from streamcap.engine.session import print_status, run_session_async
+    from streamcap.engine.session import announce_compilation, print_status, run_session_async
 
     live = config.source.kind == "zenoh"
     bar = None
     callbacks = {}
-    # the only slow part of start-up is a first run's kernel compilation: say so if the wait is long
-    slow_start = threading.Timer(2.0, lambda: sys.stderr.write(
-        "streamcap: preparing: a first run on this machine compiles the tracker's and fitter's kernels "
-        "(under a minute, cached for later runs)\n"))
     if not quiet:
-        slow_start.start()
         if live:
             callbacks["on_frame"] = print_status()
-            callbacks["on_start"] = lambda outcome, pipeline: slow_start.cancel()
         else:
             from tqdm import tqdm
 
             state = {}
 
             def on_start(outcome, pipeline):
-                slow_start.cancel()
                 total = getattr(pipeline.source, "total", None)
                 if pipeline.max_frames:
                     total = min(total or pipeline.max_frames, pipeline.max_frames)
@@ -211,9 +205,9 @@ def _run_with_progress(config, quiet: bool, step=None):
             callbacks.update(on_start=on_start, on_frame=on_frame)
             bar = state
     try:
-        outcome = asyncio.run(run_session_async(config, step=step, **callbacks))
+        with announce_compilation() if not quiet else contextlib.nullcontext():
+            outcome = asyncio.run(run_session_async(config, step=step, **callbacks))
     finally:
-        slow_start.cancel()
         if bar and "bar" in bar:
             bar["bar"].close()
         if live and not quiet:
@@ -439,7 +433,22 @@ def cmd_cameras(args) -> int:
 COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras}
 
 
+def exit_now(code: int) -> None:
+    """End the process with `code` once output is flushed and atexit handlers ran, skipping the
+    interpreter's teardown of torch, numba and zenoh (1-4 s after the summary, measured). Every
+    recording is closed before the summary is printed."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # the command itself (not a call from Python): the process ends with the command
+        exit_now(main(sys.argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="streamcap: %(levelname)s: %(message)s")

@@ -9,7 +9,7 @@ import pytest
 
 from conftest import ring_rig
 from streamcap.cli import config_for_run, main
-from streamcap.engine.config import ConfigError, PipelineConfig, apply_set, from_dict, load_pipeline, validate
+from streamcap.engine.config import ConfigError, PipelineConfig, apply_set, load_pipeline, validate
 from streamcap.engine.stages import create_fitter, create_tracker
 
 REPO = Path(__file__).resolve().parents[1]

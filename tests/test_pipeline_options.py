@@ -13,14 +13,14 @@ import pytest
 
 from conftest import ring_rig, shared_path
 from engine_scene import cached_recording, write_openpose_dataset
+from streamcap.association import AssociationConfig
 from streamcap.cli import config_for_run
-from streamcap.engine.config import ConfigError, FitConfig, PipelineConfig, from_dict, load_pipeline, validate
+from streamcap.engine.config import ConfigError, FitConfig, PipelineConfig, load_pipeline, validate
 from streamcap.engine.session import build_source, run_session_async
 from streamcap.engine.stages import create_fitter, create_tracker
-from streamcap.tracking import TrackerConfig
-from streamcap.association import AssociationConfig
 from streamcap.io.openpose import match_camera_folders
 from streamcap.io.sources import SourceError, select_cameras
+from streamcap.tracking import TrackerConfig
 
 REPO = Path(__file__).resolve().parents[1]
 

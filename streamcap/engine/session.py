@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numba.core.event
 import numpy as np
 
 from streamcap.engine.config import PipelineConfig, validate
@@ -47,11 +48,13 @@ class SessionOutcome:
     fps_origin: str = ""  # where that rate came from: "source.fps", "the videos", "assumed: ..."
 
 
-def skeleton_template(body_model: str, num_betas: int | None = None, num_expression: int | None = None
-                      ) -> tuple[pb.SkeletonDefinition, str]:
+def skeleton_template(body_model: str, num_betas: int | None = None, num_expression: int | None = None,
+                      model=None) -> tuple[pb.SkeletonDefinition, str]:
     """The body model's template SkeletonDefinition (betas 0) and a note on where it came from.
 
     num_betas / num_expression: the lengths the fitter's BodyFrames carry (default: the model's).
+    model: that body model already loaded (the fitter's; its rest joints at betas 0 are the same
+    whatever number of coefficients it keeps), else it is loaded here.
     When the model cannot be loaded the definition still names the 55 SMPL-X joints, their parents
     and the 135 keypoints, but its rest offsets are zero and model_name says why.
     """
@@ -60,7 +63,7 @@ def skeleton_template(body_model: str, num_betas: int | None = None, num_express
 
         from streamcap.body import load_model
 
-        model = load_model(body_model)
+        model = model if model is not None else load_model(body_model)
         with torch.no_grad():
             out = model.forward(keypoints_only=True)
         joints = out.joints[0].detach().cpu().numpy().astype(np.float64)
@@ -155,7 +158,7 @@ async def run_session_async(
         tracker = create_tracker(source.rig, config.tracking, independent_frames=independent)
         # a fitter may fit fewer shape/expression coefficients than the model has
         skeleton, skeleton_note = skeleton_template(config.fit.body_model, getattr(fitter, "num_betas", None),
-                                                    getattr(fitter, "num_expression", None))
+                                                    getattr(fitter, "num_expression", None), model=getattr(fitter, "model", None))
         info = session_info_to_proto(session_id, getattr(source, "clock_start_ns", 0), source.rig, body_model=config.fit.body_model,
                                      config=config.to_dict(), source=source.description)
         outcome = SessionOutcome(session_id=session_id, metrics=None, source=source.description, fitter=fitter_note,
@@ -218,6 +221,28 @@ async def run_session_async(
 def run_session(config: PipelineConfig | dict, **kwargs) -> SessionOutcome:
     """Synchronous wrapper of `run_session_async` (one event loop for the session)."""
     return asyncio.run(run_session_async(config, **kwargs))
+
+
+class _FirstCompilation(numba.core.event.Listener):
+    def __init__(self, write: Callable[[str], None]) -> None:
+        self.write, self.said = write, False
+
+    def on_start(self, event) -> None:
+        if not self.said:
+            self.said = True
+            self.write("streamcap: compiling the tracker's and fitter's kernels (a first run on this machine, "
+                       "under a minute; cached on disk for later runs)\n")
+
+    def on_end(self, event) -> None:
+        pass
+
+
+@contextlib.contextmanager
+def announce_compilation(write: Callable[[str], None] = sys.stderr.write):
+    """While inside, the first numba compilation (a kernel missing from the on-disk cache: numba
+    fires "numba:compile" only then) calls `write` once with a note saying so."""
+    with numba.core.event.install_listener("numba:compile", _FirstCompilation(write)):
+        yield
 
 
 def print_status(stream=sys.stderr, every_s: float = 0.5) -> Callable[[FrameResult, SessionMetrics], None]:

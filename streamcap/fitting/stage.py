@@ -30,6 +30,11 @@ class EngineFitter:
         self._fitter: MultiPersonFitter | None = None
         self.rig = rig
 
+    @property
+    def model(self):
+        """The body model the fitter loaded (None before set_rig)."""
+        return self._model
+
     def set_rig(self, rig: Rig) -> None:
         """The session's camera rig (must be called before the first frame). Builds the fitter now
         (model load, kernel compilation or cache load) so that the first frame is not late."""
