@@ -65,6 +65,12 @@ def test_tracker_and_fitter_options_are_part_of_the_model(tmp_path):
     assert fitter.config.stages == (((1, 0, 0), 10, 10),) and "paper solver" in note
 
 
+def test_set_of_one_video_keeps_the_others(tmp_path):
+    c = config_for_run([str(REPO / "pipelines" / "openpose.toml"), "--set", "source.videos.cam_02=/x/two.mp4"])
+    assert c.source.videos["cam_02"] == "/x/two.mp4" and c.source.videos["cam_01"].endswith("cam01.mp4")
+    assert len(c.source.videos) == 4
+
+
 def test_flags_win_over_the_file_and_set_wins_over_flags(tmp_path):
     c = config_for_run([str(REPO / "pipelines" / "demo.toml"), "--mcap", str(tmp_path / "a.mcap"), "--solver", "paper",
                         "--set", f"sinks.mcap.path={tmp_path / 'b.mcap'}"])

@@ -301,7 +301,8 @@ def _convert(value: Any, typ: Any, where: str, name: str, current: Any) -> Any:
     if origin is dict:
         if not isinstance(value, dict):
             fail(f"a table of {args[1].__name__} values")
-        return {str(k): _convert(v, args[1], where, f"{name}.{k}", None) for k, v in value.items()}
+        # a table's keys add to (or replace) the ones set before: --set source.videos.cam_01=...
+        return {**(current or {}), **{str(k): _convert(v, args[1], where, f"{name}.{k}", None) for k, v in value.items()}}
     if typ is tuple or origin is tuple:
         if not isinstance(value, (list, tuple)):
             fail("an array")
