@@ -34,6 +34,7 @@ from streamcap import __version__
 
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
+HUMAN_SHIN_M = (0.2, 0.65)  # knee to ankle: a small child's to a very tall adult's
 
 
 def _add_engine_options(p: argparse.ArgumentParser, zenoh_flag: bool = True) -> None:
@@ -253,6 +254,10 @@ def summary_lines(metrics: dict, policy: str) -> list[str]:
     if to_fit and fitted < to_fit / 2:
         lines.append(f"WARNING: only {fitted} of {to_fit} body frames were fitted: check the keypoint layout (--layout), "
                      "the calibration and the cameras")
+    if metrics["shin_samples"] >= 10 and not HUMAN_SHIN_M[0] <= metrics["shin_m_p50"] <= HUMAN_SHIN_M[1]:
+        lines.append(f"WARNING: the bodies' median shin (knee to ankle) is {1000 * metrics['shin_m_p50']:.0f} mm, "
+                     f"no human's ({1000 * HUMAN_SHIN_M[0]:.0f}-{1000 * HUMAN_SHIN_M[1]:.0f} mm): check the keypoint layout "
+                     "(--layout) and the calibration's units")
     lat = metrics["latency_ms"]
     if policy == "live":
         lines.append(f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms (last camera message -> bodies published)")

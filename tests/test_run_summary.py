@@ -15,8 +15,11 @@ import pytest
 from conftest import shared_path
 from engine_scene import cached_recording, capture
 from streamcap.cameras.calibration import save_calibration
-from streamcap.cli import main
+from streamcap.cli import main, summary_lines
+from streamcap.engine.metrics import FrameTiming, SessionMetrics
+from streamcap.engine.stages import shin_lengths
 from streamcap.io.openpose import detect_layout, read_openpose_folder, write_openpose_json
+from streamcap.keypoints import wholebody135 as wb
 from streamcap.keypoints.maps import layout_misfit
 
 
@@ -117,3 +120,21 @@ def test_body25b_data_read_as_body25_warns_that_nothing_was_fitted(capsys):
                    "--calibration", str(root / "calibration" / "Calib_qualisys.toml"), "--layout", "body25", "--max-frames", "8")
     assert "WARNING: only 0 of" in out and "check the keypoint layout (--layout)" in out
     assert "rolled back" in out
+
+
+def test_shins_no_human_has_are_warned_about():
+    kp = np.zeros((135, 4))
+    kp[wb.index("left_knee")] = [0, 0, 0.5, 1]
+    kp[wb.index("left_ankle")] = [0, 0.3, 0.1, 0.8]
+    kp[wb.index("right_knee")] = [0, 0, 0.5, 1]  # its ankle is missing
+    assert shin_lengths(kp) == [pytest.approx(0.5)]
+
+    def summary(shin_m: float) -> list[str]:
+        m = SessionMetrics()
+        for f in range(12):
+            m.record(FrameTiming(received_ns=0), ["triangulated"], [shin_m])
+        return summary_lines(m.summary(), "replay")
+
+    assert not any("shin" in line for line in summary(0.42))
+    assert any("median shin (knee to ankle) is 900 mm, no human's" in line for line in summary(0.9))
+    assert any("is 1 mm" in line for line in summary(0.0009))  # a calibration in millimetres read as metres, or back

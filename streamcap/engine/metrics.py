@@ -72,6 +72,8 @@ class SessionMetrics:
     frame), "sync_late:cam_01" (a camera message arrived after its group was emitted).
     bodies_by_status: fit status ("fitted", "predicted", ...) -> published body frames.
     stage: stage name -> compute time percentiles; queue: stage name -> time waited in its queue.
+    shin_m: knee-to-ankle lengths of the published bodies (a plausibility check: a wrong keypoint
+    layout or calibration gives lengths no human has).
     """
 
     frames_in: int = 0
@@ -84,11 +86,12 @@ class SessionMetrics:
     end_to_end: RollingPercentiles = field(default_factory=RollingPercentiles)
     stage: dict[str, RollingPercentiles] = field(default_factory=dict)
     queue: dict[str, RollingPercentiles] = field(default_factory=dict)
+    shin_m: RollingPercentiles = field(default_factory=RollingPercentiles)
     max_queue_depth: dict[str, int] = field(default_factory=dict)
     started_ns: int = field(default_factory=now_ns)
 
-    def record(self, timing: FrameTiming, statuses: list[str]) -> None:
-        """One published frame: its timing and the fit status of each body in it."""
+    def record(self, timing: FrameTiming, statuses: list[str], shins_m: list[float] = ()) -> None:
+        """One published frame: its timing, the fit status of each body and their shin lengths."""
         self.frames_out += 1
         self.bodies_out += len(statuses)
         self.bodies_by_status.update(statuses)
@@ -99,6 +102,8 @@ class SessionMetrics:
             self.stage.setdefault(name, RollingPercentiles()).add(ms)
         for name, ms in timing.queue_ms.items():
             self.queue.setdefault(name, RollingPercentiles()).add(ms)
+        for length in shins_m:
+            self.shin_m.add(length)
         for name, depth in timing.queue_depth.items():
             self.max_queue_depth[name] = max(self.max_queue_depth.get(name, 0), depth)
 
@@ -126,6 +131,8 @@ class SessionMetrics:
             "stage_ms_p50": {k: v.percentile(50) for k, v in self.stage.items()},
             "stage_ms_p99": {k: v.percentile(99) for k, v in self.stage.items()},
             "queue_ms_p50": {k: v.percentile(50) for k, v in self.queue.items()},
+            "shin_m_p50": self.shin_m.percentile(50),
+            "shin_samples": len(self.shin_m),
             "max_queue_depth": dict(self.max_queue_depth),
         }
 

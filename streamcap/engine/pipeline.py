@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 from streamcap.engine.metrics import FrameTiming, SessionMetrics, now_ns
-from streamcap.engine.stages import FitStatus, FrameResult, Fitter, Tracker, TriangulatedPassThrough, is_published
+from streamcap.engine.stages import FitStatus, FrameResult, Fitter, Tracker, TriangulatedPassThrough, is_published, shin_lengths
 from streamcap.frames import MultiViewFrame
 
 log = logging.getLogger(__name__)
@@ -234,7 +234,8 @@ class Pipeline:
                 result.timing.queue_depth[next_name] = q_out.qsize()
                 await q_out.put((result, now_ns()))
             else:
-                self.metrics.record(result.timing, [FitStatus(p.status).value for p in result.people])
+                self.metrics.record(result.timing, [FitStatus(p.status).value for p in result.people],
+                                    [s for p in result.people for s in shin_lengths(p.keypoints3d)])
                 if self.metrics.frames_out % self.stats_every == 0:
                     await loop.run_in_executor(executor, self._write_stats)
                 if self.on_frame is not None:

@@ -24,6 +24,7 @@ import numpy as np
 
 from streamcap.engine.metrics import FrameTiming
 from streamcap.frames import MultiViewFrame
+from streamcap.keypoints import wholebody135 as wb
 
 if TYPE_CHECKING:  # engine.config imports streamcap.fitting, which imports this module
     from streamcap.engine.config import FitConfig
@@ -105,6 +106,20 @@ class Fitter(Protocol):
     """Turns this frame's tracked people into bodies; called in frame order from one thread."""
 
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list[PersonFit]: ...
+
+
+_SHINS = tuple((wb.index(f"{side}_knee"), wb.index(f"{side}_ankle")) for side in ("left", "right"))
+
+
+def shin_lengths(keypoints3d: np.ndarray) -> list[float]:
+    """(135, 4) wholebody135 keypoints -> the knee-to-ankle lengths (m) of the legs whose two
+    keypoints have a position and confidence > 0."""
+    out = []
+    for knee, ankle in _SHINS:
+        a, b = keypoints3d[knee], keypoints3d[ankle]
+        if a[3] > 0 and b[3] > 0 and np.all(np.isfinite(a[:3])) and np.all(np.isfinite(b[:3])):
+            out.append(float(np.linalg.norm(a[:3] - b[:3])))
+    return out
 
 
 def track_status_name(person: Any) -> str:
