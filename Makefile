@@ -18,7 +18,7 @@ BPY_STAMP := $(BPY_VENV)/.installed-stamp
 MODELS_DIR := .cache/models
 MODELS_STAMP := $(MODELS_DIR)/.installed-stamp
 
-.PHONY: demo test bench clean blender models
+.PHONY: demo test test-stress bench clean blender models
 
 $(RUNTIME_STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -56,6 +56,14 @@ blender: $(BPY_STAMP)
 
 test: $(STAMP) $(NODE_STAMP) $(BPY_STAMP) $(MODELS_STAMP)
 	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q
+
+# The whole suite with two CPU-burning processes beside it, as on a busy 2-core machine: tests wait
+# on events and conditions with generous deadlines, never on fixed sleeps, so it must pass too.
+# PYTEST_ARGS narrows it, e.g. make test-stress PYTEST_ARGS=tests/test_client_live.py
+test-stress: $(STAMP) $(NODE_STAMP) $(BPY_STAMP) $(MODELS_STAMP)
+	@$(PY) -c 'while True: pass' & b1=$$!; $(PY) -c 'while True: pass' & b2=$$!; \
+	trap 'kill $$b1 $$b2' EXIT; \
+	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

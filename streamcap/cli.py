@@ -30,12 +30,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import asyncio
+import atexit
 import contextlib
 import json
 import logging
 import math
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -48,6 +48,7 @@ from streamcap.console import exit_code_for_signal, run_guarded
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
 ZENOH_MODES = ("peer", "client")
+HUMAN_SHIN_M = (0.2, 0.65)  # knee to ankle: a small child's to a very tall adult's
 
 
 def _add_debug_option(p: argparse.ArgumentParser) -> None:
@@ -116,10 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("pipeline", nargs="?", help="pipelines/NAME.toml")
     run.add_argument("--source", help="openpose:<DIR> | video:<DIR|GLOB> | 4da:<DIR> | mcap:<REC> | studio[:<SCENE>] | zenoh")
     run.add_argument("--calibration", metavar="FILE|DIR")
-    run.add_argument("--layout", choices=("body25", "body25b"), help="OpenPose keypoint layout")
+    run.add_argument("--layout", choices=("auto", "body25", "body25b"),
+                     help="OpenPose keypoint layout (default auto: the one the keypoints fit; a named layout they contradict is warned about)")
     run.add_argument("--cameras", metavar="A,B,C",
                      help="use only these calibration cameras (comma-separated names; the rig keeps calibration order)")
     _add_detector_options(run)
+    run.add_argument("--fps", type=float, metavar="RATE",
+                     help="the input's frame rate (source.fps; default: the videos' rate, else 30 for OpenPose, 25 for 4DA)")
     _add_engine_options(run)
 
     demo = sub.add_parser("demo", help="run the built-in synthetic scene end to end (no files needed)")
@@ -217,9 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
-    """Command-line flags on top of a configuration (flags win over the TOML)."""
-    from streamcap.engine.config import ConfigError, apply_set, merge
+def _config_from_args(args: argparse.Namespace, base):
+    """Command-line flags, then --set, on top of a PipelineConfig (flags win over the TOML)."""
+    from streamcap.engine.config import ConfigError, apply_set, from_dict
 
     over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}, "source": {}}
     if getattr(args, "body_model", None):
@@ -247,16 +251,16 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
             z["listen"] = listen
         if connect:
             z["connect"] = connect
+        if zenoh_file:
+            z["config"] = zenoh_file
+        if zenoh_mode:
+            z["mode"] = zenoh_mode
     if getattr(args, "foxglove", None):
         over["sinks"]["foxglove"] = {"listen": args.foxglove}
     if getattr(args, "foxglove_meshes", False):
         over["sinks"].setdefault("foxglove", {})["meshes"] = True
     if getattr(args, "vmc", None):
         over["sinks"]["vmc"] = {"target": args.vmc}
-        if zenoh_file:
-            z["config"] = zenoh_file
-        if zenoh_mode:
-            z["mode"] = zenoh_mode
     if getattr(args, "session", None):
         over["session"]["id"] = args.session
     if getattr(args, "max_frames", None) is not None:
@@ -266,7 +270,9 @@ def _config_from_args(args: argparse.Namespace, base: dict) -> dict:
     if getattr(args, "cameras", None) is not None:
         over["source"]["cameras"] = _camera_names(args.cameras)
     over["source"].update(_detector_options(args))
-    config = merge(base, over)
+    if getattr(args, "fps", None) is not None:
+        over["source"]["fps"] = args.fps
+    config = from_dict(over, "command line", base=base)
     for a in getattr(args, "set", []):
         config = apply_set(config, a)
     return config
@@ -320,28 +326,28 @@ def _detector_options(args: argparse.Namespace) -> dict:
     return out
 
 
-def _run_with_progress(config: dict, quiet: bool, step=None, step_feedback=None):
-    from streamcap.engine.session import print_status, run_session_async
+def _detector_source(args: argparse.Namespace):
+    """The [source] table carrying the detector flags (streamcap detect / camera)."""
+    from streamcap.engine.config import from_dict
 
-    live = config["source"]["kind"] == "zenoh"
+    return from_dict({"source": _detector_options(args)}, "command line").source
+
+
+def _run_with_progress(config, quiet: bool, step=None, step_feedback=None):
+    from streamcap.engine.session import announce_compilation, print_status, run_session_async
+
+    live = config.source.kind == "zenoh"
     bar = None
     callbacks = {}
-    # the only slow part of start-up is a first run's kernel compilation: say so if the wait is long
-    slow_start = threading.Timer(2.0, lambda: sys.stderr.write(
-        "streamcap: preparing: a first run on this machine compiles the tracker's and fitter's kernels "
-        "(under a minute, cached for later runs)\n"))
     if not quiet:
-        slow_start.start()
         if live:
             callbacks["on_frame"] = print_status()
-            callbacks["on_start"] = lambda outcome, pipeline: slow_start.cancel()
         else:
             from tqdm import tqdm
 
             state = {}
 
             def on_start(outcome, pipeline):
-                slow_start.cancel()
                 total = getattr(pipeline.source, "total", None)
                 if pipeline.max_frames:
                     total = min(total or pipeline.max_frames, pipeline.max_frames)
@@ -368,9 +374,9 @@ def _run_with_progress(config: dict, quiet: bool, step=None, step_feedback=None)
     # warnings (e.g. a rejected input file, named) go above the progress bar, not into it
     with logging_redirect_tqdm() if bar is not None else contextlib.nullcontext():
         try:
-            outcome = asyncio.run(run_session_async(config, step=step, **{**callbacks, "on_start": announce}))
+            with announce_compilation() if not quiet else contextlib.nullcontext():
+                outcome = asyncio.run(run_session_async(config, step=step, **{**callbacks, "on_start": announce}))
         finally:
-            slow_start.cancel()
             if bar and "bar" in bar:
                 bar["bar"].refresh()  # tqdm skips drawing updates that come fast: show the final count
                 bar["bar"].close()
@@ -381,11 +387,12 @@ def _run_with_progress(config: dict, quiet: bool, step=None, step_feedback=None)
 
 def _report(outcome) -> None:
     m = outcome.metrics.summary()
-    lat = m["latency_ms"]
     print(f"session {outcome.session_id}: {m['frames_out']} frames, {m['bodies_out']} body frames, "
-          f"{m['fps']:.1f} frames/s, latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms")
-    print(f"  source: {outcome.source}")
+          f"{m['fps']:.1f} frames/s processed")
+    print(f"  source: {outcome.source} at {outcome.fps:g} frames/s ({outcome.fps_origin})")
     print(f"  fit: {outcome.fitter}")
+    for line in summary_lines(m, outcome.policy):
+        print(f"  {line}")
     dropped = {**m["dropped"], **({r.reason: r.count for r in outcome.stats.dropped_by_reason} if outcome.stats else {})}
     if dropped or m["rejected"]:
         print(f"  dropped: {dropped or 'none'}  rejected: {m['rejected'] or 'none'}")
@@ -431,51 +438,80 @@ def exit_code(outcome) -> int:
     return exit_code_for_signal(outcome.stop_signal) if outcome.stopped_by_signal else 0
 
 
-def run_config(args: argparse.Namespace) -> dict:
+def summary_lines(metrics: dict, policy: str) -> list[str]:
+    """The summary's lines on bodies by fit status, latency and per-stage times (SessionMetrics.summary())."""
+    from streamcap.engine.stages import FitStatus
+
+    by_status = metrics["bodies_by_status"]
+    counts = ", ".join(f"{s.value.replace('_', ' ')} {by_status[s.value]}" for s in FitStatus if by_status.get(s.value))
+    lines = [f"body frames by status: {counts or 'none'}  (what each means: docs/OUTPUTS.md)"]
+    fitted = by_status.get(FitStatus.FITTED.value, 0) + by_status.get(FitStatus.INCONSISTENT.value, 0)
+    to_fit = metrics["bodies_out"] - by_status.get(FitStatus.TRIANGULATED.value, 0)
+    if to_fit and fitted < to_fit / 2:
+        lines.append(f"WARNING: only {fitted} of {to_fit} body frames were fitted: check the keypoint layout (--layout), "
+                     "the calibration and the cameras")
+    if metrics["shin_samples"] >= 10 and not HUMAN_SHIN_M[0] <= metrics["shin_m_p50"] <= HUMAN_SHIN_M[1]:
+        lines.append(f"WARNING: the bodies' median shin (knee to ankle) is {1000 * metrics['shin_m_p50']:.0f} mm, "
+                     f"no human's ({1000 * HUMAN_SHIN_M[0]:.0f}-{1000 * HUMAN_SHIN_M[1]:.0f} mm): check the keypoint layout "
+                     "(--layout) and the calibration's units")
+    lat = metrics["latency_ms"]
+    if policy == "live":
+        lines.append(f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms (last camera message -> bodies published)")
+    else:
+        lines.append(f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms, queueing included (an offline source reads "
+                     "ahead and frames wait in the stage queues; live latency: tools/bench_engine.py)")
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in metrics["stage_ms_p50"].items())
+    queues = ", ".join(f"{k} {v:.1f}" for k, v in metrics["queue_ms_p50"].items())
+    lines.append(f"per stage p50 ms: compute {stages or 'none'}; waiting in queue {queues or 'none'}")
+    return lines
+
+
+def run_config(args: argparse.Namespace):
     """The validated configuration `streamcap run` builds from its parsed arguments (what
     tools/bench_realdata.py runs too, so that a benchmark and the command line cannot differ)."""
-    from streamcap.engine.config import DEFAULTS, ConfigError, load_pipeline, merge, validate
+    from streamcap.engine.config import ConfigError, from_dict, load_pipeline, validate
 
     if args.pipeline and args.source:
         raise ConfigError("give either a pipeline TOML or --source, not both")
     if args.pipeline:
         base = load_pipeline(args.pipeline)
     elif args.source:
-        base = merge(DEFAULTS, {"source": _source_config(args.source, args)})
+        base = from_dict({"source": _source_config(args.source, args)}, f"--source {args.source}")
     else:
         raise ConfigError("run: expected a pipeline TOML or --source openpose:<DIR> | video:<DIR|GLOB> | 4da:<DIR> | mcap:<REC> | studio | zenoh")
     return validate(_config_from_args(args, base), args.pipeline or "command line")
 
 
-def config_for_run(argv: list[str]) -> dict:
+def config_for_run(argv: list[str]):
     """`streamcap run ARGV...` -> the configuration it runs (parses like the command line)."""
     return run_config(build_parser().parse_args(["run", *argv]))
 
 
 def cmd_run(args) -> int:
     config = run_config(args)
-    step, step_feedback = _stdin_step(config["source"]["path"]) if config["source"].get("step") else (None, None)
+    step, step_feedback = _stdin_step(config.source.path) if config.source.step else (None, None)
     outcome = _run_with_progress(config, args.quiet, step, step_feedback)
     _require_frames(outcome, "--step: stdin ended or q before the first frame" if step else "the source yielded no frames")
     _report(outcome)
     return exit_code(outcome)
 
 
-def demo_config(args: argparse.Namespace) -> dict:
+def demo_config(args: argparse.Namespace):
     """The configuration `streamcap demo` runs."""
-    from streamcap.engine.config import DEFAULTS, merge
+    from streamcap.engine.config import from_dict
 
-    base = merge(DEFAULTS, {
+    base = from_dict({
         "session": {"id": "demo"},
         "source": {"kind": "studio", "scene": args.scene, "frames": args.frames, "views": args.views, "people": args.people,
                    "speed": 0.0 if args.fast or args.no_zenoh else 1.0},
         "sinks": {"mcap": {"path": DEMO_MCAP}},
-    })
+    }, "streamcap demo")
     if not args.no_zenoh:
         # listens on the default endpoint only when told nowhere else (a failure to start is an error)
         listen = args.zenoh_listen or ([] if args.zenoh_connect or args.zenoh_config else [DEMO_ENDPOINT])
-        base = merge(base, {"sinks": {"zenoh": {"enabled": True, "listen": listen, "connect": args.zenoh_connect,
-                                                "config": args.zenoh_config or "", "mode": args.zenoh_mode or ""}}})
+        base = from_dict({"sinks": {"zenoh": {"enabled": True, "listen": listen, "connect": args.zenoh_connect,
+                                              "config": args.zenoh_config or "", "mode": args.zenoh_mode or ""}}},
+                         "streamcap demo", base=base)
     args.zenoh_listen, args.zenoh_connect, args.zenoh_config, args.zenoh_mode = [], [], None, None
     return _config_from_args(args, base)
 
@@ -522,10 +558,10 @@ def _stdin_step(recording: str):
 
 
 def cmd_replay(args) -> int:
-    from streamcap.engine.config import DEFAULTS, merge
+    from streamcap.engine.config import from_dict
 
     src = {"kind": "mcap", "path": args.recording, "speed": args.speed or 0.0, "step": bool(args.step), "start_s": args.start_s}
-    config = _config_from_args(args, merge(DEFAULTS, {"source": src}))
+    config = _config_from_args(args, from_dict({"source": src}, "streamcap replay"))
     step, step_feedback = _stdin_step(args.recording) if args.step else (None, None)
     outcome = _run_with_progress(config, args.quiet or args.step, step, step_feedback)
     _require_frames(outcome, "--step: stdin ended or q before the first frame" if step else "its input frames yielded nothing")
@@ -716,7 +752,7 @@ def cmd_detect(args) -> int:
     from streamcap.io.video import detect_to_openpose, find_videos
 
     videos = [v for spec in args.videos for v in find_videos(spec)]
-    total = detect_to_openpose(videos, args.out, detector_config(_detector_options(args)), layout=args.layout,
+    total = detect_to_openpose(videos, args.out, detector_config(_detector_source(args)), layout=args.layout,
                                progress=not args.quiet)
     print(f"detected {total} frames in {len(videos)} videos; OpenPose JSON folders in {args.out}/ "
           f"(streamcap run --source openpose:{args.out} --calibration ...)")
@@ -728,7 +764,7 @@ def cmd_camera(args) -> int:
     from streamcap.io.camera_node import run_camera_node
 
     stats = run_camera_node(args.input, args.name, args.session, connect=args.zenoh_connect, listen=args.zenoh_listen,
-                            detector=detector_config(_detector_options(args)), realtime=False if args.no_realtime else None,
+                            detector=detector_config(_detector_source(args)), realtime=False if args.no_realtime else None,
                             loop=args.loop, max_frames=args.max_frames, wait_s=args.wait)
     print(f"camera {args.name}: {stats.summary()} on streamcap/{args.session}/input/{args.name}")
     return 0
@@ -738,7 +774,22 @@ COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": c
             "render": cmd_render, "router": cmd_router, "certs": cmd_certs, "detect": cmd_detect, "camera": cmd_camera}
 
 
+def exit_now(code: int) -> None:
+    """End the process with `code` once output is flushed and atexit handlers ran, skipping the
+    interpreter's teardown of torch, numba and zenoh (1-4 s after the summary, measured). Every
+    recording is closed before the summary is printed."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # the command itself (not a call from Python): the process ends with the command
+        exit_now(main(sys.argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="streamcap: %(levelname)s: %(message)s")

@@ -21,7 +21,7 @@ import pytest
 from conftest import load_tool
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.client import open_stream
-from streamcap.engine import DEFAULTS, merge, run_session
+from streamcap.engine import run_session
 
 REPO = Path(__file__).resolve().parents[1]
 BLENDER_PYTHON = Path(os.environ.get("STREAMCAP_BLENDER_PYTHON") or REPO / ".cache" / "bpy-venv" / "bin" / "python")
@@ -46,7 +46,7 @@ def session(tmp_path_factory):
             joints[(result.frame.index, p.track_id)] = np.array(p.joints3d)
 
     rec = d / "session.mcap"
-    run_session(merge(DEFAULTS, {"session": {"id": "blender"}, "sinks": {"mcap": {"path": str(rec)}},
+    run_session(({"session": {"id": "blender"}, "sinks": {"mcap": {"path": str(rec)}},
                                  "source": {"kind": "studio", "scene": "hug", "frames": FRAMES, "views": VIEWS, "people": 2}}),
                 on_frame=on_frame, handle_signals=False)
     with open_stream(str(rec)) as stream:

@@ -105,7 +105,7 @@ def test_images_are_off_by_default_and_options_are_checked(tmp_path, pose2sim_di
         assert not [t for t in reader.summary().topics if t.startswith("/streamcap/camera/")]
     with pytest.raises(ConfigError, match="sinks.mcap.image_quality: expected a number >= 1 and <= 100, got 0"):
         config_for_run(["pipelines/openpose.toml", "--mcap-images", "--set", "sinks.mcap.image_quality=0"])
-    assert config_for_run(["pipelines/openpose.toml", "--mcap-images"])["sinks"]["mcap"]["images"] is True
+    assert config_for_run(["pipelines/openpose.toml", "--mcap-images"]).sinks.mcap.images is True
 
 
 class _SlowDisk:

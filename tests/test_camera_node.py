@@ -55,14 +55,14 @@ def test_engine_keeps_running_when_a_node_stops_and_takes_it_back_when_it_restar
     counts that camera missing meanwhile and has its views again after the restart."""
     import asyncio
 
-    from streamcap.engine import DEFAULTS, merge, run_session_async
+    from streamcap.engine import run_session_async
 
     models_or_skip()
     videos = pose2sim_dir / "single_person_balancing" / "videos"
     for cam in ("cam01", "cam03"):
         write_clip(videos / f"{cam}.mp4", tmp_path / f"{cam}.mp4", 4, fps=2)  # slow enough for real time here
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = merge(DEFAULTS, {
+    config = ({
         "session": {"id": "nodes"},
         "source": {"kind": "zenoh", "calibration": str(pose2sim_dir / "calibration" / "Calib_qualisys.toml"),
                    "cameras": ["cam_01", "cam_03"], "fps": 5.0, "idle_timeout_s": 3.0},

@@ -271,7 +271,7 @@ def test_the_readme_shared_options_are_shared_and_debug_goes_anywhere():
     assert build_parser().parse_args(["inspect", "x.mcap", "--debug"]).debug
     assert build_parser().parse_args(["--debug", "inspect", "x.mcap"]).debug
     assert build_parser().parse_args(["demo", "--zenoh"]).zenoh
-    assert config_for_run(["pipelines/demo.toml", "--no-zenoh"])["sinks"]["zenoh"]["enabled"] is False
+    assert config_for_run(["pipelines/demo.toml", "--no-zenoh"]).sinks.zenoh.enabled is False
 
 
 def test_demo_is_paced_like_a_live_take_and_its_frame_counts_agree():

@@ -20,7 +20,7 @@ from conftest import free_port
 from engine_scene import capture, write_openpose_dataset
 from streamcap.cameras.calibration import save_calibration
 from streamcap.client import subscribe
-from streamcap.engine import DEFAULTS, merge, run_session, run_session_async
+from streamcap.engine import run_session, run_session_async
 from streamcap.engine.config import ConfigError, validate
 from streamcap.engine.limits import InputLimits
 from streamcap.frames import Detection2D
@@ -113,7 +113,7 @@ def test_live_engine_survives_hostile_peers_reports_an_outage_and_records_every_
     save_calibration(rig, calib, "pose2sim")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "live.mcap"
-    config = merge(DEFAULTS, {
+    config = ({
         "session": {"id": "hostile"},
         "source": {"kind": "zenoh", "calibration": str(calib), "fps": 30.0, "max_wait_s": 0.05, "idle_timeout_s": 3.0},
         "engine": {"policy": "live", "stats_interval_s": 0.2},
@@ -236,7 +236,7 @@ def test_inputs_over_the_caps_reject_one_view_each_and_the_offline_run_goes_on(t
         fh.truncate(2**30)  # a 1 GB sparse file: refused by its size, never read
     view_file("cam2", 5).write_text("[" * 200_000 + "]" * 200_000)  # too deep for the JSON parser
     write_openpose_json(view_file("cam3", 6), [one] * 40)  # the frame then holds 50 > 45 detections
-    outcome = run_session(merge(DEFAULTS, {
+    outcome = run_session(({
         "session": {"id": "caps"}, "fit": {"enabled": False}, "engine": {"max_detections_per_frame": 45},
         "source": {"kind": "openpose", "path": str(pose), "calibration": str(calib)},
         "sinks": {"mcap": {"path": str(tmp_path / "caps.mcap")}}}), handle_signals=False)
@@ -262,5 +262,5 @@ def test_the_new_limits_are_validated_with_the_key_named():
             node = node.setdefault(part, {})
         node[name] = value
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-            validate(merge(DEFAULTS, override))
-    assert InputLimits.from_config(validate(merge(DEFAULTS, {}))["engine"]) == InputLimits()
+            validate((override))
+    assert InputLimits.from_config(validate({}).engine) == InputLimits()

@@ -20,7 +20,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from conftest import free_port
 from streamcap.cli import config_for_run, main
-from streamcap.engine.config import DEFAULTS, ConfigError, merge, validate
+from streamcap.engine.config import ConfigError, validate
 from streamcap.engine.session import run_session
 from streamcap.io.foxglove_live import TOPIC_CAMERAS, TOPIC_MESH
 from streamcap.io.recording import TOPIC_BODY, TOPIC_SCENE, TOPIC_STATS
@@ -99,7 +99,7 @@ class Client:
 
 
 def _session(port: int, frames: int = FRAMES, on_frame=None, fit: bool = True, **foxglove) -> dict:
-    config = merge(DEFAULTS, {
+    config = ({
         "session": {"id": "foxtest"},
         "source": {"kind": "studio", "scene": "hug", "views": 4, "people": 2, "frames": frames},
         "fit": {"enabled": fit},
@@ -241,11 +241,11 @@ def test_port_in_use_is_an_error_at_start(capsys):
 @pytest.mark.parametrize("listen", ["host:", "127.0.0.1:-1", "99999", "x:y"])
 def test_a_bad_foxglove_address_is_a_config_error(listen):
     with pytest.raises(ConfigError, match="sinks.foxglove.listen"):
-        validate(merge(DEFAULTS, {"sinks": {"foxglove": {"listen": listen}}}))
+        validate(({"sinks": {"foxglove": {"listen": listen}}}))
 
 
 def test_the_live_output_flags_reach_the_configuration():
     config = config_for_run(["--source", "studio", "--foxglove", "0.0.0.0:9000", "--foxglove-meshes", "--vmc", "10.0.0.2:39539"])
-    assert config["sinks"]["foxglove"] == {"listen": "0.0.0.0:9000", "meshes": True, "mesh_fps": 10.0}
-    assert config["sinks"]["vmc"] == {"target": "10.0.0.2:39539", "max_people": 4}
-    assert config_for_run(["--source", "studio"])["sinks"]["foxglove"]["listen"] == ""
+    assert config.to_dict()["sinks"]["foxglove"] == {"listen": "0.0.0.0:9000", "meshes": True, "mesh_fps": 10.0}
+    assert config.to_dict()["sinks"]["vmc"] == {"target": "10.0.0.2:39539", "max_people": 4}
+    assert config_for_run(["--source", "studio"]).sinks.foxglove.listen == ""

@@ -9,7 +9,7 @@ from mcap.reader import make_reader
 
 from engine_scene import cached_recording, write_openpose_dataset
 from streamcap.cli import main
-from streamcap.engine import DEFAULTS, merge, run_session
+from streamcap.engine import run_session
 from streamcap.io.recording import (
     TOPIC_INPUT_FRAMES, TOPIC_SESSION, TOPIC_SKELETON, RecordingReader, RecordingWriter, parse_split, repair_recording,
 )
@@ -68,7 +68,7 @@ def test_parse_split():
 def test_a_split_recording_holds_every_frame_in_complete_files(tmp_path, split):
     pose, calib = write_openpose_dataset(tmp_path / "data", num_frames=40)
     out = tmp_path / "rec" / "take.mcap"
-    outcome = run_session(merge(DEFAULTS, {
+    outcome = run_session(({
         "session": {"id": "split"}, "fit": {"enabled": False},
         "source": {"kind": "openpose", "path": str(pose), "calibration": str(calib), "fps": 30.0},
         "sinks": {"mcap": {"path": str(out), "split": split}}}), handle_signals=False)

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from streamcap.engine import DEFAULTS, merge, run_session
+from streamcap.engine import run_session
 from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
 from streamcap.studio import render_scene, stream_scene
 
@@ -45,7 +45,7 @@ def test_a_session_of_100000_studio_frames_starts_at_once_and_stops_promptly(tmp
             held["stop_s"] = time.monotonic()
             held["pipeline"].request_stop()  # what Ctrl-C does
 
-    outcome = run_session(merge(DEFAULTS, {
+    outcome = run_session(({
         "session": {"id": "long"}, "fit": {"enabled": False},
         "source": {"kind": "studio", "scene": "walk", "views": 3, "people": 1, "frames": 100_000},
         "sinks": {"mcap": {"path": str(out)}}}), handle_signals=False, on_start=on_start, on_frame=on_frame)

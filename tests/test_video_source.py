@@ -86,7 +86,7 @@ def test_run_command_line_builds_the_video_source_with_detector_options(clips):
     folder, _, calibration = clips
     config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--cameras", "cam_01,cam_03",
                              "--body-only", "--redetect-every", "3"])
-    assert config["source"]["kind"] == "video" and config["source"]["redetect_every"] == 3
+    assert config.source.kind == "video" and config.source.redetect_every == 3
     source = build_source(config)
     detector = source._frames._detectors["cam_01"]
     assert (detector.config.hands, detector.config.face, detector.config.redetect_every) == (False, False, 3)
@@ -151,20 +151,19 @@ def test_the_video_pipeline_file_opens_the_demo_videos(pose2sim_dir, monkeypatch
 def test_detector_flags_apply_over_a_pipeline_file():
     repo = Path(__file__).resolve().parents[1]
     config = config_for_run([str(repo / "pipelines" / "video.toml"), "--body-only", "--redetect-every", "5", "--hand-model", "lite"])
-    src = config["source"]
-    assert (src["hands"], src["face"], src["redetect_every"], src["hand_model"]) == (False, False, 5, "lite")
+    src = config.source
+    assert (src.hands, src.face, src.redetect_every, src.hand_model) == (False, False, 5, "lite")
 
 
 def test_bad_detector_options_name_the_key(clips):
     from streamcap.engine.config import ConfigError
 
     folder, _, calibration = clips
-    for option, message in (("source.redetect_every=0", "source.redetect_every: expected an integer >= 1, got 0"),
+    for option, message in (("source.redetect_every=0", "source.redetect_every: expected a number >= 1, got 0"),
                             ("source.hands=1", "source.hands: expected true or false, got 1"),
-                            ("source.hand_model='tiny'", "source.hand_model: expected 'full' or 'lite'")):
-        config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--set", option])
+                            ("source.hand_model='tiny'", "source.hand_model: expected one of 'full', 'lite'")):
         with pytest.raises(ConfigError, match=message):
-            build_source(config)
+            config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--set", option])
 
 
 def test_closing_a_source_read_part_way_stops_its_workers(clips):

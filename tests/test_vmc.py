@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from streamcap.body import load_model
 from streamcap.body.skeleton import PARENTS
-from streamcap.engine.config import DEFAULTS, ConfigError, merge, validate
+from streamcap.engine.config import ConfigError, validate
 from streamcap.engine.metrics import FrameTiming
 from streamcap.engine.session import run_session
 from streamcap.engine.stages import FitStatus, FrameResult, PersonFit
@@ -88,7 +88,7 @@ def vmc_session():
         elif i == 24:
             late["second"] = Receiver(base)
 
-    config = merge(DEFAULTS, {
+    config = ({
         "session": {"id": "vmctest"},
         "source": {"kind": "studio", "scene": "hug", "views": 4, "people": 2, "frames": FRAMES, "fps": FPS},
         "engine": {"stats_every": 10},
@@ -200,7 +200,7 @@ def test_receiver_started_late_or_restarted_gets_the_next_frames(vmc_session):
 def test_unfitted_people_are_counted_not_sent():
     base = _udp_port_pair()
     receiver = Receiver(base)
-    config = merge(DEFAULTS, {
+    config = ({
         "source": {"kind": "studio", "scene": "hug", "views": 4, "people": 2, "frames": 12},
         "fit": {"enabled": False},
         "engine": {"stats_every": 4},
@@ -215,7 +215,7 @@ def test_unfitted_people_are_counted_not_sent():
 @pytest.mark.parametrize("target", ["nohost:", "127.0.0.1:0", "127.0.0.1:70000", "127.0.0.1:abc"])
 def test_a_bad_vmc_target_is_a_config_error(target):
     with pytest.raises(ConfigError, match="sinks.vmc.target"):
-        validate(merge(DEFAULTS, {"sinks": {"vmc": {"target": target}}}))
+        validate(({"sinks": {"vmc": {"target": target}}}))
 
 
 def _fitted(track_id: int, seed: int) -> PersonFit:

@@ -144,9 +144,9 @@ def test_demo_with_a_failing_endpoint_exits_nonzero_with_one_line(args):
 
 def test_demo_connecting_elsewhere_does_not_also_listen():
     parse = build_parser().parse_args
-    assert demo_config(parse(["demo"]))["sinks"]["zenoh"]["listen"] == ["tcp/127.0.0.1:7447"]
-    z = demo_config(parse(["demo", "--zenoh-connect", "tcp/127.0.0.1:7500", "--zenoh-mode", "client"]))["sinks"]["zenoh"]
-    assert z["listen"] == [] and z["connect"] == ["tcp/127.0.0.1:7500"] and z["mode"] == "client"
+    assert demo_config(parse(["demo"])).sinks.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    z = demo_config(parse(["demo", "--zenoh-connect", "tcp/127.0.0.1:7500", "--zenoh-mode", "client"])).sinks.zenoh
+    assert z.listen == [] and z.connect == ["tcp/127.0.0.1:7500"] and z.mode == "client"
 
 
 def test_tls_server_certificate_and_mutual_tls(tmp_path, certs):

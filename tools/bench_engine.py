@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
+from streamcap.engine.config import FitConfig
 from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.session import skeleton_template
 from streamcap.engine.stages import create_fitter, create_tracker
@@ -85,7 +86,7 @@ def offline_run(capture, n: int, fit: bool, fps: float, every: int = 0) -> dict:
 
     from streamcap.io.zenoh_transport import zenoh_config
 
-    fitter, note = create_fitter("streaming", "default", enabled=fit, rig=capture.rig)
+    fitter, note = create_fitter(FitConfig(enabled=fit), rig=capture.rig)
     skeleton, _ = skeleton_template("default")
     info = session_info_to_proto("bench", 0, capture.rig, source="bench")
     samples = []
@@ -113,7 +114,7 @@ def live_run(capture, n: int, fit: bool, fps: float) -> dict:
 
     from streamcap.io.zenoh_transport import CameraPublisher, ZenohCameraSource, camera_message, zenoh_config
 
-    fitter, note = create_fitter("streaming", "default", enabled=fit, rig=capture.rig)
+    fitter, note = create_fitter(FitConfig(enabled=fit), rig=capture.rig)
     skeleton, _ = skeleton_template("default")
     info = session_info_to_proto("benchlive", 0, capture.rig, source="bench")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -250,7 +251,7 @@ def publish_overhead(capture, n: int, fps: float, repeats: int = 5) -> dict:
     """The publish stage alone over n recorded fitted frames: Fanout.write with no sink vs with the
     live outputs (receivers subscribed), alternated `repeats` times in this process; CPU ms per frame."""
     results = []
-    fitter, _ = create_fitter("streaming", "default", enabled=True, rig=capture.rig)
+    fitter, _ = create_fitter(FitConfig(), rig=capture.rig)
     source = FrameSource(capture.rig, ping_pong(capture.frames, n, fps), "bench", total=n)
     pipeline = Pipeline(source, create_tracker(capture.rig), fitter, [Fanout([], "bench", capture.rig.names)], policy="replay",
                         on_frame=lambda r, m: results.append(r))
@@ -279,7 +280,7 @@ def publish_overhead(capture, n: int, fps: float, repeats: int = 5) -> dict:
 def outputs_run(capture, n: int, fps: float, outputs: bool) -> dict:
     """Fitted replay over n frames with no other sink; outputs: live Foxglove + VMC, each with a
     receiver on loopback."""
-    fitter, note = create_fitter("streaming", "default", enabled=True, rig=capture.rig)
+    fitter, note = create_fitter(FitConfig(), rig=capture.rig)
     sinks, threads = [], []
     stop, counts = threading.Event(), {}
     if outputs:
@@ -467,7 +468,7 @@ def soak_restarts(capture, restarts: int, fps: float) -> dict:
     from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingWriter
     from streamcap.io.zenoh_transport import ZenohCameraSource, zenoh_config
 
-    fitter, note = create_fitter("streaming", "default", enabled=False, rig=capture.rig)
+    fitter, note = create_fitter(FitConfig(enabled=False), rig=capture.rig)
     skeleton, _ = skeleton_template("default")
     info = session_info_to_proto("soak", 0, capture.rig, source="bench")
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -1,8 +1,10 @@
-"""Pipeline configuration: TOML files in pipelines/, `--set key=value` overrides, defaults.
+"""Pipeline configuration: one typed model (`PipelineConfig`) for TOML files, the CLI and the API.
 
-A configuration is a nested dict with these tables (every key optional; DEFAULTS shows all):
+A pipeline TOML, a `--set dotted.key=value` and a dict given to `run_session` all go through the
+same dataclasses below. An unknown key anywhere is an error naming where it came from (the file,
+the --set, the flag) and the closest valid key; a value of the wrong type names the expected type.
 
-    [session]  id, name
+    [session]  id
     [source]   kind = "studio" | "openpose" | "video" | "4da" | "mcap" | "zenoh", plus per-kind keys:
                cameras = ["A", "B"]: only these cameras of the rig (any kind; [] = all; the rig
                  keeps its calibration order; an unknown name is an error listing the cameras)
@@ -10,7 +12,7 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                video: path (folder or glob of videos), calibration, fps (0 = the videos'),
                  hands, face (true: whole body), redetect_every, tile_size, max_people, hand_model, threads (detector)
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
-               studio: scene, views, people, frames, seed, detector (realistic | clean),
+               studio: scene, views, people, frames, seed, fps, detector (realistic | clean),
                  speed (0 = as fast as possible, 1 = the scene's frame rate, like a live take)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s, max_clock_offset_s
                  (a camera message stamped further than this from the engine's clock is dropped)
@@ -20,8 +22,9 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                max_input_bytes (one file or camera message), image_margin,
                independent_frames (snapshot data: frames unrelated in time; the tracker and the
                fitter keep no state across frames; CLI --independent-frames)
-    [tracking] options of streamcap.tracking.TrackerConfig (independent_frames is engine.independent_frames)
-    [fit]      enabled, solver = "streaming" | "paper", body_model = "default" | path
+    [tracking] streamcap.tracking.TrackerConfig ([tracking.association]: AssociationConfig)
+    [fit]      enabled, body_model = "default" | path, and streamcap.fitting.FitterConfig
+               (solver = "streaming" | "paper", iterations, ...; [fit.priors]: PriorWeights)
     [sinks.mcap]  path ("" = off), scene, images (camera images + overlays when the source has
                   video; CLI --mcap-images), image_fps (0 = every frame), image_width, image_quality,
                   split ("" = one file; "1GB", "10min": rotate into <stem>-000.mcap, <stem>-001.mcap, ...;
@@ -35,53 +38,177 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
                   mode = "peer" | "client" ("": the config file's, else peer; client to reach a
                   `streamcap router`; CLI --zenoh-mode),
                   alive_grace_s (a person's liveliness token goes this long after its last frame)
+
+Adding an option is one line: a typed field with its default in the table's dataclass below (a new
+table: a new dataclass and one field holding it in its parent). Reading it: `config.sinks.mcap.path`.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import difflib
+import functools
 import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from streamcap.fitting.fitter import FitterConfig
+from streamcap.tracking.tracker import TrackerConfig
 
 
 class ConfigError(ValueError):
     """A configuration that cannot run: the message names the file or option and what was expected."""
 
 
-DEFAULTS: dict[str, Any] = {
-    "session": {"id": ""},
-    "source": {"kind": "studio", "scene": "hug", "views": 8, "people": 2, "frames": 120, "seed": 0, "detector": "realistic",
-               "layout": "body25", "fps": 0.0, "speed": 0.0, "step": False, "start_s": 0.0, "cameras": [],
-               "max_clock_offset_s": 10.0},
-    "engine": {"policy": "", "queue_size": 4, "max_frames": 0, "stats_every": 30, "independent_frames": False,
-               "stats_interval_s": 1.0, "max_people_per_view": 64, "max_detections_per_frame": 256,
-               "max_input_bytes": 4 * 1024 * 1024, "image_margin": 0.5},
-    "tracking": {},
-    "fit": {"enabled": True, "solver": "streaming", "body_model": "default"},
-    "sinks": {
-        "mcap": {"path": "", "scene": True, "images": False, "image_fps": 5.0, "image_width": 640, "image_quality": 80, "split": ""},
-        "jsonl": {"path": ""},
-        "npz": {"path": ""},
-        "foxglove": {"listen": "", "meshes": False, "mesh_fps": 10.0},
-        "vmc": {"target": "", "max_people": 4},
-        "zenoh": {"enabled": False, "listen": [], "connect": [], "config": "", "mode": "", "history_size": 4096, "congestion": "",
-                  "alive_grace_s": 2.0},
-    },
-}
-SOURCE_KINDS = ("studio", "openpose", "video", "4da", "mcap", "zenoh")
-SOLVERS = ("streaming", "paper")
+@dataclass
+class SessionConfig:
+    id: str = ""  # "" = <source kind>-<local time>
 
 
-def merge(base: dict, override: dict) -> dict:
-    """Recursive dict merge (override wins), copying."""
-    out = copy.deepcopy(base)
-    for k, v in override.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+@dataclass
+class SourceConfig:
+    kind: Literal["studio", "openpose", "video", "4da", "mcap", "zenoh"] = "studio"
+    cameras: list[str] = field(default_factory=list)  # [] = all; "A,B" is read as ["A", "B"]
+    path: str = ""
+    calibration: str = ""
+    layout: Literal["auto", "body25", "body25b"] = "auto"  # auto: the one the keypoints fit (OpenPose files do not say)
+    fps: float = 0.0  # 0 = the data's own rate where it says, else the kind's default
+    videos: dict[str, str] = field(default_factory=dict)
+    speed: float = 0.0
+    step: bool = False
+    start_s: float = 0.0
+    scene: str = "hug"
+    views: int = 8
+    people: int = 2
+    frames: int = 120
+    seed: int = 0
+    detector: Literal["realistic", "clean"] = "realistic"
+    tolerance_s: float | None = None
+    max_wait_s: float | None = None
+    idle_timeout_s: float = 0.0  # 0 = never
+    max_clock_offset_s: float = 10.0  # zenoh: camera messages stamped further from the engine's clock are dropped
+    # video: the built-in detector (streamcap.detect.DetectorConfig's fields of the same names)
+    hands: bool = True
+    face: bool = True
+    hand_model: Literal["full", "lite"] = "full"
+    redetect_every: int = 1
+    tile_size: int = 0
+    max_people: int = 6
+    threads: int = 1
+
+
+@dataclass
+class EngineConfig:
+    policy: Literal["", "live", "replay"] = ""  # "" = live for a zenoh source, replay otherwise
+    queue_size: int = 4
+    max_frames: int = 0  # 0 = all
+    stats_every: int = 30
+    independent_frames: bool = False
+    stats_interval_s: float = 1.0  # statistics also go out on this timer, frames or not
+    # input caps (streamcap.engine.limits): a view or message over them is counted and left out
+    max_people_per_view: int = 64
+    max_detections_per_frame: int = 256
+    max_input_bytes: int = 4 * 1024 * 1024
+    image_margin: float = 0.5  # confident keypoints further outside the image (in image sizes) reject the view
+
+
+@dataclass
+class FitConfig(FitterConfig):
+    """[fit]: whether to fit, the body model, and the fitter's own options (FitterConfig's fields)."""
+
+    enabled: bool = True
+    body_model: str = "default"
+
+
+@dataclass
+class McapSinkConfig:
+    path: str = ""  # "" = off
+    scene: bool = True
+    images: bool = False  # camera images (JPEG) with overlays, when the source has video
+    image_fps: float = 5.0  # 0 = every frame
+    image_width: int = 640
+    image_quality: int = 80
+    split: str = ""  # "" = one file; "1GB", "10min": rotate (streamcap.io.recording.parse_split)
+
+
+@dataclass
+class JsonlSinkConfig:
+    path: str = ""
+
+
+@dataclass
+class NpzSinkConfig:
+    path: str = ""  # a folder
+
+
+@dataclass
+class ZenohSinkConfig:
+    enabled: bool = False
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    history_size: int = 4096
+    congestion: Literal["", "block", "drop"] = ""  # "" = drop under the live policy, block otherwise
+    config: str = ""  # a Zenoh JSON5 config file (TLS, authentication, access control)
+    mode: Literal["", "peer", "client"] = ""  # "" = the config file's, else peer
+    alive_grace_s: float = 2.0  # a person's liveliness token goes this long after its last frame
+
+
+@dataclass
+class FoxgloveSinkConfig:
+    listen: str = ""  # "[HOST:]PORT", "" = off; loopback when no host; port 0 = a free one
+    meshes: bool = False
+    mesh_fps: float = 10.0  # 0 = every frame
+
+
+@dataclass
+class VmcSinkConfig:
+    target: str = ""  # "HOST:PORT", "" = off; person k goes to PORT + k
+    max_people: int = 4
+
+
+@dataclass
+class SinksConfig:
+    mcap: McapSinkConfig = field(default_factory=McapSinkConfig)
+    jsonl: JsonlSinkConfig = field(default_factory=JsonlSinkConfig)
+    npz: NpzSinkConfig = field(default_factory=NpzSinkConfig)
+    zenoh: ZenohSinkConfig = field(default_factory=ZenohSinkConfig)
+    foxglove: FoxgloveSinkConfig = field(default_factory=FoxgloveSinkConfig)
+    vmc: VmcSinkConfig = field(default_factory=VmcSinkConfig)
+
+
+@dataclass
+class PipelineConfig:
+    session: SessionConfig = field(default_factory=SessionConfig)
+    source: SourceConfig = field(default_factory=SourceConfig)
+    engine: EngineConfig = field(default_factory=EngineConfig)
+    tracking: TrackerConfig = field(default_factory=TrackerConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    sinks: SinksConfig = field(default_factory=SinksConfig)
+
+    def to_dict(self) -> dict:
+        """The configuration as nested dicts (TOML-shaped, what `from_dict` reads back; what
+        SessionInfo.config_json records)."""
+        out = dataclasses.asdict(self)
+        for key in SET_ELSEWHERE:
+            table, name = key.split(".")
+            del out[table][name]
+        return out
+
+
+# keys of the tracker's and fitter's own configs that the pipeline sets from one place
+SET_ELSEWHERE = {"tracking.independent_frames": "engine.independent_frames", "fit.independent_frames": "engine.independent_frames"}
+
+
+def from_dict(data: dict, where: str = "configuration", base: PipelineConfig | None = None) -> PipelineConfig:
+    """A nested dict (TOML-shaped, every key optional) over `base` (default: the defaults) ->
+    PipelineConfig. ConfigError names `where`, the key and what was expected."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table of pipeline options, got {data!r}")
+    return _build(PipelineConfig, data, where, "", copy.deepcopy(base) if base is not None else PipelineConfig())
 
 
 def parse_value(text: str) -> Any:
@@ -92,8 +219,8 @@ def parse_value(text: str) -> Any:
         return text
 
 
-def apply_set(config: dict, assignment: str) -> dict:
-    """Apply one `--set dotted.key=value` override (returns a new dict)."""
+def apply_set(config: PipelineConfig, assignment: str) -> PipelineConfig:
+    """Apply one `--set dotted.key=value` override (returns a new configuration)."""
     if "=" not in assignment:
         raise ConfigError(f"--set {assignment!r}: expected key=value, e.g. source.frames=60")
     key, value = assignment.split("=", 1)
@@ -105,11 +232,11 @@ def apply_set(config: dict, assignment: str) -> dict:
     for p in parts[:-1]:
         node = node.setdefault(p, {})
     node[parts[-1]] = parse_value(value.strip())
-    return merge(config, override)
+    return from_dict(override, f"--set {assignment}", base=config)
 
 
-def load_pipeline(path: str | Path, overrides: list[str] = ()) -> dict:
-    """Read a pipeline TOML, merge it over DEFAULTS, apply --set overrides, validate.
+def load_pipeline(path: str | Path, overrides: list[str] = ()) -> PipelineConfig:
+    """Read a pipeline TOML over the defaults, apply --set overrides, validate.
 
     Relative paths inside the file are taken relative to the current directory (run from the
     repository root, as the pipelines/ files expect).
@@ -121,74 +248,57 @@ def load_pipeline(path: str | Path, overrides: list[str] = ()) -> dict:
         raise ConfigError(f"pipeline file not found: {path}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    config = merge(DEFAULTS, data)
+    config = from_dict(data, str(path))
     for a in overrides:
         config = apply_set(config, a)
     return validate(config, str(path))
 
 
-def validate(config: dict, where: str = "configuration") -> dict:
-    """Check kinds and value ranges; fill the policy default. Returns the config."""
-    known = set(DEFAULTS)
-    unknown = set(config) - known
-    if unknown:
-        raise ConfigError(f"{where}: unknown table(s) {sorted(unknown)}; expected some of {sorted(known)}")
-    src = config["source"]
-    if src.get("kind") not in SOURCE_KINDS:
-        raise ConfigError(f"{where}: source.kind: expected one of {SOURCE_KINDS}, got {src.get('kind')!r}")
-    if src["kind"] in ("openpose", "video", "4da", "mcap") and not src.get("path"):
-        raise ConfigError(f"{where}: source.path: source kind {src['kind']!r} needs a path")
-    if src["kind"] in ("openpose", "video", "zenoh") and not src.get("calibration"):
-        raise ConfigError(f"{where}: source.calibration: source kind {src['kind']!r} needs a calibration file or folder")
-    src["cameras"] = _camera_list(src.get("cameras"), where)
-    eng = config["engine"]
-    if not isinstance(eng.get("independent_frames", False), bool):
-        raise ConfigError(f"{where}: engine.independent_frames: expected true or false, got {eng.get('independent_frames')!r}")
-    eng.setdefault("independent_frames", False)
-    tracking = config["tracking"] = config.get("tracking") or {}
-    if not isinstance(tracking, dict):
-        raise ConfigError(f"{where}: tracking: expected a table of streamcap.tracking.TrackerConfig options, got {tracking!r}")
-    if "independent_frames" in tracking:
-        raise ConfigError(f"{where}: tracking.independent_frames: set engine.independent_frames instead "
-                          "(it switches the tracker and the fitter together)")
-    if not eng.get("policy"):
-        eng["policy"] = "live" if src["kind"] == "zenoh" else "replay"
-    if eng["policy"] not in ("live", "replay"):
-        raise ConfigError(f"{where}: engine.policy: expected 'live' or 'replay', got {eng['policy']!r}")
-    for key in ("stats_interval_s", "max_people_per_view", "max_detections_per_frame", "max_input_bytes", "image_margin"):
-        eng.setdefault(key, DEFAULTS["engine"][key])  # configurations written before these keys existed
-    src.setdefault("max_clock_offset_s", DEFAULTS["source"]["max_clock_offset_s"])
-    for key in ("queue_size", "stats_every", "max_people_per_view", "max_detections_per_frame", "max_input_bytes"):
-        if not isinstance(eng.get(key), int) or eng[key] < 1:
-            raise ConfigError(f"{where}: engine.{key}: expected an integer >= 1, got {eng.get(key)!r}")
-    for key in ("stats_interval_s", "image_margin"):
-        if isinstance(eng.get(key), bool) or not isinstance(eng.get(key), (int, float)) or not eng[key] > 0:
-            raise ConfigError(f"{where}: engine.{key}: expected a number > 0, got {eng.get(key)!r}")
-    if not isinstance(eng.get("max_frames"), int) or eng["max_frames"] < 0:
-        raise ConfigError(f"{where}: engine.max_frames: expected an integer >= 0 (0 = all), got {eng.get('max_frames')!r}")
-    fit = config["fit"]
-    if fit.get("solver") not in SOLVERS:
-        raise ConfigError(f"{where}: fit.solver: expected one of {SOLVERS}, got {fit.get('solver')!r}")
-    m = config["sinks"]["mcap"]
-    for key, low, high in (("image_fps", 0, None), ("image_width", 16, None), ("image_quality", 1, 100)):
-        v = m.get(key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < low or (high is not None and v > high):
-            raise ConfigError(f"{where}: sinks.mcap.{key}: expected a number >= {low}{f' and <= {high}' if high else ''}, got {v!r}")
-    z = config["sinks"]["zenoh"]
-    for key in ("listen", "connect"):
-        if isinstance(z.get(key), str):
-            z[key] = [z[key]] if z[key] else []
-    if not isinstance(z.get("config", ""), str):
-        raise ConfigError(f"{where}: sinks.zenoh.config: expected the path of a Zenoh JSON5 config file, got {z.get('config')!r}")
-    if z.get("mode", "") not in ("", "peer", "client"):
-        raise ConfigError(f"{where}: sinks.zenoh.mode: expected 'peer' or 'client', got {z.get('mode')!r}")
-    z.setdefault("alive_grace_s", DEFAULTS["sinks"]["zenoh"]["alive_grace_s"])
-    if isinstance(z["alive_grace_s"], bool) or not isinstance(z["alive_grace_s"], (int, float)) or not z["alive_grace_s"] > 0:
-        raise ConfigError(f"{where}: sinks.zenoh.alive_grace_s: expected a number of seconds > 0, got {z['alive_grace_s']!r}")
-    if z.get("congestion") not in ("", "block", "drop"):
-        raise ConfigError(f"{where}: sinks.zenoh.congestion: expected 'block' or 'drop', got {z.get('congestion')!r}")
-    _check_live_outputs(config["sinks"], where)
+def validate(config: PipelineConfig | dict, where: str = "configuration") -> PipelineConfig:
+    """Check what the types alone cannot (paths a kind needs, value ranges) and fill the policy
+    default. A dict is read with `from_dict` first. Returns a new PipelineConfig."""
+    config = copy.deepcopy(config) if isinstance(config, PipelineConfig) else from_dict(config, where)
+    src, eng = config.source, config.engine
+    if src.kind in ("openpose", "video", "4da", "mcap") and not src.path:
+        raise ConfigError(f"{where}: source.path: source kind {src.kind!r} needs a path")
+    if src.kind in ("openpose", "video", "zenoh") and not src.calibration:
+        raise ConfigError(f"{where}: source.calibration: source kind {src.kind!r} needs a calibration file or folder")
+    src.cameras = [c.strip() for c in src.cameras]
+    if not all(src.cameras):
+        raise ConfigError(f"{where}: source.cameras: expected a list of camera names, e.g. [\"cam_01\", \"cam_02\"], got {src.cameras!r}")
+    dup = sorted({n for n in src.cameras if src.cameras.count(n) > 1})
+    if dup:
+        raise ConfigError(f"{where}: source.cameras: camera(s) {dup} named more than once in {src.cameras}")
+    if src.fps < 0:
+        raise ConfigError(f"{where}: source.fps: expected a frame rate > 0 (or 0 = the data's own), got {src.fps!r}")
+    if not eng.policy:
+        eng.policy = "live" if src.kind == "zenoh" else "replay"
+    _at_least(where, "source", src, (("redetect_every", 1), ("max_people", 1), ("tile_size", 0), ("threads", 1),
+                                     ("max_clock_offset_s", 1e-9)))
+    _at_least(where, "engine", eng, (("queue_size", 1), ("stats_every", 1), ("max_frames", 0), ("max_people_per_view", 1),
+                                     ("max_detections_per_frame", 1), ("max_input_bytes", 1), ("stats_interval_s", 1e-9),
+                                     ("image_margin", 1e-9)))
+    sinks = config.sinks
+    _at_least(where, "sinks.mcap", sinks.mcap, (("image_fps", 0), ("image_width", 16), ("image_quality", 1)))
+    if sinks.mcap.image_quality > 100:
+        raise ConfigError(f"{where}: sinks.mcap.image_quality: expected a JPEG quality 1..100, got {sinks.mcap.image_quality!r}")
+    _at_least(where, "sinks.zenoh", sinks.zenoh, (("alive_grace_s", 1e-9),))
+    _at_least(where, "sinks.foxglove", sinks.foxglove, (("mesh_fps", 0),))
+    _at_least(where, "sinks.vmc", sinks.vmc, (("max_people", 1),))
+    if sinks.foxglove.listen:
+        parse_host_port(sinks.foxglove.listen, f"{where}: sinks.foxglove.listen", "8765 or 0.0.0.0:8765", allow_any_port=True)
+    if sinks.vmc.target:
+        parse_host_port(sinks.vmc.target, f"{where}: sinks.vmc.target", "127.0.0.1:39539")
     return config
+
+
+def _at_least(where: str, table: str, values: Any, bounds: tuple[tuple[str, float], ...]) -> None:
+    """Each named number of a table is >= its bound (a bound of 1e-9 reads as "> 0")."""
+    for key, low in bounds:
+        v = getattr(values, key)
+        if v < low:
+            expected = "> 0" if low == 1e-9 else f">= {low:g}"
+            raise ConfigError(f"{where}: {table}.{key}: expected a number {expected}, got {v!r}")
 
 
 def parse_host_port(text: Any, where: str, example: str, allow_any_port: bool = False) -> tuple[str, int]:
@@ -205,31 +315,88 @@ def parse_host_port(text: Any, where: str, example: str, allow_any_port: bool = 
     return host, p
 
 
-def _check_live_outputs(sinks: dict, where: str) -> None:
-    """[sinks.foxglove] and [sinks.vmc]: addresses that parse, sane numbers."""
-    fox, vmc = sinks["foxglove"], sinks["vmc"]
-    if str(fox.get("listen", "")):
-        parse_host_port(fox["listen"], f"{where}: sinks.foxglove.listen", "8765 or 0.0.0.0:8765", allow_any_port=True)
-    if str(vmc.get("target", "")):
-        parse_host_port(vmc["target"], f"{where}: sinks.vmc.target", "127.0.0.1:39539")
-    if not isinstance(fox.get("meshes"), bool):
-        raise ConfigError(f"{where}: sinks.foxglove.meshes: expected true or false, got {fox.get('meshes')!r}")
-    if not isinstance(fox.get("mesh_fps"), (int, float)) or fox["mesh_fps"] < 0:
-        raise ConfigError(f"{where}: sinks.foxglove.mesh_fps: expected a number >= 0 (0 = every frame), got {fox.get('mesh_fps')!r}")
-    if not isinstance(vmc.get("max_people"), int) or vmc["max_people"] < 1:
-        raise ConfigError(f"{where}: sinks.vmc.max_people: expected an integer >= 1, got {vmc.get('max_people')!r}")
+# --- the typed reader -------------------------------------------------------------------------
+
+@functools.cache
+def _fields(cls: type) -> dict[str, Any]:
+    """A dataclass's init fields -> their resolved types."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.init}
 
 
-def _camera_list(value: Any, where: str) -> list[str]:
-    """source.cameras: a list of distinct non-empty names, or a comma-separated string ("A,B")."""
-    if value is None or value == "":
-        return []
-    if isinstance(value, str):
-        value = [v.strip() for v in value.split(",")]
-    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v.strip() for v in value):
-        raise ConfigError(f"{where}: source.cameras: expected a list of camera names, e.g. [\"cam_01\", \"cam_02\"], got {value!r}")
-    names = [v.strip() for v in value]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise ConfigError(f"{where}: source.cameras: camera(s) {dup} named more than once in {names}")
-    return names
+def _build(cls: type, data: dict, where: str, prefix: str, base: Any) -> Any:
+    known = _fields(cls)
+    values = {name: getattr(base, name) for name in known}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if name in SET_ELSEWHERE:
+            raise ConfigError(f"{where}: {name}: set {SET_ELSEWHERE[name]} instead (it switches the tracker and the fitter together)")
+        if key not in known:
+            valid = [k for k in known if f"{prefix}{k}" not in SET_ELSEWHERE]
+            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
+            hint = f"did you mean {prefix + close[0]!r}?" if close else f"valid keys: {', '.join(valid)}"
+            table = f"[{prefix[:-1]}]" if prefix else "the top level"
+            raise ConfigError(f"{where}: unknown key {name!r} in {table}; {hint}")
+        values[key] = _convert(value, known[key], where, name, values[key])
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as e:  # a dataclass's own __post_init__ check
+        raise ConfigError(f"{where}: {prefix[:-1] or 'configuration'}: {e}") from None
+
+
+def _convert(value: Any, typ: Any, where: str, name: str, current: Any) -> Any:
+    origin, args = typing.get_origin(typ), typing.get_args(typ)
+
+    def fail(expected: str) -> typing.NoReturn:
+        raise ConfigError(f"{where}: {name}: expected {expected}, got {value!r} ({type(value).__name__})")
+
+    if dataclasses.is_dataclass(typ):
+        if not isinstance(value, dict):
+            fail(f"a table of {typ.__name__} options")
+        return _build(typ, value, where, f"{name}.", current)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(value, inner, where, name, current)
+    if origin is Literal:
+        if value not in args:
+            close = difflib.get_close_matches(str(value), [str(a) for a in args], n=1)
+            fail(f"one of {', '.join(repr(a) for a in args)}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        return value
+    if typ is bool:
+        if not isinstance(value, bool):
+            fail("true or false")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail("an integer")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail("a number")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            fail("a string (in quotes in TOML)")
+        return value
+    if origin is list:
+        if isinstance(value, str) and args == (str,):  # "A,B" on the command line
+            value = [v.strip() for v in value.split(",")] if value.strip() else []
+        if not isinstance(value, list):
+            fail(f"a list of {args[0].__name__}")
+        return [_convert(v, args[0], where, f"{name}[{i}]", None) for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            fail(f"a table of {args[1].__name__} values")
+        # a table's keys add to (or replace) the ones set before: --set source.videos.cam_01=...
+        return {**(current or {}), **{str(k): _convert(v, args[1], where, f"{name}.{k}", None) for k, v in value.items()}}
+    if typ is tuple or origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            fail("an array")
+        return _as_tuple(value)
+    raise TypeError(f"configuration field {name}: type {typ!r} has no reader")
+
+
+def _as_tuple(value: Any) -> Any:
+    return tuple(_as_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value

@@ -5,7 +5,7 @@ costs a tracker step seconds and gigabytes, and one huge or deeply nested file s
 run. Every cap rejects one view (or one camera message), never the session, and the rejection is
 counted with its reason: "<camera>: over_cap" in PipelineStats.rejected_by_reason for views a
 reader or the engine left out, "sync_<reason>:<camera>" in dropped_by_reason for live messages.
-The values are the [engine] keys of the same names (streamcap.engine.config.DEFAULTS).
+The values are the [engine] keys of the same names (streamcap.engine.config.EngineConfig).
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ class InputLimits:
     image_margin: float = 0.5
 
     @classmethod
-    def from_config(cls, engine: dict) -> InputLimits:
-        return cls(**{f.name: engine[f.name] for f in dataclasses.fields(cls) if f.name in engine})
+    def from_config(cls, engine) -> InputLimits:
+        """From [engine] (streamcap.engine.config.EngineConfig)."""
+        return cls(**{f.name: getattr(engine, f.name) for f in dataclasses.fields(cls)})
 
 
 def outside_image(detections: list[Detection2D], size: tuple[int, int], margin: float) -> bool:

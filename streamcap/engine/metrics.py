@@ -70,6 +70,10 @@ class SessionMetrics:
 
     dropped: reason -> count, e.g. "live_queue_full" (the live policy dropped the oldest pending
     frame), "sync_late:cam_01" (a camera message arrived after its group was emitted).
+    bodies_by_status: fit status ("fitted", "predicted", ...) -> published body frames.
+    stage: stage name -> compute time percentiles; queue: stage name -> time waited in its queue.
+    shin_m: knee-to-ankle lengths of the published bodies (a plausibility check: a wrong keypoint
+    layout or calibration gives lengths no human has).
     """
 
     frames_in: int = 0
@@ -78,19 +82,28 @@ class SessionMetrics:
     bodies_out: int = 0
     dropped: Counter = field(default_factory=Counter)
     rejected: Counter = field(default_factory=Counter)
+    bodies_by_status: Counter = field(default_factory=Counter)
     end_to_end: RollingPercentiles = field(default_factory=RollingPercentiles)
     stage: dict[str, RollingPercentiles] = field(default_factory=dict)
+    queue: dict[str, RollingPercentiles] = field(default_factory=dict)
+    shin_m: RollingPercentiles = field(default_factory=RollingPercentiles)
     max_queue_depth: dict[str, int] = field(default_factory=dict)
     started_ns: int = field(default_factory=now_ns)
 
-    def record(self, timing: FrameTiming, num_people: int) -> None:
+    def record(self, timing: FrameTiming, statuses: list[str], shins_m: list[float] = ()) -> None:
+        """One published frame: its timing, the fit status of each body and their shin lengths."""
         self.frames_out += 1
-        self.bodies_out += num_people
-        if num_people == 0:
+        self.bodies_out += len(statuses)
+        self.bodies_by_status.update(statuses)
+        if not statuses:
             self.frames_empty += 1
         self.end_to_end.add(timing.end_to_end_ms)
         for name, ms in timing.stage_ms.items():
             self.stage.setdefault(name, RollingPercentiles()).add(ms)
+        for name, ms in timing.queue_ms.items():
+            self.queue.setdefault(name, RollingPercentiles()).add(ms)
+        for length in shins_m:
+            self.shin_m.add(length)
         for name, depth in timing.queue_depth.items():
             self.max_queue_depth[name] = max(self.max_queue_depth.get(name, 0), depth)
 
@@ -110,12 +123,16 @@ class SessionMetrics:
             "frames_out": self.frames_out,
             "frames_empty": self.frames_empty,
             "bodies_out": self.bodies_out,
+            "bodies_by_status": dict(self.bodies_by_status),
             "fps": round(self.fps, 2),
             "dropped": dict(self.dropped),
             "rejected": dict(self.rejected),
             "latency_ms": {"p50": self.end_to_end.percentile(50), "p99": self.end_to_end.percentile(99)},
             "stage_ms_p50": {k: v.percentile(50) for k, v in self.stage.items()},
             "stage_ms_p99": {k: v.percentile(99) for k, v in self.stage.items()},
+            "queue_ms_p50": {k: v.percentile(50) for k, v in self.queue.items()},
+            "shin_m_p50": self.shin_m.percentile(50),
+            "shin_samples": len(self.shin_m),
             "max_queue_depth": dict(self.max_queue_depth),
         }
 

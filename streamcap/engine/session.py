@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numba.core.event
 import numpy as np
 
-from streamcap.engine.config import parse_host_port, validate
+from streamcap.engine.config import PipelineConfig, SourceConfig, parse_host_port, validate
 from streamcap.engine.limits import InputLimits
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.pipeline import Pipeline
@@ -47,13 +48,18 @@ class SessionOutcome:
     foxglove_url: str | None = None  # ws://host:port of the live Foxglove server
     vmc_targets: str | None = None  # "host:port..port" the VMC bundles went to
     stop_signal: int = 0  # the signal that stopped it (SIGINT, SIGTERM), 0 when none did
+    policy: str = ""  # "live" | "replay" (engine.policy)
+    fps: float = 0.0  # the source's frame rate
+    fps_origin: str = ""  # where that rate came from: "source.fps", "the videos", "assumed: ..."
 
 
-def skeleton_template(body_model: str, num_betas: int | None = None, num_expression: int | None = None
-                      ) -> tuple[pb.SkeletonDefinition, str]:
+def skeleton_template(body_model: str, num_betas: int | None = None, num_expression: int | None = None,
+                      model=None) -> tuple[pb.SkeletonDefinition, str]:
     """The body model's template SkeletonDefinition (betas 0) and a note on where it came from.
 
     num_betas / num_expression: the lengths the fitter's BodyFrames carry (default: the model's).
+    model: that body model already loaded (the fitter's; its rest joints at betas 0 are the same
+    whatever number of coefficients it keeps), else it is loaded here.
     When the model cannot be loaded the definition still names the 55 SMPL-X joints, their parents
     and the 135 keypoints, but its rest offsets are zero and model_name says why.
     """
@@ -62,7 +68,7 @@ def skeleton_template(body_model: str, num_betas: int | None = None, num_express
 
         from streamcap.body import load_model
 
-        model = load_model(body_model)
+        model = model if model is not None else load_model(body_model)
         with torch.no_grad():
             out = model.forward(keypoints_only=True)
         joints = out.joints[0].detach().cpu().numpy().astype(np.float64)
@@ -93,159 +99,138 @@ def load_rig(path: str | Path):
     return load_calibration(path)
 
 
-def build_source(config: dict, zenoh_session=None, step=None):
+def build_source(config: PipelineConfig, zenoh_session=None, step=None):
     """The configured source (streamcap.io.sources / zenoh_transport), restricted to
     source.cameras when that is given (every kind; the rig keeps its calibration order)."""
     from streamcap.io import sources
 
-    src = config["source"]
-    limits = InputLimits.from_config(config["engine"])
-    kind = src["kind"]
-    fps = float(src.get("fps") or 0)
-    cameras = list(src.get("cameras") or []) or None
+    src = config.source
+    limits = InputLimits.from_config(config.engine)
+    kind = src.kind
+    fps = src.fps
+    cameras = list(src.cameras) or None
     if kind == "studio":
-        return sources.studio_source(scene=src["scene"], views=int(src["views"]), people=int(src["people"]),
-                                     frames=int(src["frames"]), seed=int(src["seed"]), fps=fps or 30.0,
-                                     detector=src.get("detector", "realistic"), cameras=cameras,
-                                     speed=float(src.get("speed") or 0) or None)
+        return sources.studio_source(scene=src.scene, views=src.views, people=src.people, frames=src.frames, seed=src.seed,
+                                     fps=fps, detector=src.detector, cameras=cameras, speed=src.speed or None)
     if kind == "openpose":
-        return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
-                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras, limits=limits)
+        return sources.openpose_source(src.path, src.calibration, layout=src.layout, fps=fps,
+                                       videos=src.videos or None, cameras=cameras, limits=limits)
     if kind == "video":
-        return sources.video_source(src["path"], src["calibration"], fps=fps, cameras=cameras,
-                                    detector=detector_config(src))
+        return sources.video_source(src.path, src.calibration, fps=fps, cameras=cameras, detector=detector_config(src))
     if kind == "4da":
-        return sources.fourdassoc_source(src["path"], fps=fps or 25.0, cameras=cameras)
+        return sources.fourdassoc_source(src.path, fps=fps, cameras=cameras)
     if kind == "mcap":
-        speed = float(src.get("speed") or 0)
-        return sources.mcap_source(src["path"], speed=speed or None, step=step, start_s=float(src.get("start_s") or 0),
-                                   cameras=cameras)
+        return sources.mcap_source(src.path, speed=src.speed or None, step=step, start_s=src.start_s, cameras=cameras)
     if kind == "zenoh":
         from streamcap.io.zenoh_transport import ZenohCameraSource
 
-        rig = sources.select_cameras(load_rig(src["calibration"]), cameras, f"zenoh:{src['calibration']}: source.cameras")
-        idle = src.get("idle_timeout_s")
-        return ZenohCameraSource(rig, zenoh_session, config["session"]["id"], fps=fps or 30.0,
-                                 tolerance_s=src.get("tolerance_s"), max_wait_s=src.get("max_wait_s"),
-                                 idle_timeout_s=float(idle) if idle else None, limits=limits,
-                                 max_clock_offset_s=float(src["max_clock_offset_s"]))
+        rig = sources.select_cameras(load_rig(src.calibration), cameras, f"zenoh:{src.calibration}: source.cameras")
+        return ZenohCameraSource(rig, zenoh_session, config.session.id, fps=fps or 30.0,
+                                 tolerance_s=src.tolerance_s, max_wait_s=src.max_wait_s,
+                                 idle_timeout_s=src.idle_timeout_s or None, limits=limits,
+                                 max_clock_offset_s=src.max_clock_offset_s)
     raise ValueError(f"source.kind: unknown {kind!r}")
 
 
-def detector_config(src: dict):
-    """The built-in detector's options from a video source's keys (ConfigError names a bad one)."""
+def detector_config(src: SourceConfig):
+    """The built-in detector's options from a video source's keys (the fields of the same names)."""
     from streamcap.detect.detector import DetectorConfig
-    from streamcap.engine.config import ConfigError
 
-    options = {}
-    for key in ("hands", "face"):
-        if key in src:
-            if not isinstance(src[key], bool):
-                raise ConfigError(f"source.{key}: expected true or false, got {src[key]!r}")
-            options[key] = src[key]
-    if "hand_model" in src:
-        if src["hand_model"] not in ("full", "lite"):
-            raise ConfigError(f"source.hand_model: expected 'full' or 'lite', got {src['hand_model']!r}")
-        options["hand_model"] = src["hand_model"]
-    for key, least in (("redetect_every", 1), ("max_people", 1), ("tile_size", 0), ("threads", 1)):
-        if key in src:
-            value = src[key]
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise ConfigError(f"source.{key}: expected an integer >= {least}, got {value!r}")
-            options[key] = value
-    return DetectorConfig(**options)
+    return DetectorConfig(hands=src.hands, face=src.face, hand_model=src.hand_model, redetect_every=src.redetect_every,
+                          tile_size=src.tile_size, max_people=src.max_people, threads=src.threads)
 
 
-def default_session_id(config: dict) -> str:
+def default_session_id(config: PipelineConfig) -> str:
     """session.id, else a replayed recording's own session id (so its clients' URIs still work),
     else <source kind>-<local time>."""
-    if config["session"].get("id"):
-        return config["session"]["id"]
-    src = config["source"]
-    if src["kind"] == "mcap" and Path(src.get("path") or "").is_file():
+    if config.session.id:
+        return config.session.id
+    src = config.source
+    if src.kind == "mcap" and Path(src.path or "").is_file():
         from streamcap.io.recording import RecordingReader
 
-        with RecordingReader(src["path"]) as reader:
+        with RecordingReader(src.path) as reader:
             return reader.session_info().session_id
-    return f"{src['kind']}-{time.strftime('%Y%m%dT%H%M%S')}"
+    return f"{src.kind}-{time.strftime('%Y%m%dT%H%M%S')}"
 
 
 async def run_session_async(
-    config: dict,
+    config: PipelineConfig | dict,
     *,
     on_frame: Callable[[FrameResult, SessionMetrics], None] | None = None,
     step=None,
     handle_signals: bool = True,
     on_start: Callable[[SessionOutcome, Any], None] | None = None,
 ) -> SessionOutcome:
-    """Run one session to its end (source exhausted, max_frames, or SIGINT/SIGTERM)."""
+    """Run one session to its end (source exhausted, max_frames, or SIGINT/SIGTERM). `config`: a
+    PipelineConfig, or a TOML-shaped dict of the options that differ from the defaults."""
     from streamcap.io import sinks as S
+    from streamcap.io import sources
     from streamcap.io.zenoh_transport import Keys, open_session, zenoh_config
 
     config = validate(config)
-    config["session"]["id"] = session_id = default_session_id(config)
-    zcfg = config["sinks"]["zenoh"]
-    use_zenoh = bool(zcfg.get("enabled")) or config["source"]["kind"] == "zenoh"
-    policy = config["engine"]["policy"]
+    config.session.id = session_id = default_session_id(config)
+    zcfg = config.sinks.zenoh
+    use_zenoh = zcfg.enabled or config.source.kind == "zenoh"
+    policy = config.engine.policy
     async with contextlib.AsyncExitStack() as stack:
         zsession = None
         if use_zenoh:
-            zsession = stack.enter_context(open_session(zenoh_config(listen=zcfg["listen"], connect=zcfg["connect"],
-                                                                     mode=zcfg.get("mode") or None,
-                                                                     config_file=zcfg.get("config") or None)))
+            zsession = stack.enter_context(open_session(zenoh_config(listen=zcfg.listen, connect=zcfg.connect,
+                                                                     mode=zcfg.mode or None, config_file=zcfg.config or None)))
         source = build_source(config, zsession, step)
-        independent = bool(config["engine"]["independent_frames"])
-        fitter, fitter_note = create_fitter(config["fit"]["solver"], config["fit"]["body_model"], bool(config["fit"]["enabled"]),
-                                          rig=source.rig, independent_frames=independent)
-        tracker = create_tracker(source.rig, config.get("tracking") or None, independent_frames=independent)
+        independent = config.engine.independent_frames
+        fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent)
+        tracker = create_tracker(source.rig, config.tracking, independent_frames=independent)
         # a fitter may fit fewer shape/expression coefficients than the model has
-        skeleton, skeleton_note = skeleton_template(config["fit"]["body_model"], getattr(fitter, "num_betas", None),
-                                                    getattr(fitter, "num_expression", None))
-        info = session_info_to_proto(session_id, getattr(source, "clock_start_ns", 0), source.rig, body_model=config["fit"]["body_model"],
-                                     config=config, source=source.description)
+        skeleton, skeleton_note = skeleton_template(config.fit.body_model, getattr(fitter, "num_betas", None),
+                                                    getattr(fitter, "num_expression", None), model=getattr(fitter, "model", None))
+        info = session_info_to_proto(session_id, getattr(source, "clock_start_ns", 0), source.rig, body_model=config.fit.body_model,
+                                     config=config.to_dict(), source=source.description)
         outcome = SessionOutcome(session_id=session_id, metrics=None, source=source.description, fitter=fitter_note,
-                                 skeleton_note=skeleton_note)
+                                 skeleton_note=skeleton_note, policy=policy)
+        if config.source.kind == "zenoh":
+            outcome.fps, outcome.fps_origin = config.source.fps or 30.0, "source.fps" if config.source.fps else sources.ASSUMED
+        else:
+            outcome.fps, outcome.fps_origin = getattr(source, "fps", 0.0), getattr(source, "fps_origin", "")
         encoded_sinks = []
         try:
-            sc = config["sinks"]
-            if sc["mcap"].get("path"):
-                outcome.mcap_path = Path(sc["mcap"]["path"])
-                m = sc["mcap"]
-                images = S.ImageOptions(fps=float(m["image_fps"]), width=int(m["image_width"]), quality=int(m["image_quality"])) \
-                    if m.get("images") else None
-                mcap_sink = S.McapSink(outcome.mcap_path, info, skeleton, scene=bool(m.get("scene", True)), images=images,
-                                       split=str(m.get("split") or ""))
+            sc = config.sinks
+            if sc.mcap.path:
+                m = sc.mcap
+                outcome.mcap_path = Path(m.path)
+                images = S.ImageOptions(fps=m.image_fps, width=m.image_width, quality=m.image_quality) if m.images else None
+                mcap_sink = S.McapSink(outcome.mcap_path, info, skeleton, scene=m.scene, images=images, split=m.split)
                 encoded_sinks.append(mcap_sink)
                 outcome.mcap_paths = mcap_sink.paths
-            if sc["jsonl"].get("path"):
-                outcome.jsonl_path = Path(sc["jsonl"]["path"])
+            if sc.jsonl.path:
+                outcome.jsonl_path = Path(sc.jsonl.path)
                 encoded_sinks.append(S.JsonlSink(outcome.jsonl_path))
-            if sc["npz"].get("path"):
-                outcome.npz_path = Path(sc["npz"]["path"])
+            if sc.npz.path:
+                outcome.npz_path = Path(sc.npz.path)
                 encoded_sinks.append(S.NpzSink(outcome.npz_path))
-            if zcfg.get("enabled"):
-                congestion = zcfg.get("congestion") or ("drop" if policy == "live" else "block")
-                encoded_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton,
-                                                 history_size=int(zcfg["history_size"]), congestion=congestion,
-                                                 alive_grace_s=float(zcfg["alive_grace_s"])))
+            if zcfg.enabled:
+                congestion = zcfg.congestion or ("drop" if policy == "live" else "block")
+                encoded_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton, history_size=zcfg.history_size,
+                                                 congestion=congestion, alive_grace_s=zcfg.alive_grace_s))
                 outcome.zenoh_keys = Keys(session_id)
-                outcome.zenoh_endpoints = list(zcfg["listen"]) + list(zcfg["connect"])
-            fox = sc["foxglove"]
-            if str(fox.get("listen", "")):
+                outcome.zenoh_endpoints = list(zcfg.listen) + list(zcfg.connect)
+            fox = sc.foxglove
+            if fox.listen:
                 from streamcap.io.foxglove_live import FoxgloveLiveSink
 
-                host, port = parse_host_port(fox["listen"], "sinks.foxglove.listen", "8765", allow_any_port=True)
-                live = FoxgloveLiveSink(host, port, session_id, source.rig, meshes=bool(fox["meshes"]),
-                                        body_model=config["fit"]["body_model"], mesh_fps=float(fox["mesh_fps"]))
+                host, port = parse_host_port(fox.listen, "sinks.foxglove.listen", "8765", allow_any_port=True)
+                live = FoxgloveLiveSink(host, port, session_id, source.rig, meshes=fox.meshes,
+                                        body_model=config.fit.body_model, mesh_fps=fox.mesh_fps)
                 encoded_sinks.append(live)
                 outcome.foxglove_url = live.url
-            vmc = sc["vmc"]
-            if str(vmc.get("target", "")):
+            vmc = sc.vmc
+            if vmc.target:
                 from streamcap.io.vmc import VmcSink
 
-                host, port = parse_host_port(vmc["target"], "sinks.vmc.target", "127.0.0.1:39539")
-                encoded_sinks.append(VmcSink(host, port, world_up=info.world_up, max_people=int(vmc["max_people"])))
-                outcome.vmc_targets = f"{host}:{port}..{port + int(vmc['max_people']) - 1}"
+                host, port = parse_host_port(vmc.target, "sinks.vmc.target", "127.0.0.1:39539")
+                encoded_sinks.append(VmcSink(host, port, world_up=info.world_up, max_people=vmc.max_people))
+                outcome.vmc_targets = f"{host}:{port}..{port + vmc.max_people - 1}"
         except BaseException:
             for s in encoded_sinks:
                 s.close()
@@ -253,11 +238,10 @@ async def run_session_async(
         synchronizer = getattr(source, "synchronizer", None)
         fanout = S.Fanout(encoded_sinks, session_id, source.rig.names, template=skeleton,
                           extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.snapshot().items()}) if synchronizer else None)
-        max_frames = int(config["engine"]["max_frames"]) or None
-        pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=int(config["engine"]["queue_size"]),
-                            max_frames=max_frames, stats_every=int(config["engine"]["stats_every"]),
-                            stats_interval_s=float(config["engine"]["stats_interval_s"]),
-                            limits=InputLimits.from_config(config["engine"]), on_frame=on_frame)
+        pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=config.engine.queue_size,
+                            max_frames=config.engine.max_frames or None, stats_every=config.engine.stats_every,
+                            stats_interval_s=config.engine.stats_interval_s,
+                            limits=InputLimits.from_config(config.engine), on_frame=on_frame)
         loop = asyncio.get_running_loop()
         signals_installed = []
         if handle_signals:
@@ -282,9 +266,31 @@ async def run_session_async(
     return outcome
 
 
-def run_session(config: dict, **kwargs) -> SessionOutcome:
+def run_session(config: PipelineConfig | dict, **kwargs) -> SessionOutcome:
     """Synchronous wrapper of `run_session_async` (one event loop for the session)."""
     return asyncio.run(run_session_async(config, **kwargs))
+
+
+class _FirstCompilation(numba.core.event.Listener):
+    def __init__(self, write: Callable[[str], None]) -> None:
+        self.write, self.said = write, False
+
+    def on_start(self, event) -> None:
+        if not self.said:
+            self.said = True
+            self.write("streamcap: compiling the tracker's and fitter's kernels (a first run on this machine, "
+                       "under a minute; cached on disk for later runs)\n")
+
+    def on_end(self, event) -> None:
+        pass
+
+
+@contextlib.contextmanager
+def announce_compilation(write: Callable[[str], None] = sys.stderr.write):
+    """While inside, the first numba compilation (a kernel missing from the on-disk cache: numba
+    fires "numba:compile" only then) calls `write` once with a note saying so."""
+    with numba.core.event.install_listener("numba:compile", _FirstCompilation(write)):
+        yield
 
 
 def print_status(stream=sys.stderr, every_s: float = 0.5) -> Callable[[FrameResult, SessionMetrics], None]:
