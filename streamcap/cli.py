@@ -7,6 +7,7 @@
     streamcap replay <REC.mcap> [--speed X | --step] [--from T] [--zenoh] [--zenoh-listen EP]
     streamcap inspect <REC.mcap>
     streamcap cameras <REC.mcap> --session S [--zenoh-connect EP]   (replay inputs as live cameras)
+    streamcap calibrate board|refine|floor|sync ...                  (make a calibration; see --help)
 
 Failures exit non-zero with a one-line reason on stderr (`--debug` shows the traceback).
 """
@@ -30,6 +31,7 @@ from collections import Counter
 from pathlib import Path
 
 from streamcap import __version__
+from streamcap.calibrate.arguments import add_arguments as add_calibrate_arguments
 
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -102,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     cams.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
     cams.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     cams.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the engine to subscribe")
+
+    calibrate = sub.add_parser("calibrate", help="make a calibration: board, refine from people, floor, time offsets")
+    add_calibrate_arguments(calibrate)
     return parser
 
 
@@ -406,7 +411,14 @@ def cmd_cameras(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras}
+def cmd_calibrate(args) -> int:
+    from streamcap.calibrate.command import run
+
+    return run(args)
+
+
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "cameras": cmd_cameras,
+            "calibrate": cmd_calibrate}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,8 @@ A configuration is a nested dict with these tables (every key optional; DEFAULTS
     [source]   kind = "studio" | "openpose" | "4da" | "mcap" | "zenoh", plus per-kind keys:
                cameras = ["A", "B"]: only these cameras of the rig (any kind; [] = all; the rig
                  keeps its calibration order; an unknown name is an error listing the cameras)
-               openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
+               openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"},
+                 time_offsets (a `streamcap calibrate sync` file: each camera's frames shifted by it)
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
                studio: scene, views, people, frames, seed, detector (realistic | clean)
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s

@@ -103,7 +103,8 @@ def build_source(config: dict, zenoh_session=None, step=None):
                                      detector=src.get("detector", "realistic"), cameras=cameras)
     if kind == "openpose":
         return sources.openpose_source(src["path"], src["calibration"], layout=src.get("layout", "body25"),
-                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras)
+                                       fps=fps or 30.0, videos=src.get("videos") or None, cameras=cameras,
+                                       time_offsets=src.get("time_offsets") or None)
     if kind == "4da":
         return sources.fourdassoc_source(src["path"], fps=fps or 25.0, cameras=cameras)
     if kind == "mcap":

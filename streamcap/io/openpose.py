@@ -168,11 +168,14 @@ class OpenPoseSequence:
     """Iterable of MultiViewFrame over an OpenPose JSON folder tree (see read_openpose_folder).
 
     folders: {camera name: folder path}; files: {camera name: {frame number: path}};
-    frame_numbers: sorted union over cameras; stats: OpenPoseStats of the latest pass.
+    frame_shifts: {camera name: k}: frame n of the sequence reads that camera's file n + k (time
+    offsets between unsynchronised cameras, streamcap.calibrate.sync); frame_numbers: sorted union
+    over cameras (in sequence numbers); stats: OpenPoseStats of the latest pass.
     """
 
-    def __init__(self, folders: dict[str, Path], layout: str, fps: float):
+    def __init__(self, folders: dict[str, Path], layout: str, fps: float, frame_shifts: dict[str, int] | None = None):
         self.folders = folders
+        self.frame_shifts = {cam: int((frame_shifts or {}).get(cam, 0)) for cam in folders}
         self.layout = get_layout(layout).name
         self.fps = float(fps)
         self.files: dict[str, dict[int, Path]] = {}
@@ -184,11 +187,11 @@ class OpenPoseSequence:
                     raise OpenPoseFormatError(f"{p}: file name: frame number {n} also used by {numbered[n].name}")
                 numbered[n] = p
             self.files[cam] = numbered
-        self.frame_numbers = sorted(set().union(*(f.keys() for f in self.files.values())))
+        self.frame_numbers = sorted(set().union(*({n - self.frame_shifts[cam] for n in f} for cam, f in self.files.items())))
         self.stats = self._fresh_stats()
 
     def _fresh_stats(self) -> OpenPoseStats:
-        missing = {cam: sum(n not in f for n in self.frame_numbers) for cam, f in self.files.items()}
+        missing = {cam: sum(n + self.frame_shifts[cam] not in f for n in self.frame_numbers) for cam, f in self.files.items()}
         return OpenPoseStats(missing=missing, rejected={cam: 0 for cam in self.files})
 
     def __len__(self) -> int:
@@ -199,10 +202,10 @@ class OpenPoseSequence:
         views: dict[str, list[Detection2D]] = {}
         rejected: list[str] = []
         for cam, files in self.files.items():
-            path = files.get(number)
+            path = files.get(number + self.frame_shifts[cam])
             if path is None:
                 views[cam] = []
-                rejected.append(f"{cam}: no file for frame {number} in {self.folders[cam]}")
+                rejected.append(f"{cam}: no file for frame {number + self.frame_shifts[cam]} in {self.folders[cam]}")
                 continue
             try:
                 views[cam] = parse_openpose_json(path, self.layout)
@@ -226,7 +229,7 @@ class OpenPoseSequence:
 
 
 def read_openpose_folder(
-    root: str | Path, rig_or_camera_names, layout: str = "body25", fps: float = 60.0
+    root: str | Path, rig_or_camera_names, layout: str = "body25", fps: float = 60.0, frame_shifts: dict[str, int] | None = None
 ) -> OpenPoseSequence:
     """OpenPose JSON folder tree -> OpenPoseSequence of MultiViewFrame keyed by calibration camera name.
 
@@ -235,6 +238,7 @@ def read_openpose_folder(
     Folder-level problems (no frame number in a file name, two files with one number, fewer folders
     than cameras, or more folders than cameras without a name match for each camera) raise at once;
     problems inside a file reject only that view of that frame. Only the matched folders are read.
+    frame_shifts: see OpenPoseSequence.
     """
     root = Path(root)
     names = list(getattr(rig_or_camera_names, "names", rig_or_camera_names))
@@ -242,7 +246,7 @@ def read_openpose_folder(
         raise FileNotFoundError(f"{root}: OpenPose root folder not found")
     subfolders = sorted(p.name for p in root.iterdir() if p.is_dir() and any(p.glob("*.json")))
     pairs = match_camera_folders(subfolders, names)
-    return OpenPoseSequence({cam: root / pairs[cam] for cam in names}, layout, fps)
+    return OpenPoseSequence({cam: root / pairs[cam] for cam in names}, layout, fps, frame_shifts)
 
 
 def _flat(kp: np.ndarray) -> list[float]:

@@ -137,15 +137,17 @@ class VideoFrames:
 
     read(index) -> {camera: BGR uint8 (H, W, 3)}; reads sequentially and seeks only on a jump.
     A camera whose video has ended is absent from the dict (and counted in `missing`).
+    frame_shifts: {camera: k}: index n reads that camera's video frame n + k (time offsets).
     """
 
-    def __init__(self, paths: dict[str, str | Path]) -> None:
+    def __init__(self, paths: dict[str, str | Path], frame_shifts: dict[str, int] | None = None) -> None:
         import cv2
 
         self._cv2 = cv2
         self._caps = {}
         self._next = {}
         self.missing: dict[str, int] = {}
+        self._shifts = {cam: int((frame_shifts or {}).get(cam, 0)) for cam in paths}
         for cam, p in paths.items():
             cap = cv2.VideoCapture(str(p))
             if not cap.isOpened():
@@ -156,10 +158,14 @@ class VideoFrames:
     def read(self, index: int) -> dict[str, np.ndarray]:
         images = {}
         for cam, cap in self._caps.items():
-            if self._next[cam] != index:
-                cap.set(self._cv2.CAP_PROP_POS_FRAMES, index)
+            own = index + self._shifts[cam]
+            if own < 0:
+                self.missing[cam] = self.missing.get(cam, 0) + 1
+                continue
+            if self._next[cam] != own:
+                cap.set(self._cv2.CAP_PROP_POS_FRAMES, own)
             ok, image = cap.read()
-            self._next[cam] = index + 1
+            self._next[cam] = own + 1
             if ok:
                 images[cam] = image
             else:
@@ -172,11 +178,15 @@ class VideoFrames:
 
 
 def openpose_source(root: str | Path, calibration: str | Path, layout: str = "body25", fps: float = 30.0,
-                    videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None) -> FrameSource:
+                    videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None,
+                    time_offsets: str | Path | None = None) -> FrameSource:
     """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder.
 
     cameras: only these calibration cameras; the folder tree may then hold more camera folders
-    (each selected camera must match one folder by name); videos of other cameras are ignored."""
+    (each selected camera must match one folder by name); videos of other cameras are ignored.
+    time_offsets: a time offsets file (`streamcap calibrate sync`): frame n reads camera c's file
+    n + round(offset_frames), scaled to this source's fps; cameras it does not name are not shifted."""
+    from streamcap.calibrate.sync import load_time_offsets
     from streamcap.cameras.calibration import load_calibration
     from streamcap.io.openpose import read_openpose_folder
 
@@ -185,9 +195,16 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "bo
     rig = select_cameras(load_calibration(calibration), cameras, f"openpose:{root}: source.cameras")
     if cameras and videos:
         videos = {c: v for c, v in videos.items() if c in rig.names}
-    seq = read_openpose_folder(root, rig, layout=layout, fps=fps)
-    return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig), total=len(seq),
-                       videos=VideoFrames(videos) if videos else None)
+    shifts = None
+    if time_offsets:
+        offsets, offsets_fps = load_time_offsets(time_offsets)
+        unknown = sorted(set(offsets) - set(rig.names))
+        if unknown and not cameras:
+            raise SourceError(f"openpose:{root}: time offsets {time_offsets}: camera(s) {unknown} not in the calibration {rig.names}")
+        shifts = {c: round(o * fps / offsets_fps) for c, o in offsets.items() if c in rig.names}
+    seq = read_openpose_folder(root, rig, layout=layout, fps=fps, frame_shifts=shifts)
+    return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig) + (f" (time offsets {time_offsets})" if shifts else ""), total=len(seq),
+                       videos=VideoFrames(videos, shifts) if videos else None)
 
 
 def fourdassoc_source(root: str | Path, fps: float = 25.0, cameras: Sequence[str] | None = None) -> FrameSource:
