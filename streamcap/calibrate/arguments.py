@@ -40,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                           description="Writes a time offsets file (TOML; format in README 'Your own cameras'); apply it with "
                                       "`streamcap run ... --set source.time_offsets=FILE`.")
     sync.add_argument("--detections", required=True, metavar="openpose:DIR", help="OpenPose JSON folders, one per camera")
-    sync.add_argument("--calibration", metavar="FILE|DIR", help="names the cameras (default: the folder names)")
+    sync.add_argument("--calibration", metavar="FILE|DIR",
+                      help="names the cameras (default: the folder names) and refines each offset to the sub-frame lag that fits its epipolar geometry")
     sync.add_argument("--layout", choices=("body25", "body25b"), default="body25")
     sync.add_argument("--fps", type=float, required=True, help="the cameras' frame rate")
     sync.add_argument("--reference", help="camera the others are aligned to (default: the first)")

@@ -168,8 +168,9 @@ def cmd_sync(args) -> int:
     kind, _, path = args.detections.partition(":")
     if kind != "openpose" or not path:
         raise CalibrationError(f"--detections {args.detections}: expected openpose:<DIR>")
-    if args.calibration:
-        names = load_calibration(args.calibration).names
+    rig = load_calibration(args.calibration) if args.calibration else None
+    if rig is not None:
+        names = rig.names
     else:
         names = sorted(p.name for p in Path(path).iterdir() if p.is_dir() and any(p.glob("*.json")))
     if len(names) < 2:
@@ -178,7 +179,7 @@ def cmd_sync(args) -> int:
     reference = args.reference or names[0]
     if reference not in names:
         raise CalibrationError(f"--reference {reference!r}: not one of the cameras {names}")
-    offsets = estimate_offsets(frames, names, reference, max_lag=max(1, round(args.max_lag_s * args.fps)))
+    offsets = estimate_offsets(frames, names, reference, max_lag=max(1, round(args.max_lag_s * args.fps)), rig=rig)
     save_time_offsets(args.out, offsets, reference, args.fps)
     for c, o in offsets.items():
         flag = "" if o.confidence >= MIN_CONFIDENCE else "  LOW CONFIDENCE: do not trust"

@@ -1,9 +1,14 @@
 """Time offsets between unsynchronised cameras from the motion of detected keypoints.
 
-Each camera gives a signal: per frame, the mean image speed of its main person's keypoints
-(divided by the person's height in pixels, so near and far views weigh alike). The offset of a
+Each camera gives a signal: per frame, the mean vertical image speed of its main person's
+keypoints (divided by the person's height in pixels, so near and far views weigh alike). Vertical
+motion (feet lifting, the body bobbing, arms rising) looks alike from every upright camera, where
+the full 2D speed depends on the walking direction relative to each camera. The offset of a
 camera against the reference is the lag that maximises the normalised cross-correlation of the
-two signals: integer lags first, then refined to a sub-frame lag with linear interpolation.
+two signals (high-passed over a second: slow changes such as the walking direction relative to
+one camera differ between views): integer lags first, then a sub-frame lag with linear
+interpolation. With a calibration (even a rough one) the sub-frame lag is then refined to the one
+at which the camera's interpolated keypoints best meet the reference's epipolar lines.
 
 The offsets file (TOML), read by sources that apply it (the OpenPose-folder source; a video
 source reads the same file):
@@ -33,6 +38,8 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from streamcap.cameras.calibration import CalibrationError
+from streamcap.cameras.camera import Rig
+from streamcap.cameras.geometry import epipolar_distance_undistorted, fundamental_matrix
 from streamcap.frames import MultiViewFrame
 
 MIN_CONFIDENCE = 0.5
@@ -44,11 +51,11 @@ class TimeOffset:
     confidence: float
 
 
-def main_person_speeds(frames: list[MultiViewFrame], camera: str, min_confidence: float = 0.3) -> np.ndarray:
-    """(T - 1,) per frame step: mean keypoint speed (px/frame) of the camera's main person over its
-    height (px); NaN where unknown. The main person is the largest in the first frame where anyone is
-    seen, then the detection nearest to it in each next frame."""
-    out = np.full(max(len(frames) - 1, 0), np.nan)
+def main_person_track(frames: list[MultiViewFrame], camera: str, min_confidence: float = 0.3) -> np.ndarray:
+    """(T, 25, 3) BODY_25 keypoints of the camera's main person per frame, confidence 0 where unseen:
+    the largest person in the first frame where anyone is seen (or after a gap), then the detection
+    nearest to the previous one."""
+    out = np.zeros((len(frames), 25, 3))
     prev = None
     for t, frame in enumerate(frames):
         dets = frame.views.get(camera) or []
@@ -56,16 +63,51 @@ def main_person_speeds(frames: list[MultiViewFrame], camera: str, min_confidence
             prev = None
             continue
         kps = [d.keypoints[:25] for d in dets]
-        if prev is None:
-            cur = max(kps, key=lambda k: _height(k, min_confidence))
-        else:
-            cur = min(kps, key=lambda k: _distance(prev, k, min_confidence))
-            both = (prev[:, 2] > min_confidence) & (cur[:, 2] > min_confidence)
-            h = _height(cur, min_confidence)
-            if both.sum() >= 4 and h > 0:
-                out[t - 1] = np.linalg.norm(cur[both, :2] - prev[both, :2], axis=1).mean() / h
+        cur = max(kps, key=lambda k: _height(k, min_confidence)) if prev is None else min(kps, key=lambda k: _distance(prev, k, min_confidence))
+        out[t] = np.where((cur[:, 2] > min_confidence)[:, None], cur, 0.0)
         prev = cur
     return out
+
+
+def main_person_speeds(track: np.ndarray) -> np.ndarray:
+    """(T - 1,) per frame step: mean keypoint speed (px/frame) of a main_person_track over the
+    person's height (px); NaN where unknown."""
+    out = np.full(max(len(track) - 1, 0), np.nan)
+    for t in range(len(track) - 1):
+        prev, cur = track[t], track[t + 1]
+        both = (prev[:, 2] > 0) & (cur[:, 2] > 0)
+        h = _height(cur, 0.0)
+        if both.sum() >= 4 and h > 0:
+            out[t] = np.linalg.norm(cur[both, :2] - prev[both, :2], axis=1).mean() / h
+    return out
+
+
+def epipolar_lag(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, around: float, search: float = 1.5,
+                 step: float = 0.02, cap_px: float = 20.0) -> tuple[float, float]:
+    """The sub-frame lag near `around` at which the camera's keypoints (linearly interpolated in time)
+    best meet the reference's epipolar lines: (lag, mean truncated epipolar distance px)."""
+    F = fundamental_matrix(cam_ref, cam)
+    ok_ref = track_ref[..., 2] > 0
+    uv_ref = np.where(ok_ref[..., None], cam_ref.undistort_points(np.where(ok_ref[..., None], track_ref[..., :2], np.nan)), np.nan)
+    ok = track[..., 2] > 0
+    uv = np.where(ok[..., None], cam.undistort_points(np.where(ok[..., None], track[..., :2], np.nan)), np.nan)
+    n = np.arange(len(track_ref))
+    best = (around, np.inf)
+    for lag in np.arange(around - search, around + search + step / 2, step):
+        m = n + lag
+        lo = np.floor(m).astype(int)
+        inside = (lo >= 0) & (lo + 1 < len(track))
+        lo_c = np.clip(lo, 0, len(track) - 2)
+        a = (m - lo)[:, None, None]
+        shifted = (1 - a) * uv[lo_c] + a * uv[lo_c + 1]  # NaN unless seen in both neighbouring frames
+        d = epipolar_distance_undistorted(F, uv_ref[inside], shifted[inside])
+        d = d[np.isfinite(d)]
+        if len(d) < 50:
+            continue
+        cost = float(np.minimum(d, cap_px).mean())
+        if cost < best[1]:
+            best = (float(lag), cost)
+    return best
 
 
 def _height(kp: np.ndarray, c: float) -> float:
@@ -95,8 +137,21 @@ def _correlation(ref: np.ndarray, sig: np.ndarray, lag: float, min_overlap: int)
     return float((x * y).sum() / d) if d > 0 else -1.0
 
 
-def estimate_offset(ref: np.ndarray, sig: np.ndarray, max_lag: int, min_overlap: int = 30) -> TimeOffset:
-    """Lag (frames, sub-frame) of sig against ref and the peak correlation."""
+def high_pass(x: np.ndarray, window: int) -> np.ndarray:
+    """x minus its centred moving mean over `window` frames (NaN-aware): what changes within a
+    second stays; slow changes, such as a person's direction relative to one camera, go."""
+    ok = np.isfinite(x)
+    kernel = np.ones(window)
+    num = np.convolve(np.where(ok, x, 0.0), kernel, mode="same")
+    den = np.convolve(ok.astype(float), kernel, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok & (den > 0), x - num / den, np.nan)
+
+
+def estimate_offset(ref: np.ndarray, sig: np.ndarray, max_lag: int, min_overlap: int = 30, window: int = 0) -> TimeOffset:
+    """Lag (frames, sub-frame) of sig against ref and the peak correlation; window > 0 high-passes both first."""
+    if window:
+        ref, sig = high_pass(ref, window), high_pass(sig, window)
     # NaN gaps are filled by interpolation so that the sub-frame interpolation has neighbours
     sig = _fill(sig)
     lags = np.arange(-max_lag, max_lag + 1)
@@ -117,11 +172,14 @@ def _fill(x: np.ndarray) -> np.ndarray:
 
 
 def estimate_offsets(frames: list[MultiViewFrame], cameras: list[str], reference: str | None = None,
-                     max_lag: int = 60) -> dict[str, TimeOffset]:
-    """Every camera's offset against the reference (default: the first camera). CalibrationError
-    names a camera without enough motion to measure."""
+                     max_lag: int = 60, window: int = 31, rig: Rig | None = None) -> dict[str, TimeOffset]:
+    """Every camera's offset against the reference (default: the first camera), from the speed
+    correlation; with a rig (a calibration, even a rough one) the sub-frame lag is then the one that
+    best fits the epipolar geometry within 1.5 frames of it. CalibrationError names a camera
+    without enough motion to measure."""
     reference = reference or cameras[0]
-    signals = {c: main_person_speeds(frames, c) for c in cameras}
+    tracks = {c: main_person_track(frames, c) for c in cameras}
+    signals = {c: main_person_speeds(tracks[c]) for c in cameras}
     problems = [f"camera {c!r}: a moving person in only {int(np.isfinite(s).sum())} frame steps (need 30)"
                 for c, s in signals.items() if np.isfinite(s).sum() < 30]
     if problems:
@@ -129,7 +187,11 @@ def estimate_offsets(frames: list[MultiViewFrame], cameras: list[str], reference
     out = {reference: TimeOffset(0.0, 1.0)}
     for c in cameras:
         if c != reference:
-            out[c] = estimate_offset(signals[reference], signals[c], max_lag)
+            coarse = estimate_offset(signals[reference], signals[c], max_lag, window=window)
+            if rig is not None:
+                lag, _ = epipolar_lag(tracks[reference], tracks[c], rig[reference], rig[c], coarse.offset_frames)
+                coarse = TimeOffset(lag, coarse.confidence)
+            out[c] = coarse
     return out
 
 

@@ -189,3 +189,72 @@ def rig_errors(estimate: Rig, truth: Rig, align: bool = False) -> dict[str, dict
             "position_mm": float(1000 * np.linalg.norm(centre - t.center)),
         }
     return out
+
+
+# BODY_25 keypoints of a standing person in its own frame (x forward, y left, z up), metres
+_STANDING = np.array([
+    [0.08, 0.0, 1.62], [0.0, 0.0, 1.45], [0.0, -0.18, 1.42], [0.0, -0.21, 1.15], [0.0, -0.22, 0.90],
+    [0.0, 0.18, 1.42], [0.0, 0.21, 1.15], [0.0, 0.22, 0.90], [0.0, 0.0, 0.95], [0.0, -0.10, 0.93],
+    [0.0, -0.10, 0.50], [0.0, -0.10, 0.08], [0.0, 0.10, 0.93], [0.0, 0.10, 0.50], [0.0, 0.10, 0.08],
+    [0.07, -0.03, 1.68], [0.07, 0.03, 1.68], [0.0, -0.07, 1.66], [0.0, 0.07, 1.66], [0.15, 0.08, 0.02],
+    [0.13, 0.13, 0.02], [-0.05, 0.10, 0.03], [0.15, -0.08, 0.02], [0.13, -0.13, 0.02], [-0.05, -0.10, 0.03],
+])
+_RIGHT_LEG, _LEFT_LEG = [10, 11, 22, 23, 24], [13, 14, 19, 20, 21]
+_RIGHT_ARM, _LEFT_ARM = [3, 4], [6, 7]
+
+
+def walking_body(num_frames: int, fps: float, seed: int = 0, radius: float = 0.8) -> np.ndarray:
+    """(T, 25, 3) BODY_25 keypoints (world, metres, floor Z = 0) of a person walking a loop around the
+    origin at a varying pace with pauses (so that the motion has a time signature), feet lifting in swing."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(num_frames) / fps
+    pace = 1.0 + 0.5 * np.sin(0.9 * t + rng.uniform(0, 6)) * np.sin(0.37 * t + rng.uniform(0, 6))  # steps/s, varying
+    for start in rng.uniform(0, t[-1], max(1, int(t[-1] / 3))):  # pauses of 0.3-0.8 s
+        pace[(t >= start) & (t < start + rng.uniform(0.3, 0.8))] = 0.0
+    phase = 2 * np.pi * np.cumsum(pace) / fps
+    travel = np.cumsum(0.55 * pace) / fps / radius  # angle along the loop
+    out = np.empty((num_frames, 25, 3))
+    for i in range(num_frames):
+        body = _STANDING.copy()
+        for leg, ph in ((_RIGHT_LEG, phase[i]), (_LEFT_LEG, phase[i] + np.pi)):
+            body[leg, 0] += 0.25 * np.sin(ph) * np.array([0.5, 1, 1, 1, 1])
+            body[leg, 2] += 0.10 * max(0.0, np.cos(ph)) * np.array([0.5, 1, 1, 1, 1])
+        for arm, ph in ((_RIGHT_ARM, phase[i] + np.pi), (_LEFT_ARM, phase[i])):
+            body[arm, 0] += 0.2 * np.sin(ph) * np.array([0.5, 1])
+        body[:, 2] += 0.02 * np.cos(2 * phase[i])
+        a = travel[i]
+        heading = a + np.pi / 2
+        R = np.array([[np.cos(heading), -np.sin(heading), 0], [np.sin(heading), np.cos(heading), 0], [0, 0, 1]])
+        out[i] = body @ R.T + [radius * np.cos(a), radius * np.sin(a), 0.0]
+    return out
+
+
+def body_frames(rig: Rig, body: np.ndarray, fps: float, offsets_frames: dict[str, float] | None = None,
+                noise_px: float = 1.5, seed: int = 0) -> list:
+    """MultiViewFrames of `body` seen by rig with Gaussian pixel noise; camera c's frame m shows the
+    instant of common frame m - offsets_frames[c] (linear interpolation of the motion)."""
+    from streamcap.frames import Detection2D, MultiViewFrame
+
+    rng = np.random.default_rng(seed)
+    T = len(body)
+    frames = []
+    for m in range(T):
+        views = {}
+        for cam in rig:
+            tc = m - (offsets_frames or {}).get(cam.name, 0.0)
+            if tc < 0 or tc > T - 1:
+                views[cam.name] = []
+                continue
+            lo = int(np.floor(tc))
+            hi = min(lo + 1, T - 1)
+            a = tc - lo
+            X = (1 - a) * body[lo] + a * body[hi]
+            uv = cam.project(X) + rng.normal(0, noise_px, (25, 2))
+            w, h = cam.size
+            inside = np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            kp = np.zeros((135, 3))
+            kp[:25, :2] = np.where(inside[:, None], uv, 0.0)
+            kp[:25, 2] = np.where(inside, 0.8, 0.0)
+            views[cam.name] = [Detection2D(kp)] if inside.sum() >= 8 else []
+        frames.append(MultiViewFrame(index=m, timestamp_ns=round(m * 1e9 / fps), views=views))
+    return frames

@@ -39,6 +39,14 @@ FORMATS = ("easymocap", "pose2sim", "fourdassoc", "panoptic", "voxelpose")
 
 # Max |R R^T - I| accepted: real files print R with 4-8 decimals, a wrong matrix is off by far more.
 ROTATION_TOLERANCE = 1e-3
+# Plausible ranges: focal lengths and principal points in pixels, translations in metres. Beyond
+# them a value is a unit or format mistake, and projecting with it overflows.
+FOCAL_RANGE_PX = (1.0, 1e6)
+MAX_PRINCIPAL_PX = 1e6
+MAX_TRANSLATION_M = 1e5
+# Two cameras whose centres are closer than this (m) and that look the same way are one pose given twice.
+SAME_POSE_M = 1e-3
+SAME_POSE_DEG = 0.1
 
 
 class CalibrationError(ValueError):
@@ -111,8 +119,11 @@ def _camera(where: _Where, name: str, K, dist, R, t, size, fields: dict[str, str
     where_R: context of the extrinsics when they live in another file (EasyMocap's extri.yml).
     """
     K = np.asarray(K, dtype=np.float64)
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise where.fail(fields["K"], f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    lo, hi = FOCAL_RANGE_PX
+    if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+        raise where.fail(fields["K"], f"focal lengths must be positive pixels in [{lo:g}, {hi:g}], got fx={K[0, 0]:g}, fy={K[1, 1]:g}")
+    if np.abs(K[:2, 2]).max() > MAX_PRINCIPAL_PX or abs(K[0, 1]) > hi:
+        raise where.fail(fields["K"], f"principal point / skew must be pixels within {MAX_PRINCIPAL_PX:g}, got {K[:2].tolist()}")
     if abs(K[1, 0]) > 1e-9 or np.abs(K[2] - [0, 0, 1]).max() > 1e-6:
         raise where.fail(fields["K"], f"expected an upper-triangular intrinsic matrix with last row (0, 0, 1), got {K.tolist()}")
     R = np.asarray(R, dtype=np.float64)
@@ -122,6 +133,8 @@ def _camera(where: _Where, name: str, K, dist, R, t, size, fields: dict[str, str
             fields["R"],
             f"not a rotation: max |R R^T - I| = {ortho:.3g} (tolerance {ROTATION_TOLERANCE}), det = {np.linalg.det(R):.6g}",
         )
+    if np.abs(np.asarray(t, dtype=np.float64)).max() > MAX_TRANSLATION_M:
+        raise (where_R or where).fail("translation", f"expected metres within {MAX_TRANSLATION_M:g}, got {np.asarray(t).tolist()}")
     w, h = size
     if w < 0 or h < 0 or w != int(w) or h != int(h):
         raise where.fail(fields["size"], f"expected non-negative integer (width, height), got {size}")
@@ -520,6 +533,21 @@ def save_calibration(rig: Rig, path: str | Path, format: str, allow_lossy: bool 
     if format not in _WRITERS:
         raise CalibrationError(f"save_calibration: unknown format {format!r}; expected one of {FORMATS}")
     _WRITERS[format](rig, Path(path), allow_lossy)
+
+
+def check_capture_rig(rig: Rig, source: str) -> None:
+    """Raise CalibrationError if rig cannot triangulate anything: fewer than two cameras, or two
+    cameras with the same pose (a calibration that repeats one camera)."""
+    if len(rig) < 2:
+        raise CalibrationError(f"{source}: the calibration has {len(rig)} camera(s) {rig.names}; 3D capture needs at least 2")
+    centres = np.stack([c.center for c in rig])
+    for i in range(len(rig)):
+        for j in range(i + 1, len(rig)):
+            turn = np.degrees(np.arccos(np.clip((np.trace(rig[i].R @ rig[j].R.T) - 1) / 2, -1.0, 1.0)))
+            if np.linalg.norm(centres[i] - centres[j]) < SAME_POSE_M and turn < SAME_POSE_DEG:
+                raise CalibrationError(f"{source}: cameras {rig[i].name!r} and {rig[j].name!r} have the same pose "
+                                       f"(centres {np.linalg.norm(centres[i] - centres[j]) * 1000:.2f} mm apart, {turn:.3f} deg): "
+                                       "nothing can be triangulated from them; is one camera's calibration copied to the other?")
 
 
 def check_camera_names(rig: Rig, names: Iterable[str], source: str) -> None:

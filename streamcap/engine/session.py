@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from streamcap.cameras.calibration import check_capture_rig
 from streamcap.engine.config import validate
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.pipeline import Pipeline
@@ -150,6 +151,7 @@ async def run_session_async(
         if use_zenoh:
             zsession = stack.enter_context(zenoh.open(zenoh_config(listen=zcfg["listen"], connect=zcfg["connect"])))
         source = build_source(config, zsession, step)
+        check_capture_rig(source.rig, source.description)
         independent = bool(config["engine"]["independent_frames"])
         fitter, fitter_note = create_fitter(config["fit"]["solver"], config["fit"]["body_model"], bool(config["fit"]["enabled"]),
                                           rig=source.rig, independent_frames=independent)
