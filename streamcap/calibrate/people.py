@@ -3,8 +3,8 @@ optionally the focal lengths) by bundle adjustment, and their feet give the floo
 
 Per frame one person is used: the combination of one detection per view that the most views agree
 on (triangulated inliers). The scale is never changed: after the adjustment the rig is brought
-back onto the input's cameras by a similarity transform (their centres' scale, position and
-heading), since body keypoints carry no metric reference.
+back onto the input's cameras by a similarity transform (the RMS spread of the camera centres
+kept exactly; their position and heading fitted), since body keypoints carry no metric reference.
 """
 
 from __future__ import annotations
@@ -180,7 +180,11 @@ def refine_from_people(rig: Rig, obs: BodyObservations, focal: bool = False, f_s
         K[1, 1] *= cams[i, 6]
         refined.append((K, rotation_matrices(cams[i, :3]), cams[i, 3:6]))
     new_centres = np.stack([-R.T @ t for _, R, t in refined])
-    s, Ra, ta = similarity(new_centres, np.stack([c.center for c in rig]))
+    old_centres = np.stack([c.center for c in rig])
+    _, Ra, _ = similarity(new_centres, old_centres)
+    # the scale that keeps the centres' RMS spread exactly, then the best rotation and translation
+    s = np.sqrt(((old_centres - old_centres.mean(0)) ** 2).sum() / ((new_centres - new_centres.mean(0)) ** 2).sum())
+    ta = old_centres.mean(0) - s * Ra @ new_centres.mean(0)
     out = Rig(tuple(Camera(c.name, K, c.dist, R @ Ra.T, s * t - R @ Ra.T @ ta, c.size) for c, (K, R, t) in zip(rig, refined)))
     return Refinement(rig=out, before_px=_errors(before), after_px=_errors(after), frames=obs.frames_used,
                       observations=len(obs.obs_view), focal=focal)
