@@ -16,7 +16,6 @@ from scipy.optimize import least_squares
 
 from streamcap.calibrate.board import BoardSpec, BoardView
 from streamcap.calibrate.kernels import (
-    block_sparsity,
     compose,
     invert,
     project,
@@ -268,19 +267,34 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
 
     def solve(x_start, keep):
         oc, of, oo, ou = observations(keep)
-        M = len(oc)
-        rows = np.stack([2 * np.arange(M), 2 * np.arange(M) + 1], axis=1)
-        cam_cols = oc[:, None] * 15 + np.arange(15)
-        fr_cols = V * 15 + of[:, None] * 6 + np.arange(6)
-        sparsity = block_sparsity(len(free), [(rows, cam_cols), (rows, fr_cols)], 2 * M)[:, free]
+        row_cam, row_frame = np.repeat(oc, 2), np.repeat(of, 2)
+        rows = np.arange(2 * len(oc))
         x_full = x_start.copy()
 
         def fun(xf):
             x_full[free] = xf
             return residuals_full(x_full, oc, of, oo, ou).ravel()
 
-        sol = least_squares(fun, x_start[free], jac_sparsity=sparsity, loss="huber", f_scale=1.0, x_scale="jac",
-                            method="trf", max_nfev=MAX_EVALUATIONS, ftol=1e-8, xtol=1e-10)
+        def jac(xf):
+            # forward differences over the block structure: parameter j of every camera (or of every
+            # board pose) at once, since no residual sees two cameras or two board poses; 21
+            # evaluations per Jacobian whatever the rig's size
+            x_full[free] = xf
+            f0 = residuals_full(x_full, oc, of, oo, ou).ravel()
+            J = np.zeros((len(f0), len(x_full)))
+            for size, count, owner, offset in ((15, V, row_cam, 0), (6, F, row_frame, V * 15)):
+                for j in range(size):
+                    cols = offset + np.arange(count) * size + j
+                    h = 1e-6 * np.maximum(1.0, np.abs(x_full[cols]))
+                    xp = x_full.copy()
+                    xp[cols] += h
+                    J[rows, cols[owner]] = (residuals_full(xp, oc, of, oo, ou).ravel() - f0) / h[owner]
+            return J[:, free]
+
+        # the trust-region steps are solved exactly on this (block-sparse) Jacobian: inexact sparse
+        # solves (LSMR) crawl on it, board-pose and intrinsics parameters being strongly coupled
+        sol = least_squares(fun, x_start[free], jac=jac, loss="huber", f_scale=1.0, x_scale="jac", method="trf",
+                            tr_solver="exact", max_nfev=MAX_EVALUATIONS, ftol=1e-10, xtol=1e-10)
         x_out = x_start.copy()
         x_out[free] = sol.x
         r = residuals_full(x_out, oc, of, oo, ou)

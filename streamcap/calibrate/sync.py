@@ -7,8 +7,9 @@ the full 2D speed depends on the walking direction relative to each camera. The 
 camera against the reference is the lag that maximises the normalised cross-correlation of the
 two signals (high-passed over a second: slow changes such as the walking direction relative to
 one camera differ between views): integer lags first, then a sub-frame lag with linear
-interpolation. With a calibration (even a rough one) the sub-frame lag is then refined to the one
-at which the camera's interpolated keypoints best meet the reference's epipolar lines.
+interpolation. With a calibration (even a rough one) the offset is instead the lag at which the
+camera's keypoints, interpolated in time, best meet the reference's epipolar lines: far more
+precise, and it works for small motions (a person balancing) where the speeds say little.
 
 The offsets file (TOML), read by sources that apply it (the OpenPose-folder source; a video
 source reads the same file):
@@ -20,7 +21,7 @@ source reads the same file):
     [cameras.cam_02]
     offset_frames = 2.37   # the instant at reference frame n is camera cam_02's frame n + 2.37
     offset_s = 0.0395      # the same in seconds (offset_frames / fps)
-    confidence = 0.91      # peak normalised correlation, 0..1 (below 0.5: do not trust it)
+    confidence = 0.91      # 0..1, below 0.5: do not trust it (correlation peak, or epipolar contrast)
 
 To align: the common frame n reads camera c's own frame n + offset_frames (a source without
 interpolation takes the nearest frame, round(n + offset_frames)); in time, camera c's frame shown
@@ -82,18 +83,18 @@ def main_person_speeds(track: np.ndarray) -> np.ndarray:
     return out
 
 
-def epipolar_lag(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, around: float, search: float = 1.5,
-                 step: float = 0.02, cap_px: float = 20.0) -> tuple[float, float]:
-    """The sub-frame lag near `around` at which the camera's keypoints (linearly interpolated in time)
-    best meet the reference's epipolar lines: (lag, mean truncated epipolar distance px)."""
+def epipolar_costs(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, lags: np.ndarray, cap_px: float = 20.0,
+                   min_pairs: int = 50) -> np.ndarray:
+    """(len(lags),) mean truncated symmetric epipolar distance (px) between the reference's keypoints
+    at frame n and the camera's at n + lag (linearly interpolated in time); inf with too few pairs."""
     F = fundamental_matrix(cam_ref, cam)
     ok_ref = track_ref[..., 2] > 0
-    uv_ref = np.where(ok_ref[..., None], cam_ref.undistort_points(np.where(ok_ref[..., None], track_ref[..., :2], np.nan)), np.nan)
+    uv_ref = cam_ref.undistort_points(np.where(ok_ref[..., None], track_ref[..., :2], np.nan))
     ok = track[..., 2] > 0
-    uv = np.where(ok[..., None], cam.undistort_points(np.where(ok[..., None], track[..., :2], np.nan)), np.nan)
+    uv = cam.undistort_points(np.where(ok[..., None], track[..., :2], np.nan))
     n = np.arange(len(track_ref))
-    best = (around, np.inf)
-    for lag in np.arange(around - search, around + search + step / 2, step):
+    out = np.full(len(lags), np.inf)
+    for i, lag in enumerate(lags):
         m = n + lag
         lo = np.floor(m).astype(int)
         inside = (lo >= 0) & (lo + 1 < len(track))
@@ -102,12 +103,25 @@ def epipolar_lag(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, around:
         shifted = (1 - a) * uv[lo_c] + a * uv[lo_c + 1]  # NaN unless seen in both neighbouring frames
         d = epipolar_distance_undistorted(F, uv_ref[inside], shifted[inside])
         d = d[np.isfinite(d)]
-        if len(d) < 50:
-            continue
-        cost = float(np.minimum(d, cap_px).mean())
-        if cost < best[1]:
-            best = (float(lag), cost)
-    return best
+        if len(d) >= min_pairs:
+            out[i] = float(np.minimum(d, cap_px).mean())
+    return out
+
+
+def epipolar_offset(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, max_lag: int, step: float = 0.02) -> TimeOffset:
+    """The lag at which the camera's keypoints best meet the reference's epipolar lines: integer
+    lags in [-max_lag, max_lag], then sub-frame steps within a frame and a half of the best.
+    Confidence: 1 - best cost / median cost over the integer lags (how distinct the minimum is)."""
+    coarse = np.arange(-max_lag, max_lag + 1, dtype=np.float64)
+    costs = epipolar_costs(track_ref, track, cam_ref, cam, coarse)
+    if not np.isfinite(costs).any():
+        return TimeOffset(0.0, 0.0)
+    k = coarse[int(np.argmin(costs))]
+    fine = np.arange(k - 1.5, k + 1.5 + step / 2, step)
+    fine_costs = epipolar_costs(track_ref, track, cam_ref, cam, fine)
+    best = float(fine_costs.min())
+    typical = float(np.median(costs[np.isfinite(costs)]))
+    return TimeOffset(float(fine[int(np.argmin(fine_costs))]), max(0.0, 1.0 - best / typical) if typical > 0 else 0.0)
 
 
 def _height(kp: np.ndarray, c: float) -> float:
@@ -173,10 +187,10 @@ def _fill(x: np.ndarray) -> np.ndarray:
 
 def estimate_offsets(frames: list[MultiViewFrame], cameras: list[str], reference: str | None = None,
                      max_lag: int = 60, window: int = 31, rig: Rig | None = None) -> dict[str, TimeOffset]:
-    """Every camera's offset against the reference (default: the first camera), from the speed
-    correlation; with a rig (a calibration, even a rough one) the sub-frame lag is then the one that
-    best fits the epipolar geometry within 1.5 frames of it. CalibrationError names a camera
-    without enough motion to measure."""
+    """Every camera's offset against the reference (default: the first camera): without a rig from
+    the speed correlation (confidence: its peak); with a rig (a calibration, even a rough one) the
+    lag that best fits the epipolar geometry (confidence: how distinct its minimum is, see
+    epipolar_offset). CalibrationError names a camera without enough motion to measure."""
     reference = reference or cameras[0]
     tracks = {c: main_person_track(frames, c) for c in cameras}
     signals = {c: main_person_speeds(tracks[c]) for c in cameras}
@@ -187,11 +201,10 @@ def estimate_offsets(frames: list[MultiViewFrame], cameras: list[str], reference
     out = {reference: TimeOffset(0.0, 1.0)}
     for c in cameras:
         if c != reference:
-            coarse = estimate_offset(signals[reference], signals[c], max_lag, window=window)
             if rig is not None:
-                lag, _ = epipolar_lag(tracks[reference], tracks[c], rig[reference], rig[c], coarse.offset_frames)
-                coarse = TimeOffset(lag, coarse.confidence)
-            out[c] = coarse
+                out[c] = epipolar_offset(tracks[reference], tracks[c], rig[reference], rig[c], max_lag)
+            else:
+                out[c] = estimate_offset(signals[reference], signals[c], max_lag, window=window)
     return out
 
 
