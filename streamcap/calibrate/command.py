@@ -18,6 +18,9 @@ import numpy as np
 from streamcap.cameras.calibration import FORMATS, CalibrationError, load_calibration, save_calibration
 from streamcap.cameras.camera import Rig
 
+# a focal length that people refinement moves further than this is not determined by the session
+FOCAL_CHANGE_WARN_PCT = 3.0
+
 
 def _output_format(args) -> str:
     if args.format:
@@ -133,6 +136,10 @@ def cmd_refine(args) -> int:
              f"{result.before_px['median']:.2f} -> {result.after_px['median']:.2f} px, RMS {result.before_px['rms']:.2f} -> "
              f"{result.after_px['rms']:.2f} px (scale kept)"]
     lines += [f"{c}: moved {m['moved_mm']:.1f} mm, turned {m['turned_deg']:.3f} deg, focal {m['focal_change_pct']:+.2f} %" for c, m in moved.items()]
+    unsure = [c for c, m in moved.items() if abs(m["focal_change_pct"]) > FOCAL_CHANGE_WARN_PCT]
+    if unsure:
+        lines.append(f"WARNING: focal lengths of {unsure} changed by more than {FOCAL_CHANGE_WARN_PCT} %: this session does not "
+                     "determine them (too little depth in the motion); prefer the board's focal lengths (refine without --focal)")
     prefix = _report_prefix(args)
     _write_report(prefix, {"frames": result.frames, "observations": result.observations, "before_px": result.before_px,
                            "after_px": result.after_px, "focal": result.focal, "cameras": moved, "calibration": _camera_json(result.rig)},
