@@ -130,13 +130,13 @@ def test_board_spec_that_does_not_fit_the_views(take, take_views):
 
 
 def test_checkerboard_corner_order_is_the_same_from_every_side():
-    """A checkerboard turned by 180 degrees in the image gives the same corner ids at the same board points."""
+    """A checkerboard turned in the image (by quarter turns) gives the same corner ids at the same board points."""
     spec = BoardSpec("checkerboard", (9, 6), 0.05)
     cam = S.ring_rig(1)[0]
     det = BoardDetector(spec)
     centre = spec.outline().mean(0)
     ids_at = []
-    for roll in (0.0, np.pi):
+    for roll in (0.0, np.pi / 2, np.pi, 1.5 * np.pi, 0.3):
         R = S._facing(cam.center - np.array([0, 0, 0.7]), roll)
         pose = (R, np.array([0, 0, 0.7]) - R @ centre)
         image = S.render_view(spec, cam, pose, spec.image(48), S.camera_map(cam), np.random.default_rng(0), noise=1.0)

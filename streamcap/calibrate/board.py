@@ -176,15 +176,21 @@ class BoardDetector:
         found, corners = cv2.findChessboardCornersSB(grey, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not found:
             return None
-        corners = corners.reshape(-1, 2).astype(np.float64)
-        # the board is not 180-degree symmetric (odd + even squares): the first inner square is black
-        c = pattern[0]
-        quad = corners[[0, 1, c + 1, c]].astype(np.float32)
+        c, r = pattern
+        grid = corners.reshape(r, c, 2).astype(np.float64)
+        # OpenCV may start from any outer corner and run either way along the rows: the printed face
+        # is what the camera sees, so its x -> y turn is clockwise in the image (y down), as on the print
+        dx, dy = grid[0, -1] - grid[0, 0], grid[-1, 0] - grid[0, 0]
+        if dx[0] * dy[1] - dx[1] * dy[0] < 0:
+            grid = grid[:, ::-1]
+        # then only a half turn is left, which the colours decide (odd + even squares): the first inner square is black
+        quad = grid[[0, 0, 1, 1], [0, 1, 1, 0]].astype(np.float32)
         mask = np.zeros(grey.shape, dtype=np.uint8)
         cv2.fillConvexPoly(mask, np.round(quad).astype(np.int32), 255)
         inside = grey[mask > 0]
         if inside.size and inside.mean() > _ring_mean(grey, quad):
-            corners = corners[::-1].copy()
+            grid = grid[::-1, ::-1]
+        corners = np.ascontiguousarray(grid.reshape(-1, 2))
         return BoardView(ids=np.arange(len(corners)), corners=corners)
 
     def diagnose(self, images: list[np.ndarray]) -> str:

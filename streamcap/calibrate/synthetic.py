@@ -109,7 +109,7 @@ def camera_map(camera: Camera, step: int = 4) -> _CameraMap:
 def render_view(spec: BoardSpec, camera: Camera, pose: tuple[np.ndarray, np.ndarray], texture: np.ndarray,
                 cmap: _CameraMap, rng: np.random.Generator, blur_px: float = 0.7, noise: float = 2.0,
                 occluder: bool = False) -> np.ndarray:
-    """The board at pose (board -> world) seen by camera: uint8 grey image (H, W)."""
+    """The board at pose (board -> world) seen by camera: uint8 grey image (H, W); the board's back is blank."""
     Rwb, twb = pose
     Rcb, tcb = camera.R @ Rwb, camera.R @ twb + camera.t
     H = np.column_stack([Rcb[:, 0], Rcb[:, 1], tcb])
@@ -119,6 +119,8 @@ def render_view(spec: BoardSpec, camera: Camera, pose: tuple[np.ndarray, np.ndar
     to_texture[:2] -= 0.5 * to_texture[2]  # pixel centres
     m = cv2.perspectiveTransform(cmap.xn, to_texture)
     ahead = cmap.xn[..., 0] * np.float32(Hinv[2, 0]) + cmap.xn[..., 1] * np.float32(Hinv[2, 1]) + np.float32(Hinv[2, 2]) > 0
+    if Rwb[:, 2] @ (camera.center - twb) > 0:  # the camera looks at the blank back of the board
+        ahead[:] = False
     mx = np.where(ahead, m[..., 0], -1e6).astype(np.float32)
     my = np.where(ahead, m[..., 1], -1e6).astype(np.float32)
     # a white margin of one square around the printed pattern, then a grey room
