@@ -57,6 +57,6 @@ def _add_people_input(p: argparse.ArgumentParser) -> None:
 
 
 def _add_output(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, metavar="PATH", help="calibration to write (.toml: Pose2Sim; a folder: EasyMocap; .json: give --format)")
+    p.add_argument("--out", required=True, metavar="PATH", help="calibration to write (.toml: Pose2Sim; a path without suffix: an EasyMocap folder; others: give --format)")
     p.add_argument("--format", help="output format: pose2sim, easymocap, fourdassoc, panoptic or voxelpose (default from --out)")
     p.add_argument("--report", metavar="PREFIX", help="write PREFIX.json and PREFIX.png (default: beside --out, <name>_report)")

@@ -15,20 +15,30 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from streamcap.calibrate.board import BoardDetector, BoardError, BoardSpec, load_board, parse_squares
+from streamcap.calibrate.board_rig import calibrate_board_rig
+from streamcap.calibrate.media import camera_inputs, detect_take
+from streamcap.calibrate.people import body_observations, floor_from_feet, refine_from_people
+from streamcap.calibrate.report import draw_rig
+from streamcap.calibrate.sync import MIN_CONFIDENCE, estimate_offsets, save_time_offsets
 from streamcap.cameras.calibration import FORMATS, CalibrationError, load_calibration, save_calibration
 from streamcap.cameras.camera import Rig
+from streamcap.io.openpose import read_openpose_folder
 
 # a focal length that people refinement moves further than this is not determined by the session
 FOCAL_CHANGE_WARN_PCT = 3.0
 
 
 def _output_format(args) -> str:
+    """--format, or the format --out implies (.toml: Pose2Sim; no suffix: an EasyMocap folder); checked before any work."""
     if args.format:
+        if args.format not in FORMATS:
+            raise CalibrationError(f"--format {args.format!r}: expected one of {', '.join(FORMATS)}")
         return args.format
     out = Path(args.out)
     if out.suffix.lower() == ".toml":
         return "pose2sim"
-    if out.suffix == "" or out.suffix.lower() == ".yml":
+    if out.suffix == "":
         return "easymocap"
     raise CalibrationError(f"--out {out}: give --format ({', '.join(FORMATS)}) for a {out.suffix} file")
 
@@ -66,8 +76,6 @@ def _camera_json(rig: Rig) -> dict:
 
 
 def _board_spec(args):
-    from streamcap.calibrate.board import BoardError, BoardSpec, load_board, parse_squares
-
     if args.board_file:
         return load_board(args.board_file)
     missing = [f for f, v in (("--squares", args.squares), ("--square", args.square)) if v is None]
@@ -80,11 +88,6 @@ def _board_spec(args):
 
 
 def cmd_board(args) -> int:
-    from streamcap.calibrate.board import BoardDetector
-    from streamcap.calibrate.board_rig import calibrate_board_rig
-    from streamcap.calibrate.media import camera_inputs, detect_take
-    from streamcap.calibrate.report import draw_rig
-
     spec = _board_spec(args)
     fmt = _output_format(args)
     inputs = camera_inputs(args.inputs)
@@ -112,8 +115,6 @@ def cmd_board(args) -> int:
 
 
 def _detections(args, rig: Rig):
-    from streamcap.io.openpose import read_openpose_folder
-
     kind, _, path = args.detections.partition(":")
     if kind != "openpose" or not path:
         raise CalibrationError(f"--detections {args.detections}: expected openpose:<DIR>")
@@ -121,9 +122,6 @@ def _detections(args, rig: Rig):
 
 
 def cmd_refine(args) -> int:
-    from streamcap.calibrate.people import body_observations, refine_from_people
-    from streamcap.calibrate.report import draw_rig
-
     fmt = _output_format(args)
     rig = load_calibration(args.calibration)
     obs = body_observations(rig, _detections(args, rig), max_frames=args.max_frames)
@@ -150,9 +148,6 @@ def cmd_refine(args) -> int:
 
 
 def cmd_floor(args) -> int:
-    from streamcap.calibrate.people import body_observations, floor_from_feet
-    from streamcap.calibrate.report import draw_rig
-
     fmt = _output_format(args)
     rig = load_calibration(args.calibration)
     obs = body_observations(rig, _detections(args, rig), max_frames=args.max_frames)
@@ -168,9 +163,6 @@ def cmd_floor(args) -> int:
 
 
 def cmd_sync(args) -> int:
-    from streamcap.calibrate.sync import MIN_CONFIDENCE, estimate_offsets, save_time_offsets
-    from streamcap.io.openpose import read_openpose_folder
-
     kind, _, path = args.detections.partition(":")
     if kind != "openpose" or not path:
         raise CalibrationError(f"--detections {args.detections}: expected openpose:<DIR>")

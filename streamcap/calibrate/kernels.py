@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse import csr_matrix
+from scipy.spatial.transform import Rotation
 
 from streamcap.cameras.camera import distort_normalized
 
@@ -24,8 +25,6 @@ def rotation_matrices(rvecs: np.ndarray) -> np.ndarray:
 
 def rotation_vectors(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices -> (..., 3) rotation vectors."""
-    from scipy.spatial.transform import Rotation
-
     R = np.asarray(R, dtype=np.float64)
     return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
 

@@ -23,10 +23,12 @@ from streamcap.cameras.triangulation import triangulate
 from streamcap.frames import MultiViewFrame
 
 BODY = slice(0, 25)  # BODY_25 part of wholebody135
-FEET = [11, 14, 19, 20, 21, 22, 23, 24]  # ankles, toes, heels
+FEET = [19, 20, 21, 22, 23, 24]  # toes and heels (the ankles sit higher and move the plane fit)
 HEAD = [0, 15, 16, 17, 18]
 MAX_COMBINATIONS = 256
-MIN_POINT_VIEWS = 2
+# the feet of the walk must spread this far (standard deviation, m) along both floor axes
+MIN_FEET_SPREAD_M = 0.2
+STANCE_FRACTION = 1 / 3
 
 
 @dataclass
@@ -190,25 +192,51 @@ def refine_from_people(rig: Rig, obs: BodyObservations, focal: bool = False, f_s
                       observations=len(obs.obs_view), focal=focal)
 
 
-def floor_from_feet(rig: Rig, obs: BodyObservations, percentile: float = 5.0) -> tuple[Rig, dict]:
+def _stance_points(obs: BodyObservations, fraction: float = STANCE_FRACTION) -> np.ndarray:
+    """Feet keypoints (toes, heels) among the slowest `fraction` of them (speed between the
+    neighbouring frames where both are triangulated)."""
+    where = {(int(f), int(k)): p for f, k, p in zip(obs.frame, obs.keypoint, obs.points) if k in FEET}
+    speeds, points = [], []
+    for (f, k), p in where.items():
+        a, b = where.get((f - 1, k)), where.get((f + 1, k))
+        if a is not None and b is not None:
+            speeds.append(np.linalg.norm(b - a) / 2)
+            points.append(p)
+    if not points:
+        return np.zeros((0, 3))
+    speeds = np.array(speeds)
+    return np.array(points)[speeds <= np.quantile(speeds, fraction)]
+
+
+def floor_from_feet(rig: Rig, obs: BodyObservations, percentile: float = 20.0) -> tuple[Rig, dict]:
     """The rig in a world whose Z = 0 plane is the floor the feet walk on, Z up (towards the heads),
     origin under the feet's centroid, X along the input's X projected on the floor; no scale change.
 
-    The plane is fitted to the feet keypoints (ankles, toes, heels) and moved down to their
-    `percentile`-th lowest height (feet in stance touch it; swinging feet are above it)."""
-    feet = obs.points[np.isin(obs.keypoint, FEET)]
+    The plane is fitted to the feet keypoints (toes, heels) in stance (the slowest third:
+    a foot on the floor stands still, a swinging or lifted one does not) and moved down to their
+    `percentile`-th lowest height; the fit is trimmed (70 % closest to the plane, three times)."""
+    feet = _stance_points(obs)
     heads = obs.points[np.isin(obs.keypoint, HEAD)]
     if len(feet) < 30 or len(heads) < 10:
-        raise CalibrationError(f"calibrate floor: {len(feet)} triangulated feet and {len(heads)} head keypoints; need 30 and 10: "
-                               "record a short walk over the floor, seen by >= 3 cameras")
+        raise CalibrationError(f"calibrate floor: {len(feet)} triangulated feet in stance and {len(heads)} head keypoints; need 30 "
+                               "and 10: record a short walk over the floor, seen by >= 3 cameras")
     centroid = feet.mean(0)
     _, sv, Vt = np.linalg.svd(feet - centroid)
-    if sv[1] < 0.2 * sv[0]:
-        raise CalibrationError("calibrate floor: the feet move along a line, which does not fix a floor plane: walk in a loop or a zigzag")
+    kept = feet
+    for _ in range(3):  # trimmed refits: a lifted foot among the slow points tilts a plain fit
+        h = np.abs((feet - centroid) @ Vt[2])
+        kept = feet[h <= np.quantile(h, 0.7)]
+        centroid = kept.mean(0)
+        _, _, Vt = np.linalg.svd(kept - centroid)
+    spread = sv / np.sqrt(len(feet))  # standard deviations along the principal axes, metres
+    if spread[1] < MIN_FEET_SPREAD_M or spread[2] > 0.5 * spread[1]:
+        raise CalibrationError(f"calibrate floor: the feet cover {2 * spread[0]:.2f} x {2 * spread[1]:.2f} m (2 standard deviations) "
+                               f"and move {2 * spread[2]:.2f} m up and down: that does not fix a floor plane; "
+                               f"walk a loop or a zigzag of a few metres (at least {2 * MIN_FEET_SPREAD_M:.1f} m across both ways)")
     n = Vt[2]
     if np.dot(heads.mean(0) - centroid, n) < 0:
         n = -n
-    heights = (feet - centroid) @ n
+    heights = (kept - centroid) @ n
     origin = centroid + np.percentile(heights, percentile) * n
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
     if np.linalg.norm(x) < 0.3:

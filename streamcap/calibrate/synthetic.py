@@ -6,13 +6,16 @@ blur, noise, occluders, boards partly out of view). For tests and tools/bench_ca
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from streamcap.calibrate.board import BoardSpec
 from streamcap.calibrate.board_rig import BOARD_TO_FLOOR
+from streamcap.calibrate.kernels import rotation_angle_deg, similarity
 from streamcap.cameras.camera import Camera, Rig
+from streamcap.frames import Detection2D, MultiViewFrame
 
 SUPERSAMPLE = 2
 
@@ -160,8 +163,6 @@ def render_take(spec: BoardSpec, rig: Rig, poses, seed: int = 0, blur_px: float 
 
 def write_take(root, spec: BoardSpec, rig: Rig, poses, seed: int = 0, **render) -> dict[str, str]:
     """Render a take into root/<camera>/<frame>.png; returns {camera: folder}."""
-    from pathlib import Path
-
     root = Path(root)
     folders = {c.name: root / c.name for c in rig}
     for folder in folders.values():
@@ -175,8 +176,6 @@ def write_take(root, spec: BoardSpec, rig: Rig, poses, seed: int = 0, **render) 
 def rig_errors(estimate: Rig, truth: Rig, align: bool = False) -> dict[str, dict[str, float]]:
     """Per camera: focal error (%), principal point error (px), rotation error (deg), position error (mm).
     align: first move the estimate rigidly (no scale) onto the truth's camera centres."""
-    from streamcap.calibrate.kernels import rotation_angle_deg, similarity
-
     Ra, ta = np.eye(3), np.zeros(3)
     if align:
         _, Ra, ta = similarity(np.stack([c.center for c in estimate]), np.stack([c.center for c in truth]))
@@ -203,6 +202,7 @@ _STANDING = np.array([
 ])
 _RIGHT_LEG, _LEFT_LEG = [10, 11, 22, 23, 24], [13, 14, 19, 20, 21]
 _RIGHT_ARM, _LEFT_ARM = [3, 4], [6, 7]
+_RIGHT_FOOT, _LEFT_FOOT = [11, 22, 23, 24], [14, 19, 20, 21]
 
 
 def walking_body(num_frames: int, fps: float, seed: int = 0, radius: float = 0.8) -> np.ndarray:
@@ -216,6 +216,7 @@ def walking_body(num_frames: int, fps: float, seed: int = 0, radius: float = 0.8
     phase = 2 * np.pi * np.cumsum(pace) / fps
     travel = np.cumsum(0.55 * pace) / fps / radius  # angle along the loop
     out = np.empty((num_frames, 25, 3))
+    planted = {}
     for i in range(num_frames):
         body = _STANDING.copy()
         for leg, ph in ((_RIGHT_LEG, phase[i]), (_LEFT_LEG, phase[i] + np.pi)):
@@ -228,6 +229,12 @@ def walking_body(num_frames: int, fps: float, seed: int = 0, radius: float = 0.8
         heading = a + np.pi / 2
         R = np.array([[np.cos(heading), -np.sin(heading), 0], [np.sin(heading), np.cos(heading), 0], [0, 0, 1]])
         out[i] = body @ R.T + [radius * np.cos(a), radius * np.sin(a), 0.0]
+        # a foot in stance stays where it was put down (a swing starts from the formula's position again)
+        for leg, ph, foot in ((_RIGHT_LEG, phase[i], _RIGHT_FOOT), (_LEFT_LEG, phase[i] + np.pi, _LEFT_FOOT)):
+            if np.cos(ph) <= 0:
+                out[i, foot] = planted.setdefault(leg[0], out[i, foot].copy())
+            else:
+                planted.pop(leg[0], None)
     return out
 
 
@@ -235,8 +242,6 @@ def body_frames(rig: Rig, body: np.ndarray, fps: float, offsets_frames: dict[str
                 noise_px: float = 1.5, seed: int = 0) -> list:
     """MultiViewFrames of `body` seen by rig with Gaussian pixel noise; camera c's frame m shows the
     instant of common frame m - offsets_frames[c] (linear interpolation of the motion)."""
-    from streamcap.frames import Detection2D, MultiViewFrame
-
     rng = np.random.default_rng(seed)
     T = len(body)
     frames = []
