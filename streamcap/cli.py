@@ -14,6 +14,7 @@
     streamcap certs DIR [--host NAME|IP ...] [--client NAME ...]   (a test CA and TLS certificates)
     streamcap detect <VIDEOS...> --out <DIR> [--body-only]   (OpenPose JSON folders from videos)
     streamcap camera --input <INDEX|FILE|URL> --name CAM --session S --zenoh-connect EP   (a live camera node)
+    streamcap calibrate board|refine|floor|sync ...                  (make a calibration; see --help)
 
 Exit status (streamcap.console): 0 done; 1 failed, with a one-line reason on stderr (`--debug`, before
 or after the sub-command, shows the traceback); 130 / 143 interrupted by SIGINT / SIGTERM, recordings
@@ -44,6 +45,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from streamcap import __version__
 from streamcap.console import exit_code_for_signal, run_guarded
+from streamcap.calibrate.arguments import add_arguments as add_calibrate_arguments
 
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -218,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     camera.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the engine to subscribe")
     _add_detector_options(camera)
     _add_debug_option(camera)
+
+    calibrate = sub.add_parser("calibrate", help="make a calibration: board, refine from people, floor, time offsets")
+    add_calibrate_arguments(calibrate)
     return parser
 
 
@@ -770,8 +775,15 @@ def cmd_camera(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    from streamcap.calibrate.command import run
+
+    return run(args)
+
+
 COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "repair": cmd_repair, "cameras": cmd_cameras,
-            "render": cmd_render, "router": cmd_router, "certs": cmd_certs, "detect": cmd_detect, "camera": cmd_camera}
+            "render": cmd_render, "router": cmd_router, "certs": cmd_certs, "detect": cmd_detect, "camera": cmd_camera,
+            "calibrate": cmd_calibrate}
 
 
 def exit_now(code: int) -> None:

@@ -8,8 +8,9 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
     [source]   kind = "studio" | "openpose" | "video" | "4da" | "mcap" | "zenoh", plus per-kind keys:
                cameras = ["A", "B"]: only these cameras of the rig (any kind; [] = all; the rig
                  keeps its calibration order; an unknown name is an error listing the cameras)
-               openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"}
-               video: path (folder or glob of videos), calibration, fps (0 = the videos'),
+               openpose: path, calibration, layout, fps, videos = {camera = "file.mp4"},
+                 time_offsets (a `streamcap calibrate sync` file: each camera's frames shifted by it)
+               video: path (folder or glob of videos), calibration, fps (0 = the videos'), time_offsets,
                  hands, face (true: whole body), redetect_every, tile_size, max_people, hand_model, threads (detector)
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
                studio: scene, views, people, frames, seed, fps, detector (realistic | clean),
@@ -78,6 +79,7 @@ class SourceConfig:
     layout: Literal["auto", "body25", "body25b"] = "auto"  # auto: the one the keypoints fit (OpenPose files do not say)
     fps: float = 0.0  # 0 = the data's own rate where it says, else the kind's default
     videos: dict[str, str] = field(default_factory=dict)
+    time_offsets: str = ""  # openpose, video: a `streamcap calibrate sync` file (each camera's frames shifted by it)
     speed: float = 0.0
     step: bool = False
     start_s: float = 0.0

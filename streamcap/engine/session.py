@@ -19,6 +19,7 @@ from typing import Any, Callable
 import numba.core.event
 import numpy as np
 
+from streamcap.cameras.calibration import check_capture_rig
 from streamcap.engine.config import PipelineConfig, SourceConfig, parse_host_port, validate
 from streamcap.engine.limits import InputLimits
 from streamcap.engine.metrics import SessionMetrics
@@ -114,9 +115,11 @@ def build_source(config: PipelineConfig, zenoh_session=None, step=None):
                                      fps=fps, detector=src.detector, cameras=cameras, speed=src.speed or None)
     if kind == "openpose":
         return sources.openpose_source(src.path, src.calibration, layout=src.layout, fps=fps,
-                                       videos=src.videos or None, cameras=cameras, limits=limits)
+                                       videos=src.videos or None, cameras=cameras, limits=limits,
+                                       time_offsets=src.time_offsets or None)
     if kind == "video":
-        return sources.video_source(src.path, src.calibration, fps=fps, cameras=cameras, detector=detector_config(src))
+        return sources.video_source(src.path, src.calibration, fps=fps, cameras=cameras, detector=detector_config(src),
+                                    time_offsets=src.time_offsets or None)
     if kind == "4da":
         return sources.fourdassoc_source(src.path, fps=fps, cameras=cameras)
     if kind == "mcap":
@@ -179,6 +182,7 @@ async def run_session_async(
             zsession = stack.enter_context(open_session(zenoh_config(listen=zcfg.listen, connect=zcfg.connect,
                                                                      mode=zcfg.mode or None, config_file=zcfg.config or None)))
         source = build_source(config, zsession, step)
+        check_capture_rig(source.rig, source.description)
         independent = config.engine.independent_frames
         fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent)
         tracker = create_tracker(source.rig, config.tracking, independent_frames=independent)

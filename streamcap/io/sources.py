@@ -150,15 +150,17 @@ class VideoFrames:
 
     read(index) -> {camera: BGR uint8 (H, W, 3)}; reads sequentially and seeks only on a jump.
     A camera whose video has ended is absent from the dict (and counted in `missing`).
+    frame_shifts: {camera: k}: index n reads that camera's video frame n + k (time offsets).
     """
 
-    def __init__(self, paths: dict[str, str | Path]) -> None:
+    def __init__(self, paths: dict[str, str | Path], frame_shifts: dict[str, int] | None = None) -> None:
         import cv2
 
         self._cv2 = cv2
         self._caps = {}
         self._next = {}
         self.missing: dict[str, int] = {}
+        self._shifts = {cam: int((frame_shifts or {}).get(cam, 0)) for cam in paths}
         for cam, p in paths.items():
             cap = cv2.VideoCapture(str(p))
             if not cap.isOpened():
@@ -169,20 +171,30 @@ class VideoFrames:
     def read(self, index: int) -> dict[str, np.ndarray]:
         images = {}
         for cam, cap in self._caps.items():
-            if self._next[cam] != index:
-                cap.set(self._cv2.CAP_PROP_POS_FRAMES, index)
+            own = index + self._shifts[cam]
+            if own < 0:
+                self.missing[cam] = self.missing.get(cam, 0) + 1
+                continue
+            if self._next[cam] != own:
+                cap.set(self._cv2.CAP_PROP_POS_FRAMES, own)
             ok, image = cap.read()
-            self._next[cam] = index + 1
+            self._next[cam] = own + 1
             if ok:
                 images[cam] = image
             else:
                 self.missing[cam] = self.missing.get(cam, 0) + 1
         return images
 
-    @property
-    def fps(self) -> float:
-        """The videos' frame rate (0 when their headers do not say)."""
-        rates = [cap.get(self._cv2.CAP_PROP_FPS) for cap in self._caps.values()]
+    @staticmethod
+    def rate(paths: dict[str, str | Path]) -> float:
+        """The videos' frame rate from their headers (0 when they do not say)."""
+        import cv2
+
+        rates = []
+        for p in paths.values():
+            cap = cv2.VideoCapture(str(p))
+            rates.append(cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0)
+            cap.release()
         return float(max(rates, default=0.0))
 
     def close(self) -> None:
@@ -205,9 +217,24 @@ def resolve_fps(configured: float, found: float, found_origin: str, default: flo
     return default, ASSUMED
 
 
+def frame_shifts(time_offsets: str | Path | None, rig: Rig, fps: float, where: str,
+                 cameras: Sequence[str] | None = None) -> dict[str, int] | None:
+    """A time offsets file (`streamcap calibrate sync`) -> {camera: whole frames at `fps`}: frame n
+    reads camera c's frame n + round(offset_c * fps / the file's fps); None without a file."""
+    if not time_offsets:
+        return None
+    from streamcap.calibrate.sync import load_time_offsets
+
+    offsets, offsets_fps = load_time_offsets(time_offsets)
+    unknown = sorted(set(offsets) - set(rig.names))
+    if unknown and not cameras:
+        raise SourceError(f"{where}: time offsets {time_offsets}: camera(s) {unknown} not in the calibration {rig.names}")
+    return {c: round(o * fps / offsets_fps) for c, o in offsets.items() if c in rig.names}
+
+
 def openpose_source(root: str | Path, calibration: str | Path, layout: str = "auto", fps: float = 0.0,
                     videos: dict[str, str] | None = None, cameras: Sequence[str] | None = None,
-                    limits: InputLimits | None = None) -> FrameSource:
+                    limits: InputLimits | None = None, time_offsets: str | Path | None = None) -> FrameSource:
     """OpenPose JSON folders (one subfolder per camera) + a calibration file or folder.
     limits: the input caps on file size and people per file (streamcap.engine.limits).
 
@@ -215,7 +242,9 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "au
     layout: "auto" = the 25-point layout the keypoints fit (read_openpose_folder).
 
     cameras: only these calibration cameras; the folder tree may then hold more camera folders
-    (each selected camera must match one folder by name); videos of other cameras are ignored."""
+    (each selected camera must match one folder by name); videos of other cameras are ignored.
+    time_offsets: a time offsets file (`streamcap calibrate sync`): frame n reads camera c's file
+    n + round(offset_frames), scaled to this source's fps; cameras it does not name are not shifted."""
     from streamcap.cameras.calibration import load_calibration
     from streamcap.io.openpose import read_openpose_folder
 
@@ -224,18 +253,20 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "au
     rig = select_cameras(load_calibration(calibration), cameras, f"openpose:{root}: source.cameras")
     if cameras and videos:
         videos = {c: v for c, v in videos.items() if c in rig.names}
-    video_frames = VideoFrames(videos) if videos else None
-    fps, origin = resolve_fps(fps, video_frames.fps if video_frames else 0.0, "the videos", 30.0, f"openpose:{root}")
-    seq = read_openpose_folder(root, rig, layout=layout, fps=fps, limits=limits)
-    return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig) + f", {seq.layout_note}", total=len(seq),
-                       videos=video_frames, fps=fps, fps_origin=origin)
+    fps, origin = resolve_fps(fps, VideoFrames.rate(videos) if videos else 0.0, "the videos", 30.0, f"openpose:{root}")
+    shifts = frame_shifts(time_offsets, rig, fps, f"openpose:{root}", cameras)
+    seq = read_openpose_folder(root, rig, layout=layout, fps=fps, limits=limits, frame_shifts=shifts)
+    return FrameSource(rig, seq, f"openpose:{root}" + _cameras_note(cameras, rig) + f", {seq.layout_note}"
+                       + (f" (time offsets {time_offsets})" if shifts else ""), total=len(seq),
+                       videos=VideoFrames(videos, shifts) if videos else None, fps=fps, fps_origin=origin)
 
 
 def video_source(spec: str | Path, calibration: str | Path, fps: float = 0.0, cameras: Sequence[str] | None = None,
-                 detector=None) -> FrameSource:
+                 detector=None, time_offsets: str | Path | None = None) -> FrameSource:
     """One video per calibration camera (a folder, or a glob pattern), detected with the built-in
     detector (`detector`: a streamcap.detect.DetectorConfig). Videos pair with cameras by name like
-    OpenPose folders; cameras: only these calibration cameras (then every one needs its video)."""
+    OpenPose folders; cameras: only these calibration cameras (then every one needs its video).
+    time_offsets: as openpose_source's (each camera's video shifted by whole frames)."""
     from streamcap.cameras.calibration import load_calibration
     from streamcap.io.video import VideoDetections, VideoError, find_videos, match_videos
 
@@ -243,7 +274,9 @@ def video_source(spec: str | Path, calibration: str | Path, fps: float = 0.0, ca
         raise SourceError(f"video:{spec}: a calibration is needed (--calibration FILE|DIR)")
     rig = select_cameras(load_calibration(calibration), cameras, f"video:{spec}: source.cameras")
     try:
-        frames = VideoDetections(match_videos(find_videos(spec), rig.names), detector, fps=fps)
+        videos = match_videos(find_videos(spec), rig.names)
+        shifts = frame_shifts(time_offsets, rig, fps or VideoFrames.rate(videos) or 30.0, f"video:{spec}", cameras)
+        frames = VideoDetections(videos, detector, fps=fps, frame_shifts=shifts)
     except VideoError as e:
         raise SourceError(f"video:{spec}: {e}") from None
     return FrameSource(rig, frames, f"video:{spec}" + _cameras_note(cameras, rig), total=len(frames), on_close=frames.close,

@@ -1,0 +1,244 @@
+"""Time offsets between unsynchronised cameras from the motion of detected keypoints.
+
+Each camera gives a signal: per frame, the mean vertical image speed of its main person's
+keypoints (divided by the person's height in pixels, so near and far views weigh alike). Vertical
+motion (feet lifting, the body bobbing, arms rising) looks alike from every upright camera, where
+the full 2D speed depends on the walking direction relative to each camera. The offset of a
+camera against the reference is the lag that maximises the normalised cross-correlation of the
+two signals (high-passed over a second: slow changes such as the walking direction relative to
+one camera differ between views): integer lags first, then a sub-frame lag with linear
+interpolation. With a calibration (even a rough one) the offset is instead the lag at which the
+camera's keypoints, interpolated in time, best meet the reference's epipolar lines: far more
+precise, and it works for small motions (a person balancing) where the speeds say little.
+
+The offsets file (TOML), read by sources that apply it (the OpenPose-folder source; a video
+source reads the same file):
+
+    [metadata]
+    reference = "cam_01"   # the camera the others are aligned to (offset 0)
+    fps = 60.0             # the cameras' frame rate the offsets were measured at
+
+    [cameras.cam_02]
+    offset_frames = 2.37   # the instant at reference frame n is camera cam_02's frame n + 2.37
+    offset_s = 0.0395      # the same in seconds (offset_frames / fps)
+    confidence = 0.91      # 0..1, below 0.5: do not trust it (correlation peak, or epipolar contrast)
+
+To align: the common frame n reads camera c's own frame n + offset_frames (a source without
+interpolation takes the nearest frame, round(n + offset_frames)); in time, camera c's frame shown
+at common time T is the one at its own time T + offset_s.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from streamcap.cameras.calibration import CalibrationError
+from streamcap.cameras.camera import Rig
+from streamcap.cameras.geometry import epipolar_distance_undistorted, fundamental_matrix
+from streamcap.frames import MultiViewFrame
+
+MIN_CONFIDENCE = 0.5
+
+
+@dataclass(frozen=True)
+class TimeOffset:
+    offset_frames: float
+    confidence: float
+
+
+def main_person_track(frames: list[MultiViewFrame], camera: str, min_confidence: float = 0.3) -> np.ndarray:
+    """(T, 25, 3) BODY_25 keypoints of the camera's main person per frame, confidence 0 where unseen:
+    the largest person in the first frame where anyone is seen (or after a gap), then the detection
+    nearest to the previous one."""
+    out = np.zeros((len(frames), 25, 3))
+    prev = None
+    for t, frame in enumerate(frames):
+        dets = frame.views.get(camera) or []
+        if not dets:
+            prev = None
+            continue
+        kps = [d.keypoints[:25] for d in dets]
+        cur = max(kps, key=lambda k: _height(k, min_confidence)) if prev is None else min(kps, key=lambda k: _distance(prev, k, min_confidence))
+        out[t] = np.where((cur[:, 2] > min_confidence)[:, None], cur, 0.0)
+        prev = cur
+    return out
+
+
+def main_person_speeds(track: np.ndarray) -> np.ndarray:
+    """(T - 1,) per frame step: mean keypoint speed (px/frame) of a main_person_track over the
+    person's height (px); NaN where unknown."""
+    out = np.full(max(len(track) - 1, 0), np.nan)
+    for t in range(len(track) - 1):
+        prev, cur = track[t], track[t + 1]
+        both = (prev[:, 2] > 0) & (cur[:, 2] > 0)
+        h = _height(cur, 0.0)
+        if both.sum() >= 4 and h > 0:
+            out[t] = np.linalg.norm(cur[both, :2] - prev[both, :2], axis=1).mean() / h
+    return out
+
+
+def epipolar_costs(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, lags: np.ndarray, cap_px: float = 20.0,
+                   min_pairs: int = 50) -> np.ndarray:
+    """(len(lags),) mean truncated symmetric epipolar distance (px) between the reference's keypoints
+    at frame n and the camera's at n + lag (linearly interpolated in time); inf with too few pairs."""
+    F = fundamental_matrix(cam_ref, cam)
+    ok_ref = track_ref[..., 2] > 0
+    uv_ref = cam_ref.undistort_points(np.where(ok_ref[..., None], track_ref[..., :2], np.nan))
+    ok = track[..., 2] > 0
+    uv = cam.undistort_points(np.where(ok[..., None], track[..., :2], np.nan))
+    n = np.arange(len(track_ref))
+    out = np.full(len(lags), np.inf)
+    for i, lag in enumerate(lags):
+        m = n + lag
+        lo = np.floor(m).astype(int)
+        inside = (lo >= 0) & (lo + 1 < len(track))
+        lo_c = np.clip(lo, 0, len(track) - 2)
+        a = (m - lo)[:, None, None]
+        shifted = (1 - a) * uv[lo_c] + a * uv[lo_c + 1]  # NaN unless seen in both neighbouring frames
+        d = epipolar_distance_undistorted(F, uv_ref[inside], shifted[inside])
+        d = d[np.isfinite(d)]
+        if len(d) >= min_pairs:
+            out[i] = float(np.minimum(d, cap_px).mean())
+    return out
+
+
+def epipolar_offset(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, max_lag: int, step: float = 0.02) -> TimeOffset:
+    """The lag at which the camera's keypoints best meet the reference's epipolar lines: integer
+    lags in [-max_lag, max_lag], then sub-frame steps within a frame and a half of the best.
+    Confidence: 1 - best cost / median cost over the integer lags (how distinct the minimum is)."""
+    coarse = np.arange(-max_lag, max_lag + 1, dtype=np.float64)
+    costs = epipolar_costs(track_ref, track, cam_ref, cam, coarse)
+    if not np.isfinite(costs).any():
+        return TimeOffset(0.0, 0.0)
+    k = coarse[int(np.argmin(costs))]
+    fine = np.arange(k - 1.5, k + 1.5 + step / 2, step)
+    fine_costs = epipolar_costs(track_ref, track, cam_ref, cam, fine)
+    best = float(fine_costs.min())
+    typical = float(np.median(costs[np.isfinite(costs)]))
+    return TimeOffset(float(fine[int(np.argmin(fine_costs))]), max(0.0, 1.0 - best / typical) if typical > 0 else 0.0)
+
+
+def _height(kp: np.ndarray, c: float) -> float:
+    ok = kp[:, 2] > c
+    return float(np.ptp(kp[ok, 1])) if ok.sum() >= 2 else 0.0
+
+
+def _distance(a: np.ndarray, b: np.ndarray, c: float) -> float:
+    ok = (a[:, 2] > c) & (b[:, 2] > c)
+    return float(np.median(np.linalg.norm(a[ok, :2] - b[ok, :2], axis=1))) if ok.any() else np.inf
+
+
+def _correlation(ref: np.ndarray, sig: np.ndarray, lag: float, min_overlap: int) -> float:
+    """Normalised correlation of ref(n) with sig(n + lag), sig linearly interpolated; -1 if too little overlap."""
+    n = np.arange(len(ref), dtype=np.float64)
+    m = n + lag
+    inside = (m >= 0) & (m <= len(sig) - 1)
+    lo = np.clip(np.floor(m).astype(int), 0, len(sig) - 1)
+    hi = np.clip(lo + 1, 0, len(sig) - 1)
+    a = m - lo
+    shifted = np.where(inside, (1 - a) * sig[lo] + a * sig[hi], np.nan)
+    ok = inside & np.isfinite(ref) & np.isfinite(shifted)
+    if ok.sum() < min_overlap:
+        return -1.0
+    x, y = ref[ok] - ref[ok].mean(), shifted[ok] - shifted[ok].mean()
+    d = np.sqrt((x * x).sum() * (y * y).sum())
+    return float((x * y).sum() / d) if d > 0 else -1.0
+
+
+def high_pass(x: np.ndarray, window: int) -> np.ndarray:
+    """x minus its centred moving mean over `window` frames (NaN-aware): what changes within a
+    second stays; slow changes, such as a person's direction relative to one camera, go."""
+    ok = np.isfinite(x)
+    kernel = np.ones(window)
+    num = np.convolve(np.where(ok, x, 0.0), kernel, mode="same")
+    den = np.convolve(ok.astype(float), kernel, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok & (den > 0), x - num / den, np.nan)
+
+
+def estimate_offset(ref: np.ndarray, sig: np.ndarray, max_lag: int, min_overlap: int = 30, window: int = 0) -> TimeOffset:
+    """Lag (frames, sub-frame) of sig against ref and the peak correlation; window > 0 high-passes both first."""
+    if window:
+        ref, sig = high_pass(ref, window), high_pass(sig, window)
+    # NaN gaps are filled by interpolation so that the sub-frame interpolation has neighbours
+    sig = _fill(sig)
+    lags = np.arange(-max_lag, max_lag + 1)
+    scores = np.array([_correlation(ref, sig, float(k), min_overlap) for k in lags])
+    k = int(lags[np.argmax(scores)])
+    res = minimize_scalar(lambda lag: -_correlation(ref, sig, lag, min_overlap), bounds=(k - 1, k + 1), method="bounded",
+                          options={"xatol": 1e-3})
+    lag = float(res.x) if -res.fun >= scores.max() else float(k)
+    return TimeOffset(offset_frames=lag, confidence=max(0.0, float(-res.fun if -res.fun >= scores.max() else scores.max())))
+
+
+def _fill(x: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(x)
+    if ok.sum() < 2:
+        return x
+    n = np.arange(len(x))
+    return np.where(ok, x, np.interp(n, n[ok], x[ok]))
+
+
+def estimate_offsets(frames: list[MultiViewFrame], cameras: list[str], reference: str | None = None,
+                     max_lag: int = 60, window: int = 31, rig: Rig | None = None) -> dict[str, TimeOffset]:
+    """Every camera's offset against the reference (default: the first camera): without a rig from
+    the speed correlation (confidence: its peak); with a rig (a calibration, even a rough one) the
+    lag that best fits the epipolar geometry (confidence: how distinct its minimum is, see
+    epipolar_offset). CalibrationError names a camera without enough motion to measure."""
+    reference = reference or cameras[0]
+    tracks = {c: main_person_track(frames, c) for c in cameras}
+    signals = {c: main_person_speeds(tracks[c]) for c in cameras}
+    problems = [f"camera {c!r}: a moving person in only {int(np.isfinite(s).sum())} frame steps (need 30)"
+                for c, s in signals.items() if np.isfinite(s).sum() < 30]
+    if problems:
+        raise CalibrationError("calibrate sync: " + "; ".join(problems))
+    out = {reference: TimeOffset(0.0, 1.0)}
+    for c in cameras:
+        if c != reference:
+            if rig is not None:
+                out[c] = epipolar_offset(tracks[reference], tracks[c], rig[reference], rig[c], max_lag)
+            else:
+                out[c] = estimate_offset(signals[reference], signals[c], max_lag, window=window)
+    return out
+
+
+def save_time_offsets(path: str | Path, offsets: dict[str, TimeOffset], reference: str, fps: float) -> None:
+    lines = ["# streamcap time offsets: common frame n is camera c's own frame n + offset_frames",
+             "[metadata]", f"reference = {json.dumps(reference)}", f"fps = {float(fps)!r}", ""]
+    for c, o in offsets.items():
+        lines += [f"[cameras.{json.dumps(c)}]", f"offset_frames = {o.offset_frames!r}", f"offset_s = {o.offset_frames / fps!r}",
+                  f"confidence = {o.confidence!r}", ""]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(str(path) + ".tmp")
+    tmp.write_text("\n".join(lines), encoding="utf-8")
+    tmp.replace(path)
+
+
+def load_time_offsets(path: str | Path) -> tuple[dict[str, float], float]:
+    """{camera: offset_frames}, fps of an offsets file (see the module doc)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: time offsets file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+    fps = data.get("metadata", {}).get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+        raise CalibrationError(f"{path}: metadata.fps: expected the frame rate (> 0), got {fps!r}")
+    cams = data.get("cameras")
+    if not isinstance(cams, dict) or not cams:
+        raise CalibrationError(f"{path}: cameras: expected a [cameras.<name>] table per camera")
+    out = {}
+    for c, t in cams.items():
+        v = t.get("offset_frames") if isinstance(t, dict) else None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise CalibrationError(f"{path}, camera {c!r}, field 'offset_frames': expected a finite number, got {v!r}")
+        out[c] = float(v)
+    return out, float(fps)
