@@ -37,6 +37,7 @@ import json
 import logging
 import math
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path

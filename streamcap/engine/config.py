@@ -281,9 +281,9 @@ def validate(config: PipelineConfig | dict, where: str = "configuration") -> Pip
                                      ("max_detections_per_frame", 1), ("max_input_bytes", 1), ("stats_interval_s", 1e-9),
                                      ("image_margin", 1e-9)))
     sinks = config.sinks
-    _at_least(where, "sinks.mcap", sinks.mcap, (("image_fps", 0), ("image_width", 16), ("image_quality", 1)))
-    if sinks.mcap.image_quality > 100:
-        raise ConfigError(f"{where}: sinks.mcap.image_quality: expected a JPEG quality 1..100, got {sinks.mcap.image_quality!r}")
+    _at_least(where, "sinks.mcap", sinks.mcap, (("image_fps", 0), ("image_width", 16)))
+    if not 1 <= sinks.mcap.image_quality <= 100:
+        raise ConfigError(f"{where}: sinks.mcap.image_quality: expected a number >= 1 and <= 100, got {sinks.mcap.image_quality!r}")
     _at_least(where, "sinks.zenoh", sinks.zenoh, (("alive_grace_s", 1e-9),))
     _at_least(where, "sinks.foxglove", sinks.foxglove, (("mesh_fps", 0),))
     _at_least(where, "sinks.vmc", sinks.vmc, (("max_people", 1),))

@@ -218,7 +218,7 @@ class OpenPoseSequence:
         a named 25-point layout the keypoints contradict is used, with a warning."""
         if layout != "auto" and get_layout(layout).num_keypoints != 25:
             return get_layout(layout).name, f"layout {layout}"
-        found, scores = detect_layout([p for f in self.files.values() for p in f.values()])
+        found, scores = detect_layout([p for f in self.files.values() for p in f.values()], limits=self.limits)
         fits = ", ".join(f"{k} {v:.2f}" for k, v in scores.items())
         if layout == "auto":
             if found is None:
@@ -268,18 +268,25 @@ class OpenPoseSequence:
             log.warning("OpenPose folders under %s: %s", next(iter(self.folders.values())).parent, self.stats.summary())
 
 
-def detect_layout(files: Sequence[Path], sample: int = 60) -> tuple[str | None, dict[str, float]]:
+def detect_layout(files: Sequence[Path], sample: int = 60, limits: InputLimits | None = None
+                  ) -> tuple[str | None, dict[str, float]]:
     """Which 25-point layout (BODY25_LAYOUTS) the people of `sample` files spread over `files` fit
     (keypoints.maps.layout_misfit), or None when neither fits LAYOUT_MARGIN times better; and the
-    misfit of each. Unreadable files are skipped (reading them later rejects them, with reasons)."""
+    misfit of each. Unreadable files and files over the input caps are skipped (reading them later
+    rejects them, with reasons)."""
+    limits = limits or InputLimits()
     picked = files[:: max(1, len(files) // sample)][:sample]
     bodies = []
     for path in picked:
         try:
+            if Path(path).stat().st_size > limits.max_input_bytes:
+                continue
             people = json.loads(Path(path).read_text()).get("people") or []
+            if len(people) > limits.max_people_per_view:
+                continue
             bodies += [np.asarray(p["pose_keypoints_2d"], dtype=np.float64).reshape(25, 3) for p in people
                        if isinstance(p, dict) and len(p.get("pose_keypoints_2d") or ()) == 75]
-        except (OSError, ValueError, TypeError, AttributeError, KeyError):
+        except (OSError, ValueError, TypeError, AttributeError, KeyError, RecursionError):
             continue
     if not bodies:
         return None, {}
