@@ -159,6 +159,13 @@ def roi_to_image(points: np.ndarray, roi: Roi) -> np.ndarray:
     return np.array([roi.cx, roi.cy]) + (p[..., :1] - 0.5) * u + (p[..., 1:2] - 0.5) * v
 
 
+def roi_shift(a: Roi, b: Roi) -> float:
+    """How far ROI b is from ROI a: the largest displacement of a corner, as a fraction of a's width
+    (covers moving, scaling and turning)."""
+    corners = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    return float(np.linalg.norm(roi_to_image(corners, a) - roi_to_image(corners, b), axis=1).max()) / a.width
+
+
 # BlazePose's 33 landmarks -> BODY_25 slots (the subject's own left/right; no small toes).
 BLAZEPOSE_TO_BODY25 = {
     "nose": 0, "right_shoulder": 12, "right_elbow": 14, "right_wrist": 16, "left_shoulder": 11,

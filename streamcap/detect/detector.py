@@ -14,7 +14,7 @@ is in the pure functions of `streamcap.detect.blazepose`.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -54,6 +54,12 @@ class DetectorConfig:
     threads: int = 1  # TFLite interpreter threads per model (more than 1: faster per camera, more cores)
     hand_scale: float = 3.0
     face_scale: float = 2.0
+    # hands and face: run their models on a person's part at least every N-th frame (1: every
+    # frame); in between, the last result is carried forward (mapped through the part's current
+    # ROI, so it moves with the body) and the part is listed in Person.carried. A part whose ROI
+    # moved by more than refresh_motion of its width since its model last ran is refreshed early.
+    hands_face_every: int = 1
+    refresh_motion: float = 0.25
 
 
 class TfliteModel:
@@ -76,21 +82,48 @@ class TfliteModel:
 
 def crop(image_bgr: np.ndarray, roi: bp.Roi, size: int, value_range: tuple[float, float]) -> np.ndarray:
     """The size x size float32 RGB crop of `roi` in a BGR image, scaled to value_range (zeros
-    outside the image). Channels are swapped on the crop, not on the whole image."""
+    outside the image). Channels are swapped on the crop, not on the whole image; scaled in place
+    (a reversed-channel view and temporaries made this 4 x slower: 3.2 vs 0.8 ms for 256 x 256)."""
     patch = cv2.warpAffine(image_bgr, bp.roi_affine(roi, size), (size, size), flags=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)[..., ::-1]
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.cvtColor(patch, cv2.COLOR_BGR2RGB).astype(np.float32)
     lo, hi = value_range
-    return patch.astype(np.float32) * ((hi - lo) / 255.0) + lo
+    out *= (hi - lo) / 255.0
+    if lo:
+        out += lo
+    return out
+
+
+@dataclass(frozen=True)
+class PartResult:
+    """The last hand or face model result of one person's part, kept to be carried forward.
+
+    roi: where the model ran; points: (N, 2) in that crop's normalised coordinates, None when the
+    part was not found (presence under the threshold); age: frames since the model ran."""
+
+    roi: bp.Roi
+    points: np.ndarray | None
+    presence: float
+    age: int = 0
+
+
+# hand / face parts: name -> wholebody135 slice
+PARTS = {"left_hand": wb.LEFT_HAND, "right_hand": wb.RIGHT_HAND, "face": wb.FACE}
 
 
 @dataclass
 class Person:
-    """One detected person: wholebody135 keypoints, box, and the landmarks that follow them."""
+    """One detected person: wholebody135 keypoints, box, and the landmarks that follow them.
+
+    parts: the hand / face results behind the keypoints; carried: the parts whose keypoints are a
+    previous frame's result carried forward (DetectorConfig.hands_face_every)."""
 
     keypoints: np.ndarray
     bbox: np.ndarray
     score: float
     landmarks: np.ndarray = field(repr=False)  # (39, 2) BlazePose landmarks, pixels (33, 34: hip centre, body circle)
+    parts: dict[str, PartResult] = field(default_factory=dict, repr=False)
+    carried: list[str] = field(default_factory=list)
 
 
 class WholeBodyDetector:
@@ -104,12 +137,15 @@ class WholeBodyDetector:
         t = self.config.threads
         self._person = TfliteModel("pose_detection", t)
         self._body = TfliteModel("pose_landmark_full", t)
+        if self.config.hands_face_every < 1:
+            raise ValueError(f"DetectorConfig.hands_face_every: expected >= 1, got {self.config.hands_face_every}")
         if self.config.hand_model not in ("full", "lite"):
             raise ValueError(f"DetectorConfig.hand_model: expected 'full' or 'lite', got {self.config.hand_model!r}")
         self._hand = TfliteModel(f"hand_landmark_{self.config.hand_model}", t) if self.config.hands else None
         self._face = TfliteModel("face_landmark", t) if self.config.face else None
         self._anchors = bp.ssd_anchors(bp.POSE_DETECTOR_ANCHORS)
         self._followed: list[bp.Roi] = []
+        self._previous: list[Person] = []  # the last image's people, whose parts can be carried forward
         self.frames = 0
         self.timings = dict.fromkeys(STAGES, 0.0)
 
@@ -143,16 +179,22 @@ class WholeBodyDetector:
             if person is not None and not any(_same_person(person, q) for q in people):
                 people.append(person)
         self.timings["body"] = (time.perf_counter() - t1) * 1e3
-        for person in people:
-            if self._hand is not None:
+        h, w = image_bgr.shape[:2]
+        for person, last in zip(people, _match_previous(people, self._previous)):
+            for name, slot in PARTS.items():
+                stage = "face" if name == "face" else "hands"
+                if (self._face if stage == "face" else self._hand) is None:
+                    continue
                 t = time.perf_counter()
-                self._add_hands(image_bgr, person)
-                self.timings["hands"] += (time.perf_counter() - t) * 1e3
-            if self._face is not None:
-                t = time.perf_counter()
-                self._add_face(image_bgr, person)
-                self.timings["face"] += (time.perf_counter() - t) * 1e3
+                roi = self._part_roi(person, name)
+                if roi.width >= 8:  # smaller: nothing to look at
+                    result = self._part(image_bgr, person, name, roi, last.parts.get(name) if last else None)
+                    person.parts[name] = result
+                    if result.points is not None:
+                        person.keypoints[slot] = _inside(bp.roi_to_image(result.points, roi), result.presence, w, h)
+                self.timings[stage] += (time.perf_counter() - t) * 1e3
         self._followed = [bp.pose_roi(p.landmarks[33:35]) for p in people]
+        self._previous = people
         self.frames += 1
         return people
 
@@ -192,32 +234,30 @@ class WholeBodyDetector:
         box = np.concatenate([seen.min(0), seen.max(0)])
         return Person(kp, box, presence, points)
 
-    def _add_hands(self, image: np.ndarray, person: Person) -> None:
-        h, w = image.shape[:2]
-        for side, part in (("left", wb.LEFT_HAND), ("right", wb.RIGHT_HAND)):
-            wrist, pinky, index = (person.landmarks[i] for i in bp.BLAZEPOSE_HAND_POINTS[side])
-            roi = bp.hand_roi_from_pose(wrist, pinky, index, self.config.hand_scale)
-            if roi.width < 8:
-                continue
+    def _part_roi(self, person: Person, name: str) -> bp.Roi:
+        if name == "face":
+            return bp.face_roi_from_pose(person.landmarks, self.config.face_scale)
+        wrist, pinky, index = (person.landmarks[i] for i in bp.BLAZEPOSE_HAND_POINTS[name.split("_")[0]])
+        return bp.hand_roi_from_pose(wrist, pinky, index, self.config.hand_scale)
+
+    def _part(self, image: np.ndarray, person: Person, name: str, roi: bp.Roi, last: PartResult | None) -> PartResult:
+        """This frame's result for one hand or the face in `roi`: the last one carried forward
+        (listed in person.carried) while it is young and its ROI has hardly moved, else the model's."""
+        cfg = self.config
+        if last is not None and last.age + 1 < cfg.hands_face_every and bp.roi_shift(last.roi, roi) <= cfg.refresh_motion:
+            person.carried.append(name)
+            return replace(last, age=last.age + 1)
+        if name == "face":
+            out = self._face(crop(image, roi, self._face.size, (0.0, 1.0)))
+            presence = float(bp.sigmoid(out["conv2d_31"].reshape(-1)[0]))
+            points = out["conv2d_21"].reshape(468, 3)[FACE68_FROM_MESH, :2] / self._face.size
+            found = presence >= cfg.min_face_presence
+        else:
             out = self._hand(crop(image, roi, self._hand.size, (0.0, 1.0)))
             presence = float(out["Identity_1"].reshape(-1)[0])
-            if presence < self.config.min_hand_presence:
-                continue
-            pts = bp.roi_to_image(out["Identity"].reshape(21, 3)[:, :2] / self._hand.size, roi)
-            person.keypoints[part] = _inside(pts, presence, w, h)
-
-    def _add_face(self, image: np.ndarray, person: Person) -> None:
-        h, w = image.shape[:2]
-        roi = bp.face_roi_from_pose(person.landmarks, self.config.face_scale)
-        if roi.width < 8:
-            return
-        out = self._face(crop(image, roi, self._face.size, (0.0, 1.0)))
-        presence = float(bp.sigmoid(out["conv2d_31"].reshape(-1)[0]))
-        if presence < self.config.min_face_presence:
-            return
-        mesh = out["conv2d_21"].reshape(468, 3)[:, :2] / self._face.size
-        pts = bp.roi_to_image(mesh[FACE68_FROM_MESH], roi)
-        person.keypoints[wb.FACE] = _inside(pts, presence, w, h)
+            points = out["Identity"].reshape(21, 3)[:, :2] / self._hand.size
+            found = presence >= cfg.min_hand_presence
+        return PartResult(roi, points if found else None, presence)
 
 
 def _inside(points: np.ndarray, confidence: float, w: int, h: int) -> np.ndarray:
@@ -228,6 +268,37 @@ def _inside(points: np.ndarray, confidence: float, w: int, h: int) -> np.ndarray
     return out
 
 
+def _match_previous(people: list[Person], previous: list[Person], fraction: float = 0.15) -> list[Person | None]:
+    """For each person, the previous image's person with the same body (median body-point
+    distance under `fraction` of the smaller box, closest first, each used once), or None."""
+    candidates = []
+    for i, a in enumerate(people):
+        for j, b in enumerate(previous):
+            d = _body_distance(a, b)
+            if d is not None and d < fraction * min(_box_size(a), _box_size(b)):
+                candidates.append((d, i, j))
+    out: list[Person | None] = [None] * len(people)
+    used: set[int] = set()
+    for _, i, j in sorted(candidates):
+        if out[i] is None and j not in used:
+            out[i] = previous[j]
+            used.add(j)
+    return out
+
+
+def _box_size(p: Person) -> float:
+    return float(max(p.bbox[2:] - p.bbox[:2]))
+
+
+def _body_distance(a: Person, b: Person) -> float | None:
+    """Median pixel distance between the body points both people have (None under 3 such points)."""
+    ka, kb = a.keypoints[wb.BODY], b.keypoints[wb.BODY]
+    both = (ka[:, 2] > 0) & (kb[:, 2] > 0)
+    if both.sum() < 3:
+        return None
+    return float(np.median(np.linalg.norm(ka[both, :2] - kb[both, :2], axis=1)))
+
+
 def _same_person(a: Person, b: Person, fraction: float = 0.15, iou: float = 0.8) -> bool:
     """Two landmark results of one person (two detections, or a followed ROI that drifted onto
     someone): their body points lie within `fraction` of the smaller box of each other (median),
@@ -235,9 +306,5 @@ def _same_person(a: Person, b: Person, fraction: float = 0.15, iou: float = 0.8)
     Mainly keypoints, not boxes: people in close contact have overlapping boxes."""
     if float(bp.box_iou(a.bbox, b.bbox[None])[0]) > iou:
         return True
-    ka, kb = a.keypoints[wb.BODY], b.keypoints[wb.BODY]
-    both = (ka[:, 2] > 0) & (kb[:, 2] > 0)
-    if both.sum() < 3:
-        return False
-    size = min(float(max(a.bbox[2:] - a.bbox[:2])), float(max(b.bbox[2:] - b.bbox[:2])))
-    return float(np.median(np.linalg.norm(ka[both, :2] - kb[both, :2], axis=1))) < fraction * size
+    d = _body_distance(a, b)
+    return d is not None and d < fraction * min(_box_size(a), _box_size(b))
