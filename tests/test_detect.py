@@ -214,3 +214,43 @@ def test_face_points_land_on_the_face(pose2sim_dir):
     assert np.linalg.norm(face.mean(0) - nose) < 0.5 * ears
     assert (face[:17, 1] >= face[17:27, 1].min()).all()  # the jaw below the brows' top
     assert face[36:42, 0].mean() < face[42:48, 0].mean()  # right eye on the image left: facing the camera
+
+
+def test_roi_shift_measures_corner_motion_relative_to_width():
+    a = bp.Roi(100.0, 100.0, 50.0, 50.0)
+    assert bp.roi_shift(a, a) == 0.0
+    assert bp.roi_shift(a, bp.Roi(105.0, 100.0, 50.0, 50.0)) == pytest.approx(0.1)
+    assert bp.roi_shift(a, bp.Roi(100.0, 100.0, 60.0, 60.0)) == pytest.approx(math.hypot(5, 5) / 50)
+    # a quarter turn moves each corner to its neighbour: one side (the width) away
+    assert bp.roi_shift(a, bp.Roi(100.0, 100.0, 50.0, 50.0, math.pi / 2)) == pytest.approx(1.0)
+
+
+def test_hands_and_face_every_other_frame_carry_the_last_result(pose2sim_dir):
+    """Consecutive demo frames: with hands_face_every=2 the second frame's hands and face are the
+    first frame's results moved with the body (listed in `carried`), close to what the models give
+    on that frame; the third frame runs the models again; refresh_motion=0 never carries."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    frames = [demo_frame(pose2sim_dir, "cam01", i) for i in (40, 41, 42)]
+    fresh = WholeBodyDetector(DetectorConfig(redetect_every=10))
+    every2 = WholeBodyDetector(DetectorConfig(redetect_every=10, hands_face_every=2, refresh_motion=1.0))
+    never = WholeBodyDetector(DetectorConfig(redetect_every=10, hands_face_every=2, refresh_motion=0.0))
+    for k, image in enumerate(frames):
+        ref, got, always = (max(d.detect_people(image), key=lambda p: p.score) for d in (fresh, every2, never))
+        assert always.carried == [] and ref.carried == []
+        if k != 1:
+            assert got.carried == []
+            np.testing.assert_allclose(got.keypoints, ref.keypoints)
+            continue
+        # hands that both found (a hand near the presence threshold can be found by one only)
+        compared = [n for n in got.carried if n.endswith("hand") and ref.parts[n].points is not None
+                    and got.parts[n].points is not None]
+        assert compared, f"no found hand was carried forward: carried {got.carried}"
+        for name in compared:
+            part = wb.LEFT_HAND if name == "left_hand" else wb.RIGHT_HAND
+            a, b = got.keypoints[part], ref.keypoints[part]
+            both = (a[:, 2] > 0) & (b[:, 2] > 0)
+            assert both.sum() >= 15
+            width = ref.parts[name].roi.width
+            assert np.median(np.linalg.norm(a[both, :2] - b[both, :2], axis=1)) < 0.15 * width
