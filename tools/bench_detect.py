@@ -13,9 +13,16 @@ length and its frame-to-frame spread (std, mm). Needs our detections as OpenPose
 
 Speed (item 6): milliseconds per image by stage (person detection, body, hands, face) on one core
 (one TFLite thread), body-only and whole-body, for images holding 1, 2 and 4 people (copies of the
-demo subject in a 1280 x 720 image), and frames/s per camera (one core each).
+demo subject in a 1280 x 720 image), and frames/s per camera (one core each), for the speed levers
+(following people instead of detecting them, the lite hand model, hands and face every 2nd / 3rd
+frame, two interpreter threads), checked against issue 11's targets. Then each model's invoke on
+its own (one thread, a batch of two, XNNPACK off / with its latest features) and the crops.
 
-    python tools/bench_detect.py [--frames N] [--ours DIR] [--json out.json]
+Carrying hands and face forward (DetectorConfig.hands_face_every): on real consecutive demo
+frames (60 and 30 frames/s), the share of hand / face results carried and their distance to what
+the models give on that frame, as a fraction of the hand crop's width.
+
+    python tools/bench_detect.py [--frames N] [--ours DIR] [--skip-speed] [--skip-carry] [--json out.json]
 """
 
 from __future__ import annotations
@@ -37,7 +44,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from streamcap.detect.detector import DetectorConfig, WholeBodyDetector  # noqa: E402
+from ai_edge_litert.interpreter import Interpreter, OpResolverType  # noqa: E402
+
+from streamcap.detect import blazepose as bp  # noqa: E402
+from streamcap.detect.detector import DetectorConfig, WholeBodyDetector, crop  # noqa: E402
+from streamcap.detect.models import model_path  # noqa: E402
 from streamcap.detect.evaluate import body_distances, pair_people, pck  # noqa: E402
 from streamcap.io.openpose import parse_openpose_json  # noqa: E402
 from streamcap.keypoints.wholebody135 import BODY_25_NAMES  # noqa: E402
@@ -178,13 +189,20 @@ def people_image(image: np.ndarray, people: int) -> np.ndarray:
     return canvas
 
 
-VARIANTS = {  # name: detector options
+FOLLOW = 1_000_000  # redetect_every: the person detector on the first image only
+VARIANTS = {  # name: detector options ("1/N": hands and face every N-th frame)
     "body": dict(hands=False, face=False),
-    "body, follow": dict(hands=False, face=False, redetect_every=1_000_000),
+    "body, follow": dict(hands=False, face=False, redetect_every=FOLLOW),
     "whole": dict(),
-    "whole, follow": dict(redetect_every=1_000_000),
-    "whole lite": dict(hand_model="lite", redetect_every=1_000_000),
+    "whole, follow": dict(redetect_every=FOLLOW),
+    "whole, follow, 1/2": dict(redetect_every=FOLLOW, hands_face_every=2),
+    "lite, follow": dict(hand_model="lite", redetect_every=FOLLOW),
+    "lite, follow, 1/2": dict(hand_model="lite", redetect_every=FOLLOW, hands_face_every=2),
+    "lite, follow, 1/3": dict(hand_model="lite", redetect_every=FOLLOW, hands_face_every=3),
+    "body, follow, 2 thr": dict(hands=False, face=False, redetect_every=FOLLOW, threads=2),
+    "lite, follow, 1/2, 2 thr": dict(hand_model="lite", redetect_every=FOLLOW, hands_face_every=2, threads=2),
 }
+TARGETS = {"body": 25.0, "whole": 10.0}  # issue 11: frames/s per camera per core, 2 people, 720p
 
 
 def speed(repeats: int) -> list[dict]:
@@ -202,28 +220,130 @@ def speed(repeats: int) -> list[dict]:
             stages = {k: [] for k in detector.timings}
             totals, cpu, found = [], [], 0
             for _ in range(repeats):
-                t, c = time.perf_counter(), time.thread_time()
+                # process time: all the interpreter's threads (the "2 thr" rows) and nothing else runs
+                t, c = time.perf_counter(), time.process_time()
                 found = len(detector.detect(image))
                 totals.append((time.perf_counter() - t) * 1e3)
-                cpu.append((time.thread_time() - c) * 1e3)
+                cpu.append((time.process_time() - c) * 1e3)
                 for k, v in detector.timings.items():
                     stages[k].append(v)
             rows.append({"people": people, "found": found, "variant": variant, "tile_size": tiles,
-                         **{f"{k}_ms": float(np.median(v)) for k, v in stages.items()},
-                         "total_ms": float(np.median(totals)), "fps": 1000.0 / float(np.median(totals)),
-                         "cpu_ms": float(np.median(cpu)), "fps_per_core": 1000.0 / float(np.median(cpu))})
+                         "threads": detector.config.threads,
+                         **{f"{k}_ms": float(np.mean(v)) for k, v in stages.items()},
+                         "total_ms": float(np.mean(totals)), "fps": 1000.0 / float(np.mean(totals)),
+                         "cpu_ms": float(np.mean(cpu)), "fps_per_core": 1000.0 / float(np.mean(cpu))})
     return rows
+
+
+def invoke_cpu_ms(name: str, repeats: int, batch: int = 1, threads: int = 1, **options) -> float:
+    """Median CPU ms of one invoke of a model on random input (per image when batch > 1)."""
+    it = Interpreter(model_path=str(model_path(name)), num_threads=threads, **options)
+    index = it.get_input_details()[0]["index"]
+    if batch > 1:
+        it.resize_tensor_input(index, [batch, *it.get_input_details()[0]["shape"][1:]])
+    it.allocate_tensors()
+    x = np.random.default_rng(0).random(it.get_input_details()[0]["shape"], dtype=np.float32)
+    times = []
+    for k in range(repeats + 2):  # the first two set the interpreter up
+        c = time.process_time()
+        it.set_tensor(index, x)
+        it.invoke()
+        if k >= 2:
+            times.append((time.process_time() - c) * 1e3 / batch)
+    return float(np.median(times))
+
+
+MODELS = ("pose_detection", "pose_landmark_full", "hand_landmark_full", "hand_landmark_lite", "face_landmark")
+
+
+def model_costs(repeats: int) -> dict:
+    """Each model's invoke alone (CPU ms per image): the levers that need no pipeline change."""
+    cv2.setNumThreads(1)
+    rows = {}
+    for name in MODELS:
+        rows[name] = {
+            "xnnpack": invoke_cpu_ms(name, repeats),
+            "batch2_per_image": invoke_cpu_ms(name, repeats, batch=2),
+            "threads2": invoke_cpu_ms(name, repeats, threads=2),
+            "latest_features": invoke_cpu_ms(name, repeats, experimental_default_delegate_latest_features=True),
+            "no_xnnpack": invoke_cpu_ms(name, max(3, repeats // 3),
+                                        experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES),
+        }
+    image = np.random.default_rng(0).integers(0, 255, (720, 1280, 3), dtype=np.uint8)
+
+    def cpu_ms(f) -> float:
+        times = []
+        for _ in range(50):
+            c = time.process_time()
+            f()
+            times.append((time.process_time() - c) * 1e3)
+        return float(np.median(times))
+
+    roi = bp.Roi(640.0, 360.0, 500.0, 500.0, 0.1)
+    crops = {"body crop 256 (warpAffine, RGB, float)": cpu_ms(lambda: crop(image, roi, 256, (0.0, 1.0))),
+             "whole image 224 (warpAffine letterbox)": cpu_ms(lambda: crop(image, bp.image_roi(1280, 720), 224, (-1.0, 1.0))),
+             "whole image 224 (cv2.resize, linear)": cpu_ms(lambda: cv2.resize(image, (224, 126), interpolation=cv2.INTER_LINEAR)),
+             "whole image 224 (cv2.resize, area)": cpu_ms(lambda: cv2.resize(image, (224, 126), interpolation=cv2.INTER_AREA))}
+    return {"models": rows, "crops": crops}
+
+
+CARRY_VARIANTS = {"1/2": dict(hands_face_every=2), "1/2, any motion": dict(hands_face_every=2, refresh_motion=float("inf")),
+                  "1/3": dict(hands_face_every=3), "1/3, any motion": dict(hands_face_every=3, refresh_motion=float("inf"))}
+
+
+def carry_accuracy(frames: int) -> list[dict]:
+    """Hands and face carried forward vs the models run on every frame, on consecutive demo frames
+    of each camera (the subject; people followed in both): the share of parts carried and the
+    carried points' median distance to the fresh ones, as a fraction of the fresh crop's width."""
+    cv2.setNumThreads(1)
+    rows = []
+    for step, fps in ((1, 60), (2, 30)):
+        images = {cam: [im for _, im in read_frames(DEMO / "videos" / f"{cam}.mp4", step, frames)] for cam in CAMERAS}
+        fresh = {}
+        for cam in CAMERAS:
+            detector = WholeBodyDetector(DetectorConfig(redetect_every=10))
+            fresh[cam] = [detector.detect_people(image) for image in images[cam]]
+        for variant, options in CARRY_VARIANTS.items():
+            errors, carried, parts = [], 0, 0
+            for cam in CAMERAS:
+                other = WholeBodyDetector(DetectorConfig(redetect_every=10, **options))
+                for image, ref in zip(images[cam], fresh[cam]):
+                    ours = other.detect_people(image)
+                    for i, j in pair_people([_as_detection(p) for p in ours], [_as_detection(p) for p in ref]):
+                        a, b = ours[i], ref[j]
+                        for name in a.parts:
+                            parts += 1
+                            carried += name in a.carried
+                            pa, pb = a.parts[name], b.parts.get(name)
+                            if name in a.carried and pa.points is not None and pb is not None and pb.points is not None:
+                                roi = other.part_roi(a, name)
+                                d = np.linalg.norm(bp.roi_to_image(pa.points, roi) - bp.roi_to_image(pb.points, pb.roi), axis=1)
+                                errors.append(float(np.median(d)) / pb.roi.width)
+            e = np.array(errors)
+            rows.append({"fps": fps, "variant": variant, "parts": parts, "carried_share": carried / max(parts, 1),
+                         "compared": len(e), "median_error": float(np.median(e)) if len(e) else float("nan"),
+                         "p90_error": float(np.percentile(e, 90)) if len(e) else float("nan")})
+    return rows
+
+
+def _as_detection(person):
+    from streamcap.frames import Detection2D
+
+    return Detection2D(person.keypoints, bbox=person.bbox)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=25, help="frames per camera for the accuracy part (of 100)")
-    p.add_argument("--repeats", type=int, default=10, help="timed runs per speed row")
+    p.add_argument("--repeats", type=int, default=12,
+                   help="timed runs per speed row (a multiple of 6: whole cycles of the 1/2 and 1/3 rows)")
     p.add_argument("--ours", metavar="DIR", help="our detections as OpenPose folders (streamcap detect ... --out DIR)")
     p.add_argument("--redetect-every", type=int, default=1,
                    help="accuracy part: find people every N frames and follow them in between (use with --frames 100)")
     p.add_argument("--skip-speed", action="store_true")
     p.add_argument("--skip-accuracy", action="store_true")
+    p.add_argument("--skip-carry", action="store_true", help="skip the hands/face carry-forward accuracy part")
+    p.add_argument("--carry-frames", type=int, default=20, help="consecutive frames per camera for the carry part")
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
     if not DEMO.is_dir():
@@ -234,14 +354,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.ours:
         with tempfile.TemporaryDirectory() as tmp:
             result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
+    if not args.skip_carry:
+        result["carry"] = carry_accuracy(args.carry_frames)
     if not args.skip_speed:
         result["speed"] = speed(args.repeats)
+        result["stages"] = model_costs(args.repeats)
     if "accuracy" in result:
         print_accuracy(result["accuracy"], args.frames, args.redetect_every)
     if "engine" in result:
         print_engine(result["engine"])
+    if "carry" in result:
+        print_carry(result["carry"])
     if "speed" in result:
         print_speed(result["speed"])
+        print_stages(result["stages"])
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
@@ -272,15 +398,44 @@ def print_engine(e: dict) -> None:
 
 
 def print_speed(rows: list[dict]) -> None:
-    print("\nspeed, one TFLite thread, 1280x720 images, median ms per image: wall clock by stage, and the")
-    print("thread's CPU time (what one free core would take; the wall clock includes waiting for a busy machine);")
+    print("\nspeed, one TFLite thread, 1280x720 images, mean ms per image (means: the 1/N rows alternate full and")
+    print("carried frames): wall clock by stage, and the process's CPU time (what one free core would take; the wall")
+    print("clock includes waiting for a busy machine); a still image, so the 1/N rows carry every time they may")
+    print("(on real video a moving hand is refreshed early: see the carry table for the share carried);")
     print("'follow': people followed from their landmarks, no person detection (redetect_every large); "
-          "'lite': the lite hand model, following")
-    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>16s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
+          "'lite': the lite hand model, following; '1/N': hands and face every N-th frame, carried in between; "
+          "'2 thr': two interpreter threads (fps/core = frames per CPU-second, the camera gets 1000/wall)")
+    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>24s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
           f"{'cpu':>7s} {'fps/core':>8s}")
     for r in rows:
-        print(f"{r['people']:6d} {r['found']:5d} {r['tile_size']:5d} {r['variant']:>16s} {r['person_ms']:7.1f} {r['body_ms']:6.1f} "
+        print(f"{r['people']:6d} {r['found']:5d} {r['tile_size']:5d} {r['variant']:>24s} {r['person_ms']:7.1f} {r['body_ms']:6.1f} "
               f"{r['hands_ms']:6.1f} {r['face_ms']:6.1f} {r['total_ms']:7.1f} {r['cpu_ms']:7.1f} {r['fps_per_core']:8.1f}")
+    print("\nissue 11 targets, 2 people at 720p, frames/s per camera per core (CPU time):")
+    for kind, target in TARGETS.items():
+        candidates = [r for r in rows if r["people"] == 2 and r["threads"] == 1
+                      and (r["variant"].startswith("body") == (kind == "body"))]
+        best = max(candidates, key=lambda r: r["fps_per_core"])
+        verdict = "met" if best["fps_per_core"] >= target else "NOT met"
+        print(f"  {kind}: target {target:.0f}, best '{best['variant']}' {best['fps_per_core']:.1f} -> {verdict}")
+
+
+def print_stages(stages: dict) -> None:
+    print("\neach model alone, CPU ms per image (median): one thread with XNNPACK (the default); per image of a batch")
+    print("of two; two threads (CPU of both); XNNPACK's latest features; TFLite's built-in kernels without XNNPACK")
+    print(f"{'model':>20s} {'xnnpack':>8s} {'batch 2':>8s} {'2 thr':>8s} {'latest':>8s} {'no xnn':>8s}")
+    for name, r in stages["models"].items():
+        print(f"{name:>20s} {r['xnnpack']:8.1f} {r['batch2_per_image']:8.1f} {r['threads2']:8.1f} {r['latest_features']:8.1f} "
+              f"{r['no_xnnpack']:8.1f}")
+    print("crops from a 1280 x 720 image, CPU ms: " + "; ".join(f"{k} {v:.2f}" for k, v in stages["crops"].items()))
+
+
+def print_carry(rows: list[dict]) -> None:
+    print("\nhands and face carried forward vs run on every frame (demo subject, consecutive frames, 4 cameras):")
+    print("error = carried points' median distance to the fresh ones / the fresh hand or face crop's width")
+    print(f"{'fps':>4s} {'variant':>16s} {'parts':>6s} {'carried':>8s} {'compared':>8s} {'median':>7s} {'p90':>6s}")
+    for r in rows:
+        print(f"{r['fps']:4d} {r['variant']:>16s} {r['parts']:6d} {r['carried_share']:8.2f} {r['compared']:8d} "
+              f"{r['median_error']:7.3f} {r['p90_error']:6.3f}")
 
 
 if __name__ == "__main__":

@@ -186,7 +186,7 @@ class WholeBodyDetector:
                 if (self._face if stage == "face" else self._hand) is None:
                     continue
                 t = time.perf_counter()
-                roi = self._part_roi(person, name)
+                roi = self.part_roi(person, name)
                 if roi.width >= 8:  # smaller: nothing to look at
                     result = self._part(image_bgr, person, name, roi, last.parts.get(name) if last else None)
                     person.parts[name] = result
@@ -234,7 +234,8 @@ class WholeBodyDetector:
         box = np.concatenate([seen.min(0), seen.max(0)])
         return Person(kp, box, presence, points)
 
-    def _part_roi(self, person: Person, name: str) -> bp.Roi:
+    def part_roi(self, person: Person, name: str) -> bp.Roi:
+        """The crop where the hand (left_hand, right_hand) or face model looks, from the body landmarks."""
         if name == "face":
             return bp.face_roi_from_pose(person.landmarks, self.config.face_scale)
         wrist, pinky, index = (person.landmarks[i] for i in bp.BLAZEPOSE_HAND_POINTS[name.split("_")[0]])
