@@ -47,9 +47,10 @@ sys.path.insert(0, str(REPO))
 from ai_edge_litert.interpreter import Interpreter, OpResolverType  # noqa: E402
 
 from streamcap.detect import blazepose as bp  # noqa: E402
-from streamcap.detect.detector import DetectorConfig, WholeBodyDetector, crop  # noqa: E402
+from streamcap.detect.detector import DetectorConfig, Person, WholeBodyDetector, crop  # noqa: E402
 from streamcap.detect.models import model_path  # noqa: E402
 from streamcap.detect.evaluate import body_distances, pair_people, pck  # noqa: E402
+from streamcap.frames import Detection2D  # noqa: E402
 from streamcap.io.openpose import parse_openpose_json  # noqa: E402
 from streamcap.keypoints.wholebody135 import BODY_25_NAMES  # noqa: E402
 
@@ -326,9 +327,7 @@ def carry_accuracy(frames: int) -> list[dict]:
     return rows
 
 
-def _as_detection(person):
-    from streamcap.frames import Detection2D
-
+def _as_detection(person: Person) -> Detection2D:
     return Detection2D(person.keypoints, bbox=person.bbox)
 
 

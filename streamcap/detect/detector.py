@@ -83,7 +83,7 @@ class TfliteModel:
 def crop(image_bgr: np.ndarray, roi: bp.Roi, size: int, value_range: tuple[float, float]) -> np.ndarray:
     """The size x size float32 RGB crop of `roi` in a BGR image, scaled to value_range (zeros
     outside the image). Channels are swapped on the crop, not on the whole image; scaled in place
-    (a reversed-channel view and temporaries made this 4 x slower: 3.2 vs 0.8 ms for 256 x 256)."""
+    (a reversed-channel view and float temporaries cost 3.2 ms for 256 x 256; now 0.8-2 ms)."""
     patch = cv2.warpAffine(image_bgr, bp.roi_affine(roi, size), (size, size), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     out = cv2.cvtColor(patch, cv2.COLOR_BGR2RGB).astype(np.float32)
