@@ -103,6 +103,9 @@ def _add_detector_options(p: argparse.ArgumentParser) -> None:
                    help="built-in detector: also look for (small) people in PX-wide image tiles")
     p.add_argument("--hand-model", choices=("full", "lite"), help="built-in detector: MediaPipe hand model (default full)")
     p.add_argument("--detect-threads", type=int, metavar="N", help="built-in detector: interpreter threads per camera (default 1)")
+    p.add_argument("--hands-face-every", type=int, metavar="N",
+                   help="built-in detector: run the hand and face models every N frames, carrying their last result "
+                        "forward in between (refreshed early when a part moves; default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -317,7 +320,7 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
 
 
 def _detector_options(args: argparse.Namespace) -> dict:
-    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles / --hand-model / --detect-threads."""
+    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles / --hand-model / --detect-threads / --hands-face-every."""
     out: dict = {}
     if getattr(args, "body_only", False):
         out.update(hands=False, face=False)
@@ -329,6 +332,8 @@ def _detector_options(args: argparse.Namespace) -> dict:
         out["hand_model"] = args.hand_model
     if getattr(args, "detect_threads", None) is not None:
         out["threads"] = args.detect_threads
+    if getattr(args, "hands_face_every", None) is not None:
+        out["hands_face_every"] = args.hands_face_every
     return out
 
 

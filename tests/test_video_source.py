@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from pathlib import Path
 
@@ -186,3 +187,12 @@ def test_closing_a_source_read_part_way_stops_its_workers(clips):
     while any(t.name.startswith("streamcap-video-") for t in threading.enumerate()) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not any(t.name.startswith("streamcap-video-") for t in threading.enumerate())
+
+
+def test_hands_face_every_reaches_the_detector_from_the_command_line(clips):
+    folder, _, calibration = clips
+    config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--cameras", "cam_01,cam_03",
+                             "--hands-face-every", "3"])
+    source = build_source(config)
+    assert source._frames._detectors["cam_01"].config.hands_face_every == 3
+    asyncio.run(source.aclose())

@@ -140,7 +140,8 @@ def detector_config(src: SourceConfig):
     from streamcap.detect.detector import DetectorConfig
 
     return DetectorConfig(hands=src.hands, face=src.face, hand_model=src.hand_model, redetect_every=src.redetect_every,
-                          tile_size=src.tile_size, max_people=src.max_people, threads=src.threads)
+                          tile_size=src.tile_size, max_people=src.max_people, threads=src.threads,
+                          hands_face_every=src.hands_face_every)
 
 
 def default_session_id(config: PipelineConfig) -> str:
