@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.sparse import block_diag, csr_matrix
+from scipy.sparse.linalg import LinearOperator
 
 from streamcap.calibrate.board import BoardSpec, BoardView
 from streamcap.calibrate.kernels import (
@@ -214,26 +216,38 @@ def calibrate_board_rig(
 
 def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k3, refine_intrinsics):
     """One sparse robust least-squares over all cameras (pose, intrinsics, distortion) and all board
-    poses, in the reference camera's frame (its pose fixed: the gauge; the board fixes the scale)."""
+    poses, in the reference camera's frame (its pose fixed: the gauge; the board fixes the scale).
+
+    Parameters are scaled to be alike: rotation vectors (radians); translations in metres about
+    pivots near the data (a camera turns about the middle of the board positions, a board about its
+    own centre, so that turning and moving are nearly independent); focal lengths and principal
+    points in units of the camera's initial focal length; distortion as is. The Jacobian is sparse
+    (a residual sees one camera and one board pose) and the trust-region steps are solved by LSMR
+    on it: memory grows with the corners, not with corners x parameters."""
     V = len(names)
     frames = sorted(set().union(*(poses[c].keys() for c in names)))
     fidx = {f: i for i, f in enumerate(frames)}
     F = len(frames)
     obj = spec.object_points()
+    board_centre = spec.outline().mean(0)
 
+    frame0 = np.zeros((F, 6))
+    board_R0, board_t0 = {}, {}
+    for f in frames:  # initial board pose from the camera with the most corners on it
+        c = max((c for c in names if f in poses[c]), key=lambda c: len(views[c][f].ids))
+        Rc, tc = extrinsics[c]
+        board_R0[f], board_t0[f] = compose(*invert(Rc, tc), *poses[c][f])
+    pivot = np.mean([board_R0[f] @ board_centre + board_t0[f] for f in frames], axis=0)
+    for f in frames:
+        frame0[fidx[f]] = np.concatenate([rotation_vectors(board_R0[f]), board_R0[f] @ board_centre + board_t0[f]])
+    focal0 = np.array([intrinsics[c][0][0, 0] for c in names])
     cam0 = np.zeros((V, 15))
     for i, c in enumerate(names):
         K, dist = intrinsics[c]
         R, t = extrinsics[c]
-        cam0[i, :3], cam0[i, 3:6] = rotation_vectors(R), t
-        cam0[i, 6:10] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        cam0[i, :3], cam0[i, 3:6] = rotation_vectors(R), R @ pivot + t
+        cam0[i, 6:10] = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]) / focal0[i]
         cam0[i, 10:15] = dist
-    frame0 = np.zeros((F, 6))
-    for f in frames:  # initial board pose from the camera with the most corners on it
-        c = max((c for c in names if f in poses[c]), key=lambda c: len(views[c][f].ids))
-        Rc, tc = extrinsics[c]
-        R, t = compose(*invert(Rc, tc), *poses[c][f])
-        frame0[fidx[f]] = np.concatenate([rotation_vectors(R), t])
 
     free = np.ones(V * 15 + F * 6, dtype=bool)
     ri = names.index(ref)
@@ -243,6 +257,7 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
             free[i * 15 + 6 : i * 15 + 15] = False
         elif fix_k3:
             free[i * 15 + 14] = False
+    column = np.where(free, np.cumsum(free) - 1, -1)  # full parameter index -> solver column (-1: fixed)
 
     def observations(keep: set | None):
         oc, of, oo, ou = [], [], [], []
@@ -253,7 +268,7 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
                 v = views[c][f]
                 oc.append(np.full(len(v.ids), i))
                 of.append(np.full(len(v.ids), fidx[f]))
-                oo.append(obj[v.ids])
+                oo.append(obj[v.ids] - board_centre)
                 ou.append(v.corners)
         return np.concatenate(oc), np.concatenate(of), np.concatenate(oo), np.concatenate(ou)
 
@@ -261,14 +276,21 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
         cams = x[: V * 15].reshape(V, 15)
         fr = x[V * 15 :].reshape(F, 6)
         Rc, Rf = rotation_matrices(cams[:, :3]), rotation_matrices(fr[:, :3])
-        Xw = np.einsum("mij,mj->mi", Rf[of], oo) + fr[of, 3:]
+        Xw = np.einsum("mij,mj->mi", Rf[of], oo) + fr[of, 3:] - pivot
         Xc = np.einsum("mij,mj->mi", Rc[oc], Xw) + cams[oc, 3:6]
-        return project(Xc, cams[oc, 6:15]) - ou
+        intr = cams[oc, 6:15].copy()
+        intr[:, :4] *= focal0[oc, None]
+        return project(Xc, intr) - ou
 
     def solve(x_start, keep):
         oc, of, oo, ou = observations(keep)
-        row_cam, row_frame = np.repeat(oc, 2), np.repeat(of, 2)
-        rows = np.arange(2 * len(oc))
+        M = len(oc)
+        rows = np.arange(2 * M)
+        owners = ((15, V, np.repeat(oc, 2), 0), (6, F, np.repeat(of, 2), V * 15))
+        # the nonzeros, in a fixed order: per block and parameter, every residual row
+        nz_rows = np.concatenate([np.tile(rows, size) for size, _, _, _ in owners])
+        nz_cols = np.concatenate([column[offset + owner * size + j] for size, _, owner, offset in owners for j in range(size)])
+        live = nz_cols >= 0
         x_full = x_start.copy()
 
         def fun(xf):
@@ -276,25 +298,63 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
             return residuals_full(x_full, oc, of, oo, ou).ravel()
 
         def jac(xf):
-            # forward differences over the block structure: parameter j of every camera (or of every
-            # board pose) at once, since no residual sees two cameras or two board poses; 21
+            # central differences over the block structure: parameter j of every camera (or of every
+            # board pose) at once, since no residual sees two cameras or two board poses; 42
             # evaluations per Jacobian whatever the rig's size
             x_full[free] = xf
-            f0 = residuals_full(x_full, oc, of, oo, ou).ravel()
-            J = np.zeros((len(f0), len(x_full)))
-            for size, count, owner, offset in ((15, V, row_cam, 0), (6, F, row_frame, V * 15)):
+            values = []
+            for size, count, owner, offset in owners:
                 for j in range(size):
                     cols = offset + np.arange(count) * size + j
-                    h = 1e-6 * np.maximum(1.0, np.abs(x_full[cols]))
-                    xp = x_full.copy()
+                    h = 1e-5 * np.maximum(1.0, np.abs(x_full[cols]))
+                    xp, xm = x_full.copy(), x_full.copy()
                     xp[cols] += h
-                    J[rows, cols[owner]] = (residuals_full(xp, oc, of, oo, ou).ravel() - f0) / h[owner]
-            return J[:, free]
+                    xm[cols] -= h
+                    values.append((residuals_full(xp, oc, of, oo, ou).ravel() - residuals_full(xm, oc, of, oo, ou).ravel()) / (2 * h[owner]))
+            values = np.concatenate(values)
+            return csr_matrix((values[live], (nz_rows[live], nz_cols[live])), shape=(2 * M, int(free.sum())))
 
-        # the trust-region steps are solved exactly on this (block-sparse) Jacobian: inexact sparse
-        # solves (LSMR) crawl on it, board-pose and intrinsics parameters being strongly coupled
-        sol = least_squares(fun, x_start[free], jac=jac, loss="huber", f_scale=1.0, x_scale="jac", method="trf",
-                            tr_solver="exact", max_nfev=MAX_EVALUATIONS, ftol=1e-10, xtol=1e-10)
+        # The solver works in z, x = x_start + P z, where P = L^-T for the Cholesky factor L of J^T J
+        # at the start, built through the Schur complement of the board poses (their blocks of J^T J
+        # are 6x6 and independent): J P is then close to orthonormal and each LSMR step solves in a
+        # few iterations what it cannot on the raw parameters (focal length, distortion, distance
+        # and board poses are strongly coupled). P is applied, never formed: J stays sparse.
+        x_base = x_start[free].copy()
+        J0 = jac(x_base)
+        nc = int(free[: V * 15].sum())
+        A = (J0.T @ J0).tocsr()
+        board_blocks = []
+        for k in range(F):
+            cols = column[V * 15 + k * 6 : V * 15 + (k + 1) * 6] - nc
+            C = A[nc + cols][:, nc + cols].toarray()
+            board_blocks.append(np.linalg.inv(np.linalg.cholesky(C + 1e-12 * np.trace(C) * np.eye(6))))
+        Ci = block_diag(board_blocks, format="csr")  # L_C^-1
+        G = (Ci @ A[nc:, :nc]).tocsr()  # L_C^-1 E^T, (6F, nc), nonzero where a camera sees a board pose
+        GT = G.T.tocsr()
+        S = A[:nc, :nc].toarray() - (GT @ G).toarray()
+        Si = np.linalg.inv(np.linalg.cholesky(S + 1e-12 * np.trace(S) * np.eye(nc)))  # L_S^-1
+        CiT = Ci.T.tocsr()
+
+        def precondition(v):  # P v = L^-T v
+            cam = Si.T @ v[:nc]
+            return np.concatenate([cam, CiT @ (v[nc:] - G @ cam)])
+
+        def precondition_t(w):  # P^T w = L^-1 w
+            board = Ci @ w[nc:]
+            return np.concatenate([Si @ (w[:nc] - GT @ board), board])
+
+        n = len(x_base)
+
+        def jac_z(z):
+            J = jac(x_base + precondition(z))
+            return LinearOperator((J.shape[0], n), matvec=lambda v: J @ precondition(np.ravel(v)),
+                                  rmatvec=lambda u: precondition_t(J.T @ np.ravel(u)), dtype=np.float64)
+
+        sol = least_squares(lambda z: fun(x_base + precondition(z)), np.zeros(n), jac=jac_z, loss="huber", f_scale=1.0,
+                            method="trf", tr_solver="lsmr", max_nfev=MAX_EVALUATIONS,
+                            ftol=1e-10, xtol=1e-10)
+        sol.x = x_base + precondition(sol.x)
+        sol.jac = J0
         x_out = x_start.copy()
         x_out[free] = sol.x
         r = residuals_full(x_out, oc, of, oo, ou)
@@ -302,6 +362,7 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
 
     x0 = np.concatenate([cam0.ravel(), frame0.ravel()])
     x, sol, r, oc, of = solve(x0, None)
+    evaluations, jacobians = sol.nfev, sol.njev
     # views that still do not fit (a flipped pose, a misdetection) are dropped and the problem solved again
     err2 = (r**2).sum(1)
     view_rms = {}
@@ -314,18 +375,25 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
     dropped = len(view_rms) - len(keep)
     if dropped:
         x, sol, r, oc, of = solve(x, keep)
+        evaluations, jacobians = evaluations + sol.nfev, jacobians + sol.njev
     err2 = (r**2).sum(1)
     cams = x[: V * 15].reshape(V, 15)
     fr = x[V * 15 :].reshape(F, 6)
     out = {}
     per_cam, used = {}, {}
     for i, c in enumerate(names):
-        fx, fy, cx, cy = cams[i, 6:10]
+        fx, fy, cx, cy = cams[i, 6:10] * focal0[i]
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        out[c] = (K, cams[i, 10:15].copy(), rotation_matrices(cams[i, :3]), cams[i, 3:6].copy())
+        R = rotation_matrices(cams[i, :3])
+        out[c] = (K, cams[i, 10:15].copy(), R, cams[i, 3:6] - R @ pivot)
         per_cam[c] = float(np.sqrt(err2[oc == i].mean()))
         used[c] = len(np.unique(of[oc == i]))
-    frame_poses = {f: (rotation_matrices(fr[fidx[f], :3]), fr[fidx[f], 3:].copy()) for f in frames if (of == fidx[f]).any()}
-    solver = {"residuals": int(r.size), "parameters": int(free.sum()), "evaluations": int(sol.nfev),
+    frame_poses = {}
+    for f in frames:
+        if (of == fidx[f]).any():
+            R = rotation_matrices(fr[fidx[f], :3])
+            frame_poses[f] = (R, fr[fidx[f], 3:] - R @ board_centre)
+    solver = {"residuals": int(r.size), "parameters": int(free.sum()), "evaluations": int(evaluations),
+              "jacobian_evaluations": int(jacobians), "jacobian_nonzeros": int(sol.jac.nnz),
               "views_dropped": dropped, "status": sol.message, "reference_camera": ref}
     return out, frame_poses, per_cam, float(np.sqrt(err2.mean())), solver, used
