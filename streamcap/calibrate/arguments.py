@@ -42,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sync.add_argument("--detections", required=True, metavar="openpose:DIR", help="OpenPose JSON folders, one per camera")
     sync.add_argument("--calibration", metavar="FILE|DIR",
                       help="names the cameras (default: the folder names) and refines each offset to the sub-frame lag that fits its epipolar geometry")
+    sync.add_argument("--refine-calibration", action="store_true",
+                      help="with --calibration: refine its extrinsics from the people of the roughly aligned frames, then measure again "
+                           "(for a calibration whose epipolar geometry fits the detections only roughly)")
     sync.add_argument("--layout", choices=("body25", "body25b"), default="body25")
     sync.add_argument("--fps", type=float, required=True, help="the cameras' frame rate")
     sync.add_argument("--reference", help="camera the others are aligned to (default: the first)")

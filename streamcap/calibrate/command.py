@@ -20,7 +20,7 @@ from streamcap.calibrate.board_rig import calibrate_board_rig
 from streamcap.calibrate.media import camera_inputs, detect_take
 from streamcap.calibrate.people import body_observations, floor_from_feet, refine_from_people
 from streamcap.calibrate.report import draw_rig
-from streamcap.calibrate.sync import MIN_CONFIDENCE, estimate_offsets, save_time_offsets
+from streamcap.calibrate.sync import MIN_CONFIDENCE, estimate_offsets, estimate_offsets_refining, save_time_offsets
 from streamcap.cameras.calibration import FORMATS, CalibrationError, load_calibration, save_calibration
 from streamcap.cameras.camera import Rig
 from streamcap.io.openpose import read_openpose_folder
@@ -177,7 +177,13 @@ def cmd_sync(args) -> int:
     reference = args.reference or names[0]
     if reference not in names:
         raise CalibrationError(f"--reference {reference!r}: not one of the cameras {names}")
-    offsets = estimate_offsets(frames, names, reference, max_lag=max(1, round(args.max_lag_s * args.fps)), rig=rig)
+    max_lag = max(1, round(args.max_lag_s * args.fps))
+    if args.refine_calibration:
+        if rig is None:
+            raise CalibrationError("--refine-calibration: needs --calibration (the calibration to refine)")
+        offsets, _ = estimate_offsets_refining(frames, names, reference, max_lag, rig)
+    else:
+        offsets = estimate_offsets(frames, names, reference, max_lag=max_lag, rig=rig)
     save_time_offsets(args.out, offsets, reference, args.fps)
     for c, o in offsets.items():
         flag = "" if o.confidence >= MIN_CONFIDENCE else "  LOW CONFIDENCE: do not trust"

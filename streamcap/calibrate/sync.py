@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from streamcap.calibrate.people import body_observations, refine_from_people
 from streamcap.cameras.calibration import CalibrationError
 from streamcap.cameras.camera import Rig
 from streamcap.cameras.geometry import epipolar_distance_undistorted, fundamental_matrix
@@ -84,14 +85,12 @@ def main_person_speeds(track: np.ndarray) -> np.ndarray:
 
 
 def epipolar_costs(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, lags: np.ndarray, cap_px: float = 20.0,
-                   min_pairs: int = 50) -> np.ndarray:
+                   min_pairs: int = 50, undistorted: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(len(lags),) mean truncated symmetric epipolar distance (px) between the reference's keypoints
-    at frame n and the camera's at n + lag (linearly interpolated in time); inf with too few pairs."""
+    at frame n and the camera's at n + lag (linearly interpolated in time); inf with too few pairs.
+    undistorted: both tracks' keypoints already undistorted (NaN where unseen), to skip that step."""
     F = fundamental_matrix(cam_ref, cam)
-    ok_ref = track_ref[..., 2] > 0
-    uv_ref = cam_ref.undistort_points(np.where(ok_ref[..., None], track_ref[..., :2], np.nan))
-    ok = track[..., 2] > 0
-    uv = cam.undistort_points(np.where(ok[..., None], track[..., :2], np.nan))
+    uv_ref, uv = undistorted or (_undistorted(track_ref, cam_ref), _undistorted(track, cam))
     n = np.arange(len(track_ref))
     out = np.full(len(lags), np.inf)
     for i, lag in enumerate(lags):
@@ -108,20 +107,80 @@ def epipolar_costs(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, lags:
     return out
 
 
-def epipolar_offset(track_ref: np.ndarray, track: np.ndarray, cam_ref, cam, max_lag: int, step: float = 0.02) -> TimeOffset:
-    """The lag at which the camera's keypoints best meet the reference's epipolar lines: integer
-    lags in [-max_lag, max_lag], then sub-frame steps within a frame and a half of the best.
-    Confidence: 1 - best cost / median cost over the integer lags (how distinct the minimum is)."""
-    coarse = np.arange(-max_lag, max_lag + 1, dtype=np.float64)
-    costs = epipolar_costs(track_ref, track, cam_ref, cam, coarse)
-    if not np.isfinite(costs).any():
-        return TimeOffset(0.0, 0.0)
-    k = coarse[int(np.argmin(costs))]
-    fine = np.arange(k - 1.5, k + 1.5 + step / 2, step)
-    fine_costs = epipolar_costs(track_ref, track, cam_ref, cam, fine)
-    best = float(fine_costs.min())
-    typical = float(np.median(costs[np.isfinite(costs)]))
-    return TimeOffset(float(fine[int(np.argmin(fine_costs))]), max(0.0, 1.0 - best / typical) if typical > 0 else 0.0)
+def _undistorted(track: np.ndarray, cam) -> np.ndarray:
+    return cam.undistort_points(np.where((track[..., 2] > 0)[..., None], track[..., :2], np.nan))
+
+
+def epipolar_offsets(tracks: dict[str, np.ndarray], rig: Rig, reference: str, max_lag: int, step: float = 0.02,
+                     rounds: int = 10) -> dict[str, TimeOffset]:
+    """Every camera's lag against the reference (tracks: {camera: main_person_track}) from the
+    epipolar geometry of all camera pairs at once: the offsets o minimise the sum over pairs (a, b) of epipolar_costs(a, b, o_b - o_a). One
+    pair whose geometry fits the detections badly (a calibration off for that pair, a view where
+    the person is mostly seen edge-on) is outvoted by the others, where a lag from the reference
+    pair alone follows it.
+
+    Integer lags first (each camera's lag against the reference pair, then rounds of coordinate
+    descent over the summed costs), then sub-frame steps, each camera in turn against the others'
+    offsets. Confidence per camera: 1 - best / median of its summed cost
+    over the integer lags (how distinct the minimum is)."""
+    names = list(tracks)  # the cameras to align (the rig may hold more)
+    others = [c for c in names if c != reference]
+    lags = np.arange(-2 * max_lag, 2 * max_lag + 1)
+    pair_costs = {}  # (a, b), a before b in rig order: cost of b's frame n + d against a's frame n, d = o_b - o_a
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            pair_costs[(a, b)] = epipolar_costs(tracks[a], tracks[b], rig[a], rig[b], lags.astype(np.float64))
+
+    def integer_cost(c: str, offsets: dict[str, int]) -> np.ndarray:
+        """(2 max_lag + 1,) summed cost of camera c at lags -max_lag..max_lag, the others at offsets."""
+        total = np.zeros(2 * max_lag + 1)
+        for o in names:
+            if o == c:
+                continue
+            key, sign = ((o, c), 1) if (o, c) in pair_costs else ((c, o), -1)
+            d = sign * (np.arange(-max_lag, max_lag + 1) - offsets[o])  # the pair's lag, o_c - o_o or its opposite
+            total += pair_costs[key][d + 2 * max_lag]
+        return total
+
+    start = {}
+    for c in others:  # the reference pair alone, then all pairs
+        key, sign = ((reference, c), 1) if (reference, c) in pair_costs else ((c, reference), -1)
+        costs = pair_costs[key][sign * np.arange(-max_lag, max_lag + 1) + 2 * max_lag]
+        start[c] = int(np.argmin(costs)) - max_lag if np.isfinite(costs).any() else 0
+    offsets = {reference: 0, **start}
+    for _ in range(rounds):
+        moved = False
+        for c in others:
+            total = integer_cost(c, offsets)
+            if np.isfinite(total).any():
+                best = int(np.argmin(total)) - max_lag
+                moved |= best != offsets[c]
+                offsets[c] = best
+        if not moved:
+            break
+
+    uv = {c: _undistorted(tracks[c], rig[c]) for c in names}
+    fine = {c: float(o) for c, o in offsets.items()}
+    best = {}
+    # two sweeps: the first against the others' integer lags (within a frame and a half), the second
+    # against their sub-frame lags (within a quarter frame of the first)
+    for half_width in (1.5, 0.25):
+        for c in others:
+            if not np.isfinite(integer_cost(c, offsets)).any():
+                continue
+            grid = np.arange(fine[c] - half_width, fine[c] + half_width + step / 2, step)
+            cost = sum(epipolar_costs(tracks[o], tracks[c], rig[o], rig[c], grid - fine[o], undistorted=(uv[o], uv[c]))
+                       for o in names if o != c)
+            fine[c], best[c] = float(grid[int(np.argmin(cost))]), float(cost.min())
+    out = {reference: TimeOffset(0.0, 1.0)}
+    for c in others:
+        total = integer_cost(c, offsets)
+        if c not in best:
+            out[c] = TimeOffset(0.0, 0.0)
+            continue
+        typical = float(np.median(total[np.isfinite(total)]))
+        out[c] = TimeOffset(fine[c], max(0.0, 1.0 - best[c] / typical) if typical > 0 else 0.0)
+    return out
 
 
 def _height(kp: np.ndarray, c: float) -> float:
@@ -198,14 +257,44 @@ def estimate_offsets(frames: list[MultiViewFrame], cameras: list[str], reference
                 for c, s in signals.items() if np.isfinite(s).sum() < 30]
     if problems:
         raise CalibrationError("calibrate sync: " + "; ".join(problems))
+    if rig is not None:
+        return epipolar_offsets(tracks, rig, reference, max_lag)
     out = {reference: TimeOffset(0.0, 1.0)}
     for c in cameras:
         if c != reference:
-            if rig is not None:
-                out[c] = epipolar_offset(tracks[reference], tracks[c], rig[reference], rig[c], max_lag)
-            else:
-                out[c] = estimate_offset(signals[reference], signals[c], max_lag, window=window)
+            out[c] = estimate_offset(signals[reference], signals[c], max_lag, window=window)
     return out
+
+
+def shift_frames(frames: list[MultiViewFrame], offsets: dict[str, TimeOffset]) -> list[MultiViewFrame]:
+    """The frames aligned by whole frames: frame n holds camera c's views of frame n + round(offset_c)
+    (none where that is outside the take)."""
+    shifts = {c: round(o.offset_frames) for c, o in offsets.items()}
+    out = []
+    for n, frame in enumerate(frames):
+        views = {}
+        for c in frame.views:
+            m = n + shifts.get(c, 0)
+            views[c] = frames[m].views.get(c, []) if 0 <= m < len(frames) else []
+        out.append(MultiViewFrame(index=frame.index, timestamp_ns=frame.timestamp_ns, views=views))
+    return out
+
+
+def estimate_offsets_refining(frames: list[MultiViewFrame], cameras: list[str], reference: str | None, max_lag: int,
+                              rig: Rig, rounds: int = 3) -> tuple[dict[str, TimeOffset], Rig]:
+    """Epipolar offsets with a calibration refined on the way: offsets with the given rig, the frames
+    aligned by them (whole frames), the rig's extrinsics refined from the people of the aligned
+    frames (streamcap.calibrate.people), the offsets measured again with the refined rig. For a
+    calibration whose epipolar geometry fits the detections only roughly (the Pose2Sim demo's
+    Qualisys calibration against OpenPose: cam_03 came out 2.6 frames off, 0.55 after this)."""
+    offsets, refined = estimate_offsets(frames, cameras, reference, max_lag=max_lag, rig=rig), rig
+    for _ in range(rounds):
+        shifts = {c: round(o.offset_frames) for c, o in offsets.items()}
+        refined = refine_from_people(rig, body_observations(rig, shift_frames(frames, offsets))).rig
+        offsets = estimate_offsets(frames, cameras, reference, max_lag=max_lag, rig=refined)
+        if {c: round(o.offset_frames) for c, o in offsets.items()} == shifts:
+            break
+    return offsets, refined
 
 
 def save_time_offsets(path: str | Path, offsets: dict[str, TimeOffset], reference: str, fps: float) -> None:
