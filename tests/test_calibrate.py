@@ -14,7 +14,7 @@ from streamcap.calibrate.board import BoardDetector, BoardError, BoardSpec
 from streamcap.calibrate.board_rig import calibrate_board_rig
 from streamcap.calibrate.kernels import rotation_matrices
 from streamcap.calibrate.people import body_observations, floor_from_feet, refine_from_people
-from streamcap.calibrate.sync import TimeOffset, estimate_offsets, load_time_offsets, save_time_offsets
+from streamcap.calibrate.sync import TimeOffset, estimate_offsets, estimate_offsets_refining, load_time_offsets, save_time_offsets
 from streamcap.cameras import CalibrationError, check_capture_rig, load_calibration, save_calibration
 from streamcap.cameras.camera import Camera, Rig
 from streamcap.cli import main
@@ -61,6 +61,10 @@ def test_board_cli_recovers_the_rig(take, take_views, tmp_path, capsys):
             assert e["rotation_deg"] < rotation_deg and e["position_mm"] < position_mm, (align, cam, e)
     report = json.loads((tmp_path / "calib_report.json").read_text())
     assert report["floor_frame"] == 0 and set(report["cameras"]) == set(rig.names)
+    # the bundle adjustment converged on a sparse Jacobian (a residual sees one camera and one board pose)
+    solver = report["solver"]
+    assert "termination condition is satisfied" in solver["status"], solver
+    assert solver["jacobian_nonzeros"] <= 21 * solver["residuals"] < solver["residuals"] * solver["parameters"] / 5, solver
     assert all(0 < r["rms_px"] < 0.5 and r["views_used"] >= 4 for r in report["cameras"].values())
     # the bundle adjustment's RMS is within 1.2x of the detections' own error against the truth
     detection = np.concatenate([v.corners - S.true_corners(SPEC, rig[c], poses[f])[v.ids]
@@ -202,6 +206,23 @@ def test_time_offsets_sub_frame_and_file_round_trip(tmp_path):
     save_time_offsets(path, fine, "cam01", 30.0)
     loaded, fps = load_time_offsets(path)
     assert fps == 30.0 and loaded == {c: o.offset_frames for c, o in fine.items()}
+
+
+def test_time_offsets_with_a_rough_calibration_refined_on_the_way():
+    """A calibration 1-2 deg and 3 cm off: offsets from its epipolar geometry are off by up to a
+    frame; refining its extrinsics from the roughly aligned people brings them to a tenth."""
+    rig = S.ring_rig(4, radius=2.3)
+    truth = {"cam01": 0.0, "cam02": 2.4, "cam03": -5.7, "cam04": 4.3}
+    frames = S.body_frames(rig, S.walking_body(100, 30.0, seed=4), 30.0, truth, seed=5)
+    rough = _perturbed(rig, 5)
+    plain = estimate_offsets(frames, rig.names, rig=rough, max_lag=10)
+    refined, refined_rig = estimate_offsets_refining(frames, rig.names, None, 10, rough)
+    plain_error = max(abs(plain[c].offset_frames - o) for c, o in truth.items())
+    refined_error = max(abs(refined[c].offset_frames - o) for c, o in truth.items())
+    assert refined_error < 0.2 < plain_error, (plain, refined)
+    assert all(refined[c].confidence > 0.5 for c in truth)
+    before, after = S.rig_errors(rough, rig, align=True), S.rig_errors(refined_rig, rig, align=True)
+    assert max(e["rotation_deg"] for e in after.values()) < max(e["rotation_deg"] for e in before.values())
 
 
 def test_time_offsets_are_applied_by_the_openpose_source(tmp_path):

@@ -16,9 +16,12 @@
    balancing, 4 cameras, 100 frames at 60 fps; Qualisys calibration as the reference): distance of
    the refined calibration to Qualisys's, reprojection median before/after; also from a perturbed
    Qualisys calibration (1 deg, 3 cm per camera but the first).
+   The solve's residual evaluations and the size of its Jacobian: as a dense matrix (what an
+   exact trust-region solve needs) and as the sparse matrix it is.
 3. Time offsets: synthetic walker (4 cameras, 300 frames at 30 fps, offsets of 2.4, -5.7, 11.3
    frames, 1.5 px noise) and the Pose2Sim demo (Qualisys-synchronised: truth 0) with injected
-   whole-frame shifts.
+   whole-frame shifts, with the Qualisys calibration as given and refined on the way
+   (--refine-calibration).
 """
 
 from __future__ import annotations
@@ -40,8 +43,8 @@ from streamcap.calibrate import synthetic as S  # noqa: E402
 from streamcap.calibrate.board import BoardDetector, BoardSpec, BoardView  # noqa: E402
 from streamcap.calibrate.board_rig import calibrate_board_rig  # noqa: E402
 from streamcap.calibrate.kernels import rotation_matrices  # noqa: E402
-from streamcap.calibrate.people import body_observations, refine_from_people  # noqa: E402
-from streamcap.calibrate.sync import estimate_offsets  # noqa: E402
+from streamcap.calibrate.people import FOCAL_PRIOR_PCT, body_observations, refine_from_people  # noqa: E402
+from streamcap.calibrate.sync import estimate_offsets, estimate_offsets_refining  # noqa: E402
 from streamcap.cameras import load_calibration  # noqa: E402
 from streamcap.cameras.camera import Camera, Rig  # noqa: E402
 from streamcap.io.openpose import read_openpose_folder  # noqa: E402
@@ -87,6 +90,9 @@ def synthetic_board(num_cameras: int, size: tuple[int, int], seed: int) -> dict:
         "noise_ba_rms_px": res_noise.rms_px, "noise_injected_px": CORNER_NOISE_PX * np.sqrt(2),
         "noise_ratio": res_noise.rms_px / (CORNER_NOISE_PX * np.sqrt(2)),
         "render_detect_s": t_detect, "solve_s": t_solve, "solver": res.solver,
+        # the Jacobian as a dense float64 matrix vs as CSR (float64 values, int32 column indices, row pointers)
+        "dense_jacobian_mb": res.solver["residuals"] * res.solver["parameters"] * 8 / 1e6,
+        "sparse_jacobian_mb": (res.solver["jacobian_nonzeros"] * 12 + (res.solver["residuals"] + 1) * 4) / 1e6,
     }
 
 
@@ -97,11 +103,13 @@ def pose2sim_refinement() -> list[dict]:
     perturbed = Rig(tuple(c if i == 0 else Camera(c.name, c.K, c.dist, rotation_matrices(rng.normal(0, np.radians(1) / np.sqrt(3), 3)) @ c.R,
                                                   c.t + rng.normal(0, 0.03 / np.sqrt(3), 3), c.size) for i, c in enumerate(qualisys)))
     rows = []
-    for name, start, focal in (("from Qualisys", qualisys, False), ("from Qualisys, + focal", qualisys, True),
-                               ("from perturbed Qualisys", perturbed, False)):
+    for name, start, focal, prior in (("from Qualisys", qualisys, False, FOCAL_PRIOR_PCT),
+                                      (f"Qualisys, + focal (prior {FOCAL_PRIOR_PCT:g} %)", qualisys, True, FOCAL_PRIOR_PCT),
+                                      ("Qualisys, + focal, no prior", qualisys, True, 1e9),
+                                      ("from perturbed Qualisys", perturbed, False, FOCAL_PRIOR_PCT)):
         t0 = time.perf_counter()
         obs = body_observations(start, frames)
-        r = refine_from_people(start, obs, focal=focal)
+        r = refine_from_people(start, obs, focal=focal, focal_prior_pct=prior)
         rows.append({"case": name, "frames": r.frames, "observations": r.observations,
                      "start_vs_qualisys": worst(S.rig_errors(start, qualisys)), "refined_vs_qualisys": worst(S.rig_errors(r.rig, qualisys)),
                      "refined_vs_qualisys_aligned": worst(S.rig_errors(r.rig, qualisys, align=True)),
@@ -125,10 +133,14 @@ def sync_rows(skip_real: bool) -> list[dict]:
             frames = list(read_openpose_folder(POSE2SIM / "single_person_balancing" / "pose", qualisys, layout="body25b", fps=60,
                                                frame_shifts=shifts))
             truth = {c: -float(shifts.get(c, 0)) for c in qualisys.names}
-            est = estimate_offsets(frames, qualisys.names, rig=qualisys, max_lag=20)
-            rows.append({"case": f"Pose2Sim demo, epipolar, injected shifts {shifts or 'none'}", "truth": truth,
-                         "estimate": {c: o.offset_frames for c, o in est.items()}, "confidence": {c: o.confidence for c, o in est.items()},
-                         "max_error_frames": max(abs(est[c].offset_frames - truth[c]) for c in truth)})
+            for how in ("epipolar", "epipolar, --refine-calibration"):
+                if how == "epipolar":
+                    est = estimate_offsets(frames, qualisys.names, rig=qualisys, max_lag=20)
+                else:
+                    est, _ = estimate_offsets_refining(frames, qualisys.names, None, 20, qualisys)
+                rows.append({"case": f"Pose2Sim demo, {how}, injected shifts {shifts or 'none'}", "truth": truth,
+                             "estimate": {c: o.offset_frames for c, o in est.items()}, "confidence": {c: o.confidence for c, o in est.items()},
+                             "max_error_frames": max(abs(est[c].offset_frames - truth[c]) for c in truth)})
     return rows
 
 
@@ -145,7 +157,8 @@ def main(argv=None) -> int:
 
     print("1. board calibration, synthetic renders (worst camera; rig: rigidly aligned, world: as written)")
     print(f"{'cams':>4} {'views':>5} | {'focal %':>7} {'pp px':>6} {'rot deg':>7} {'pos mm':>6} | {'world rot':>9} {'world mm':>8} | "
-          f"{'BA RMS':>6} {'det RMS':>7} {'ratio':>5} | {'noise: BA/inj':>13} {'rot':>5} {'mm':>5} | {'solve s':>7}")
+          f"{'BA RMS':>6} {'det RMS':>7} {'ratio':>5} | {'noise: BA/inj':>13} {'rot':>5} {'mm':>5} | {'solve s':>7} {'evals':>5} "
+          f"{'J dense MB':>10} {'J sparse MB':>11}")
     for v in args.cameras:
         r = synthetic_board(v, size, args.seed)
         out["board"].append(r)
@@ -153,19 +166,20 @@ def main(argv=None) -> int:
         print(f"{v:>4} {r['views']:>5} | {g['focal_pct']:>7.3f} {g['principal_px']:>6.2f} {g['rotation_deg']:>7.3f} {g['position_mm']:>6.2f} | "
               f"{w['rotation_deg']:>9.3f} {w['position_mm']:>8.2f} | {r['ba_rms_px']:>6.3f} {r['detection_rms_px']:>7.3f} {r['ratio']:>5.2f} | "
               f"{r['noise_ba_rms_px']:>5.3f}/{r['noise_injected_px']:.3f} {r['noise_ratio']:>4.2f}x"[:-1] + "x" +
-              f" {n['rotation_deg']:>5.3f} {n['position_mm']:>5.2f} | {r['solve_s']:>7.1f}", flush=True)
+              f" {n['rotation_deg']:>5.3f} {n['position_mm']:>5.2f} | {r['solve_s']:>7.1f} {r['solver']['evaluations']:>5} "
+              f"{r['dense_jacobian_mb']:>10.1f} {r['sparse_jacobian_mb']:>11.2f}", flush=True)
 
     if not args.skip_real:
         if not POSE2SIM.is_dir():
             print(f"(no Pose2Sim demo at {POSE2SIM}: refinement rows skipped)")
         else:
             print("\n2. refinement from people, Pose2Sim demo (worst camera vs Qualisys)")
-            print(f"{'case':<26} {'frames':>6} {'obs':>5} | {'start deg/mm':>14} | {'refined deg/mm':>15} {'aligned deg/mm':>15} {'focal %':>7} | "
+            print(f"{'case':<32} {'frames':>6} {'obs':>5} | {'start deg/mm':>14} | {'refined deg/mm':>15} {'aligned deg/mm':>15} {'focal %':>7} | "
                   f"{'median px before -> after':>26}")
             for r in pose2sim_refinement():
                 out["refine"].append(r)
                 s, q, a = r["start_vs_qualisys"], r["refined_vs_qualisys"], r["refined_vs_qualisys_aligned"]
-                print(f"{r['case']:<26} {r['frames']:>6} {r['observations']:>5} | {s['rotation_deg']:>5.2f} / {s['position_mm']:>6.1f} | "
+                print(f"{r['case']:<32} {r['frames']:>6} {r['observations']:>5} | {s['rotation_deg']:>5.2f} / {s['position_mm']:>6.1f} | "
                       f"{q['rotation_deg']:>6.2f} / {q['position_mm']:>6.1f} {a['rotation_deg']:>6.2f} / {a['position_mm']:>6.1f} {q['focal_pct']:>7.2f} | "
                       f"{r['before_px']['median']:>11.2f} -> {r['after_px']['median']:.2f}", flush=True)
 

@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                         "world frame of the input calibration are kept.")
     _add_people_input(refine)
     refine.add_argument("--focal", action="store_true", help="also refine focal lengths")
+    refine.add_argument("--focal-prior-pct", type=float, metavar="PCT",
+                        help="with --focal: how far (%%, a Gaussian prior's deviation) a focal length may move where the session "
+                             "constrains it little (default streamcap.calibrate.people.FOCAL_PRIOR_PCT, 10)")
     _add_output(refine)
 
     floor = sub.add_parser("floor", help="set the world floor (Z = 0, Z up) from people's feet during a walk")

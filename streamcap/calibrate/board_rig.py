@@ -33,6 +33,7 @@ MAX_INTRINSIC_VIEWS = 40
 # a view whose own board pose reprojects worse than this (px) does not fit the board spec
 MAX_VIEW_RMS_PX = 4.0
 MAX_EVALUATIONS = 100
+ROUND_EVALUATIONS = 10
 # board -> world for a board lying face up on the floor: the board's z points into the floor
 BOARD_TO_FLOOR = np.diag([1.0, -1.0, -1.0])
 
@@ -314,47 +315,58 @@ def _bundle_adjust(spec, names, intrinsics, extrinsics, views, poses, ref, fix_k
             values = np.concatenate(values)
             return csr_matrix((values[live], (nz_rows[live], nz_cols[live])), shape=(2 * M, int(free.sum())))
 
-        # The solver works in z, x = x_start + P z, where P = L^-T for the Cholesky factor L of J^T J
-        # at the start, built through the Schur complement of the board poses (their blocks of J^T J
-        # are 6x6 and independent): J P is then close to orthonormal and each LSMR step solves in a
-        # few iterations what it cannot on the raw parameters (focal length, distortion, distance
-        # and board poses are strongly coupled). P is applied, never formed: J stays sparse.
-        x_base = x_start[free].copy()
-        J0 = jac(x_base)
+        n = int(free.sum())
         nc = int(free[: V * 15].sum())
-        A = (J0.T @ J0).tocsr()
-        board_blocks = []
-        for k in range(F):
-            cols = column[V * 15 + k * 6 : V * 15 + (k + 1) * 6] - nc
-            C = A[nc + cols][:, nc + cols].toarray()
-            board_blocks.append(np.linalg.inv(np.linalg.cholesky(C + 1e-12 * np.trace(C) * np.eye(6))))
-        Ci = block_diag(board_blocks, format="csr")  # L_C^-1
-        G = (Ci @ A[nc:, :nc]).tocsr()  # L_C^-1 E^T, (6F, nc), nonzero where a camera sees a board pose
-        GT = G.T.tocsr()
-        S = A[:nc, :nc].toarray() - (GT @ G).toarray()
-        Si = np.linalg.inv(np.linalg.cholesky(S + 1e-12 * np.trace(S) * np.eye(nc)))  # L_S^-1
-        CiT = Ci.T.tocsr()
 
-        def precondition(v):  # P v = L^-T v
-            cam = Si.T @ v[:nc]
-            return np.concatenate([cam, CiT @ (v[nc:] - G @ cam)])
+        def whitened_solve(x_base, max_nfev):
+            # The solver works in z, x = x_base + P z, where P = L^-T for the Cholesky factor L of
+            # J^T J at x_base, built through the Schur complement of the board poses (their blocks
+            # of J^T J are 6x6 and independent): J P is then close to orthonormal and each LSMR step
+            # solves in a few iterations what it cannot on the raw parameters (focal length,
+            # distortion, distance and board poses are strongly coupled). P is applied, never
+            # formed: J stays sparse.
+            J0 = jac(x_base)
+            A = (J0.T @ J0).tocsr()
+            board_blocks = []
+            for k in range(F):
+                cols = column[V * 15 + k * 6 : V * 15 + (k + 1) * 6]
+                C = A[cols][:, cols].toarray()
+                board_blocks.append(np.linalg.inv(np.linalg.cholesky(C + 1e-12 * np.trace(C) * np.eye(6))))
+            Ci = block_diag(board_blocks, format="csr")  # L_C^-1
+            CiT = Ci.T.tocsr()
+            G = (Ci @ A[nc:, :nc]).tocsr()  # L_C^-1 E^T, (6F, nc), nonzero where a camera sees a board pose
+            GT = G.T.tocsr()
+            S = A[:nc, :nc].toarray() - (GT @ G).toarray()
+            Si = np.linalg.inv(np.linalg.cholesky(S + 1e-12 * np.trace(S) * np.eye(nc)))  # L_S^-1
 
-        def precondition_t(w):  # P^T w = L^-1 w
-            board = Ci @ w[nc:]
-            return np.concatenate([Si @ (w[:nc] - GT @ board), board])
+            def precondition(v):  # P v = L^-T v
+                cam = Si.T @ v[:nc]
+                return np.concatenate([cam, CiT @ (v[nc:] - G @ cam)])
 
-        n = len(x_base)
+            def precondition_t(w):  # P^T w = L^-1 w
+                board = Ci @ w[nc:]
+                return np.concatenate([Si @ (w[:nc] - GT @ board), board])
 
-        def jac_z(z):
-            J = jac(x_base + precondition(z))
-            return LinearOperator((J.shape[0], n), matvec=lambda v: J @ precondition(np.ravel(v)),
-                                  rmatvec=lambda u: precondition_t(J.T @ np.ravel(u)), dtype=np.float64)
+            def jac_z(z):
+                J = jac(x_base + precondition(z))
+                return LinearOperator((J.shape[0], n), matvec=lambda v: J @ precondition(np.ravel(v)),
+                                      rmatvec=lambda u: precondition_t(J.T @ np.ravel(u)), dtype=np.float64)
 
-        sol = least_squares(lambda z: fun(x_base + precondition(z)), np.zeros(n), jac=jac_z, loss="huber", f_scale=1.0,
-                            method="trf", tr_solver="lsmr", max_nfev=MAX_EVALUATIONS,
-                            ftol=1e-10, xtol=1e-10)
-        sol.x = x_base + precondition(sol.x)
-        sol.jac = J0
+            sol = least_squares(lambda z: fun(x_base + precondition(z)), np.zeros(n), jac=jac_z, loss="huber", f_scale=1.0,
+                                method="trf", tr_solver="lsmr", max_nfev=max_nfev, ftol=1e-10, xtol=1e-10)
+            sol.x = x_base + precondition(sol.x)
+            sol.jac = J0
+            return sol
+
+        # P goes stale as the solution moves away from where it was built: rounds of at most
+        # ROUND_EVALUATIONS, each with P rebuilt where the last one ended, until one converges
+        x_free, nfev, njev = x_start[free].copy(), 0, 0
+        while True:
+            sol = whitened_solve(x_free, min(ROUND_EVALUATIONS, MAX_EVALUATIONS - nfev))
+            x_free, nfev, njev = sol.x, nfev + sol.nfev, njev + sol.njev + 1
+            if sol.status != 0 or nfev >= MAX_EVALUATIONS:
+                break
+        sol.nfev, sol.njev = nfev, njev
         x_out = x_start.copy()
         x_out[free] = sol.x
         r = residuals_full(x_out, oc, of, oo, ou)

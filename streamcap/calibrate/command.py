@@ -18,7 +18,7 @@ import numpy as np
 from streamcap.calibrate.board import BoardDetector, BoardError, BoardSpec, load_board, parse_squares
 from streamcap.calibrate.board_rig import calibrate_board_rig
 from streamcap.calibrate.media import camera_inputs, detect_take
-from streamcap.calibrate.people import body_observations, floor_from_feet, refine_from_people
+from streamcap.calibrate.people import FOCAL_PRIOR_PCT, body_observations, floor_from_feet, refine_from_people
 from streamcap.calibrate.report import draw_rig
 from streamcap.calibrate.sync import MIN_CONFIDENCE, estimate_offsets, estimate_offsets_refining, save_time_offsets
 from streamcap.cameras.calibration import FORMATS, CalibrationError, load_calibration, save_calibration
@@ -123,9 +123,12 @@ def _detections(args, rig: Rig):
 
 def cmd_refine(args) -> int:
     fmt = _output_format(args)
+    prior = FOCAL_PRIOR_PCT if args.focal_prior_pct is None else args.focal_prior_pct
+    if not prior > 0:
+        raise CalibrationError(f"--focal-prior-pct {args.focal_prior_pct}: expected a positive percentage")
     rig = load_calibration(args.calibration)
     obs = body_observations(rig, _detections(args, rig), max_frames=args.max_frames)
-    result = refine_from_people(rig, obs, focal=args.focal)
+    result = refine_from_people(rig, obs, focal=args.focal, focal_prior_pct=prior)
     write_calibration(result.rig, args.out, fmt)
     moved = {c.name: {"moved_mm": float(1000 * np.linalg.norm(c.center - o.center)),
                       "turned_deg": float(np.degrees(np.arccos(np.clip((np.trace(c.R @ o.R.T) - 1) / 2, -1, 1)))),

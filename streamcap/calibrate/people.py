@@ -29,6 +29,7 @@ MAX_COMBINATIONS = 256
 # the feet of the walk must spread this far (standard deviation, m) along both floor axes
 MIN_FEET_SPREAD_M = 0.2
 STANCE_FRACTION = 1 / 3
+FOCAL_PRIOR_PCT = 10.0
 
 
 @dataclass
@@ -118,7 +119,7 @@ def _errors(r: np.ndarray) -> dict:
     return {"median": float(np.median(e)), "rms": float(np.sqrt(np.mean(e**2))), "p90": float(np.percentile(e, 90))}
 
 
-def _adjust(rig: Rig, obs: BodyObservations, cameras_free: bool, focal: bool, f_scale: float):
+def _adjust(rig: Rig, obs: BodyObservations, cameras_free: bool, focal: bool, f_scale: float, focal_prior_pct: float):
     V, P = len(rig), len(obs.points)
     cam0 = np.zeros((V, 7))
     for i, c in enumerate(rig):
@@ -146,12 +147,19 @@ def _adjust(rig: Rig, obs: BodyObservations, cameras_free: bool, focal: bool, f_
 
     M = len(oc)
     rows = np.stack([2 * np.arange(M), 2 * np.arange(M) + 1], axis=1)
-    sparsity = block_sparsity(len(free), [(rows, oc[:, None] * 7 + np.arange(7)), (rows, V * 7 + op[:, None] * 3 + np.arange(3))], 2 * M)
+    # the focal prior: one row per camera, (scale - 1) / prior, weighted as the camera's observations
+    # together at the loss scale (sqrt(count) x f_scale px): body keypoints err alike over frames
+    # (where each view puts a joint), so their count alone must not outweigh the prior
+    prior_weight = f_scale * np.sqrt(np.bincount(oc, minlength=V))
+    prior_rows = 2 * M + np.arange(V)[:, None]
+    sparsity = block_sparsity(len(free), [(rows, oc[:, None] * 7 + np.arange(7)), (rows, V * 7 + op[:, None] * 3 + np.arange(3)),
+                                          (prior_rows, np.arange(V)[:, None] * 7 + 6)], 2 * M + V)
     x_full = x0.copy()
 
     def fun(xf):
         x_full[free] = xf
-        return residuals(x_full).ravel()
+        prior = prior_weight * (x_full[6 : V * 7 : 7] - 1.0) / (focal_prior_pct / 100)
+        return np.concatenate([residuals(x_full).ravel(), prior])
 
     sol = least_squares(fun, x0[free], jac_sparsity=sparsity[:, free], loss="soft_l1", f_scale=f_scale, x_scale="jac",
                         method="trf", max_nfev=60, ftol=1e-8)
@@ -161,9 +169,14 @@ def _adjust(rig: Rig, obs: BodyObservations, cameras_free: bool, focal: bool, f_
     return x, r
 
 
-def refine_from_people(rig: Rig, obs: BodyObservations, focal: bool = False, f_scale_px: float = 5.0) -> Refinement:
+def refine_from_people(rig: Rig, obs: BodyObservations, focal: bool = False, f_scale_px: float = 5.0,
+                       focal_prior_pct: float = FOCAL_PRIOR_PCT) -> Refinement:
     """Bundle adjustment of camera poses (and focal lengths if asked) over the body keypoints;
-    intrinsics otherwise and distortion stay. The result has the input's scale and frame (see module doc)."""
+    intrinsics otherwise and distortion stay. The result has the input's scale and frame (see module doc).
+
+    focal_prior_pct: a Gaussian prior on each focal length around its start, of that standard
+    deviation (%): it holds a focal length the session does not constrain (a person standing in
+    one spot: focal length and distance trade off) and gives way where the views constrain it."""
     V = len(rig)
     if V < 2:
         raise CalibrationError(f"calibrate refine: the calibration has {V} camera(s); refinement needs at least 2")
@@ -172,8 +185,8 @@ def refine_from_people(rig: Rig, obs: BodyObservations, focal: bool = False, f_s
     if unseen:
         raise CalibrationError(f"calibrate refine: camera(s) {unseen} see too few triangulated keypoints "
                                f"({[int(seen[rig.index(n)]) for n in unseen]}, need 20): they cannot be refined from this session")
-    _, before = _adjust(rig, obs, cameras_free=False, focal=False, f_scale=f_scale_px)
-    x, after = _adjust(rig, obs, cameras_free=True, focal=focal, f_scale=f_scale_px)
+    _, before = _adjust(rig, obs, cameras_free=False, focal=False, f_scale=f_scale_px, focal_prior_pct=focal_prior_pct)
+    x, after = _adjust(rig, obs, cameras_free=True, focal=focal, f_scale=f_scale_px, focal_prior_pct=focal_prior_pct)
     cams = x[: V * 7].reshape(V, 7)
     refined = []
     for i, c in enumerate(rig):
