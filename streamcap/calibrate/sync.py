@@ -7,9 +7,10 @@ the full 2D speed depends on the walking direction relative to each camera. The 
 camera against the reference is the lag that maximises the normalised cross-correlation of the
 two signals (high-passed over a second: slow changes such as the walking direction relative to
 one camera differ between views): integer lags first, then a sub-frame lag with linear
-interpolation. With a calibration (even a rough one) the offset is instead the lag at which the
-camera's keypoints, interpolated in time, best meet the reference's epipolar lines: far more
-precise, and it works for small motions (a person balancing) where the speeds say little.
+interpolation. With a calibration (even a rough one) the offsets are instead the lags at which
+the cameras' keypoints, interpolated in time, best meet each other's epipolar lines over all
+camera pairs: far more precise, and it works for small motions (a person balancing) where the
+speeds say little.
 
 The offsets file (TOML), read by sources that apply it (the OpenPose-folder source; a video
 source reads the same file):
@@ -286,7 +287,7 @@ def estimate_offsets_refining(frames: list[MultiViewFrame], cameras: list[str], 
     aligned by them (whole frames), the rig's extrinsics refined from the people of the aligned
     frames (streamcap.calibrate.people), the offsets measured again with the refined rig. For a
     calibration whose epipolar geometry fits the detections only roughly (the Pose2Sim demo's
-    Qualisys calibration against OpenPose: cam_03 came out 2.6 frames off, 0.55 after this)."""
+    Qualisys calibration against OpenPose: cam_03 came out 2.6 frames off, 0.61 after this)."""
     offsets, refined = estimate_offsets(frames, cameras, reference, max_lag=max_lag, rig=rig), rig
     for _ in range(rounds):
         shifts = {c: round(o.offset_frames) for c, o in offsets.items()}
