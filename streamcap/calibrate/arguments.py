@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                         "world frame of the input calibration are kept.")
     _add_people_input(refine)
     refine.add_argument("--focal", action="store_true", help="also refine focal lengths")
+    refine.add_argument("--focal-prior-pct", type=float, metavar="PCT",
+                        help="with --focal: how far (%%, a Gaussian prior's deviation) a focal length may move where the session "
+                             "constrains it little (default streamcap.calibrate.people.FOCAL_PRIOR_PCT, 10)")
     _add_output(refine)
 
     floor = sub.add_parser("floor", help="set the world floor (Z = 0, Z up) from people's feet during a walk")
@@ -42,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sync.add_argument("--detections", required=True, metavar="openpose:DIR", help="OpenPose JSON folders, one per camera")
     sync.add_argument("--calibration", metavar="FILE|DIR",
                       help="names the cameras (default: the folder names) and refines each offset to the sub-frame lag that fits its epipolar geometry")
+    sync.add_argument("--refine-calibration", action="store_true",
+                      help="with --calibration: refine its extrinsics from the people of the roughly aligned frames, then measure again "
+                           "(for a calibration whose epipolar geometry fits the detections only roughly)")
     sync.add_argument("--layout", choices=("body25", "body25b"), default="body25")
     sync.add_argument("--fps", type=float, required=True, help="the cameras' frame rate")
     sync.add_argument("--reference", help="camera the others are aligned to (default: the first)")
