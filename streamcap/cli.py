@@ -47,6 +47,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from streamcap import __version__
 from streamcap.console import exit_code_for_signal, run_guarded
 from streamcap.calibrate.arguments import add_arguments as add_calibrate_arguments
+from streamcap.results import FitStatus
 
 DEMO_MCAP = "out/demo.mcap"
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -446,7 +447,6 @@ def exit_code(outcome) -> int:
 
 def summary_lines(metrics: dict, policy: str) -> list[str]:
     """The summary's lines on bodies by fit status, latency and per-stage times (SessionMetrics.summary())."""
-    from streamcap.engine.stages import FitStatus
 
     by_status = metrics["bodies_by_status"]
     counts = ", ".join(f"{s.value.replace('_', ' ')} {by_status[s.value]}" for s in FitStatus if by_status.get(s.value))

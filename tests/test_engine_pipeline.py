@@ -10,9 +10,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from streamcap.engine.metrics import now_ns
-from streamcap.engine.pipeline import Pipeline, SourceItem
-from streamcap.engine.stages import FitStatus, TriangulatedPassThrough
+from streamcap.engine.pipeline import Pipeline
+from streamcap.engine.stages import TriangulatedPassThrough
+from streamcap.results import FitStatus, SourceItem, now_ns
 from streamcap.frames import MultiViewFrame
 
 

@@ -6,14 +6,14 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from streamcap.engine.metrics import FrameTiming, SessionMetrics, now_ns
-from streamcap.engine.stages import FitStatus, FrameResult, PersonFit
+from streamcap.engine.metrics import SessionMetrics
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.io.foxglove_scene import BONES, skeleton_entity
 from streamcap.keypoints import evidence as ev
 from streamcap.io.jsonl import read_keypoints_jsonl
 from streamcap.io.schema import pb
 from streamcap.io.sinks import Fanout, JsonlSink, NpzSink
+from streamcap.results import FitStatus, FrameResult, FrameTiming, PersonFit, now_ns
 
 
 class Collect:

@@ -436,7 +436,7 @@ def test_degenerate_frames_are_predicted_and_never_nan(model, capture):
 
 
 def test_engine_fitter_produces_person_fits(model, capture):
-    from streamcap.engine.stages import FitStatus
+    from streamcap.results import FitStatus
 
     class Tracked:  # what the tracker hands the fit stage
         def __init__(self, o, names):

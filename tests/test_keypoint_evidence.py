@@ -12,8 +12,8 @@ import pytest
 from conftest import ring_rig
 from streamcap.client import BodySample, open_recording
 from streamcap.client.__main__ import main as client_main
-from streamcap.engine.metrics import FrameTiming, now_ns
-from streamcap.engine.stages import FitStatus, FrameResult, PersonFit, TriangulatedPassThrough
+from streamcap.engine.stages import TriangulatedPassThrough
+from streamcap.results import FitStatus, FrameResult, FrameTiming, PersonFit, now_ns
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.io import convert
 from streamcap.io.jsonl import KeypointsFrame, frame_to_json, read_keypoints_jsonl, write_keypoints_jsonl

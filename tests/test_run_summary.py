@@ -16,11 +16,12 @@ from conftest import shared_path
 from engine_scene import cached_recording, capture
 from streamcap.cameras.calibration import save_calibration
 from streamcap.cli import main, summary_lines
-from streamcap.engine.metrics import FrameTiming, SessionMetrics
+from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.stages import shin_lengths
 from streamcap.io.openpose import detect_layout, read_openpose_folder, write_openpose_json
 from streamcap.keypoints import wholebody135 as wb
 from streamcap.keypoints.maps import layout_misfit
+from streamcap.results import FrameTiming
 
 
 def openpose_dataset(out: Path, layout: str, num_frames: int = 6, num_views: int = 4) -> tuple[Path, Path]:

@@ -11,9 +11,9 @@ import asyncio
 import numpy as np
 import pytest
 
-from streamcap.engine.metrics import now_ns
-from streamcap.engine.pipeline import Pipeline, SourceItem
+from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.stages import TriangulatedPassThrough
+from streamcap.results import SourceItem, now_ns
 from streamcap.tracking import JointFilter, RootFilter, Tracker
 from tests.engine_scene import capture
 from tests.test_tracking import person, render, ring_rig

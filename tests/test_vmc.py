@@ -17,12 +17,11 @@ from scipy.spatial.transform import Rotation
 from streamcap.body import load_model
 from streamcap.body.skeleton import PARENTS
 from streamcap.engine.config import ConfigError, validate
-from streamcap.engine.metrics import FrameTiming
 from streamcap.engine.session import run_session
-from streamcap.engine.stages import FitStatus, FrameResult, PersonFit
 from streamcap.frames import MultiViewFrame
 from streamcap.io.sinks import EncodedFrame
 from streamcap.io.vmc import MODEL_TO_UNITY, UNITY_BONES, VmcSink, world_to_unity
+from streamcap.results import FitStatus, FrameResult, FrameTiming, PersonFit
 
 FPS = 30.0
 FRAMES = 36

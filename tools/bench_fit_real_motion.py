@@ -493,7 +493,7 @@ def _fitted_model(spec: str, num_betas: int, num_expression: int):
 def run_pipeline(capture, oracle: bool = True, solver: str = "streaming", body_model: str = "default") -> RunScore:
     """The engine's stages on a take: Tracker.step -> EngineFitter.fit(confirmed tracks), scored
     against the truth model's keypoints; with oracle, a second EngineFitter on oracle association."""
-    from streamcap.engine.stages import is_published
+    from streamcap.results import is_published
     from streamcap.fitting.stage import EngineFitter
     from streamcap.tracking import Tracker
 

@@ -5,14 +5,14 @@
 """
 
 from streamcap.engine.config import ConfigError, PipelineConfig, apply_set, from_dict, load_pipeline, validate
-from streamcap.engine.metrics import FrameTiming, SessionMetrics
-from streamcap.engine.pipeline import Pipeline, SourceItem
+from streamcap.engine.metrics import SessionMetrics
+from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.session import SessionOutcome, run_session, run_session_async
-from streamcap.engine.stages import FitStatus, Fitter, FrameResult, PersonFit, TriangulatedPassThrough, create_fitter
+from streamcap.engine.stages import Fitter, TriangulatedPassThrough, create_fitter
 from streamcap.engine.sync import CameraMessage, FrameSynchronizer
 
 __all__ = [
-    "CameraMessage", "ConfigError", "FitStatus", "Fitter", "FrameResult", "FrameSynchronizer", "FrameTiming",
-    "PersonFit", "Pipeline", "PipelineConfig", "SessionMetrics", "SessionOutcome", "SourceItem", "TriangulatedPassThrough",
+    "CameraMessage", "ConfigError", "Fitter", "FrameSynchronizer",
+    "Pipeline", "PipelineConfig", "SessionMetrics", "SessionOutcome", "TriangulatedPassThrough",
     "apply_set", "create_fitter", "from_dict", "load_pipeline", "run_session", "run_session_async", "validate",
 ]

@@ -7,39 +7,12 @@ latency percentiles and counts of what was dropped and why, for the statistics m
 
 from __future__ import annotations
 
-import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
-
-def now_ns() -> int:
-    """Monotonic clock in int64 nanoseconds, the engine's one clock for latencies."""
-    return time.monotonic_ns()
-
-
-@dataclass
-class FrameTiming:
-    """received_ns: monotonic time the frame's last input arrived (live) or was read (offline).
-
-    stage_ms: stage name -> compute time; queue_ms: stage name -> time spent waiting in the
-    stage's input queue; queue_depth: stage name -> items waiting in that queue when this frame
-    was put there; published_ns: monotonic time the publish stage finished (0 until then).
-    """
-
-    received_ns: int
-    stage_ms: dict[str, float] = field(default_factory=dict)
-    queue_ms: dict[str, float] = field(default_factory=dict)
-    queue_depth: dict[str, int] = field(default_factory=dict)
-    published_ns: int = 0
-
-    @property
-    def end_to_end_ms(self) -> float:
-        """Last input received -> body frames published, in milliseconds (NaN until published)."""
-        if not self.published_ns:
-            return float("nan")
-        return (self.published_ns - self.received_ns) / 1e6
+from streamcap.results import FrameTiming, now_ns
 
 
 class RollingPercentiles:

@@ -28,13 +28,12 @@ import gc
 import logging
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 from streamcap.engine.limits import OVER_CAP, InputLimits, cap_frame
-from streamcap.engine.metrics import FrameTiming, SessionMetrics, now_ns
-from streamcap.engine.stages import FitStatus, FrameResult, Fitter, Tracker, TriangulatedPassThrough, is_published, shin_lengths
-from streamcap.frames import MultiViewFrame
+from streamcap.engine.metrics import SessionMetrics
+from streamcap.engine.stages import Fitter, Tracker, TriangulatedPassThrough, shin_lengths
+from streamcap.results import FitStatus, FrameResult, FrameTiming, SourceItem, is_published, now_ns
 
 log = logging.getLogger(__name__)
 
@@ -50,16 +49,6 @@ class FrameSink(Protocol):
     def write_stats(self, metrics: SessionMetrics, queues: dict[str, tuple[int, int]]) -> None: ...
 
     def close(self) -> None: ...
-
-
-@dataclass
-class SourceItem:
-    """A frame from a source plus when it was complete (monotonic ns) and how long reading or
-    synchronising it took (the "sync" stage)."""
-
-    frame: MultiViewFrame
-    received_ns: int
-    sync_ms: float = 0.0
 
 
 def rejection_key(reason: str) -> str:

@@ -24,9 +24,10 @@ from streamcap.engine.config import PipelineConfig, SourceConfig, parse_host_por
 from streamcap.engine.limits import InputLimits
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.pipeline import Pipeline
-from streamcap.engine.stages import FrameResult, create_fitter, create_tracker
+from streamcap.engine.stages import create_fitter, create_tracker
 from streamcap.io.convert import session_info_to_proto, skeleton_to_proto
 from streamcap.io.schema import pb
+from streamcap.results import FrameResult
 
 log = logging.getLogger(__name__)
 

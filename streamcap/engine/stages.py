@@ -15,83 +15,21 @@ finds it. Set `PersonFit.rest_joints` when a track's shape changes to publish it
 
 from __future__ import annotations
 
-import enum
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any, Protocol, Sequence
 
 import numpy as np
 
-from streamcap.engine.metrics import FrameTiming
 from streamcap.frames import MultiViewFrame
 from streamcap.keypoints import wholebody135 as wb
+from streamcap.results import FitStatus, PersonFit
 
 if TYPE_CHECKING:  # engine.config imports streamcap.fitting, which imports this module
     from streamcap.engine.config import FitConfig
     from streamcap.tracking import TrackerConfig
 
 log = logging.getLogger(__name__)
-
-
-class FitStatus(str, enum.Enum):
-    """How a body frame was obtained (the wire schema's FitQuality.status, by name)."""
-
-    FITTED = "fitted"  # body-model parameters solved this frame
-    PREDICTED = "predicted"  # too few observations this frame: the track's prediction
-    ROLLED_BACK = "rolled_back"  # the solve diverged; the previous good fit was kept
-    TRIANGULATED = "triangulated"  # keypoints triangulated by the tracker, no body-model fit
-    # fitted, but a fitted body joint disagrees with a joint triangulated from >= 3 views by more
-    # than the fitter's stated bound even after a re-initialisation; the fit is published, flagged
-    INCONSISTENT = "inconsistent"
-
-
-@dataclass
-class PersonFit:
-    """One tracked person's body in one frame.
-
-    track_id: the tracker's id. keypoints3d: (135, 4) `(x, y, z, conf)` metres, wholebody135,
-    conf 0 = missing. params: SMPL-X parameter name -> (D,) float array (axis-angle, metres), empty
-    when not fitted. local_rotations: (55, 4) unit quaternions (x, y, z, w) per SMPL-X joint
-    relative to its parent, or None. joints3d: (55, 3) posed joint positions or None.
-    detections: camera name -> index into `frame.views[camera]` used for this person.
-    quality: fields of the wire schema's FitQuality (reprojection_body_px, reprojection_hands_px,
-    reprojection_face_px, views_used, iterations, converged); status is set from `status`.
-    rest_joints: (55, 3) the track's rest joint positions (model frame) for its current betas —
-    set it on the frames where the track's shape changed: the engine then publishes a new
-    per-track SkeletonDefinition (revision + 1) and stamps later body frames with that revision.
-    keypoint_evidence: (135,) uint8, per keypoint what it rests on (`streamcap.keypoints.evidence`:
-    MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3), or None when the producer does not say (older
-    fitters, recordings); every sink carries it (BodyFrame.keypoint_evidence, JSON Lines "evidence",
-    npz keypoint_evidence). With it, keypoints3d's confidence follows docs/CONVENTIONS.md
-    ("Keypoint evidence and confidence"): MODEL keypoints have their xyz and confidence 0.
-    """
-
-    track_id: int
-    keypoints3d: np.ndarray
-    status: FitStatus
-    params: dict[str, np.ndarray] = field(default_factory=dict)
-    local_rotations: np.ndarray | None = None
-    joints3d: np.ndarray | None = None
-    detections: dict[str, int] = field(default_factory=dict)
-    quality: dict[str, float] = field(default_factory=dict)
-    rest_joints: np.ndarray | None = None
-    keypoint_evidence: np.ndarray | None = None
-
-
-@dataclass
-class FrameResult:
-    """Everything the engine produced for one input frame; what the publish stage hands to sinks.
-
-    tracked: the tracker's raw output for this frame (its own TrackedPerson objects, including
-    tentative and lost tracks); people: the published bodies (confirmed tracks, fitted or passed
-    through).
-    """
-
-    frame: MultiViewFrame
-    timing: FrameTiming
-    sequence: int = 0
-    tracked: list[Any] = field(default_factory=list)
-    people: list[PersonFit] = field(default_factory=list)
 
 
 class Tracker(Protocol):
@@ -120,18 +58,6 @@ def shin_lengths(keypoints3d: np.ndarray) -> list[float]:
         if a[3] > 0 and b[3] > 0 and np.all(np.isfinite(a[:3])) and np.all(np.isfinite(b[:3])):
             out.append(float(np.linalg.norm(a[:3] - b[:3])))
     return out
-
-
-def track_status_name(person: Any) -> str:
-    """Lower-case lifecycle name of a tracked person ("confirmed", "tentative", "lost", ...)."""
-    status = getattr(person, "status", "confirmed")
-    return str(getattr(status, "name", status)).lower()
-
-
-def is_published(person: Any) -> bool:
-    """Only confirmed tracks become body frames: tentative ones may be false positives, lost ones
-    have no observation this frame."""
-    return track_status_name(person) == "confirmed"
 
 
 class TriangulatedPassThrough:

@@ -12,6 +12,7 @@ from streamcap.cameras.camera import Rig
 from streamcap.fitting.fitter import FitterConfig, MultiPersonFitter, PersonObservation
 from streamcap.frames import MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+from streamcap.results import FitStatus, PersonFit
 
 
 # A change of betas below this moves no rest joint by more than ~0.1 mm (default model): no new skeleton for it.
@@ -60,8 +61,6 @@ class EngineFitter:
         return self._fitter
 
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
-        from streamcap.engine.stages import FitStatus, PersonFit
-
         fitter = self._get()
         names = fitter.rig_t.names
         obs = []

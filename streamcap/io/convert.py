@@ -21,6 +21,7 @@ from streamcap.io.schema import SCHEMA_VERSION, pb
 from streamcap.keypoints import evidence as kp_evidence
 from streamcap.keypoints.wholebody135 import NAMES as KEYPOINT_NAMES
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+from streamcap.results import FitStatus, PersonFit
 
 KEYPOINT_LAYOUT = "wholebody135"
 # The SMPL-X joint count of streamcap.body.skeleton, which is imported only where joint names or
@@ -409,12 +410,11 @@ def body_frame_arrays(msg: pb.BodyFrame, where: str = "") -> dict[str, Any]:
 
 
 def person_fit_from_body_frame(msg: pb.BodyFrame, where: str = ""):
-    """BodyFrame -> streamcap.engine.stages.PersonFit (replay, tests): keypoints3d (135, 4) float64
+    """BodyFrame -> streamcap.results.PersonFit (replay, tests): keypoints3d (135, 4) float64
     with NaN xyz where the keypoint is missing (evidence MISSING; without evidence, confidence
     <= 0, the pre-evidence convention), status, SMPL-X params, local_rotations, joints3d (only the
     root, from root_translation; (55, 3) with NaN elsewhere), quality fields and keypoint_evidence.
     detections and rest_joints are not carried by a BodyFrame and stay empty."""
-    from streamcap.engine.stages import FitStatus, PersonFit  # imported here: a client never loads the engine
 
     a = body_frame_arrays(msg, where)
     here = f"{_prefix(where)}BodyFrame track {msg.track_id} frame {msg.frame_index}"

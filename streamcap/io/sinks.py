@@ -25,9 +25,8 @@ from typing import Protocol
 
 import numpy as np
 
-from streamcap.engine.metrics import SessionMetrics, now_ns
+from streamcap.engine.metrics import SessionMetrics
 from streamcap.io.camera_images import CameraImageRecorder, ImageFrame, ImageOptions
-from streamcap.engine.stages import FrameResult, PersonFit, track_status_name
 from streamcap.io.convert import (
     associations_to_proto,
     body_frame_to_proto,
@@ -40,6 +39,7 @@ from streamcap.io.convert import (
 from streamcap.io.foxglove_scene import skeleton_scene_update
 from streamcap.io.schema import pb
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+from streamcap.results import FrameResult, PersonFit, now_ns, track_status_name
 
 # SMPL-X parameter names an npz per track carries (when the fitter produced them).
 SMPLX_PARAMS = (

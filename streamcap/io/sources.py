@@ -2,7 +2,7 @@
 
 Every source has a `rig`, a `description` (for SessionInfo.source), `live` (True: frames arrive
 in real time and the engine uses the live policy), `total` (frames, when known, for progress
-bars) and is an async iterator of `streamcap.engine.pipeline.SourceItem`.
+bars) and is an async iterator of `streamcap.results.SourceItem`.
 
 Offline sources wrap a plain iterator of `MultiViewFrame` (OpenPose folders, 4D Association
 folders, MCAP recordings, the synthetic studio); reading runs in a worker thread so the event
@@ -29,9 +29,8 @@ import numpy as np
 
 from streamcap.cameras.camera import Rig
 from streamcap.engine.limits import InputLimits
-from streamcap.engine.metrics import now_ns
-from streamcap.engine.pipeline import SourceItem
 from streamcap.frames import MultiViewFrame
+from streamcap.results import SourceItem, now_ns
 
 SOURCE_KINDS = ("openpose", "video", "4da", "mcap", "studio", "zenoh")
 

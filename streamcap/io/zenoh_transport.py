@@ -39,12 +39,11 @@ from pathlib import Path
 import zenoh
 
 from streamcap.engine.limits import InputLimits, outside_image
-from streamcap.engine.metrics import now_ns
-from streamcap.engine.pipeline import SourceItem
 from streamcap.engine.sync import CameraMessage, FrameSynchronizer
 from streamcap.frames import MultiViewFrame
 from streamcap.io.convert import detection_to_proto, frame_from_proto
 from streamcap.io.schema import pb
+from streamcap.results import SourceItem, now_ns
 
 PREFIX = "streamcap"
 log = logging.getLogger(__name__)
