@@ -14,13 +14,15 @@ from streamcap.body.collision import build_capsules, capsule_penetration, pose_c
 from streamcap.body.priors import load_pose_prior
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.cameras.triangulation import triangulate
-from streamcap.fitting import (FITTED, PREDICTED, ROLLED_BACK, EngineFitter, FitParams, FitProblem, FitterConfig,
+from streamcap.engine.fit_stage import EngineFitter
+from streamcap.fitting import (FITTED, PREDICTED, ROLLED_BACK, FitParams, FitProblem, FitterConfig,
                                KeypointKinematics, MultiPersonFitter, PersonObservation, PriorWeights, data_term,
                                evaluate, gauss_newton_system, geman_mcclure, part_weights, pose_smoothness_term,
                                prior_term, solve_lbfgs, solve_lm, temporal_shape_term)
 from streamcap.fitting.kernels import _project_point
 from streamcap.fitting.solver import core_columns, damped_step
 from streamcap.fitting.projection import RigTensors, project
+from streamcap.results import FitStatus
 from streamcap.studio import make_rig, render_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -436,8 +438,6 @@ def test_degenerate_frames_are_predicted_and_never_nan(model, capture):
 
 
 def test_engine_fitter_produces_person_fits(model, capture):
-    from streamcap.results import FitStatus
-
     class Tracked:  # what the tracker hands the fit stage
         def __init__(self, o, names):
             self.track_id = o.track_id

@@ -26,7 +26,7 @@
 p50/p99, payload bytes per frame per link, router CPU (see multihost_run).
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
-"with fitting" uses `streamcap.fitting.create_fitter` when it exists; otherwise that row says the
+"with fitting" uses `streamcap.engine.stages.create_fitter` (the engine's EngineFitter) when it exists; otherwise that row says the
 fit stage passed triangulated keypoints through. Prints a table and writes JSON.
 """
 

@@ -494,7 +494,7 @@ def run_pipeline(capture, oracle: bool = True, solver: str = "streaming", body_m
     """The engine's stages on a take: Tracker.step -> EngineFitter.fit(confirmed tracks), scored
     against the truth model's keypoints; with oracle, a second EngineFitter on oracle association."""
     from streamcap.results import is_published
-    from streamcap.fitting.stage import EngineFitter
+    from streamcap.engine.fit_stage import EngineFitter
     from streamcap.tracking import Tracker
 
     tracker = Tracker(capture.rig)

@@ -9,8 +9,8 @@ TRIANGULATED, so every sink and client already works end to end.
 Plugging a fitter in: implement `Fitter.fit(people, frame) -> list[PersonFit]` (keep per-track
 warm-start state inside the fitter; it is called from one worker thread, frames in order),
 optionally `set_rig(rig)` (called once with the session's rig), and expose
-`streamcap.fitting.create_fitter(solver: str, body_model: str) -> Fitter`; `create_fitter` below
-finds it. Set `PersonFit.rest_joints` when a track's shape changes to publish its skeleton.
+`streamcap.engine.fit_stage.create_engine_fitter(solver: str, body_model: str) -> Fitter`;
+`create_fitter` below calls it. Set `PersonFit.rest_joints` when a track's shape changes to publish its skeleton.
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
     one-line description of it.
 
     `enabled=False` (CLI `--no-fit`) selects the pass-through explicitly. Otherwise the fitter
-    comes from `streamcap.fitting.create_fitter(solver, body_model, config)` with the table's
+    comes from `streamcap.engine.fit_stage.create_engine_fitter(solver, body_model, config)` with the table's
     FitterConfig options and gets the session's rig through its `set_rig(rig)`.
     `independent_frames` (engine.independent_frames, CLI --independent-frames): every person is
     fitted from scratch in every frame. Imported here, not at module level, so a `--no-fit` session
@@ -93,10 +93,10 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
     """
     if not config.enabled:
         return TriangulatedPassThrough(), "no fit (triangulated keypoints)"
-    from streamcap.fitting import create_fitter as create_body_fitter
+    from streamcap.engine.fit_stage import create_engine_fitter  # torch and the body model: only when fitting
 
     options = replace(config, independent_frames=independent_frames)
-    fitter = create_body_fitter(config.solver, config.body_model, config=options)
+    fitter = create_engine_fitter(config.solver, config.body_model, config=options)
     if rig is not None:
         fitter.set_rig(rig)
     return fitter, f"{config.solver} solver, body model {config.body_model}" + (", independent frames" if independent_frames else "")

@@ -3,7 +3,7 @@
     fitter = MultiPersonFitter(load_model("default"), rig, FitterConfig(solver="streaming"))
     results = fitter.fit_frame([PersonObservation(track_id, keypoints2d (V,135,3), keypoints3d)], t_ns)
 
-`create_fitter(solver, body_model)` is what the engine's fit stage calls (see EngineFitter).
+The engine's fit stage (streamcap.engine.fit_stage.EngineFitter) adapts MultiPersonFitter to the engine.
 """
 
 from streamcap.fitting.energy import (PriorWeights, data_term, geman_mcclure, part_weights, pose_smoothness_term,
@@ -11,10 +11,9 @@ from streamcap.fitting.energy import (PriorWeights, data_term, geman_mcclure, pa
 from streamcap.fitting.fitter import (FITTED, PREDICTED, ROLLED_BACK, FitterConfig, MultiPersonFitter,
                                       PersonObservation, PersonResult)
 from streamcap.fitting.kinematics import KeypointKinematics
-from streamcap.fitting.stage import EngineFitter, create_fitter
 from streamcap.fitting.solver import FitParams, FitProblem, evaluate, gauss_newton_system, solve_lbfgs, solve_lm
 
-__all__ = ["EngineFitter", "create_fitter", "FITTED", "PREDICTED", "ROLLED_BACK", "FitParams", "FitProblem", "FitterConfig", "KeypointKinematics",
+__all__ = ["FITTED", "PREDICTED", "ROLLED_BACK", "FitParams", "FitProblem", "FitterConfig", "KeypointKinematics",
            "MultiPersonFitter", "PersonObservation", "PersonResult", "PriorWeights", "data_term", "evaluate",
            "gauss_newton_system", "geman_mcclure", "part_weights", "pose_smoothness_term", "prior_term",
            "solve_lbfgs", "solve_lm", "temporal_shape_term"]

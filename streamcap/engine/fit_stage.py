@@ -8,6 +8,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from streamcap.body import load_model
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.fitter import FitterConfig, MultiPersonFitter, PersonObservation
 from streamcap.frames import MultiViewFrame
@@ -54,8 +55,6 @@ class EngineFitter:
             if self.rig is None:
                 raise RuntimeError("EngineFitter: no camera rig; the session must call set_rig(rig) before fitting")
             if self._model is None:
-                from streamcap.body import load_model
-
                 self._model = load_model(self.body_model, num_betas=self.num_betas, num_expression=self.num_expression)
             self._fitter = MultiPersonFitter(self._model, self.rig, self.config)
         return self._fitter
@@ -117,8 +116,8 @@ def _wire_quality(q: dict) -> dict:
             "iterations": int(q["iterations"]), "converged": bool(q["converged"])}
 
 
-def create_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None) -> EngineFitter:
-    """What streamcap.engine.stages.create_fitter calls: a fitter for `solver` ("streaming" | "paper")
+def create_engine_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None) -> EngineFitter:
+    """What streamcap.engine.stages.create_fitter calls (imported there, when a fit is asked for): a fitter for `solver` ("streaming" | "paper")
     and `body_model` ("default" | SMPL-X path); `config`: FitterConfig options (its solver is set to
     `solver`), default FitterConfig(solver=solver). The model loads when the session sets the rig."""
     if solver not in ("streaming", "paper"):
