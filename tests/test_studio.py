@@ -10,8 +10,8 @@ from streamcap.cameras.calibration import load_calibration
 from streamcap.io.jsonl import read_keypoints_jsonl
 from streamcap.io.openpose import read_openpose_folder
 from streamcap.keypoints import wholebody135 as wb
-from streamcap.studio import (FALSE_POSITIVE_LABEL, PRESETS, DetectorModel, make_rig, render_scene,
-                              write_dataset)
+from streamcap.io.synthetic_dataset import write_dataset
+from streamcap.studio import FALSE_POSITIVE_LABEL, PRESETS, DetectorModel, make_rig, render_scene
 from streamcap.studio.detector import synthesize_detections, visibility
 from streamcap.studio.kinematics import J
 from streamcap.studio.people import simulate_people

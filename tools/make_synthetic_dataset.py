@@ -5,7 +5,7 @@
         [--frames 300] [--fps 30] [--seed 0] [--detector realistic|clean] [--model default|PATH]
         [--calibration pose2sim|easymocap] [--distortion 0.0]
 
-The output layout is described in streamcap/studio/dataset.py; read it back with
+The output layout is described in streamcap/io/synthetic_dataset.py; read it back with
 streamcap.io.openpose.read_openpose_folder(OUT_DIR/openpose, load_calibration(OUT_DIR/calibration.toml), fps=FPS).
 """
 
@@ -15,7 +15,8 @@ import argparse
 import sys
 import time
 
-from streamcap.studio import PRESETS, make_rig, render_scene, write_dataset
+from streamcap.io.synthetic_dataset import write_dataset
+from streamcap.studio import PRESETS, make_rig, render_scene
 from streamcap.console import run_tool
 
 
