@@ -230,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _config_from_args(args: argparse.Namespace, base):
     """Command-line flags, then --set, on top of a PipelineConfig (flags win over the TOML)."""
-    from streamcap.engine.config import ConfigError, apply_set, from_dict
+    from streamcap.engine.config import ConfigError, apply_set, from_dict  # lazy: a sub-command loads only what it uses (start-up time)
 
     over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}, "source": {}}
     if getattr(args, "body_model", None):
@@ -287,7 +287,7 @@ def _config_from_args(args: argparse.Namespace, base):
 
 def _camera_names(text: str) -> list[str]:
     """--cameras A,B,C -> ["A", "B", "C"] (ConfigError on an empty name)."""
-    from streamcap.engine.config import ConfigError
+    from streamcap.engine.config import ConfigError  # lazy: a sub-command loads only what it uses (start-up time)
 
     names = [n.strip() for n in text.split(",")]
     if not names or not all(names):
@@ -296,7 +296,7 @@ def _camera_names(text: str) -> list[str]:
 
 
 def _source_config(spec: str, args: argparse.Namespace) -> dict:
-    from streamcap.engine.config import ConfigError
+    from streamcap.engine.config import ConfigError  # lazy: a sub-command loads only what it uses (start-up time)
 
     kind, _, rest = spec.partition(":")
     src: dict = {"kind": kind}
@@ -335,13 +335,13 @@ def _detector_options(args: argparse.Namespace) -> dict:
 
 def _detector_source(args: argparse.Namespace):
     """The [source] table carrying the detector flags (streamcap detect / camera)."""
-    from streamcap.engine.config import from_dict
+    from streamcap.engine.config import from_dict  # lazy: a sub-command loads only what it uses (start-up time)
 
     return from_dict({"source": _detector_options(args)}, "command line").source
 
 
 def _run_with_progress(config, quiet: bool, step=None, step_feedback=None):
-    from streamcap.engine.session import announce_compilation, print_status, run_session_async
+    from streamcap.session import announce_compilation, print_status, run_session_async  # lazy: a sub-command loads only what it uses (start-up time)
 
     live = config.source.kind == "zenoh"
     bar = None
@@ -475,7 +475,7 @@ def summary_lines(metrics: dict, policy: str) -> list[str]:
 def run_config(args: argparse.Namespace):
     """The validated configuration `streamcap run` builds from its parsed arguments (what
     tools/bench_realdata.py runs too, so that a benchmark and the command line cannot differ)."""
-    from streamcap.engine.config import ConfigError, from_dict, load_pipeline, validate
+    from streamcap.engine.config import ConfigError, from_dict, load_pipeline, validate  # lazy: a sub-command loads only what it uses (start-up time)
 
     if args.pipeline and args.source:
         raise ConfigError("give either a pipeline TOML or --source, not both")
@@ -504,7 +504,7 @@ def cmd_run(args) -> int:
 
 def demo_config(args: argparse.Namespace):
     """The configuration `streamcap demo` runs."""
-    from streamcap.engine.config import from_dict
+    from streamcap.engine.config import from_dict  # lazy: a sub-command loads only what it uses (start-up time)
 
     base = from_dict({
         "session": {"id": "demo"},
@@ -535,7 +535,7 @@ def cmd_demo(args) -> int:
 def _stdin_step(recording: str):
     """--step: (step, on_frame). Each Enter lets one frame through; the next prompt waits for that
     frame's line: index, t (seconds since the recording's first input frame), people, fit statuses."""
-    from streamcap.io import recording as R
+    from streamcap.io import recording as R  # lazy: a sub-command loads only what it uses (start-up time)
 
     with R.RecordingReader(recording) as reader:
         first = next(iter(reader.messages(R.TOPIC_INPUT_FRAMES)), None)
@@ -564,7 +564,7 @@ def _stdin_step(recording: str):
 
 
 def cmd_replay(args) -> int:
-    from streamcap.engine.config import from_dict
+    from streamcap.engine.config import from_dict  # lazy: a sub-command loads only what it uses (start-up time)
 
     src = {"kind": "mcap", "path": args.recording, "speed": args.speed or 0.0, "step": bool(args.step), "start_s": args.start_s}
     config = _config_from_args(args, from_dict({"source": src}, "streamcap replay"))
@@ -577,7 +577,7 @@ def cmd_replay(args) -> int:
 
 def inspect_recording(path: str | Path) -> dict:
     """What `streamcap inspect` prints, as a dict (sessions, topics, people, frames, drops, latency)."""
-    from streamcap.io import recording as R
+    from streamcap.io import recording as R  # lazy: a sub-command loads only what it uses (start-up time)
 
     with R.RecordingReader(path) as reader:
         summary = reader.summary()
@@ -614,7 +614,7 @@ def inspect_recording(path: str | Path) -> dict:
 def cmd_inspect(args) -> int:
     info = inspect_recording(args.recording)
     if args.plot:
-        from streamcap.io.plot import plot_recording
+        from streamcap.io.plot import plot_recording  # lazy: a sub-command loads only what it uses (start-up time)
 
         plot_recording(args.recording, args.plot)
     if args.json:
@@ -644,7 +644,7 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from streamcap.io.render import render_recording
+    from streamcap.io.render import render_recording  # lazy: a sub-command loads only what it uses (start-up time)
 
     cameras = _camera_names(args.camera) if args.camera else None
     done = render_recording(args.recording, args.out, cameras=cameras, frame_index=args.frame, tile_width=args.width,
@@ -656,7 +656,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_repair(args) -> int:
-    from streamcap.io.recording import repair_recording
+    from streamcap.io.recording import repair_recording  # lazy: a sub-command loads only what it uses (start-up time)
 
     src = Path(args.recording)
     out = Path(args.out) if args.out else src.with_name(src.stem + ".repaired.mcap")
@@ -670,9 +670,9 @@ def cmd_cameras(args) -> int:
     """Publish a recording's input frames per camera on streamcap/<session>/input/<camera>, paced at
     --fps on the wall clock and stamped with each tick's time: a live camera rig (or, with
     --cameras and a shared --start-at, one node of it) for `run pipelines/live_zenoh.toml`."""
-    from streamcap.io import recording as R
-    from streamcap.io.convert import frame_from_proto
-    from streamcap.io.zenoh_transport import CameraPublisher, camera_message, open_session, zenoh_config
+    from streamcap.io import recording as R  # lazy: a sub-command loads only what it uses (start-up time)
+    from streamcap.io.convert import frame_from_proto  # lazy: a sub-command loads only what it uses (start-up time)
+    from streamcap.io.zenoh_transport import CameraPublisher, camera_message, open_session, zenoh_config  # lazy: a sub-command loads only what it uses (start-up time)
 
     cfg = zenoh_config(listen=args.zenoh_listen, connect=args.zenoh_connect, mode=args.zenoh_mode, config_file=args.zenoh_config)
     with R.RecordingReader(args.recording) as reader, open_session(cfg) as session:
@@ -718,7 +718,7 @@ def cmd_router(args) -> int:
     """A Zenoh router in this process (no zenohd binary needed) until SIGINT (130) or SIGTERM (143)."""
     import signal
 
-    from streamcap.io.zenoh_transport import listen_endpoints, open_session, zenoh_config
+    from streamcap.io.zenoh_transport import listen_endpoints, open_session, zenoh_config  # lazy: a sub-command loads only what it uses (start-up time)
 
     cfg = zenoh_config(listen=args.listen, connect=args.connect, mode="router", config_file=args.config)
     endpoints = listen_endpoints(cfg)
@@ -742,7 +742,7 @@ def cmd_router(args) -> int:
 
 
 def cmd_certs(args) -> int:
-    from streamcap.io.certs import make_test_certificates
+    from streamcap.io.certs import make_test_certificates  # lazy: a sub-command loads only what it uses (start-up time)
 
     written = make_test_certificates(args.out, hosts=args.host or ["localhost", "127.0.0.1"],
                                      clients=args.client or ["client"], days=args.days)
@@ -754,8 +754,8 @@ def cmd_certs(args) -> int:
 
 def cmd_detect(args) -> int:
     """Detect every frame of each video and write OpenPose JSON folders (readable by --source openpose:)."""
-    from streamcap.engine.session import detector_config
-    from streamcap.io.video import detect_to_openpose, find_videos
+    from streamcap.session import detector_config  # lazy: a sub-command loads only what it uses (start-up time)
+    from streamcap.io.video import detect_to_openpose, find_videos  # lazy: a sub-command loads only what it uses (start-up time)
 
     videos = [v for spec in args.videos for v in find_videos(spec)]
     total = detect_to_openpose(videos, args.out, detector_config(_detector_source(args)), layout=args.layout,
@@ -766,8 +766,8 @@ def cmd_detect(args) -> int:
 
 
 def cmd_camera(args) -> int:
-    from streamcap.engine.session import detector_config
-    from streamcap.io.camera_node import run_camera_node
+    from streamcap.session import detector_config  # lazy: a sub-command loads only what it uses (start-up time)
+    from streamcap.io.camera_node import run_camera_node  # lazy: a sub-command loads only what it uses (start-up time)
 
     stats = run_camera_node(args.input, args.name, args.session, connect=args.zenoh_connect, listen=args.zenoh_listen,
                             detector=detector_config(_detector_source(args)), realtime=False if args.no_realtime else None,
@@ -777,7 +777,7 @@ def cmd_camera(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from streamcap.calibrate.command import run
+    from streamcap.calibrate.command import run  # lazy: a sub-command loads only what it uses (start-up time)
 
     return run(args)
 

@@ -79,7 +79,7 @@ def cached_recording(num_frames: int = 45) -> Path:
         import shutil
         import tempfile
 
-        from streamcap.engine import run_session
+        from streamcap.session import run_session
 
         d = Path(tempfile.mkdtemp(prefix="streamcap-engine-test-"))
         atexit.register(shutil.rmtree, d, True)

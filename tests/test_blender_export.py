@@ -21,7 +21,7 @@ import pytest
 from conftest import load_tool
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.client import open_stream
-from streamcap.engine import run_session
+from streamcap.session import run_session
 
 REPO = Path(__file__).resolve().parents[1]
 BLENDER_PYTHON = Path(os.environ.get("STREAMCAP_BLENDER_PYTHON") or REPO / ".cache" / "bpy-venv" / "bin" / "python")

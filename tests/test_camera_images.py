@@ -16,7 +16,7 @@ import pytest
 
 from streamcap.cameras.camera import Camera, Rig
 from streamcap.cli import config_for_run
-from streamcap.engine import run_session
+from streamcap.session import run_session
 from streamcap.engine.config import ConfigError
 from streamcap.io import recording as R
 from streamcap.io.camera_images import (CameraImageRecorder, ImageFrame, ImageOptions, annotations_topic,

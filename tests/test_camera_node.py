@@ -55,7 +55,7 @@ def test_engine_keeps_running_when_a_node_stops_and_takes_it_back_when_it_restar
     counts that camera missing meanwhile and has its views again after the restart."""
     import asyncio
 
-    from streamcap.engine import run_session_async
+    from streamcap.session import run_session_async
 
     models_or_skip()
     videos = pose2sim_dir / "single_person_balancing" / "videos"

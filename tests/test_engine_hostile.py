@@ -20,7 +20,7 @@ from conftest import free_port
 from engine_scene import capture, write_openpose_dataset
 from streamcap.cameras.calibration import save_calibration
 from streamcap.client import subscribe
-from streamcap.engine import run_session, run_session_async
+from streamcap.session import run_session, run_session_async
 from streamcap.engine.config import ConfigError, validate
 from streamcap.engine.limits import InputLimits
 from streamcap.frames import Detection2D

@@ -10,7 +10,7 @@ import zenoh
 from conftest import free_port
 from engine_scene import capture
 from streamcap.cameras.calibration import save_calibration
-from streamcap.engine import run_session_async
+from streamcap.session import run_session_async
 from streamcap.io.recording import TOPIC_BODY, TOPIC_STATS, RecordingReader
 from streamcap.io.zenoh_transport import CameraPublisher, camera_message, zenoh_config
 

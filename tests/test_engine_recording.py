@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from engine_scene import cached_recording
-from streamcap.engine import PipelineConfig, from_dict, run_session
+from streamcap.engine import PipelineConfig, from_dict
+from streamcap.session import run_session
 from streamcap.io.recording import TOPIC_BODY, TOPIC_INPUT_FRAMES, TOPIC_STATS, RecordingReader
 
 REPO = Path(__file__).resolve().parents[1]

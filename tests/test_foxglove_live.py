@@ -21,7 +21,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from conftest import free_port
 from streamcap.cli import config_for_run, main
 from streamcap.engine.config import ConfigError, validate
-from streamcap.engine.session import run_session
+from streamcap.session import run_session
 from streamcap.io.foxglove_live import TOPIC_CAMERAS, TOPIC_MESH
 from streamcap.io.recording import TOPIC_BODY, TOPIC_SCENE, TOPIC_STATS
 from streamcap.keypoints.evidence import MISSING

@@ -16,7 +16,7 @@ from engine_scene import cached_recording, write_openpose_dataset
 from streamcap.association import AssociationConfig
 from streamcap.cli import config_for_run
 from streamcap.engine.config import ConfigError, FitConfig, PipelineConfig, load_pipeline, validate
-from streamcap.engine.session import build_source, run_session_async
+from streamcap.session import build_source, run_session_async
 from streamcap.engine.stages import create_fitter, create_tracker
 from streamcap.io.openpose import match_camera_folders
 from streamcap.io.sources import SourceError, select_cameras

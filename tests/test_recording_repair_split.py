@@ -9,7 +9,7 @@ from mcap.reader import make_reader
 
 from engine_scene import cached_recording, write_openpose_dataset
 from streamcap.cli import main
-from streamcap.engine import run_session
+from streamcap.session import run_session
 from streamcap.io.recording import (
     TOPIC_INPUT_FRAMES, TOPIC_SESSION, TOPIC_SKELETON, RecordingReader, RecordingWriter, parse_split, repair_recording,
 )

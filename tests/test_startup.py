@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numba
 
-from streamcap.engine.session import announce_compilation
+from streamcap.session import announce_compilation
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -49,7 +49,7 @@ def test_a_warm_disk_cache_says_nothing(tmp_path, monkeypatch):
 
 def test_the_skeleton_from_the_fitters_model_is_the_one_loaded_anew():
     from streamcap.body import load_model
-    from streamcap.engine.session import skeleton_template
+    from streamcap.session import skeleton_template
 
     fitters_model = load_model("default", num_betas=10, num_expression=10)
     reused, _ = skeleton_template("default", 10, 10, model=fitters_model)

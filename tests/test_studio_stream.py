@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from streamcap.engine import run_session
+from streamcap.session import run_session
 from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
 from streamcap.studio import render_scene, stream_scene
 

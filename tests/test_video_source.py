@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from streamcap.cli import config_for_run, main
-from streamcap.engine.session import build_source
+from streamcap.session import build_source
 from streamcap.io.openpose import read_openpose_folder
 from streamcap.io.sources import SourceError, video_source
 from streamcap.keypoints import wholebody135 as wb

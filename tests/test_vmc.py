@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from streamcap.body import load_model
 from streamcap.body.skeleton import PARENTS
 from streamcap.engine.config import ConfigError, validate
-from streamcap.engine.session import run_session
+from streamcap.session import run_session
 from streamcap.frames import MultiViewFrame
 from streamcap.io.sinks import EncodedFrame
 from streamcap.io.vmc import MODEL_TO_UNITY, UNITY_BONES, VmcSink, world_to_unity

@@ -100,7 +100,7 @@ BONES = {"right upper arm": ("right_shoulder", "right_elbow"), "right forearm": 
 def engine_run(folder: Path, layout: str, out: Path) -> dict[int, np.ndarray]:
     """The engine (triangulated, no fit) on an OpenPose folder tree -> {frame: (135, 4) main person}."""
     from streamcap.cli import config_for_run
-    from streamcap.engine.session import run_session_async
+    from streamcap.session import run_session_async
 
     config = config_for_run(["--source", f"openpose:{folder}", "--calibration", str(CALIBRATION), "--layout", layout,
                              "--no-fit", "--jsonl", str(out), "--quiet", "--set", "source.fps=60"])

@@ -53,7 +53,7 @@ import numpy as np
 
 from streamcap.engine.config import FitConfig
 from streamcap.engine.pipeline import Pipeline
-from streamcap.engine.session import skeleton_template
+from streamcap.session import skeleton_template
 from streamcap.engine.stages import create_fitter, create_tracker
 from streamcap.io.convert import session_info_to_proto
 from streamcap.io.sinks import Fanout, McapSink, ZenohSink

@@ -6,7 +6,7 @@
 
 Every run is a `streamcap run` command line (printed, and stored in the JSON): the benchmark parses
 it with `streamcap.cli.config_for_run` — the very function `streamcap run` builds its configuration
-with — runs it with `streamcap.engine.session.run_session_async` and scores the JSON Lines it
+with — runs it with `streamcap.session.run_session_async` and scores the JSON Lines it
 wrote (kept in --out). So the benchmark and the command line cannot differ. Each case runs twice:
 triangulated (`--no-fit`) and fitted, shown side by side. --set options go to every run (e.g.
 `--set tracking.min_views=3` to try a tracker setting everywhere).
@@ -296,7 +296,7 @@ def run_flags(flags: Sequence[str], jsonl: Path, on_frame: Callable | None = Non
     """Run `streamcap run FLAGS --jsonl JSONL --quiet` in this process (the CLI's own config
     builder, streamcap.cli.config_for_run) -> {"command", "frames", "ms_per_frame", "fitter", "source"}."""
     from streamcap.cli import config_for_run
-    from streamcap.engine.session import run_session_async
+    from streamcap.session import run_session_async
 
     argv = [*flags, "--jsonl", str(jsonl), "--quiet"]
     config = config_for_run(argv)

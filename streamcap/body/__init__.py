@@ -30,7 +30,7 @@ def load_model_data(spec: str | os.PathLike = "default", num_betas: int | None =
     """BodyModelData for spec "default" (the embedded open model) or a path (SMPL-X file or folder)."""
     if isinstance(spec, str) and spec == "default":
         try:
-            from streamcap.body.default_model import load_default_model_data
+            from streamcap.body.default_model import load_default_model_data  # lazy: torch, scipy and model data only when a model is loaded
         except ImportError as e:
             raise RuntimeError("the embedded default body model is not available in this build "
                                "(streamcap.body.default_model missing); pass an SMPL-X file path instead") from e
@@ -38,7 +38,7 @@ def load_model_data(spec: str | os.PathLike = "default", num_betas: int | None =
         if num_betas is not None or num_expression is not None:
             data = _truncate(data, num_betas, num_expression)
         return openpose_torso_keypoints(data)
-    from streamcap.body.smplx_file import load_smplx_data
+    from streamcap.body.smplx_file import load_smplx_data  # lazy: torch, scipy and model data only when a model is loaded
 
     return openpose_torso_keypoints(load_smplx_data(spec, gender=gender, num_betas=num_betas, num_expression=num_expression))
 
@@ -76,7 +76,7 @@ def load_model(spec: str | os.PathLike = "default", dtype=None, num_betas: int |
     """`BodyModel` (dtype default torch.float32) for "default" or an SMPL-X .npz/.pkl file or folder."""
     import torch
 
-    from streamcap.body.model import BodyModel
+    from streamcap.body.model import BodyModel  # lazy: torch, scipy and model data only when a model is loaded
 
     return BodyModel(load_model_data(spec, num_betas, num_expression, gender),
                      dtype=torch.float32 if dtype is None else dtype, device=device)

@@ -162,7 +162,7 @@ class RecordingBodyStream(BodyStream):
     """Body frames of an MCAP recording (streamcap.io.recording), from `since` (frame index)."""
 
     def __init__(self, path: str | Path, since: int = 0) -> None:
-        from streamcap.io import recording as R
+        from streamcap.io import recording as R  # lazy: a client loads only the transport its URI names
 
         super().__init__()
         self._R = R
@@ -195,7 +195,7 @@ class ZenohBodyStream(BodyStream):
                  idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 30.0) -> None:
         import zenoh
 
-        from streamcap.io.zenoh_transport import Keys, zenoh_config
+        from streamcap.io.zenoh_transport import Keys, zenoh_config  # lazy: a client loads only the transport its URI names
 
         super().__init__()
         self._zenoh = zenoh
@@ -376,7 +376,7 @@ def open_stream(uri: str, **kwargs) -> BodyStream:
 
 def parse_zenoh_uri(uri: str) -> tuple[str, list[str]]:
     """"zenoh://<session>@<endpoint>[,<endpoint>...]" -> (session id, endpoints); StreamError otherwise."""
-    from streamcap.io.zenoh_transport import Keys, zenoh_config
+    from streamcap.io.zenoh_transport import Keys, zenoh_config  # lazy: a client loads only the transport its URI names
 
     expected = "expected zenoh://<session>@<endpoint>[,<endpoint>...], e.g. zenoh://demo@tcp/127.0.0.1:7447"
     session_id, at, rest = uri.removeprefix("zenoh://").partition("@")

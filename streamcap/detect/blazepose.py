@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from streamcap.keypoints.wholebody135 import BODY_25_NAMES
+
 
 @dataclass(frozen=True)
 class Roi:
@@ -176,8 +178,6 @@ def blazepose_to_body25(points_px: np.ndarray, confidence: np.ndarray, image_siz
     """(33, 2) BlazePose landmarks (pixels) and (33,) confidences -> (25, 3) BODY_25 keypoints.
 
     Small toes (no BlazePose landmark) and points outside the image are missing (0, 0, 0)."""
-    from streamcap.keypoints.wholebody135 import BODY_25_NAMES
-
     w, h = image_size
     out = np.zeros((25, 3))
     for i, name in enumerate(BODY_25_NAMES):

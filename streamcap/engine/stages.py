@@ -93,7 +93,7 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
     """
     if not config.enabled:
         return TriangulatedPassThrough(), "no fit (triangulated keypoints)"
-    from streamcap.engine.fit_stage import create_engine_fitter  # torch and the body model: only when fitting
+    from streamcap.engine.fit_stage import create_engine_fitter  # lazy: torch and the body model only when fitting
 
     options = replace(config, independent_frames=independent_frames)
     fitter = create_engine_fitter(config.solver, config.body_model, config=options)
@@ -105,7 +105,7 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
 def create_tracker(rig, config: TrackerConfig | None = None, independent_frames: bool = False) -> Tracker:
     """`streamcap.tracking.Tracker(rig, config)` with the pipeline's `[tracking]` options;
     `independent_frames` (engine.independent_frames) is set in them."""
-    from streamcap.tracking import Tracker as _Tracker, TrackerConfig as _TrackerConfig
+    from streamcap.tracking import Tracker as _Tracker, TrackerConfig as _TrackerConfig  # lazy: numba kernels and filterpy only when tracking
 
     config = replace(config or _TrackerConfig(), independent_frames=independent_frames)
     return _Tracker(rig, config)

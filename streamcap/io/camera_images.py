@@ -146,7 +146,7 @@ class CameraImageRecorder:
     room (else counts it in `dropped`) and returns at once. close() writes what is queued."""
 
     def __init__(self, writer, rig: Rig, options: ImageOptions, start_ns: int):
-        from streamcap.io.recording import camera_image_topic
+        from streamcap.io.recording import camera_image_topic  # lazy: mcap only when images are recorded
 
         self._image_topic = camera_image_topic
         self._writer = writer

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 import streamcap
+from streamcap.body.skeleton import JOINT_NAMES, PARENTS
 from streamcap.cameras.camera import Camera, Rig
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.io.schema import SCHEMA_VERSION, pb
@@ -215,8 +216,6 @@ def skeleton_to_proto(
     Joint names/parents come from streamcap.body.skeleton, keypoint names from wholebody135.
     track_id None: the model template (betas zero). num_betas defaults to len(betas).
     """
-    from streamcap.body.skeleton import JOINT_NAMES, PARENTS
-
     rest_joints = np.asarray(rest_joints, dtype=np.float64)
     if rest_joints.shape != (NUM_JOINTS, 3):
         raise ValueError(f"SkeletonDefinition rest_joints: expected shape ({NUM_JOINTS}, 3), got {rest_joints.shape}")

@@ -27,6 +27,7 @@ import numpy as np
 from streamcap.cameras.calibration import load_calibration
 from streamcap.cameras.camera import Rig
 from streamcap.frames import Detection2D, MultiViewFrame
+from streamcap.io.sources import select_cameras
 from streamcap.keypoints.maps import to_wholebody135
 
 NUM_JOINTS = 25
@@ -288,8 +289,6 @@ def load_fourdassoc_dataset(root: str | Path, fps: float = 25.0, cameras: Sequen
     read); the rig keeps the calibration order; an unknown name raises ValueError listing the cameras.
     assembly: keyword arguments of assemble_people. Every view must have the same frame count.
     """
-    from streamcap.io.sources import select_cameras
-
     root = Path(root)
     rig = select_cameras(load_calibration(root / "calibration.json", format="fourdassoc"), cameras,
                          f"4da:{root}: source.cameras")

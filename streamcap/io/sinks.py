@@ -244,7 +244,7 @@ class McapSink:
 
     def __init__(self, path: str | Path, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition,
                  scene: bool = True, images: ImageOptions | None = None, split: str = "") -> None:
-        from streamcap.io import recording
+        from streamcap.io import recording  # lazy: a sink loads only its own format (mcap, zenoh)
 
         self._topics = recording
         self.path = Path(path)
@@ -350,7 +350,7 @@ class ZenohSink:
 
     def __init__(self, session, session_id: str, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition, *,
                  history_size: int = 4096, congestion: str = "block", alive_grace_s: float = 2.0) -> None:
-        from streamcap.io.zenoh_transport import BodyStreamPublisher
+        from streamcap.io.zenoh_transport import BodyStreamPublisher  # lazy: a sink loads only its own format (mcap, zenoh)
 
         self._publisher = BodyStreamPublisher(session, session_id, session_info, skeleton, history_size=history_size,
                                               congestion=congestion, alive_grace_s=alive_grace_s)
@@ -373,7 +373,7 @@ class JsonlSink:
     flushed per line so a killed session leaves every finished frame."""
 
     def __init__(self, path: str | Path) -> None:
-        from streamcap.io.jsonl import frame_to_json
+        from streamcap.io.jsonl import frame_to_json  # lazy: a sink loads only its own format (mcap, zenoh)
 
         self._to_json = frame_to_json
         Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -222,7 +222,7 @@ def frame_shifts(time_offsets: str | Path | None, rig: Rig, fps: float, where: s
     reads camera c's frame n + round(offset_c * fps / the file's fps); None without a file."""
     if not time_offsets:
         return None
-    from streamcap.calibrate.sync import load_time_offsets
+    from streamcap.calibrate.sync import load_time_offsets  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     offsets, offsets_fps = load_time_offsets(time_offsets)
     unknown = sorted(set(offsets) - set(rig.names))
@@ -244,8 +244,8 @@ def openpose_source(root: str | Path, calibration: str | Path, layout: str = "au
     (each selected camera must match one folder by name); videos of other cameras are ignored.
     time_offsets: a time offsets file (`streamcap calibrate sync`): frame n reads camera c's file
     n + round(offset_frames), scaled to this source's fps; cameras it does not name are not shifted."""
-    from streamcap.cameras.calibration import load_calibration
-    from streamcap.io.openpose import read_openpose_folder
+    from streamcap.cameras.calibration import load_calibration  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
+    from streamcap.io.openpose import read_openpose_folder  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     if not calibration:
         raise SourceError(f"openpose:{root}: a calibration is needed (--calibration FILE|DIR)")
@@ -266,8 +266,8 @@ def video_source(spec: str | Path, calibration: str | Path, fps: float = 0.0, ca
     detector (`detector`: a streamcap.detect.DetectorConfig). Videos pair with cameras by name like
     OpenPose folders; cameras: only these calibration cameras (then every one needs its video).
     time_offsets: as openpose_source's (each camera's video shifted by whole frames)."""
-    from streamcap.cameras.calibration import load_calibration
-    from streamcap.io.video import VideoDetections, VideoError, find_videos, match_videos
+    from streamcap.cameras.calibration import load_calibration  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
+    from streamcap.io.video import VideoDetections, VideoError, find_videos, match_videos  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     if not calibration:
         raise SourceError(f"video:{spec}: a calibration is needed (--calibration FILE|DIR)")
@@ -285,7 +285,7 @@ def video_source(spec: str | Path, calibration: str | Path, fps: float = 0.0, ca
 def fourdassoc_source(root: str | Path, fps: float = 0.0, cameras: Sequence[str] | None = None) -> FrameSource:
     """A folder laid out like shelf-4dassoc (calibration.json + detection/); cameras: only these views.
     fps: 0 = 25 (Shelf's rate; the files do not say)."""
-    from streamcap.io.fourdassoc import load_fourdassoc_dataset
+    from streamcap.io.fourdassoc import load_fourdassoc_dataset  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     fps, origin = resolve_fps(fps, 0.0, "", 25.0, f"4da:{root}")
     rig, frames = load_fourdassoc_dataset(root, fps=fps, cameras=cameras)
@@ -299,7 +299,7 @@ def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: i
     simulated while it is read (the first frame comes after at most studio.STREAM_TAKE_FRAMES
     frames of motion, whatever `frames`). cameras: only these of its `views` cameras (cam00, cam01, ...); fps: the rate it
     simulates at (0 = 30); speed: None = as fast as possible, else the scene's frame rate times `speed` (1.0: a live take)."""
-    from streamcap.studio import stream_scene
+    from streamcap.studio import stream_scene  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     origin = "source.fps" if fps else "the studio's default"
     fps = fps or 30.0
@@ -313,8 +313,8 @@ def studio_source(scene: str = "hug", views: int = 8, people: int = 2, frames: i
 
 def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFrame]:
     """Input frames of an open RecordingReader, in capture order, from `start_ns` (log time)."""
-    from streamcap.io.convert import frame_from_proto
-    from streamcap.io.recording import TOPIC_INPUT_FRAMES
+    from streamcap.io.convert import frame_from_proto  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     where = f"{reader.path} {TOPIC_INPUT_FRAMES}"
     for m in reader.messages(TOPIC_INPUT_FRAMES, starting_at=start_ns):
@@ -328,7 +328,7 @@ def recorded_frames(reader, start_ns: int | None = None) -> Iterator[MultiViewFr
 def recorded_fps(reader, frames: int = 31) -> float:
     """The frame rate of a recording's input frames: the median interval of the first `frames`
     timestamps (0 when fewer than two frames)."""
-    from streamcap.io.recording import TOPIC_INPUT_FRAMES
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     stamps = [m.message.timestamp_ns for _, m in zip(range(frames), reader.messages(TOPIC_INPUT_FRAMES))]
     intervals = np.diff(np.asarray(stamps, dtype=np.float64))
@@ -341,8 +341,8 @@ def mcap_source(path: str | Path, *, speed: float | None = None, step: Callable[
     """The input frames of a streamcap recording. speed: None = as fast as possible, else the
     recorded pace times `speed`; step: awaited before each frame; start_s: seek to this many
     seconds after the first input frame; cameras: only these cameras of the recorded rig."""
-    from streamcap.io.convert import rig_from_proto
-    from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
+    from streamcap.io.convert import rig_from_proto  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
+    from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
 
     if not Path(path).is_file():
         raise SourceError(f"replay: recording not found: {path}")

@@ -29,7 +29,7 @@ import numpy as np
 
 from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
 from streamcap.frames import Detection2D, MultiViewFrame
-from streamcap.io.openpose import match_camera_folders
+from streamcap.io.openpose import match_camera_folders, write_openpose_json
 
 log = logging.getLogger(__name__)
 
@@ -259,8 +259,6 @@ def detect_to_openpose(videos: Sequence[Path], out: str | Path, detector: Detect
     pairing folders with calibration cameras by name). Returns the number of frames written per video
     (the longest video's)."""
     from tqdm import tqdm
-
-    from streamcap.io.openpose import write_openpose_json
 
     named = {Path(v).stem: Path(v) for v in videos}
     if len(named) != len(videos):

@@ -9,6 +9,7 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
+from streamcap.body import load_model
 from streamcap.body.model import BodyModel
 from streamcap.cameras.camera import Rig
 from streamcap.frames import MultiViewFrame
@@ -88,8 +89,6 @@ class SyntheticCapture:
 
 @functools.lru_cache(maxsize=4)
 def _cached_model(spec: str) -> BodyModel:
-    from streamcap.body import load_model
-
     return load_model(spec)
 
 

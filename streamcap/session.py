@@ -68,7 +68,7 @@ def skeleton_template(body_model: str, num_betas: int | None = None, num_express
     try:
         import torch
 
-        from streamcap.body import load_model
+        from streamcap.body import load_model  # lazy: a session loads only the source, sinks and model its configuration names
 
         model = model if model is not None else load_model(body_model)
         with torch.no_grad():
@@ -91,12 +91,12 @@ def load_rig(path: str | Path):
     """A calibration file/folder (any format streamcap.cameras.calibration reads) or a streamcap
     recording (the rig of its SessionInfo)."""
     if str(path).endswith(".mcap"):
-        from streamcap.io.convert import rig_from_proto
-        from streamcap.io.recording import RecordingReader
+        from streamcap.io.convert import rig_from_proto  # lazy: a session loads only the source, sinks and model its configuration names
+        from streamcap.io.recording import RecordingReader  # lazy: a session loads only the source, sinks and model its configuration names
 
         with RecordingReader(path) as reader:
             return rig_from_proto(reader.session_info().rig, where=str(path))
-    from streamcap.cameras.calibration import load_calibration
+    from streamcap.cameras.calibration import load_calibration  # lazy: a session loads only the source, sinks and model its configuration names
 
     return load_calibration(path)
 
@@ -104,7 +104,7 @@ def load_rig(path: str | Path):
 def build_source(config: PipelineConfig, zenoh_session=None, step=None):
     """The configured source (streamcap.io.sources / zenoh_transport), restricted to
     source.cameras when that is given (every kind; the rig keeps its calibration order)."""
-    from streamcap.io import sources
+    from streamcap.io import sources  # lazy: a session loads only the source, sinks and model its configuration names
 
     src = config.source
     limits = InputLimits.from_config(config.engine)
@@ -126,7 +126,7 @@ def build_source(config: PipelineConfig, zenoh_session=None, step=None):
     if kind == "mcap":
         return sources.mcap_source(src.path, speed=src.speed or None, step=step, start_s=src.start_s, cameras=cameras)
     if kind == "zenoh":
-        from streamcap.io.zenoh_transport import ZenohCameraSource
+        from streamcap.io.zenoh_transport import ZenohCameraSource  # lazy: a session loads only the source, sinks and model its configuration names
 
         rig = sources.select_cameras(load_rig(src.calibration), cameras, f"zenoh:{src.calibration}: source.cameras")
         return ZenohCameraSource(rig, zenoh_session, config.session.id, fps=fps or 30.0,
@@ -138,7 +138,7 @@ def build_source(config: PipelineConfig, zenoh_session=None, step=None):
 
 def detector_config(src: SourceConfig):
     """The built-in detector's options from a video source's keys (the fields of the same names)."""
-    from streamcap.detect.detector import DetectorConfig
+    from streamcap.detect.detector import DetectorConfig  # lazy: a session loads only the source, sinks and model its configuration names
 
     return DetectorConfig(hands=src.hands, face=src.face, hand_model=src.hand_model, redetect_every=src.redetect_every,
                           tile_size=src.tile_size, max_people=src.max_people, threads=src.threads)
@@ -151,7 +151,7 @@ def default_session_id(config: PipelineConfig) -> str:
         return config.session.id
     src = config.source
     if src.kind == "mcap" and Path(src.path or "").is_file():
-        from streamcap.io.recording import RecordingReader
+        from streamcap.io.recording import RecordingReader  # lazy: a session loads only the source, sinks and model its configuration names
 
         with RecordingReader(src.path) as reader:
             return reader.session_info().session_id
@@ -168,9 +168,9 @@ async def run_session_async(
 ) -> SessionOutcome:
     """Run one session to its end (source exhausted, max_frames, or SIGINT/SIGTERM). `config`: a
     PipelineConfig, or a TOML-shaped dict of the options that differ from the defaults."""
-    from streamcap.io import sinks as S
-    from streamcap.io import sources
-    from streamcap.io.zenoh_transport import Keys, open_session, zenoh_config
+    from streamcap.io import sinks as S  # lazy: a session loads only the source, sinks and model its configuration names
+    from streamcap.io import sources  # lazy: a session loads only the source, sinks and model its configuration names
+    from streamcap.io.zenoh_transport import Keys, open_session, zenoh_config  # lazy: a session loads only the source, sinks and model its configuration names
 
     config = validate(config)
     config.session.id = session_id = default_session_id(config)
@@ -222,7 +222,7 @@ async def run_session_async(
                 outcome.zenoh_endpoints = list(zcfg.listen) + list(zcfg.connect)
             fox = sc.foxglove
             if fox.listen:
-                from streamcap.io.foxglove_live import FoxgloveLiveSink
+                from streamcap.io.foxglove_live import FoxgloveLiveSink  # lazy: a session loads only the source, sinks and model its configuration names
 
                 host, port = parse_host_port(fox.listen, "sinks.foxglove.listen", "8765", allow_any_port=True)
                 live = FoxgloveLiveSink(host, port, session_id, source.rig, meshes=fox.meshes,
@@ -231,7 +231,7 @@ async def run_session_async(
                 outcome.foxglove_url = live.url
             vmc = sc.vmc
             if vmc.target:
-                from streamcap.io.vmc import VmcSink
+                from streamcap.io.vmc import VmcSink  # lazy: a session loads only the source, sinks and model its configuration names
 
                 host, port = parse_host_port(vmc.target, "sinks.vmc.target", "127.0.0.1:39539")
                 encoded_sinks.append(VmcSink(host, port, world_up=info.world_up, max_people=vmc.max_people))
