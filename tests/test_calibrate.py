@@ -14,9 +14,10 @@ from streamcap.calibrate.board import BoardDetector, BoardError, BoardSpec
 from streamcap.calibrate.board_rig import calibrate_board_rig
 from streamcap.calibrate.kernels import rotation_matrices
 from streamcap.calibrate.people import body_observations, floor_from_feet, refine_from_people
-from streamcap.calibrate.sync import TimeOffset, estimate_offsets, load_time_offsets, save_time_offsets
+from streamcap.calibrate.sync import estimate_offsets
 from streamcap.cameras import CalibrationError, check_capture_rig, load_calibration, save_calibration
 from streamcap.cameras.camera import Camera, Rig
+from streamcap.cameras.time_offsets import TimeOffset, load_time_offsets, save_time_offsets
 from streamcap.cli import main
 from streamcap.io.openpose import write_openpose_json
 from streamcap.io.sources import openpose_source

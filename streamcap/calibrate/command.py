@@ -20,9 +20,10 @@ from streamcap.calibrate.board_rig import calibrate_board_rig
 from streamcap.calibrate.media import camera_inputs, detect_take
 from streamcap.calibrate.people import body_observations, floor_from_feet, refine_from_people
 from streamcap.calibrate.report import draw_rig
-from streamcap.calibrate.sync import MIN_CONFIDENCE, estimate_offsets, save_time_offsets
+from streamcap.calibrate.sync import MIN_CONFIDENCE, estimate_offsets
 from streamcap.cameras.calibration import FORMATS, CalibrationError, load_calibration, save_calibration
 from streamcap.cameras.camera import Rig
+from streamcap.cameras.time_offsets import save_time_offsets
 from streamcap.io.openpose import read_openpose_folder
 
 # a focal length that people refinement moves further than this is not determined by the session

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from streamcap.cameras.camera import Rig
+from streamcap.cameras.time_offsets import load_time_offsets
 from streamcap.engine.limits import InputLimits
 from streamcap.frames import MultiViewFrame
 from streamcap.results import SourceItem, now_ns
@@ -222,8 +223,6 @@ def frame_shifts(time_offsets: str | Path | None, rig: Rig, fps: float, where: s
     reads camera c's frame n + round(offset_c * fps / the file's fps); None without a file."""
     if not time_offsets:
         return None
-    from streamcap.calibrate.sync import load_time_offsets  # lazy: a source loads only its own reader (cv2, mcap, scipy, the studio)
-
     offsets, offsets_fps = load_time_offsets(time_offsets)
     unknown = sorted(set(offsets) - set(rig.names))
     if unknown and not cameras:
