@@ -1,6 +1,6 @@
-"""The value types the engine's stages hand each other and its sinks receive, and the status
-vocabulary of a published body: `SourceItem` (source -> pipeline), `FrameTiming` (per frame),
-`PersonFit` (fit stage -> publish stage), `FrameResult` (publish stage -> sinks), `FitStatus`.
+"""The value types the engine's stages hand each other and its sinks receive: `SourceItem` (source
+-> pipeline), `FrameTiming` (per frame), `PersonFit` (fit stage -> publish stage), `ProcessedFrame`
+(publish stage -> sinks); and the status vocabulary: a track's lifecycle (TENTATIVE, CONFIRMED, LOST) and a body's `FitStatus`.
 
 They live here, beside `streamcap.frames`, so sources and sinks (streamcap.io), the fit stage and
 the engine import them without importing each other.
@@ -56,6 +56,10 @@ class SourceItem:
     sync_ms: float = 0.0
 
 
+# A track's lifecycle (streamcap.tracking.Tracker): only CONFIRMED tracks are published as bodies.
+TENTATIVE, CONFIRMED, LOST = "tentative", "confirmed", "lost"
+
+
 class FitStatus(str, enum.Enum):
     """How a body frame was obtained (the wire schema's FitQuality.status, by name)."""
 
@@ -102,7 +106,7 @@ class PersonFit:
 
 
 @dataclass
-class FrameResult:
+class ProcessedFrame:
     """Everything the engine produced for one input frame; what the publish stage hands to sinks.
 
     tracked: the tracker's raw output for this frame (its own TrackedPerson objects, including
@@ -119,11 +123,11 @@ class FrameResult:
 
 def track_status_name(person: Any) -> str:
     """Lower-case lifecycle name of a tracked person ("confirmed", "tentative", "lost", ...)."""
-    status = getattr(person, "status", "confirmed")
+    status = getattr(person, "status", CONFIRMED)
     return str(getattr(status, "name", status)).lower()
 
 
 def is_published(person: Any) -> bool:
     """Only confirmed tracks become body frames: tentative ones may be false positives, lost ones
     have no observation this frame."""
-    return track_status_name(person) == "confirmed"
+    return track_status_name(person) == CONFIRMED

@@ -27,7 +27,7 @@ from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.stages import create_fitter, create_tracker
 from streamcap.io.convert import session_info_to_proto, skeleton_to_proto
 from streamcap.io.schema import pb
-from streamcap.results import FrameResult
+from streamcap.results import ProcessedFrame
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +161,7 @@ def default_session_id(config: PipelineConfig) -> str:
 async def run_session_async(
     config: PipelineConfig | dict,
     *,
-    on_frame: Callable[[FrameResult, SessionMetrics], None] | None = None,
+    on_frame: Callable[[ProcessedFrame, SessionMetrics], None] | None = None,
     step=None,
     handle_signals: bool = True,
     on_start: Callable[[SessionOutcome, Any], None] | None = None,
@@ -298,11 +298,11 @@ def announce_compilation(write: Callable[[str], None] = sys.stderr.write):
         yield
 
 
-def print_status(stream=sys.stderr, every_s: float = 0.5) -> Callable[[FrameResult, SessionMetrics], None]:
+def print_status(stream=sys.stderr, every_s: float = 0.5) -> Callable[[ProcessedFrame, SessionMetrics], None]:
     """An on_frame callback printing a one-line live status at most every `every_s` seconds."""
     last = [0.0]
 
-    def on_frame(result: FrameResult, metrics: SessionMetrics) -> None:
+    def on_frame(result: ProcessedFrame, metrics: SessionMetrics) -> None:
         now = time.monotonic()
         if now - last[0] >= every_s:
             last[0] = now

@@ -13,7 +13,7 @@ from streamcap.keypoints import evidence as ev
 from streamcap.io.jsonl import read_keypoints_jsonl
 from streamcap.io.schema import pb
 from streamcap.io.sinks import Fanout, JsonlSink, NpzSink
-from streamcap.results import FitStatus, FrameResult, FrameTiming, PersonFit, now_ns
+from streamcap.results import FitStatus, FrameTiming, PersonFit, ProcessedFrame, now_ns
 
 
 class Collect:
@@ -30,10 +30,10 @@ class Collect:
         self.closed = True
 
 
-def result(index: int, people: list[PersonFit], tracked=None) -> FrameResult:
+def result(index: int, people: list[PersonFit], tracked=None) -> ProcessedFrame:
     det = Detection2D(np.ones((135, 3)))
     frame = MultiViewFrame(index=index, timestamp_ns=index * 1000, views={"a": [det, det], "b": [det]})
-    r = FrameResult(frame=frame, timing=FrameTiming(received_ns=now_ns(), stage_ms={"sync": 1.0, "track": 2.0, "fit": 3.0}))
+    r = ProcessedFrame(frame=frame, timing=FrameTiming(received_ns=now_ns(), stage_ms={"sync": 1.0, "track": 2.0, "fit": 3.0}))
     r.people = people
     r.tracked = tracked if tracked is not None else [SimpleNamespace(track_id=p.track_id, status="confirmed", detections=p.detections) for p in people]
     return r

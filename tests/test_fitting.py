@@ -15,7 +15,7 @@ from streamcap.body.priors import load_pose_prior
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.cameras.triangulation import triangulate
 from streamcap.engine.fit_stage import EngineFitter
-from streamcap.fitting import (FITTED, PREDICTED, ROLLED_BACK, FitParams, FitProblem, FitterConfig,
+from streamcap.fitting import (FitParams, FitProblem, FitterConfig,
                                KeypointKinematics, MultiPersonFitter, PersonObservation, PriorWeights, data_term,
                                evaluate, gauss_newton_system, geman_mcclure, part_weights, pose_smoothness_term,
                                prior_term, solve_lbfgs, solve_lm, temporal_shape_term)
@@ -287,7 +287,7 @@ def test_streaming_fit_recovers_exact_keypoints(model, capture):
     for f in (0, 1):
         res = fitter.fit_frame(_observations(capture, f), capture.frames[f].timestamp_ns)
     for r in res:
-        assert r.status == FITTED
+        assert r.status == FitStatus.FITTED
         gt_joints = capture.people.joints[r.track_id, 1]
         err = np.linalg.norm(r.joints3d[:22] - gt_joints[:22], axis=1).mean()
         assert err < 0.005, f"body joint error {err * 1000:.1f} mm"
@@ -354,7 +354,7 @@ def test_temporal_shape_term_reduces_frame_to_frame_shape_change(model):
         betas = []
         for f in range(0, 8):
             r = fitter.fit_frame(_observations(cap, f), cap.frames[f].timestamp_ns)[0]
-            if r.status == FITTED:
+            if r.status == FitStatus.FITTED:
                 betas.append(r.params["betas"])
         b = np.stack(betas)
         changes[mu] = float(np.linalg.norm(np.diff(b, axis=0), axis=1).mean())
@@ -413,19 +413,19 @@ def test_degenerate_frames_are_predicted_and_never_nan(model, capture):
     nan_frame = np.full_like(obs[1].keypoints2d, np.nan)
     res = fitter.fit_frame([PersonObservation(obs[0].track_id, one_view, obs[0].keypoints3d),
                             PersonObservation(obs[1].track_id, nan_frame, None)], t6)
-    assert [r.status for r in res] == [PREDICTED, PREDICTED]
+    assert [r.status for r in res] == [FitStatus.PREDICTED, FitStatus.PREDICTED]
     # a handful of confident keypoints in every view is not enough either
     few = obs[0].keypoints2d.copy()
     few[:, 3:, 2] = 0.0
     # a brand-new person seen once, without a triangulation, cannot be fitted
     res += fitter.fit_frame([PersonObservation(obs[0].track_id, few, None),
                              PersonObservation(99, obs[1].keypoints2d, None)], t6)
-    assert [r.status for r in res[2:]] == [PREDICTED, PREDICTED] and res[3].params == {}
+    assert [r.status for r in res[2:]] == [FitStatus.PREDICTED, FitStatus.PREDICTED] and res[3].params == {}
     # garbage detections far from the body: rolled back to the prediction, not fitted
     garbage = obs[0].keypoints2d.copy()
     garbage[..., :2] = np.random.default_rng(0).uniform(0, 1280, garbage[..., :2].shape)
     res += fitter.fit_frame([PersonObservation(obs[0].track_id, garbage, obs[0].keypoints3d)], t6)
-    assert res[-1].status in (ROLLED_BACK, PREDICTED)
+    assert res[-1].status in (FitStatus.ROLLED_BACK, FitStatus.PREDICTED)
     for r in res:
         assert np.isfinite(r.keypoints3d).all()
         for v in r.params.values():
@@ -434,7 +434,7 @@ def test_degenerate_frames_are_predicted_and_never_nan(model, capture):
             assert np.isfinite(r.local_rotations).all() and np.isfinite(r.joints3d).all()
     # the track was not poisoned: the next good frame fits again
     nxt = fitter.fit_frame(_observations(capture, 7), capture.frames[7].timestamp_ns)
-    assert all(r.status == FITTED for r in nxt)
+    assert all(r.status == FitStatus.FITTED for r in nxt)
 
 
 def test_engine_fitter_produces_person_fits(model, capture):

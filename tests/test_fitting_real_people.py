@@ -12,11 +12,11 @@ import torch
 from conftest import load_tool, ring_rig, shared_path
 from streamcap.body import load_model
 from streamcap.cameras.triangulation import triangulate
-from streamcap.fitting import FITTED, FitterConfig, MultiPersonFitter, PersonObservation
-from streamcap.fitting.fitter import INCONSISTENT
+from streamcap.fitting import FitterConfig, MultiPersonFitter, PersonObservation
 from streamcap.fitting.initialise import pose_from_skeleton
 from streamcap.keypoints import evidence as ev
 from streamcap.keypoints import wholebody135 as wb
+from streamcap.results import FitStatus
 
 D = torch.float64
 LIMB_KEYPOINTS = [wb.index(n) for n in ("right_shoulder", "right_elbow", "right_wrist", "left_shoulder", "left_elbow",
@@ -105,7 +105,7 @@ def test_a_seated_person_is_fitted_from_its_skeleton(model):
     tri, views = _tri(rig, obs)
     fitter = MultiPersonFitter(load_model("default", num_betas=10, num_expression=10), rig, FitterConfig())
     r = fitter.fit_frame([PersonObservation(0, obs, tri, None, views)], 0)[0]
-    assert r.status == FITTED
+    assert r.status == FitStatus.FITTED
     err = np.linalg.norm(r.keypoints3d[LIMB_KEYPOINTS, :3] - kp[LIMB_KEYPOINTS], axis=1)
     assert err.max() < 0.03, f"seated limbs off by {np.round(err * 1000)} mm"
 
@@ -150,16 +150,16 @@ def test_a_fit_that_contradicts_a_three_view_joint_is_flagged(model):
     bad[wrist, :3] += [0.0, 0.4, 0.0]  # a triangulation the 2D detections do not support
     fitter = MultiPersonFitter(load_model("default", num_betas=10, num_expression=10), rig, FitterConfig())
     r = fitter.fit_frame([PersonObservation(0, obs, bad, None, views)], 0)[0]
-    assert r.status == INCONSISTENT and r.quality["disagreement_m"] > 0.3
+    assert r.status == FitStatus.INCONSISTENT and r.quality["disagreement_m"] > 0.3
     # the same triangulation from two views only does not qualify: fitted
     two = views.copy()
     two[wrist] = 2
     fitter.reset()
     r = fitter.fit_frame([PersonObservation(0, obs, bad, None, two)], 0)[0]
-    assert r.status == FITTED
+    assert r.status == FitStatus.FITTED
     fitter.reset()
     r = fitter.fit_frame([PersonObservation(0, obs, tri, None, views)], 0)[0]
-    assert r.status == FITTED and r.quality["disagreement_m"] < 0.02
+    assert r.status == FitStatus.FITTED and r.quality["disagreement_m"] < 0.02
 
 
 def test_a_warm_start_far_from_the_skeleton_restarts(model):
@@ -174,7 +174,7 @@ def test_a_warm_start_far_from_the_skeleton_restarts(model):
         r = fitter.fit_frame([PersonObservation(7, obs, tri, None, views)], int(f * 1e9 / 30))[0]
         results.append((r, kp))
     r, kp = results[1]
-    assert r.status == FITTED
+    assert r.status == FitStatus.FITTED
     err = np.linalg.norm(r.keypoints3d[LIMB_KEYPOINTS, :3] - kp[LIMB_KEYPOINTS], axis=1)
     assert err.max() < 0.03, f"after the jump: {np.round(err * 1000)} mm"
 

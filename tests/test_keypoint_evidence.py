@@ -13,7 +13,7 @@ from conftest import ring_rig
 from streamcap.client import BodySample, open_recording
 from streamcap.client.__main__ import main as client_main
 from streamcap.engine.stages import TriangulatedPassThrough
-from streamcap.results import FitStatus, FrameResult, FrameTiming, PersonFit, now_ns
+from streamcap.results import FitStatus, FrameTiming, PersonFit, ProcessedFrame, now_ns
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.io import convert
 from streamcap.io.jsonl import KeypointsFrame, frame_to_json, read_keypoints_jsonl, write_keypoints_jsonl
@@ -57,10 +57,10 @@ def old_person(track_id: int, seed: int) -> PersonFit:
 CAMERAS = ["cam0", "cam1"]  # conftest.ring_rig(2)'s names
 
 
-def result(index: int, people: list[PersonFit]) -> FrameResult:
+def result(index: int, people: list[PersonFit]) -> ProcessedFrame:
     det = Detection2D(np.ones((N, 3)))
     frame = MultiViewFrame(index=index, timestamp_ns=index * 33_333_333, views={c: [det] * len(people) for c in CAMERAS})
-    r = FrameResult(frame=frame, timing=FrameTiming(received_ns=now_ns(), stage_ms={"fit": 1.0}))
+    r = ProcessedFrame(frame=frame, timing=FrameTiming(received_ns=now_ns(), stage_ms={"fit": 1.0}))
     r.people = people
     r.tracked = [SimpleNamespace(track_id=p.track_id, status="confirmed", detections={c: i for c in CAMERAS})
                  for i, p in enumerate(people)]

@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def run_and_capture(argv: list[str]) -> tuple[object, list]:
-    """`streamcap run ARGV` in-process -> (the session's pipeline, every FrameResult)."""
+    """`streamcap run ARGV` in-process -> (the session's pipeline, every ProcessedFrame)."""
     config = config_for_run([*argv, "--quiet"])
     seen: dict = {"results": []}
 

@@ -21,7 +21,7 @@ from streamcap.session import run_session
 from streamcap.frames import MultiViewFrame
 from streamcap.io.sinks import EncodedFrame
 from streamcap.io.vmc import MODEL_TO_UNITY, UNITY_BONES, VmcSink, world_to_unity
-from streamcap.results import FitStatus, FrameResult, FrameTiming, PersonFit
+from streamcap.results import FitStatus, FrameTiming, PersonFit, ProcessedFrame
 
 FPS = 30.0
 FRAMES = 36
@@ -232,7 +232,7 @@ def test_slots_overflow_release_and_nonfinite_fits_are_counted():
 
     def frame(i, people):
         ts = int(i * 1e9 / FPS)
-        sink.write(FrameResult(frame=MultiViewFrame(index=i, timestamp_ns=ts, views={}), timing=FrameTiming(received_ns=0),
+        sink.write(ProcessedFrame(frame=MultiViewFrame(index=i, timestamp_ns=ts, views={}), timing=FrameTiming(received_ns=0),
                                people=people), EncodedFrame(i, ts, None, None, [], [], None))
 
     for i in range(3):

@@ -38,7 +38,7 @@ from streamcap.console import run_tool  # noqa: E402
 
 
 def evaluate(capture, results) -> dict:
-    """capture: studio SyntheticCapture; results: FrameResult per frame -> metrics dict."""
+    """capture: studio SyntheticCapture; results: TrackedFrame per frame -> metrics dict."""
     names = capture.rig.names
     tp = fp = gt_pairs = 0
     owner_hist: dict[int, list[int | None]] = {}

@@ -13,7 +13,7 @@ from streamcap.cameras.camera import Rig
 from streamcap.fitting.fitter import FitterConfig, MultiPersonFitter, PersonObservation
 from streamcap.frames import MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
-from streamcap.results import FitStatus, PersonFit
+from streamcap.results import PersonFit
 
 
 # A change of betas below this moves no rest joint by more than ~0.1 mm (default model): no new skeleton for it.
@@ -85,7 +85,7 @@ class EngineFitter:
         results = fitter.fit_frame(obs, frame.timestamp_ns)
         out = []
         for p, r in zip(people, results):
-            out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=FitStatus(r.status),
+            out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=r.status,
                                  params=r.params, local_rotations=r.local_rotations, joints3d=r.joints3d,
                                  detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
                                  quality=_wire_quality(r.quality), keypoint_evidence=r.keypoint_evidence,

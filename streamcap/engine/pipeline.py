@@ -33,7 +33,7 @@ from typing import Any, Callable, Protocol
 from streamcap.engine.limits import OVER_CAP, InputLimits, cap_frame
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.engine.stages import Fitter, Tracker, TriangulatedPassThrough, shin_lengths
-from streamcap.results import FitStatus, FrameResult, FrameTiming, SourceItem, is_published, now_ns
+from streamcap.results import FitStatus, FrameTiming, ProcessedFrame, SourceItem, is_published, now_ns
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ STAGES = ("track", "fit", "publish")
 class FrameSink(Protocol):
     """What the publish stage drives (streamcap.io.sinks implements it)."""
 
-    def write(self, result: FrameResult) -> None: ...
+    def write(self, result: ProcessedFrame) -> None: ...
 
     def write_stats(self, metrics: SessionMetrics, queues: dict[str, tuple[int, int]]) -> None: ...
 
@@ -123,7 +123,7 @@ class Pipeline:
         stats_every: int = 30,
         stats_interval_s: float = 1.0,
         limits: InputLimits | None = None,
-        on_frame: Callable[[FrameResult, SessionMetrics], None] | None = None,
+        on_frame: Callable[[ProcessedFrame, SessionMetrics], None] | None = None,
     ) -> None:
         if policy not in POLICIES:
             raise ValueError(f"engine policy: expected one of {POLICIES}, got {policy!r}")
@@ -215,7 +215,7 @@ class Pipeline:
                 for reason in item.frame.rejected:
                     self.metrics.rejected[rejection_key(reason)] += 1
                 timing.queue_depth["track"] = queue.qsize()
-                await queue.put((FrameResult(frame=item.frame, timing=timing), now_ns()))
+                await queue.put((ProcessedFrame(frame=item.frame, timing=timing), now_ns()))
                 if self.max_frames is not None and self.metrics.frames_in >= self.max_frames:
                     break
         finally:
@@ -250,7 +250,7 @@ class Pipeline:
 
     # -- stage bodies (each runs in its own worker thread) --------------------------------------
 
-    def _track(self, result: FrameResult) -> None:
+    def _track(self, result: ProcessedFrame) -> None:
         try:
             self._track_frame(result)
         except Exception as e:  # one bad frame is counted and skipped; the session goes on
@@ -260,7 +260,7 @@ class Pipeline:
             self._stage_failed("track", result, e)
             result.tracked = []
 
-    def _fit(self, result: FrameResult) -> None:
+    def _fit(self, result: ProcessedFrame) -> None:
         published = [p for p in result.tracked if is_published(p)]
         try:
             result.people = list(self.fitter.fit(published, result.frame)) if published else []
@@ -268,14 +268,14 @@ class Pipeline:
             self._stage_failed("fit", result, e)
             result.people = list(TriangulatedPassThrough().fit(published, result.frame))
 
-    def _stage_failed(self, stage: str, result: FrameResult, error: Exception) -> None:
+    def _stage_failed(self, stage: str, result: ProcessedFrame, error: Exception) -> None:
         reason = f"stage_error:{stage}"
         if not self.metrics.rejected[reason]:  # the first one with its traceback, the rest counted
             log.warning("%s failed on frame %d (counted as %s, frame skipped)", stage, result.frame.index, reason,
                         exc_info=error)
         self.metrics.rejected[reason] += 1
 
-    def _track_frame(self, result: FrameResult) -> None:
+    def _track_frame(self, result: ProcessedFrame) -> None:
         frame, tracker = result.frame, self.tracker
         if callable(getattr(tracker, "associate", None)) and callable(getattr(tracker, "update", None)):
             start = now_ns()
@@ -286,9 +286,9 @@ class Pipeline:
             result.timing.stage_ms["track"] = (now_ns() - mid) / 1e6
         else:
             out = tracker.step(frame)
-        result.tracked = list(getattr(out, "people", out))  # a tracker FrameResult or a plain list
+        result.tracked = list(getattr(out, "people", out))  # a tracker TrackedFrame or a plain list
 
-    def _publish(self, result: FrameResult) -> None:
+    def _publish(self, result: ProcessedFrame) -> None:
         result.sequence = self._sequence
         self._sequence += 1
         for sink in self.sinks:

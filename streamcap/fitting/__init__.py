@@ -8,12 +8,12 @@ The engine's fit stage (streamcap.engine.fit_stage.EngineFitter) adapts MultiPer
 
 from streamcap.fitting.energy import (PriorWeights, data_term, geman_mcclure, part_weights, pose_smoothness_term,
                                       prior_term, temporal_shape_term)
-from streamcap.fitting.fitter import (FITTED, PREDICTED, ROLLED_BACK, FitterConfig, MultiPersonFitter,
+from streamcap.fitting.fitter import (FitterConfig, MultiPersonFitter,
                                       PersonObservation, PersonResult)
 from streamcap.fitting.kinematics import KeypointKinematics
 from streamcap.fitting.solver import FitParams, FitProblem, evaluate, gauss_newton_system, solve_lbfgs, solve_lm
 
-__all__ = ["FITTED", "PREDICTED", "ROLLED_BACK", "FitParams", "FitProblem", "FitterConfig", "KeypointKinematics",
+__all__ = ["FitParams", "FitProblem", "FitterConfig", "KeypointKinematics",
            "MultiPersonFitter", "PersonObservation", "PersonResult", "PriorWeights", "data_term", "evaluate",
            "gauss_newton_system", "geman_mcclure", "part_weights", "pose_smoothness_term", "prior_term",
            "solve_lbfgs", "solve_lm", "temporal_shape_term"]

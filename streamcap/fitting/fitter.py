@@ -45,8 +45,8 @@ from streamcap.fitting.solver import (FitParams, FitProblem, core_columns, dampe
                                       solve_lm, with_stage)
 from streamcap.keypoints import wholebody135 as wb
 from streamcap.keypoints import evidence as ev
+from streamcap.results import FitStatus
 
-FITTED, PREDICTED, ROLLED_BACK, INCONSISTENT = "fitted", "predicted", "rolled_back", "inconsistent"
 # the SMPL-X joint whose frame carries each BODY_25 keypoint's landmark offset (head, spine3 for the
 # neck, the limb joints, pelvis for the mid hip, feet for the toes, ankles for the heels)
 _LANDMARK_JOINT = np.array([15, 9, 17, 19, 21, 16, 18, 20, 0, 2, 5, 8, 1, 4, 7, 15, 15, 15, 15, 10, 10, 7, 11, 11, 8])
@@ -134,7 +134,7 @@ class PersonResult:
     iterations, converged (0/1), solve_ms (this person's share), disagreement_m (fitted only)."""
 
     track_id: int
-    status: str
+    status: FitStatus
     params: dict[str, np.ndarray]
     keypoints3d: np.ndarray
     joints3d: np.ndarray | None
@@ -254,12 +254,12 @@ class MultiPersonFitter:
             if tr is not None and t_s - tr.time_s > c.reinit_after_s:
                 tr = None
             if views < c.min_views:
-                results[p.track_id] = self._predicted(p, tr, t_s, PREDICTED, views)
+                results[p.track_id] = self._predicted(p, tr, t_s, FitStatus.PREDICTED, views)
                 continue
             if tr is None:
                 init = self._init_from_3d(p.keypoints3d)
                 if init is None:
-                    results[p.track_id] = self._predicted(p, None, t_s, PREDICTED, views)
+                    results[p.track_id] = self._predicted(p, None, t_s, FitStatus.PREDICTED, views)
                     continue
                 births.append(_Entry(p, obs, views, None, init))
             else:
@@ -292,7 +292,7 @@ class MultiPersonFitter:
         for e, sv in zip(entries, solved):
             p = e.person
             if not sv.ok:
-                res = self._predicted(p, e.track, t_s, ROLLED_BACK, e.views)
+                res = self._predicted(p, e.track, t_s, FitStatus.ROLLED_BACK, e.views)
                 res.quality["solve_ms"] = share
                 results[p.track_id] = res
                 continue
@@ -307,7 +307,7 @@ class MultiPersonFitter:
                 self._learn_landmarks(e.track, e, sv.posed[0])
             sv.quality.update(views_used=float(e.views), iterations=float(sv.iterations), converged=float(sv.converged),
                               solve_ms=share, disagreement_m=sv.disagreement)
-            status = INCONSISTENT if sv.disagreement > c.disagreement_m else FITTED
+            status = FitStatus.INCONSISTENT if sv.disagreement > c.disagreement_m else FitStatus.FITTED
             results[p.track_id] = self._result(p.track_id, status, sv.params, sv.quality, sv.posed, evidence, confidence)
         return [results[p.track_id] for p in people]
 
@@ -558,7 +558,7 @@ class MultiPersonFitter:
         tr.measured_s[measured] = t_s
         tr.measured_conf[measured] = confidence[measured]
 
-    def _predicted(self, p: PersonObservation, tr: _Track | None, t_s: float, status: str, views: int) -> PersonResult:
+    def _predicted(self, p: PersonObservation, tr: _Track | None, t_s: float, status: FitStatus, views: int) -> PersonResult:
         """A person not fitted this frame: the track's prediction (its keypoints PREDICTED where the
         track measured them, else MODEL), or without a track the triangulation as it came."""
         quality = {"views_used": float(views), "iterations": 0.0, "converged": 0.0, "solve_ms": 0.0,
@@ -578,7 +578,7 @@ class MultiPersonFitter:
         evidence = np.where(known, ev.PREDICTED, np.where(self._keypoint_valid, ev.MODEL, ev.MISSING)).astype(np.uint8)
         return self._result(p.track_id, status, pred, quality, None, evidence, np.where(known, tr.measured_conf * _PREDICTED_CONFIDENCE, 0.0))
 
-    def _result(self, track_id: int, status: str, params: FitParams, quality: dict,
+    def _result(self, track_id: int, status: FitStatus, params: FitParams, quality: dict,
                 posed: tuple[np.ndarray, np.ndarray, np.ndarray] | None, evidence: np.ndarray,
                 confidence: np.ndarray) -> PersonResult:
         """posed: (keypoints (135, 3), joints (55, 3), local quaternions (55, 4)) at params when already

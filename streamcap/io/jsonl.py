@@ -65,7 +65,7 @@ def frame_to_json(frame: int, timestamp_ns: int, people: dict[int, np.ndarray],
 
 
 def result_to_json(result) -> str:
-    """A tracker FrameResult (its observed people; their `keypoint_evidence` when set) or a
+    """A tracker TrackedFrame (its observed people; their `keypoint_evidence` when set) or a
     KeypointsFrame -> one JSON line (no newline)."""
     if isinstance(result, KeypointsFrame):
         return frame_to_json(result.frame, result.timestamp_ns, result.people, result.evidence)
@@ -101,7 +101,7 @@ class KeypointsJsonlWriter:
 
 
 def write_keypoints_jsonl(path: str | Path, results: Iterable) -> int:
-    """Write tracker FrameResults (their observed people) or KeypointsFrames to path -> lines written."""
+    """Write tracker TrackedFrames (their observed people) or KeypointsFrames to path -> lines written."""
     with KeypointsJsonlWriter(path) as w:
         for r in results:
             w.write(r)

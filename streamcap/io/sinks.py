@@ -1,6 +1,6 @@
 """Engine sinks: where the engine's output goes. All of them are fed the same messages.
 
-`Fanout` is the one sink the pipeline drives: it encodes each `FrameResult` once
+`Fanout` is the one sink the pipeline drives: it encodes each `ProcessedFrame` once
 (`encode_result`: BodyFrame per person, Associations, the input frame, a Foxglove SceneUpdate)
 and hands that `EncodedFrame` to every `EncodedSink`:
 
@@ -39,7 +39,7 @@ from streamcap.io.convert import (
 from streamcap.io.foxglove_scene import skeleton_scene_update
 from streamcap.io.schema import pb
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
-from streamcap.results import FrameResult, PersonFit, now_ns, track_status_name
+from streamcap.results import PersonFit, ProcessedFrame, now_ns, track_status_name
 
 # SMPL-X parameter names an npz per track carries (when the fitter produced them).
 SMPLX_PARAMS = (
@@ -64,7 +64,7 @@ class EncodedFrame:
     skeletons: list[pb.SkeletonDefinition] = field(default_factory=list)  # per-track shapes that changed
 
 
-def _latency_ns(result: FrameResult) -> dict[str, int]:
+def _latency_ns(result: ProcessedFrame) -> dict[str, int]:
     """Per-stage durations known when the frame is encoded (queue waits folded into "queue")."""
     t = result.timing
     out = {name: int(ms * 1e6) for name, ms in t.stage_ms.items()}
@@ -93,7 +93,7 @@ def _quality_fields(quality: dict) -> dict:
     return out
 
 
-def body_frame_message(person: PersonFit, result: FrameResult, session_id: str, latency_ns: dict[str, int],
+def body_frame_message(person: PersonFit, result: ProcessedFrame, session_id: str, latency_ns: dict[str, int],
                        skeleton_revision: int = 0) -> pb.BodyFrame:
     arrays = {name: person.params[name] for name in SMPLX_PARAMS if name in person.params}
     kp, evidence = keypoints_with_evidence(person.keypoints3d, person.keypoint_evidence, f"track {person.track_id}")
@@ -118,9 +118,9 @@ def body_frame_message(person: PersonFit, result: FrameResult, session_id: str, 
     )
 
 
-def encode_result(result: FrameResult, session_id: str, cameras: list[str],
+def encode_result(result: ProcessedFrame, session_id: str, cameras: list[str],
                   revisions: dict[int, int] | None = None, skeleton_info: tuple[str, int, int] = ("", 0, 0)) -> EncodedFrame:
-    """FrameResult -> EncodedFrame (the same bytes go to every sink).
+    """ProcessedFrame -> EncodedFrame (the same bytes go to every sink).
 
     revisions: track id -> current skeleton revision, updated here when a person carries new
     rest_joints; skeleton_info: (model name, num_betas, num_expression) for those definitions.
@@ -179,7 +179,7 @@ def stats_message(metrics: SessionMetrics, queues: dict[str, tuple[int, int]], s
 
 
 class EncodedSink(Protocol):
-    def write(self, result: FrameResult, encoded: EncodedFrame) -> None: ...
+    def write(self, result: ProcessedFrame, encoded: EncodedFrame) -> None: ...
 
     def write_stats(self, stats: pb.PipelineStats) -> None: ...
 
@@ -204,7 +204,7 @@ class Fanout:
         self._revisions: dict[int, int] = {}
         self._skeleton_info = (template.model_name, template.num_betas, template.num_expression) if template else ("", 0, 0)
 
-    def write(self, result: FrameResult) -> None:
+    def write(self, result: ProcessedFrame) -> None:
         encoded = encode_result(result, self.session_id, self.cameras, self._revisions, self._skeleton_info)
         self._tracked = tracked_people_count(result)
         for s in self.sinks:
@@ -287,7 +287,7 @@ class McapSink:
                 self._writer = self._open_part()
             self._part_start_ts = ts
 
-    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+    def write(self, result: ProcessedFrame, encoded: EncodedFrame) -> None:
         t, ts = self._topics, encoded.timestamp_ns
         if self._splitting:
             self._rotate_if_due(ts)
@@ -327,7 +327,7 @@ class _CurrentPart:
             self._sink._writer.write(topic, message, log_time_ns)
 
 
-def image_frame(result: FrameResult) -> ImageFrame:
+def image_frame(result: ProcessedFrame) -> ImageFrame:
     """What the image worker draws of a frame (references to the images, copies of the small arrays)."""
     frame = result.frame
     owner: dict[str, dict[int, int]] = {}
@@ -356,7 +356,7 @@ class ZenohSink:
                                               congestion=congestion, alive_grace_s=alive_grace_s)
         self.keys = self._publisher.keys
 
-    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+    def write(self, result: ProcessedFrame, encoded: EncodedFrame) -> None:
         for skeleton in encoded.skeletons:
             self._publisher.set_skeleton(skeleton)
         self._publisher.publish_frame(encoded.frame_index, encoded.body_bytes)
@@ -379,7 +379,7 @@ class JsonlSink:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         self._file = open(path, "w", encoding="utf-8")
 
-    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+    def write(self, result: ProcessedFrame, encoded: EncodedFrame) -> None:
         people = {p.track_id: p.keypoints3d for p in result.people}
         evidence = {p.track_id: p.keypoint_evidence for p in result.people if p.keypoint_evidence is not None}
         self._file.write(self._to_json(result.frame.index, result.frame.timestamp_ns, people, evidence) + "\n")
@@ -414,7 +414,7 @@ class NpzSink:
         self.directory.mkdir(parents=True, exist_ok=True)
         self._tracks: dict[int, _TrackSeries] = {}
 
-    def write(self, result: FrameResult, encoded: EncodedFrame) -> None:
+    def write(self, result: ProcessedFrame, encoded: EncodedFrame) -> None:
         for p in result.people:
             s = self._tracks.setdefault(p.track_id, _TrackSeries())
             s.frame_index.append(result.frame.index)
@@ -451,5 +451,5 @@ class NpzSink:
             np.savez(self.directory / f"track_{track_id}.npz", **arrays)
 
 
-def tracked_people_count(result: FrameResult) -> int:
+def tracked_people_count(result: ProcessedFrame) -> int:
     return sum(1 for t in result.tracked if track_status_name(t) == "confirmed")

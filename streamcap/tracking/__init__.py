@@ -2,10 +2,10 @@
 
 from streamcap.tracking.kalman import JointFilter, RootFilter
 from streamcap.tracking.tracker import (
-    CONFIRMED, LOST, SHAPE_BONES, TENTATIVE, FrameResult, TrackedPerson, Tracker, TrackerConfig, bone_lengths, root_position,
+    CONFIRMED, LOST, SHAPE_BONES, TENTATIVE, TrackedFrame, TrackedPerson, Tracker, TrackerConfig, bone_lengths, root_position,
 )
 
 __all__ = [
-    "CONFIRMED", "LOST", "SHAPE_BONES", "TENTATIVE", "FrameResult", "JointFilter", "RootFilter", "TrackedPerson", "Tracker",
+    "CONFIRMED", "LOST", "SHAPE_BONES", "TENTATIVE", "TrackedFrame", "JointFilter", "RootFilter", "TrackedPerson", "Tracker",
     "TrackerConfig", "bone_lengths", "root_position",
 ]

@@ -1,7 +1,7 @@
 """Online multi-person tracker: association, robust triangulation and per-person state per frame.
 
-`Tracker(rig, config).step(frame) -> FrameResult`, or in two stages (the engine times them apart):
-`association = tracker.associate(frame)` then `tracker.update(frame, association) -> FrameResult`. Lifecycle (thresholds in TrackerConfig, see
+`Tracker(rig, config).step(frame) -> TrackedFrame`, or in two stages (the engine times them apart):
+`association = tracker.associate(frame)` then `tracker.update(frame, association) -> TrackedFrame`. Lifecycle (thresholds in TrackerConfig, see
 docs/TRACKING.md):
 
 - tentative: born from a cross-view group of >= `min_views` views whose triangulated skeleton has
@@ -37,9 +37,9 @@ from streamcap.cameras.triangulation import triangulate
 from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints.evidence import MEASURED, MISSING, PREDICTED
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+from streamcap.results import CONFIRMED, LOST, TENTATIVE
 from streamcap.tracking.kalman import JointFilter, RootFilter
 
-TENTATIVE, CONFIRMED, LOST = "tentative", "confirmed", "lost"
 # BODY_25 bones used as the person's shape signature: arms, legs, shoulder and hip width, trunk.
 SHAPE_BONES = np.array([(2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (13, 14), (2, 5), (9, 12), (1, 8)])
 _ROOT_JOINTS = np.array([8, 9, 12, 1, 2, 5])  # mid hip, hips, neck, shoulders
@@ -144,7 +144,7 @@ class TrackedPerson:
 
 
 @dataclass
-class FrameResult:
+class TrackedFrame:
     """Tracker output for one frame: every live track (iterating the result iterates them), and the
     detections nobody owns as (camera name, index into frame.views[camera])."""
 
@@ -453,7 +453,7 @@ def _blend_descriptors(model: np.ndarray, new: np.ndarray, momentum: float) -> n
 
 
 class Tracker:
-    """Tracker(rig, config, extractor).step(frame) -> FrameResult (= update(frame, associate(frame)));
+    """Tracker(rig, config, extractor).step(frame) -> TrackedFrame (= update(frame, associate(frame)));
     see the module docstring."""
 
     def __init__(self, rig: Rig, config: TrackerConfig | None = None, extractor: DescriptorExtractor | None = PartColorHistogram()):
@@ -493,7 +493,7 @@ class Tracker:
         the next frame can be associated; the tracks keep their state."""
         self._pending = None
 
-    def step(self, frame: MultiViewFrame) -> FrameResult:
+    def step(self, frame: MultiViewFrame) -> TrackedFrame:
         """Associate then update: `update(frame, associate(frame))`."""
         return self.update(frame, self.associate(frame))
 
@@ -517,9 +517,9 @@ class Tracker:
         self._pending = (frame.index, assoc, active)
         return assoc
 
-    def update(self, frame: MultiViewFrame, association: Association) -> FrameResult:
+    def update(self, frame: MultiViewFrame, association: Association) -> TrackedFrame:
         """Second half of a step: triangulate the associated people, update their state and
-        lifecycle, start or re-identify new ones -> FrameResult. association: what `associate(frame)`
+        lifecycle, start or re-identify new ones -> TrackedFrame. association: what `associate(frame)`
         returned for this same frame."""
         if self._pending is None or self._pending[1] is not association or self._pending[0] != frame.index:
             raise RuntimeError(f"Tracker.update: frame {frame.index} was not associated by this tracker's associate() just before")
@@ -623,7 +623,7 @@ class Tracker:
         # a detection owned by a track that could not be triangulated stays reported by that track
         owned = {vi for tr in self.tracks for vi in track_views.get(tr.id, {}).items()}
         unassigned = sorted({u for u in unassigned if u not in owned})
-        return FrameResult(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
+        return TrackedFrame(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
 
     def _triangulate(self, frame: MultiViewFrame, owners: list[dict[int, int]]
                      ) -> tuple[list[np.ndarray | None], list[np.ndarray | None], list[tuple[int, int]]]:
