@@ -19,7 +19,7 @@ from streamcap.fitting import (FitParams, FitProblem, FitterConfig,
                                KeypointKinematics, MultiPersonFitter, PersonObservation, PriorWeights, data_term,
                                evaluate, gauss_newton_system, geman_mcclure, part_weights, pose_smoothness_term,
                                prior_term, solve_lbfgs, solve_lm, temporal_shape_term)
-from streamcap.fitting.kernels import _project_point
+from streamcap.fitting.energy_kernels import _project_point
 from streamcap.fitting.solver import core_columns, damped_step
 from streamcap.fitting.projection import RigTensors, project
 from streamcap.results import FitStatus

@@ -311,7 +311,7 @@ def time_split(model, scene: str, people: int, views: int, frames: int) -> dict:
                "kinematic Jacobians": (kin_mod, "kinematic_jacobians"), "forward passes": (kin_mod, "keypoint_forward"),
                "collision contacts": (solver_mod, "pairwise_penetration"), "posed capsules": (solver_mod, "pose_capsules_batch"),
                "collision rows": (solver_mod, "collision_system"), "priors, shape, smoothness": (solver_mod, "prior_system")}
-    timed(solver_mod, "data_system", lambda a: "data term J^T H J (data_system)" if a[14] else "last trial's data energy")
+    timed(solver_mod, "data_system", lambda a: "data term J^T H J (data_system)" if a[6] else "last trial's data energy")
     for label, where in kernels.items():
         timed(*where, label)
     timed(fitter_mod, "solve_lm", "solve_lm")

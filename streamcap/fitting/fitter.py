@@ -37,9 +37,10 @@ from streamcap.body.rotations import axis_angle_to_quaternion
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.energy import PriorWeights, part_weights
+from streamcap.fitting.energy_kernels import reprojection_error
 from streamcap.fitting.initialise import pose_from_skeleton
 from streamcap.fitting.kinematics import KeypointKinematics
-from streamcap.fitting.kernels import as_array, reprojection_error
+from streamcap.fitting.kinematics_kernels import as_array
 from streamcap.fitting.projection import RigTensors
 from streamcap.fitting.solver import (FitParams, FitProblem, core_columns, damped_step, gauss_newton_system, solve_lbfgs,
                                       solve_lm, with_stage)

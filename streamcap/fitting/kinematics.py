@@ -19,7 +19,7 @@ residuals themselves include them).
 
 `forward` runs torch ops when autograd records (the paper solver differentiates through it) and
 otherwise one compiled kernel with the same numbers; the Jacobians are one compiled kernel
-(`streamcap.fitting.kernels`).
+(`streamcap.fitting.kinematics_kernels`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import torch
 from streamcap.body.model import BodyModel, pointer_jumping_ancestors
 from streamcap.body.rotations import axis_angle_to_matrix
 from streamcap.body.skeleton import NUM_JOINTS
-from streamcap.fitting.kernels import as_array, keypoint_forward, kinematic_jacobians
+from streamcap.fitting.kinematics_kernels import as_array, keypoint_forward, kinematic_jacobians
 from streamcap.keypoints import wholebody135
 
 _NECK = 12

@@ -49,7 +49,7 @@ class RigTensors:
 
 def project(X: torch.Tensor, rig: RigTensors):
     """X (B, N, 3) world -> uv (B, V, N, 2) pixels, valid (B, V, N) bool (in front of the camera)
-    (differentiable; the streaming solver's Jacobian is `streamcap.fitting.kernels`' own). A rig
+    (differentiable; the streaming solver's Jacobian is `streamcap.fitting.energy_kernels`' own). A rig
     without distortion takes the pinhole path (a few ops instead of ~150; same numbers)."""
     if rig.distorted:
         return project_distorted(X, rig)

@@ -5,7 +5,7 @@ proxies); `evaluate(problem, params)` evaluates Eq. 8 per person from the pure t
 `streamcap.fitting.energy` and `streamcap.body.collision` (autograd-differentiable: the paper
 solver's L-BFGS uses it). `gauss_newton_system` computes the same energy and the Gauss-Newton
 normal equations with analytic Jacobians (robust terms by IRLS weights, collision by its active
-pairs) in compiled kernels (`streamcap.fitting.kernels`; tests check them against `evaluate` and
+pairs) in compiled kernels (`streamcap.fitting.kinematics_kernels`, `energy_kernels`, `linalg_kernels`; tests check them against `evaluate` and
 its autograd gradient); `solve_lm` is the streaming solver's damped Gauss-Newton
 (Levenberg-Marquardt) over all persons at once, and `solve_lbfgs` the paper's optimiser
 (torch.optim.LBFGS, lr 1, strong Wolfe).
@@ -28,7 +28,9 @@ from streamcap.body.priors import JOINT_LIMITS, GaussianMixturePrior
 from streamcap.body.skeleton import NUM_JOINTS
 from streamcap.fitting.energy import (BODY_POSE, HANDS, JAW_EYES, SHAPE_NORM_EPS, PriorWeights, data_term, geman_mcclure,
                                       pose_smoothness_term, prior_term, squared_norm, temporal_shape_term)
-from streamcap.fitting.kernels import as_array, collision_system, damped_solve, data_system, prior_system
+from streamcap.fitting.energy_kernels import DataTermInputs, collision_system, data_system, prior_system
+from streamcap.fitting.kinematics_kernels import as_array
+from streamcap.fitting.linalg_kernels import damped_solve
 from streamcap.fitting.kinematics import KeypointKinematics, KinematicState
 from streamcap.fitting.projection import RigTensors, project
 
@@ -163,12 +165,12 @@ def gauss_newton_system(problem: FitProblem, params: FitParams, obstacles: torch
     A_np = g_np = None
     if energy_only:
         data_system(as_array(st.keypoints), np.zeros((0, 0, 3, 3)), np.zeros((0, 0, 3, L)), kin.block_ptr,
-                    kin.kernel_entries[3], *k["data"], False, data, np.zeros((0, 0, 0)), np.zeros((0, 0)))
+                    kin.kernel_entries[3], k["data"], False, data, np.zeros((0, 0, 0)), np.zeros((0, 0)))
     else:
         jac = kin.jacobians(st)
         A_np, g_np = np.zeros((B, n, n)), np.zeros((B, n))
         data_system(as_array(st.keypoints), jac.pose_blocks, jac.keypoint_coeff, kin.block_ptr, kin.kernel_entries[3],
-                    *k["data"], True, data, A_np, g_np)
+                    k["data"], True, data, A_np, g_np)
     terms = {"data": data, **_prior_system(params, k["prior"], A_np, g_np)}
     ends = contacts = None
     if problem.capsules is not None and problem.collision_weight > 0:
@@ -222,7 +224,8 @@ def _kernel_inputs(problem: FitProblem, B: int) -> dict[str, tuple]:
     else:
         pose_ref, transl_ref = np.zeros((0, NP)), np.zeros((0, 3))
     problem._kernel_inputs = {
-        "data": (*(as_array(x) for x in (rig.R, rig.t, rig.K, rig.dist)), observed, target, weight, float(sigma), coeff_start),
+        "data": DataTermInputs(*(as_array(x) for x in (rig.R, rig.t, rig.K, rig.dist)), observed, target, weight, float(sigma),
+                               coeff_start),
         "prior": (BODY_POSE.start * 3, *_prior_arrays(problem.pose_prior), float(pr.body_pose), JOINT_LIMITS_ARRAY,
                   float(pr.joint_limits), l2, betas_ref, mu, SHAPE_NORM_EPS, pose_ref, transl_ref,
                   per_person(problem.smooth_pose), per_person(problem.smooth_transl))}
