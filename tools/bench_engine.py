@@ -26,7 +26,7 @@
 p50/p99, payload bytes per frame per link, router CPU (see multihost_run).
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
-"with fitting" uses `streamcap.fitting.create_fitter` when it exists; otherwise that row says the
+"with fitting" uses `streamcap.engine.stages.create_fitter` (the engine's EngineFitter) when it exists; otherwise that row says the
 fit stage passed triangulated keypoints through. Prints a table and writes JSON.
 """
 
@@ -53,7 +53,7 @@ import numpy as np
 
 from streamcap.engine.config import FitConfig
 from streamcap.engine.pipeline import Pipeline
-from streamcap.engine.session import skeleton_template
+from streamcap.session import skeleton_template
 from streamcap.engine.stages import create_fitter, create_tracker
 from streamcap.io.convert import session_info_to_proto
 from streamcap.io.sinks import Fanout, McapSink, ZenohSink

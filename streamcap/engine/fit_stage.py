@@ -8,10 +8,12 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from streamcap.body import load_model
 from streamcap.cameras.camera import Rig
 from streamcap.fitting.fitter import FitterConfig, MultiPersonFitter, PersonObservation
 from streamcap.frames import MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
+from streamcap.results import PersonFit
 
 
 # A change of betas below this moves no rest joint by more than ~0.1 mm (default model): no new skeleton for it.
@@ -53,15 +55,11 @@ class EngineFitter:
             if self.rig is None:
                 raise RuntimeError("EngineFitter: no camera rig; the session must call set_rig(rig) before fitting")
             if self._model is None:
-                from streamcap.body import load_model
-
                 self._model = load_model(self.body_model, num_betas=self.num_betas, num_expression=self.num_expression)
             self._fitter = MultiPersonFitter(self._model, self.rig, self.config)
         return self._fitter
 
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
-        from streamcap.engine.stages import FitStatus, PersonFit
-
         fitter = self._get()
         names = fitter.rig_t.names
         obs = []
@@ -87,7 +85,7 @@ class EngineFitter:
         results = fitter.fit_frame(obs, frame.timestamp_ns)
         out = []
         for p, r in zip(people, results):
-            out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=FitStatus(r.status),
+            out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=r.status,
                                  params=r.params, local_rotations=r.local_rotations, joints3d=r.joints3d,
                                  detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
                                  quality=_wire_quality(r.quality), keypoint_evidence=r.keypoint_evidence,
@@ -118,8 +116,8 @@ def _wire_quality(q: dict) -> dict:
             "iterations": int(q["iterations"]), "converged": bool(q["converged"])}
 
 
-def create_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None) -> EngineFitter:
-    """What streamcap.engine.stages.create_fitter calls: a fitter for `solver` ("streaming" | "paper")
+def create_engine_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None) -> EngineFitter:
+    """What streamcap.engine.stages.create_fitter calls (imported there, when a fit is asked for): a fitter for `solver` ("streaming" | "paper")
     and `body_model` ("default" | SMPL-X path); `config`: FitterConfig options (its solver is set to
     `solver`), default FitterConfig(solver=solver). The model loads when the session sets the rig."""
     if solver not in ("streaming", "paper"):
