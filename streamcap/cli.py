@@ -286,7 +286,7 @@ def _config_from_args(args: argparse.Namespace, base):
 
 def _camera_names(text: str) -> list[str]:
     """--cameras A,B,C -> ["A", "B", "C"] (ConfigError on an empty name)."""
-    from streamcap.engine.config import ConfigError
+    from streamcap.errors import ConfigError
 
     names = [n.strip() for n in text.split(",")]
     if not names or not all(names):

@@ -137,7 +137,7 @@ class Node:
     `wait_line` looks (a pipe nobody reads could fill and stall the process)."""
 
     def __init__(self, net: Net, host: str, args: list[str], cwd: Path, log: Path) -> None:
-        env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+        env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
                    RUST_LOG=os.environ.get("MULTIHOST_RUST_LOG", "zenoh=warn"))
         self.log = log
         with open(log, "w") as f:
@@ -294,7 +294,7 @@ def test_hosts_in_namespaces_through_routers_with_faults(net, tmp_path):
         r2 = start("r2", ["-m", "streamcap.cli", "router", "--config", str(cfg["r2"])], "r2")
         r2.wait_line("listening on")
         engine = start("engine", ["-m", "streamcap.cli", "run", "--source", "zenoh", "--calibration", str(TAKE),
-                                  "--session", SESSION, "--no-fit", "--quiet", "--mcap", str(mcap),
+                                  "--session", SESSION, "--no-fit", "--mcap", str(mcap),
                                   "--zenoh-connect", R1_FOR["engine"], "--zenoh-mode", "client", "--zenoh-config", str(cfg["engine"]),
                                   "--set", "sinks.zenoh.congestion=\"block\"", "--set", "source.idle_timeout_s=0"], "engine")
         viewer = client("viewer", "viewer-1")
@@ -351,8 +351,8 @@ def test_hosts_in_namespaces_through_routers_with_faults(net, tmp_path):
         viewer_back.stop()
         outsider.stop()
     finally:
-        for node in nodes:
-            node.stop(signal.SIGKILL, timeout_s=30)
+        for node in nodes:  # the engine interrupted, so its log ends with its summary and drop counts
+            node.stop(signal.SIGINT if node is nodes[2] else signal.SIGKILL, timeout_s=30)
 
     with R.RecordingReader(mcap) as reader:
         recorded = [(m.message.frame_index, m.message.track_id, m.message.timestamp_ns, m.message)

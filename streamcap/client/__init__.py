@@ -8,6 +8,15 @@
             body.local_rotations                # (55, 4) quaternions x, y, z, w, or None
             body.keypoint_evidence              # (135,) uint8 MISSING 0 / MODEL 1 / PREDICTED 2 / MEASURED 3, or None
 
+Through a Zenoh router (README "Deploying across machines"): connect in client mode, with a Zenoh
+JSON5 config file for TLS and authentication, as keyword arguments or in the URI's query:
+
+    open_stream("zenoh://demo@tls/10.0.0.1:7447", mode="client", zenoh_config="viewer.json5")
+    open_stream("zenoh://demo@tls/10.0.0.1:7447?mode=client&config=viewer.json5")
+
+(A keyword argument overrides the URI's parameter. The URI's endpoints come before its `?`, so an
+endpoint's own Zenoh metadata, `tcp/host:port?...`, goes in the config file instead.)
+
 Live streams: the subscriber is declared first, then the engine's history queryable is asked for
 what was published since `since` (frame index), and the two are merged without duplicates, so a
 client that restarts with `since=<last frame it had> + 1` loses nothing still in the engine's
@@ -26,6 +35,7 @@ ends when the engine ends the session (a DELETE on streamcap/<s>/session) or aft
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import time
@@ -191,21 +201,26 @@ class RecordingBodyStream(BodyStream):
 class ZenohBodyStream(BodyStream):
     """A live session's body streams over Zenoh (see the module docstring)."""
 
-    def __init__(self, session_id: str, *, connect=(), listen=(), since: int | None = None,
+    def __init__(self, session_id: str, *, connect=(), listen=(), mode: str | None = None,
+                 zenoh_config: str | Path | None = None, since: int | None = None,
                  idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 30.0) -> None:
         import zenoh
 
-        from streamcap.io.zenoh_transport import Keys, zenoh_config
+        from streamcap.io import zenoh_transport as zt
 
         super().__init__()
         self._zenoh = zenoh
-        self.keys = Keys(session_id)
+        self.keys = zt.Keys(session_id)
         self.rejected: Counter = Counter()  # reason -> count of live messages that could not be used
         self.idle_timeout_s = idle_timeout_s
-        self.endpoints = [*connect, *listen]
         # ("body", BodyFrame) | ("end", None): the engine ended the session | ("lost", None): its token went
         self._queue: queue.Queue[tuple[str, pb.BodyFrame | None]] = queue.Queue()
-        self._session = zenoh.open(zenoh_config(listen=listen, connect=connect))
+        try:
+            cfg = zt.zenoh_config(listen=listen, connect=connect, mode=mode, config_file=zenoh_config)
+            self.endpoints = [*json.loads(cfg.get_json("connect/endpoints")), *zt.listen_endpoints(cfg)]
+            self._session = zt.open_session(cfg)
+        except (zt.ZenohConfigError, zt.ZenohStartError) as e:
+            raise StreamError(f"session {session_id!r}: {e}") from None
         try:
             self._subscribers = [
                 self._session.declare_subscriber(self.keys.body(), self._on_sample),
@@ -354,38 +369,56 @@ def open_recording(path: str | Path, since: int = 0) -> BodyStream:
     return RecordingBodyStream(path, since=since)
 
 
-def subscribe(session_id: str, *, connect=(), listen=(), since: int | None = None,
-              idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0, wait_s: float = 30.0) -> BodyStream:
+def subscribe(session_id: str, *, connect=(), listen=(), mode: str | None = None, zenoh_config: str | Path | None = None,
+              since: int | None = None, idle_timeout_s: float | None = 5.0, query_timeout_s: float = 2.0,
+              wait_s: float = 30.0) -> BodyStream:
     """A live session's body streams. connect/listen: Zenoh endpoints (e.g. the engine's
-    --zenoh-listen endpoint); since: also fetch frames >= since from the engine's history;
-    wait_s: keep asking for the session this long when the engine is not up yet (then StreamError);
+    --zenoh-listen endpoint, or a router's); mode: Zenoh's "peer" (default) or "client" (through
+    a router); zenoh_config: a Zenoh JSON5 config file (TLS, authentication; its endpoints and mode
+    are used unless given here); since: also fetch frames >= since from the engine's history;
+    wait_s: keep asking for the session this long when the engine is not up yet (then StreamError;
+    also for a config that cannot work or a router that does not answer in client mode);
     idle_timeout_s: end the iteration after this long without a message (None: never). Ends and
     EngineLost: see the module docstring."""
-    return ZenohBodyStream(session_id, connect=connect, listen=listen, since=since,
+    return ZenohBodyStream(session_id, connect=connect, listen=listen, mode=mode, zenoh_config=zenoh_config, since=since,
                            idle_timeout_s=idle_timeout_s, query_timeout_s=query_timeout_s, wait_s=wait_s)
 
 
 def open_stream(uri: str, **kwargs) -> BodyStream:
-    """"zenoh://<session>@<endpoint>[,<endpoint>...]" (connects there) or a recording path;
+    """"zenoh://<session>@<endpoint>[,<endpoint>...][?mode=client&config=FILE]" (connects there;
+    keyword arguments as for `subscribe`, overriding the URI's mode/config) or a recording path;
     StreamError for a malformed zenoh URI."""
     if uri.startswith("zenoh:"):
-        session_id, endpoints = parse_zenoh_uri(uri)
-        return subscribe(session_id, connect=endpoints, **kwargs)
+        session_id, endpoints, options = parse_zenoh_uri(uri)
+        return subscribe(session_id, connect=endpoints, **{**options, **{k: v for k, v in kwargs.items() if v is not None}})
     return open_recording(uri, **kwargs)
 
 
-def parse_zenoh_uri(uri: str) -> tuple[str, list[str]]:
-    """"zenoh://<session>@<endpoint>[,<endpoint>...]" -> (session id, endpoints); StreamError otherwise."""
+URI_OPTIONS = {"mode": "mode", "config": "zenoh_config"}  # URI query parameter -> subscribe() keyword
+
+
+def parse_zenoh_uri(uri: str) -> tuple[str, list[str], dict[str, str]]:
+    """"zenoh://<session>@<endpoint>[,<endpoint>...][?mode=M&config=FILE]" -> (session id, endpoints,
+    {"mode": M, "zenoh_config": FILE} for the parameters given); StreamError otherwise. Endpoints
+    may be left out when the config file names them ("zenoh://demo?mode=client&config=viewer.json5")."""
     from streamcap.io.zenoh_transport import Keys, zenoh_config
 
-    expected = "expected zenoh://<session>@<endpoint>[,<endpoint>...], e.g. zenoh://demo@tcp/127.0.0.1:7447"
-    session_id, at, rest = uri.removeprefix("zenoh://").partition("@")
+    expected = ("expected zenoh://<session>@<endpoint>[,<endpoint>...][?mode=client&config=FILE], "
+                "e.g. zenoh://demo@tcp/127.0.0.1:7447")
+    address, _, query = uri.removeprefix("zenoh://").partition("?")
+    session_id, at, rest = address.partition("@")
     endpoints = [e for e in rest.split(",") if e]
-    if not uri.startswith("zenoh://") or not at or not session_id or not endpoints:
+    options = {}
+    for item in query.split("&") if query else []:
+        name, eq, value = item.partition("=")
+        if name not in URI_OPTIONS or not eq or not value:
+            raise StreamError(f"{uri!r}: query parameter {item!r}: expected mode=<peer|client> or config=<zenoh config file>")
+        options[URI_OPTIONS[name]] = value
+    if not uri.startswith("zenoh://") or not session_id or not (endpoints or "zenoh_config" in options) or (at and not endpoints):
         raise StreamError(f"{uri!r}: {expected}")
     try:
         Keys(session_id)
         zenoh_config(connect=endpoints)
     except ValueError as e:
         raise StreamError(f"{uri!r}: {e}") from None
-    return session_id, endpoints
+    return session_id, endpoints, options

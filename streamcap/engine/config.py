@@ -57,12 +57,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from streamcap.errors import ConfigError
 from streamcap.fitting.fitter import FitterConfig
 from streamcap.tracking.tracker import TrackerConfig
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot run: the message names the file or option and what was expected."""
 
 
 @dataclass

@@ -138,6 +138,8 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     (start order does not matter); one that cannot resolve is an error.
     """
     listen, connect = list(listen), list(connect)
+    if mode not in (None, "peer", "client", "router"):
+        raise ZenohConfigError(f"zenoh mode {mode!r}: expected peer, client or router")
     for e in (*listen, *connect):
         _check_endpoint(e)
     if config_file:
