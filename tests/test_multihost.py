@@ -40,9 +40,10 @@ TAKE = REPO / "recordings" / "demo.mcap"
 SESSION = "mh"
 FPS = 30.0
 PORT = 7447
-TAKE_S = 25.0  # the camera rig's run; the faults are on its timeline (seconds after tick 0)
-LEAD_S = 10.0  # tick 0 this long after the engine subscribes (the camera nodes' start-up)
-LINK_DOWN_AT, CAMERA_KILL_AT, CLIENT_KILL_AT, ROUTER_RESTART_AT = 4.0, 10.0, 13.0, 16.0
+MAX_TAKE_S = 150.0  # the camera nodes' --frames: a ceiling; the test ends the take once every fault is through
+LEAD_S = 5.0  # tick 0 this long after the engine subscribes (a node that is not up by then joins at the current tick)
+LINK_DOWN_S = 2.0  # the camera host's outage
+STEADY_S = 1.0  # camera time with every view between one fault's recovery and the next fault
 
 # host -> (subnet index, router it hangs from); router r2 hangs from r1 on subnet 5
 HOSTS = {"cam_a": (1, "r1"), "cam_b": (2, "r1"), "engine": (3, "r1"), "r2": (5, "r1"), "client": (6, "r2")}
@@ -63,6 +64,26 @@ endpoint, config, key = sys.argv[1:4]
 with open_session(zenoh_config(connect=[endpoint], mode="client", config_file=config)) as z:
     pub = z.declare_publisher(key)
     print("engine subscribed" if wait_until(lambda: pub.matching_status.matching, 180.0) else "no engine", flush=True)
+'''
+
+MONITOR_SCRIPT = r'''
+import sys, threading, time
+from streamcap.io.schema import pb
+from streamcap.io.zenoh_transport import open_session, zenoh_config
+endpoint, config, session = sys.argv[1:4]
+last = {}  # camera -> capture time of its last line: one line per camera every 0.25 s of capture time
+lock = threading.Lock()
+def on_input(sample):
+    camera = str(sample.key_expr).rsplit("/", 1)[-1]
+    ts = pb.MultiViewFrame.FromString(sample.payload.to_bytes()).timestamp_ns
+    with lock:
+        if ts - last.get(camera, 0) >= 250_000_000:
+            last[camera] = ts
+            print(f"input {camera} {ts}", flush=True)
+with open_session(zenoh_config(connect=[endpoint], mode="client", config_file=config)) as z:
+    sub = z.declare_subscriber(f"streamcap/{session}/input/*", on_input)
+    print("monitoring", flush=True)
+    threading.Event().wait()
 '''
 
 CLIENT_SCRIPT = r'''
@@ -234,8 +255,18 @@ def wait_for(predicate, what: str, timeout_s: float = 60.0) -> None:
         time.sleep(0.1)
 
 
+def inputs_seen(log: Path) -> dict[str, int]:
+    """camera -> the latest capture time (ns) the monitor saw of it."""
+    seen: dict[str, int] = {}
+    for line in log.read_text().splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "input":
+            seen[parts[1]] = max(seen.get(parts[1], 0), int(parts[2]))
+    return seen
+
+
 def at(t: float) -> None:
-    """Until wall-clock time t (the scenario's timeline, in step with the camera ticks)."""
+    """Until wall-clock time t (the length of a fault)."""
     time.sleep(max(0.0, t - time.time()))
 
 
@@ -280,7 +311,7 @@ def test_hosts_in_namespaces_through_routers_with_faults(net, tmp_path):
 
     def camera(name: str, start_at: float, n: int) -> Node:
         return start(name, ["-m", "streamcap.cli", "cameras", str(TAKE), "--session", SESSION, "--cameras", ",".join(half[name]),
-                            "--fps", str(FPS), "--frames", str(int(TAKE_S * FPS)), "--start-at", str(start_at), "--wait", "120",
+                            "--fps", str(FPS), "--frames", str(int(MAX_TAKE_S * FPS)), "--start-at", str(start_at), "--wait", "120",
                             "--zenoh-connect", R1_FOR[name], "--zenoh-mode", "client", "--zenoh-config", str(cfg[name])],
                      f"{name}-{n}")
 
@@ -309,50 +340,64 @@ def test_hosts_in_namespaces_through_routers_with_faults(net, tmp_path):
         probe = start("cam_a", ["-c", PROBE_SCRIPT, R1_FOR["cam_a"], str(cfg["cam_a"]), f"streamcap/{SESSION}/input/{cams[0]}"],
                       "probe")
         probe.wait_line("engine subscribed", timeout_s=180)
-        t0 = time.time() + LEAD_S
-        cam_a, cam_b = camera("cam_a", t0, 1), camera("cam_b", t0, 1)
-        cam_a.wait_line("publishing ticks")
-        cam_b.wait_line("publishing ticks")
-        print(f"camera nodes ready {t0 - time.time():.1f} s before tick 0")
+        # the monitor, on the engine's host, sees what reaches r1 from the cameras: each fault's
+        # recovery is waited for there, and on the client, before the next fault
+        monitor = start("engine", ["-c", MONITOR_SCRIPT, R1_FOR["engine"], str(cfg["engine"]), SESSION], "monitor")
+        monitor.wait_line("monitoring")
 
-        # phase 1: 4 s untouched; then the faults, each on the timeline of the camera ticks
-        at(t0 + LINK_DOWN_AT)
+        def views_back(cameras: list[str], after_s: float, what: str) -> None:
+            wait_for(lambda: all(inputs_seen(monitor.log).get(c, 0) > after_s * 1e9 for c in cameras),
+                     f"{what}: messages of {cameras} captured after {after_s - t0:.1f} s", timeout_s=120)
+
+        def bodies_after(path: Path, after_s: float, what: str) -> None:
+            wait_for(lambda: any(ts > after_s * 1e9 for _, _, ts, _ in received(path)[0]), what, timeout_s=120)
+
+        t0 = time.time() + LEAD_S  # tick 0 of the rig
+        cam_a, cam_b = camera("cam_a", t0, 1), camera("cam_b", t0, 1)
+        views_back(cams, t0 + STEADY_S, "the camera nodes' start")
+        # a few seconds of every view at the client before the first fault
+        wait_for(lambda: len(received(tmp_path / "viewer-1")[0]) >= 2 * 2 * 30, "3 s of body frames at the client", timeout_s=120)
+
+        # fault 1: cam_a's host link down for 2 s
         sh("ip", "-n", net.ns("cam_a"), "link", "set", "eth0", "down")
         link_down = time.time()
-        at(link_down + 2.0)
+        at(link_down + LINK_DOWN_S)
         sh("ip", "-n", net.ns("cam_a"), "link", "set", "eth0", "up")
         link_up = time.time()
-        at(t0 + CAMERA_KILL_AT)
+        views_back(half["cam_a"], link_up + STEADY_S, "cam_a's link back")
+        # fault 2: the cam_b node killed and restarted (it joins at the rig's current tick)
+        camera_killed = time.time()
         assert cam_b.stop(signal.SIGKILL) == -signal.SIGKILL
         cam_b_back = camera("cam_b", t0, 2)
         assert "publishing ticks 0.." not in cam_b_back.wait_line("publishing ticks")
         cam_b_restarted = time.time()
-        at(t0 + CLIENT_KILL_AT)
+        views_back(half["cam_b"], cam_b_restarted + STEADY_S, "the restarted camera node")
+        # fault 3: the client killed and restarted
         assert viewer.stop(signal.SIGKILL) == -signal.SIGKILL
         viewer_back = client("viewer", "viewer-2")
         viewer_back.wait_line("connected")
-        wait_for(lambda: received(tmp_path / "viewer-2")[0], "the restarted client's first body frame")
-        at(t0 + ROUTER_RESTART_AT)
+        bodies_after(tmp_path / "viewer-2", time.time(), "the restarted client's body frames")
+        # fault 4: router r1 restarted
         assert r1.stop(signal.SIGTERM) == 143
         router_down = time.time()
         r1_back = router(2)
         r1_back.wait_line("listening on")
-        wait_for(lambda: any(ts > router_down * 1e9 + 1e9 for _, _, ts, _ in received(tmp_path / "viewer-2")[0]),
-                 "body frames through the restarted router", timeout_s=60)
+        router_back = time.time()
+        views_back(cams, router_back + STEADY_S, "every camera through the restarted router")
+        bodies_after(tmp_path / "viewer-2", router_back + STEADY_S, "body frames through the restarted router")
         assert engine.proc.poll() is None, "the engine ended when the router restarted"
-        # the take ends (t0 + TAKE_S); once its last frames reached the client, the engine is
-        # interrupted and closes its recording
-        assert cam_a.proc.wait(timeout=120) == 0 and cam_b_back.proc.wait(timeout=120) == 0
-        last_tick_ns = (t0 + TAKE_S - 1.0) * 1e9
-        wait_for(lambda: any(ts > last_tick_ns for _, _, ts, _ in received(tmp_path / "viewer-2")[0]),
-                 "the take's last body frames at the client", timeout_s=120)
+        # the take ends: the camera nodes stop; once the last frames reached the client, the engine
+        # is interrupted and closes its recording
+        assert cam_a.stop(signal.SIGTERM) == 143 and cam_b_back.stop(signal.SIGTERM) == 143
+        last_input_s = min(inputs_seen(monitor.log)[c] for c in cams) / 1e9
+        bodies_after(tmp_path / "viewer-2", last_input_s - 1.0, "the take's last body frames at the client")
         assert engine.proc.poll() is None, "the engine ended by itself"
         assert engine.stop(signal.SIGINT, timeout_s=120) in (0, 130), (tmp_path / "engine.log").read_text()[-2000:]
         viewer_back.stop()
         outsider.stop()
     finally:
         for node in nodes:  # the engine interrupted, so its log ends with its summary and drop counts
-            node.stop(signal.SIGINT if node is nodes[2] else signal.SIGKILL, timeout_s=30)
+            node.stop(signal.SIGINT if node.log.name == "engine.log" else signal.SIGKILL, timeout_s=30)
 
     with R.RecordingReader(mcap) as reader:
         recorded = [(m.message.frame_index, m.message.track_id, m.message.timestamp_ns, m.message)
@@ -372,9 +417,9 @@ def test_hosts_in_namespaces_through_routers_with_faults(net, tmp_path):
     # a camera host's 2 s outage: the other node's views go on, the gap is counted, then all views are back
     during = [views for ts, views in inputs if link_down * 1e9 + 0.5e9 < ts < link_up * 1e9 - 0.2e9]
     assert during and all(not views & set(half["cam_a"]) for views in during)
-    assert any(views >= set(cams) for ts, views in inputs if link_up * 1e9 < ts < (t0 + CAMERA_KILL_AT) * 1e9)
+    assert any(views >= set(cams) for ts, views in inputs if link_up * 1e9 < ts < camera_killed * 1e9)
     gap = {r.reason: r.count for r in (*stats.dropped_by_reason, *stats.rejected_by_reason)}
     assert sum(n for reason, n in gap.items() if any(c in reason for c in half["cam_a"]) or "missing" in reason) > 0, gap
     # the restarted camera node and the restarted router: all eight views again afterwards
     assert any(views >= set(half["cam_b"]) for ts, views in inputs if ts > cam_b_restarted * 1e9)
-    assert any(views >= set(cams) for ts, views in inputs if ts > router_down * 1e9 + 2e9)
+    assert any(views >= set(cams) for ts, views in inputs if ts > router_back * 1e9)

@@ -1,6 +1,7 @@
 """Print a session's body frames, one JSON line each: `python -m streamcap.client <URI> [--since N]`.
 
-URI: zenoh://<session>@<endpoint>[,<endpoint>] or a recording path. Lines:
+URI: zenoh://<session>@<endpoint>[,<endpoint>][?mode=client&config=FILE] or a recording path;
+through a Zenoh router: --zenoh-mode client --zenoh-config FILE (TLS, authentication). Lines:
 {"frame": int, "track": int, "timestamp_ns": int, "status": str, "keypoints3d": [[x, y, z, c] x 135], "evidence": str}
 preceded by one {"skeleton": {...}} line (model name, joint count) when the engine published one.
 "evidence" (only when the frame carries it): one letter per keypoint as in JSON Lines files,
@@ -32,8 +33,10 @@ PROG = "python -m streamcap.client"
 
 def stream_lines(args: argparse.Namespace) -> int:
     live = args.uri.startswith("zenoh:")
-    kwargs = {"since": args.since, "idle_timeout_s": args.idle_timeout, "wait_s": args.wait} if live else \
-        ({"since": args.since} if args.since is not None else {})
+    if not live and (args.zenoh_mode or args.zenoh_config):
+        raise ValueError(f"--zenoh-mode/--zenoh-config: {args.uri} is a recording; they apply to a zenoh:// URI")
+    kwargs = {"since": args.since, "idle_timeout_s": args.idle_timeout, "wait_s": args.wait, "mode": args.zenoh_mode,
+              "zenoh_config": args.zenoh_config} if live else ({"since": args.since} if args.since is not None else {})
     bodies = 0
     with open_stream(args.uri, **kwargs) as stream:
         sk = stream.skeleton()
@@ -62,6 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--idle-timeout", type=float, default=5.0, help="stop after this many seconds without a frame (live)")
     p.add_argument("--wait", type=float, default=30.0,
                    help="seconds to wait for the engine to come up (live; a client that waited gets the take from frame 0)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                   help="Zenoh mode (live; default: the URI's or the config file's, else peer): client through a router")
+    p.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="a Zenoh JSON5 config file (live: TLS, authentication; README: Deploying across machines)")
     p.add_argument("--no-keypoints", action="store_true", help="leave keypoints3d out of the lines")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     args = p.parse_args(argv)
