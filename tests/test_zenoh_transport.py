@@ -166,3 +166,24 @@ def test_subscriber_counts_and_skips_garbage_body_messages(engine_side):
     assert got == [0, 2]
     assert sum(v for k, v in rejected.items() if "undecodable" in k) == 1
     assert sum(v for k, v in rejected.items() if "keypoints3d" in k) == 1
+
+
+def test_zenoh_refuses_a_message_over_max_message_bytes_and_keeps_the_link(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    got = []
+    limit = 256 * 1024
+    with zenoh.open(zenoh_config(listen=[endpoint], max_message_bytes=limit)) as engine, \
+            zenoh.open(zenoh_config(connect=[endpoint])) as peer:
+        sub = engine.declare_subscriber("streamcap/s/input/*", lambda sample: got.append(len(sample.payload)))
+        pub = peer.declare_publisher("streamcap/s/input/cam0", congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait_until(lambda: pub.matching_status.matching, 30)
+        for size in (1000, 4 * limit, limit - 1024, 2000):
+            pub.put(b"\x00" * size)
+        assert wait_until(lambda: 2000 in got, 30), got
+        sub.undeclare()
+    assert got == [1000, limit - 1024, 2000]
+    # a Zenoh config file's own value wins
+    (tmp_path / "z.json5").write_text('{transport: {link: {rx: {max_message_size: 123456}}}}')
+    cfg = zenoh_config(config_file=tmp_path / "z.json5", max_message_bytes=limit)
+    assert cfg.get_json("transport/link/rx/max_message_size") == "123456"
+    assert zenoh_config(max_message_bytes=limit).get_json("transport/link/rx/max_message_size") == str(limit)

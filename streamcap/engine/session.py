@@ -169,7 +169,7 @@ async def run_session_async(
     PipelineConfig, or a TOML-shaped dict of the options that differ from the defaults."""
     from streamcap.io import sinks as S
     from streamcap.io import sources
-    from streamcap.io.zenoh_transport import Keys, open_session, zenoh_config
+    from streamcap.io.zenoh_transport import ZENOH_MESSAGE_HEADROOM, Keys, open_session, zenoh_config
 
     config = validate(config)
     config.session.id = session_id = default_session_id(config)
@@ -179,8 +179,11 @@ async def run_session_async(
     async with contextlib.AsyncExitStack() as stack:
         zsession = None
         if use_zenoh:
-            zsession = stack.enter_context(open_session(zenoh_config(listen=zcfg.listen, connect=zcfg.connect,
-                                                                     mode=zcfg.mode or None, config_file=zcfg.config or None)))
+            # Zenoh refuses a message well over the camera-message cap before reassembling it (the
+            # source counts one over the cap itself as oversize)
+            zsession = stack.enter_context(open_session(zenoh_config(
+                listen=zcfg.listen, connect=zcfg.connect, mode=zcfg.mode or None, config_file=zcfg.config or None,
+                max_message_bytes=config.engine.max_input_bytes + ZENOH_MESSAGE_HEADROOM)))
         source = build_source(config, zsession, step)
         check_capture_rig(source.rig, source.description)
         independent = config.engine.independent_frames

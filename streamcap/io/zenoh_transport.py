@@ -49,6 +49,9 @@ from streamcap.io.schema import pb
 PREFIX = "streamcap"
 log = logging.getLogger(__name__)
 _ZENOH_DEFAULTS = zenoh.Config()
+# the engine's Zenoh message limit above engine.max_input_bytes: room for key, encoding and
+# attachment, so a message just over the cap still arrives and is counted oversize by the source
+ZENOH_MESSAGE_HEADROOM = 64 * 1024
 
 
 class Keys:
@@ -126,7 +129,7 @@ def _is_set(cfg: zenoh.Config, key: str) -> bool:
 
 
 def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None,
-                 config_file: str | Path | None = None) -> zenoh.Config:
+                 config_file: str | Path | None = None, max_message_bytes: int | None = None) -> zenoh.Config:
     """A Zenoh config that listens only where told: multicast and gossip scouting off unless asked.
 
     listen/connect: endpoints such as "tcp/127.0.0.1:7447" (they replace the file's). With
@@ -135,7 +138,10 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     what it sets is kept, except that streamcap never inherits zenoh's own defaults of listening
     on every interface and scouting the network. mode: "peer" | "client" | "router" (default: the
     file's, else peer). A connect endpoint that does not answer yet is retried in the background
-    (start order does not matter); one that cannot resolve is an error.
+    (start order does not matter); one that cannot resolve is an error. max_message_bytes: the
+    largest message Zenoh reassembles for this session (transport/link/rx/max_message_size, zenoh's
+    default 1 GiB; the file's value wins): a bigger one is dropped by Zenoh, link kept, before it
+    costs its size in memory.
     """
     listen, connect = list(listen), list(connect)
     if mode not in (None, "peer", "client", "router"):
@@ -162,6 +168,8 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     # messages are kilobytes, so copying them costs nothing measurable.
     if not _is_set(cfg, "transport/shared_memory/enabled"):
         cfg.insert_json5("transport/shared_memory/enabled", "false")
+    if max_message_bytes is not None and not _is_set(cfg, "transport/link/rx/max_message_size"):
+        cfg.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
     if listen or not _is_set(cfg, "listen/endpoints"):
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
