@@ -12,9 +12,13 @@ Checked: the client receives every body frame the engine recorded, in order and 
 without a certificate, with a wrong password or outside the ACL gets nothing while the session
 goes on; a camera host's link down for 2 s is survived and counted; a camera node and the client
 killed and restarted rejoin; router r1 restarting does not end the engine and the session
-resumes. Root only (it makes namespaces); everything it made is removed, also on failure.
-Each node's output is in its log file under the test's tmp_path (MULTIHOST_RUST_LOG=zenoh=info
-for Zenoh's own log). About 75-105 s on a loaded 2-core machine.
+resumes. The faults come one after the other, each once the previous one's recovery is seen (a
+monitor on the engine's host sees the cameras' messages reach router r1; the client sees body
+frames), and the take ends when the scenario is through, so a slow machine stretches the take
+instead of failing it. Root only (it makes namespaces); everything it made is removed, also on
+failure. Each node's output is in its log file under the test's tmp_path: the engine's has its
+status line, its summary with the drop counts, and every thread's stack if it hangs when stopped
+(MULTIHOST_RUST_LOG=zenoh=info for Zenoh's own log). About 45-100 s on a loaded 2-core machine.
 """
 
 from __future__ import annotations
@@ -158,7 +162,8 @@ class Node:
     `wait_line` looks (a pipe nobody reads could fill and stall the process)."""
 
     def __init__(self, net: Net, host: str, args: list[str], cwd: Path, log: Path) -> None:
-        env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+        env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1", OMP_NUM_THREADS="1",
+                   OPENBLAS_NUM_THREADS="1",
                    RUST_LOG=os.environ.get("MULTIHOST_RUST_LOG", "zenoh=warn"))
         self.log = log
         with open(log, "w") as f:
@@ -184,9 +189,13 @@ class Node:
             self.proc.send_signal(sig)
             try:
                 self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+            except subprocess.TimeoutExpired:  # hung: SIGABRT makes faulthandler log every thread's stack
+                self.proc.send_signal(signal.SIGABRT)
+                try:
+                    self.proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait()
         return self.proc.returncode
 
 
@@ -392,7 +401,7 @@ def test_hosts_in_namespaces_through_routers_with_faults(net, tmp_path):
         last_input_s = min(inputs_seen(monitor.log)[c] for c in cams) / 1e9
         bodies_after(tmp_path / "viewer-2", last_input_s - 1.0, "the take's last body frames at the client")
         assert engine.proc.poll() is None, "the engine ended by itself"
-        assert engine.stop(signal.SIGINT, timeout_s=120) in (0, 130), (tmp_path / "engine.log").read_text()[-2000:]
+        assert engine.stop(signal.SIGINT, timeout_s=60) in (0, 130), (tmp_path / "engine.log").read_text()[-6000:]
         viewer_back.stop()
         outsider.stop()
     finally:

@@ -193,7 +193,12 @@ class Pipeline:
             stopper = asyncio.create_task(self._stop.wait())
             done, _ = await asyncio.wait({feeder, stopper, *workers}, return_when=asyncio.FIRST_COMPLETED)
             if stopper in done:  # stop requested: stop reading, finish what is inside
-                feeder.cancel()
+                while not feeder.done():
+                    # repeated: on Python 3.11 asyncio.wait_for (the live source's poll) swallows a
+                    # cancel that meets a finished wait (CPython gh-86296), and a live source
+                    # then reads on forever
+                    feeder.cancel()
+                    await asyncio.wait({feeder}, timeout=0.5)
             # the feeder always ends the stream with a sentinel, so the stages drain and return
             done, pending = await asyncio.wait({feeder, *workers}, return_when=asyncio.FIRST_EXCEPTION)
             stopper.cancel()
