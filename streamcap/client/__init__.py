@@ -35,7 +35,6 @@ ends when the engine ends the session (a DELETE on streamcap/<s>/session) or aft
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import time
@@ -217,7 +216,7 @@ class ZenohBodyStream(BodyStream):
         self._queue: queue.Queue[tuple[str, pb.BodyFrame | None]] = queue.Queue()
         try:
             cfg = zt.zenoh_config(listen=listen, connect=connect, mode=mode, config_file=zenoh_config)
-            self.endpoints = [*json.loads(cfg.get_json("connect/endpoints")), *zt.listen_endpoints(cfg)]
+            self.endpoints = [*zt.connect_endpoints(cfg), *zt.listen_endpoints(cfg)]
             self._session = zt.open_session(cfg)
         except (zt.ZenohConfigError, zt.ZenohStartError) as e:
             raise StreamError(f"session {session_id!r}: {e}") from None

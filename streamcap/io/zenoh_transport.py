@@ -180,7 +180,16 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
 
 def listen_endpoints(cfg: zenoh.Config) -> list[str]:
     """The endpoints a config listens on (a per-mode table resolved for its mode)."""
-    endpoints = json.loads(cfg.get_json("listen/endpoints"))
+    return _endpoints(cfg, "listen")
+
+
+def connect_endpoints(cfg: zenoh.Config) -> list[str]:
+    """The endpoints a config connects to (a per-mode table resolved for its mode)."""
+    return _endpoints(cfg, "connect")
+
+
+def _endpoints(cfg: zenoh.Config, which: str) -> list[str]:
+    endpoints = json.loads(cfg.get_json(f"{which}/endpoints"))
     if isinstance(endpoints, dict):
         endpoints = endpoints.get(json.loads(cfg.get_json("mode")) or "peer") or []
     return list(endpoints)
