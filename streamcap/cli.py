@@ -219,6 +219,11 @@ def build_parser() -> argparse.ArgumentParser:
     camera.add_argument("--no-realtime", action="store_true", help="a file input as fast as it detects (default: at its frame rate)")
     camera.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames")
     camera.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the engine to subscribe")
+    camera.add_argument("--send-images", type=float, default=0.0, metavar="FPS",
+                        help="also send at most FPS JPEG images per second on streamcap/<session>/image/<name>, for an "
+                             "engine recording with --mcap-images (default: none)")
+    camera.add_argument("--image-width", type=int, default=640, metavar="PX",
+                        help="width of the sent images (aspect kept; default 640, the recording's sinks.mcap.image_width)")
     _add_detector_options(camera)
     _add_debug_option(camera)
 
@@ -771,7 +776,8 @@ def cmd_camera(args) -> int:
 
     stats = run_camera_node(args.input, args.name, args.session, connect=args.zenoh_connect, listen=args.zenoh_listen,
                             detector=detector_config(_detector_source(args)), realtime=False if args.no_realtime else None,
-                            loop=args.loop, max_frames=args.max_frames, wait_s=args.wait)
+                            loop=args.loop, max_frames=args.max_frames, wait_s=args.wait,
+                            send_images_fps=args.send_images, image_width=args.image_width)
     print(f"camera {args.name}: {stats.summary()} on streamcap/{args.session}/input/{args.name}")
     return 0
 

@@ -204,7 +204,15 @@ async def run_session_async(
                 m = sc.mcap
                 outcome.mcap_path = Path(m.path)
                 images = S.ImageOptions(fps=m.image_fps, width=m.image_width, quality=m.image_quality) if m.images else None
-                mcap_sink = S.McapSink(outcome.mcap_path, info, skeleton, scene=m.scene, images=images, split=m.split)
+                feed = None
+                if images is not None and config.source.kind == "zenoh":  # camera nodes' --send-images
+                    from streamcap.io.zenoh_images import ZenohImageFeed
+
+                    feed = ZenohImageFeed(zsession, session_id, source.rig.names, window_ns=2 * source.synchronizer.tolerance_ns,
+                                          count=source.synchronizer.stats.count, limits=InputLimits.from_config(config.engine),
+                                          max_clock_offset_s=config.source.max_clock_offset_s)
+                mcap_sink = S.McapSink(outcome.mcap_path, info, skeleton, scene=m.scene, images=images, split=m.split,
+                                       image_feed=feed)
                 encoded_sinks.append(mcap_sink)
                 outcome.mcap_paths = mcap_sink.paths
             if sc.jsonl.path:

@@ -1,7 +1,8 @@
 """Camera images and their overlays in a recording, for Foxglove's Image panel (and `streamcap render`).
 
-When the source has video (or a camera node sends images) and `[sinks.mcap] images = true`
-(`--mcap-images`), the recording keeps, per camera:
+When the source has video (or a camera node sends images: `streamcap camera --send-images FPS`,
+streamcap.io.zenoh_images) and `[sinks.mcap] images = true` (`--mcap-images`), the recording
+keeps, per camera:
 
 - `/streamcap/camera/<name>/image`: foxglove.CompressedImage, JPEG, `image_width` pixels wide
   (aspect kept), at most `image_fps` frames per second (0 = every frame);
@@ -10,7 +11,8 @@ When the source has video (or a camera node sends images) and `[sinks.mcap] imag
   detections (thin; the colour of the track the engine gave them, grey when unassigned) and every
   person's output reprojected through the camera (thick, the track's colour, its id at the head).
 
-All three are logged at the frame's capture time. Resizing, JPEG encoding, projection and writing
+All three are logged at the frame's capture time. A camera node's JPEG is stored as sent when
+its size is the stored size (node `--image-width` = `image_width`), else decoded and resized. Resizing, JPEG encoding, projection and writing
 run on one worker thread fed through a bounded queue, off the pipeline's critical path: when the
 worker falls behind, the frame's images are dropped and counted (`dropped`), never waited for.
 """
@@ -65,7 +67,8 @@ class ImageOptions:
 
 @dataclass
 class ImageFrame:
-    """What the worker needs of one frame: images (camera -> BGR uint8), detections (camera ->
+    """What the worker needs of one frame: images (camera -> BGR uint8, or JPEG bytes from a
+    camera node), detections (camera ->
     [(135, 3) px, conf]), owner (camera -> {detection index: track id}), people [(track id,
     (135, 3) world metres, NaN where missing)]."""
 
@@ -128,9 +131,40 @@ def image_annotations(camera: Camera, scale: float, frame: ImageFrame) -> ImageA
     return out
 
 
-def compressed_image(image: np.ndarray, camera: Camera, scale: float, quality: int, timestamp_ns: int) -> CompressedImage:
-    """The image resized to the stored size (the calibration's size x scale) as JPEG."""
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, None when `data` is not a JPEG."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 9 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+            h, w = int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+            return (w, h) if w and h else None
+        i += 2 + length
+    return None
+
+
+def compressed_image(image: np.ndarray | bytes, camera: Camera, scale: float, quality: int, timestamp_ns: int) -> CompressedImage:
+    """The image resized to the stored size (the calibration's size x scale) as JPEG; a JPEG
+    (bytes) already of that size is kept as it is."""
     w, h = round(camera.size[0] * scale), round(camera.size[1] * scale)
+    if isinstance(image, bytes):
+        if jpeg_size(image) == (w, h):
+            return CompressedImage(timestamp=_timestamp(timestamp_ns), frame_id=camera.name, data=image, format="jpeg")
+        decoded = cv2.imdecode(np.frombuffer(image, np.uint8), cv2.IMREAD_COLOR)
+        if decoded is None:
+            raise ValueError(f"camera {camera.name}: a {len(image)}-byte JPEG from the camera node does not decode")
+        image = decoded
     if image.shape[1] != w or image.shape[0] != h:
         image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
     ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
@@ -215,4 +249,4 @@ class CameraImageRecorder:
                         self.dropped, self.failed, self.written)
         elif not self.written:
             log.warning("camera images: none recorded: the source sent no images (a source with video, e.g. "
-                        "the OpenPose source's [source.videos], has them)")
+                        "the OpenPose source's [source.videos], has them; camera nodes send them with --send-images)")

@@ -7,6 +7,11 @@ Zenoh endpoint. Each frame is stamped with the wall clock (Unix epoch ns) when i
 e.g. NTP/PTP) and published as a one-view `MultiViewFrame` on `streamcap/<session>/input/<camera>`,
 the key the engine already subscribes to.
 
+With `--send-images FPS` (off by default) the node also sends at most FPS JPEG images per
+second, `--image-width` pixels wide, on `streamcap/<session>/image/<camera>` for an engine that
+records them (`--mcap-images`; streamcap.io.zenoh_images says why a key of its own), encoding
+them only while such an engine subscribes.
+
 A file input is paced at its own frame rate by default and can loop (`--loop`), for tests and
 demos; a node that falls behind real time skips frames rather than lag, and counts them. The
 engine sees a skipped or late frame as that camera's view missing from a frame (counted in its
@@ -25,6 +30,7 @@ import cv2
 import zenoh
 
 from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+from streamcap.io.zenoh_images import CameraImagePublisher
 from streamcap.io.zenoh_transport import CameraPublisher, camera_message, zenoh_config
 
 log = logging.getLogger(__name__)
@@ -41,10 +47,11 @@ class NodeStats:
     skipped: int = 0  # frames dropped to keep up with real time
     failed: int = 0  # frames the detector failed on (not published: the engine counts the view missing)
     loops: int = 0
+    images: int = 0  # images sent (--send-images)
 
     def summary(self) -> str:
         return (f"{self.captured} frames captured, {self.published} published, {self.skipped} skipped to keep real time, "
-                f"{self.failed} failed detections, {self.loops} loops")
+                f"{self.failed} failed detections, {self.loops} loops, {self.images} images sent")
 
 
 def open_input(spec: str, camera: str) -> tuple[cv2.VideoCapture, bool]:
@@ -61,9 +68,11 @@ def open_input(spec: str, camera: str) -> tuple[cv2.VideoCapture, bool]:
 
 def run_camera_node(spec: str, camera: str, session_id: str, *, connect=(), listen=(), detector: DetectorConfig | None = None,
                     realtime: bool | None = None, loop: bool = False, max_frames: int = 0, wait_s: float = 10.0,
-                    stop=None) -> NodeStats:
+                    stop=None, send_images_fps: float = 0.0, image_width: int = 640) -> NodeStats:
     """Capture, detect, publish until the input ends (or max_frames / stop() is set). realtime:
-    pace a file at its frame rate (default: yes for files; devices and streams are real time)."""
+    pace a file at its frame rate (default: yes for files; devices and streams are real time).
+    send_images_fps: also send at most this many JPEG images per second, image_width pixels wide
+    (0: none)."""
     cap, is_file = open_input(spec, camera)
     pace = is_file if realtime is None else realtime
     period = 1.0 / (cap.get(cv2.CAP_PROP_FPS) or 30.0)
@@ -73,6 +82,7 @@ def run_camera_node(spec: str, camera: str, session_id: str, *, connect=(), list
     try:
         with zenoh.open(zenoh_config(listen=listen, connect=connect)) as session:
             pub = CameraPublisher(session, session_id, [camera])
+            images = CameraImagePublisher(session, session_id, camera, send_images_fps, image_width) if send_images_fps > 0 else None
             if not pub.wait_for_subscriber(wait_s):
                 log.warning("camera %s: no engine subscribed to streamcap/%s/input/%s after %.0f s; publishing anyway",
                             camera, session_id, camera, wait_s)
@@ -111,7 +121,11 @@ def run_camera_node(spec: str, camera: str, session_id: str, *, connect=(), list
                     continue
                 pub.publish(camera, camera_message(camera, stats.captured - 1, timestamp_ns, detections))
                 stats.published += 1
+                if images is not None:  # after the keypoints: they go out without waiting for the encoder
+                    stats.images += images.offer(timestamp_ns, image)
             pub.close()
+            if images is not None:
+                images.close()
     finally:
         cap.release()
     return stats

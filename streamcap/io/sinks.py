@@ -240,10 +240,12 @@ class McapSink:
     the first frame past the limit; each file is complete on its own (session info, rig, the
     template, every per-track skeleton so far and, with images, the cameras' calibrations).
     images: keep the frames' camera images with overlays (streamcap.io.camera_images, its own
-    thread, writing through `_CurrentPart`), None = not."""
+    thread, writing through `_CurrentPart`), None = not. image_feed: where a frame without images
+    gets them (a live source's camera nodes: streamcap.io.zenoh_images.ZenohImageFeed, closed
+    with the sink)."""
 
     def __init__(self, path: str | Path, session_info: pb.SessionInfo, skeleton: pb.SkeletonDefinition,
-                 scene: bool = True, images: ImageOptions | None = None, split: str = "") -> None:
+                 scene: bool = True, images: ImageOptions | None = None, split: str = "", image_feed=None) -> None:
         from streamcap.io import recording
 
         self._topics = recording
@@ -259,6 +261,7 @@ class McapSink:
         self._part_start_ts: int | None = None
         self._part_lock = threading.Lock()  # rotation swaps the file the image thread writes to
         self.images = None
+        self._image_feed = image_feed
         self._writer = self._open_part()
         if images is not None:
             self.images = CameraImageRecorder(_CurrentPart(self), rig_from_proto(session_info.rig, str(self.path)), images,
@@ -301,8 +304,10 @@ class McapSink:
             w.write(t.TOPIC_BODY, body, ts)
         if self._scene:
             w.write(t.TOPIC_SCENE, encoded.scene, ts)
-        if self.images is not None and result.frame.images and self.images.due(ts):
-            self.images.submit(image_frame(result))
+        if self.images is not None and self.images.due(ts):
+            images = result.frame.images or (self._image_feed.take(result.frame) if self._image_feed else None)
+            if images:
+                self.images.submit(image_frame(result, images))
         self._last_ts = ts
 
     def write_stats(self, stats: pb.PipelineStats) -> None:
@@ -310,6 +315,8 @@ class McapSink:
 
     def close(self) -> None:
         try:
+            if self._image_feed is not None:
+                self._image_feed.close()
             if self.images is not None:
                 self.images.close()
         finally:
@@ -327,8 +334,8 @@ class _CurrentPart:
             self._sink._writer.write(topic, message, log_time_ns)
 
 
-def image_frame(result: FrameResult) -> ImageFrame:
-    """What the image worker draws of a frame (references to the images, copies of the small arrays)."""
+def image_frame(result: FrameResult, images: dict) -> ImageFrame:
+    """What the image worker draws of a frame with these images (references to them, copies of the small arrays)."""
     frame = result.frame
     owner: dict[str, dict[int, int]] = {}
     for t in result.tracked:
@@ -340,7 +347,7 @@ def image_frame(result: FrameResult) -> ImageFrame:
         if p.keypoint_evidence is None:  # no evidence: conf 0 means missing
             kp[~(kp[:, 3] > 0), :3] = np.nan
         people.append((p.track_id, kp[:, :3]))
-    return ImageFrame(timestamp_ns=frame.timestamp_ns, images=dict(frame.images),
+    return ImageFrame(timestamp_ns=frame.timestamp_ns, images=dict(images),
                       detections={c: [d.keypoints for d in dets] for c, dets in frame.views.items()}, owner=owner, people=people)
 
 

@@ -4,6 +4,8 @@ body-stream publisher the engine's Zenoh sink uses.
 Key space of a session `<s>` (all payloads are streamcap.v1 protobuf messages):
 
     streamcap/<s>/input/<camera>   MultiViewFrame with that camera's one View (live cameras publish)
+    streamcap/<s>/image/<camera>   foxglove.CompressedImage (JPEG) a camera node sends for recordings
+                                   (streamcap.io.zenoh_images)
     streamcap/<s>/body/<track_id>  BodyFrame, one per tracked person per frame
     streamcap/<s>/stats            PipelineStats
     streamcap/<s>/skeleton         SkeletonDefinition (queryable: late joiners ask for it)
@@ -62,6 +64,9 @@ class Keys:
 
     def input(self, camera: str = "*") -> str:
         return f"{self.root}/input/{camera}"
+
+    def image(self, camera: str = "*") -> str:
+        return f"{self.root}/image/{camera}"
 
     def body(self, track_id: int | str = "*") -> str:
         return f"{self.root}/body/{track_id}"
