@@ -13,7 +13,7 @@
     streamcap router --listen EP [--connect EP] [--config FILE]   (a Zenoh router in-process)
     streamcap certs DIR [--host NAME|IP ...] [--client NAME ...]   (a test CA and TLS certificates)
     streamcap detect <VIDEOS...> --out <DIR> [--body-only]   (OpenPose JSON folders from videos)
-    streamcap camera --input <INDEX|FILE|URL> --name CAM --session S --zenoh-connect EP   (a live camera node)
+    streamcap camera --input <INDEX|FILE|URL> --name CAM --session S --zenoh-connect EP [--send-images FPS]   (a live camera node)
     streamcap calibrate board|refine|floor|sync ...                  (make a calibration; see --help)
 
 Exit status (streamcap.console): 0 done; 1 failed, with a one-line reason on stderr (`--debug`, before
@@ -65,7 +65,8 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_help: str = "publish b
     p.add_argument("--solver", choices=("streaming", "paper"), help="fitting solver (default streaming)")
     p.add_argument("--mcap", metavar="OUT", help="write the MCAP recording here")
     p.add_argument("--mcap-images", action="store_true",
-                   help="the recording also keeps camera images (JPEG) with 2D detections and reprojected fit, when the source has video")
+                   help="the recording also keeps camera images (JPEG) with 2D detections and reprojected fit, when the source has video "
+                        "or camera nodes send images (--send-images)")
     p.add_argument("--mcap-split", metavar="SIZE|DURATION",
                    help="rotate the recording into OUT-000.mcap, OUT-001.mcap, ... every SIZE (e.g. 1GB, 500MB) "
                         "or DURATION of capture time (e.g. 10min, 30s, 1h)")

@@ -14,6 +14,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from conftest import free_port
 from streamcap.cameras.camera import Camera
+from streamcap.cli import main
 from streamcap.engine import run_session_async
 from streamcap.io import recording as R
 from streamcap.io.camera_images import annotations_topic, calibration_topic, compressed_image, jpeg_size
@@ -148,3 +149,9 @@ def test_a_node_image_of_another_size_is_resized_to_the_stored_size():
     back = cv2.imdecode(np.frombuffer(other.data, np.uint8), cv2.IMREAD_COLOR)
     assert np.abs(back.astype(int) - cv2.resize(image, (160, 120), interpolation=cv2.INTER_AREA)).mean() < 6.0
     assert jpeg_size(b"\xff\xd8garbage") is None and jpeg_size(b"not a jpeg") is None
+
+
+def test_bad_image_options_are_a_one_line_error(capsys):
+    assert main(["camera", "--input", "0", "--name", "cam_01", "--session", "s", "--send-images", "5", "--image-width", "4"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--image-width 4" in err[0] and "cam_01" in err[0]

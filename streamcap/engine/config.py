@@ -130,7 +130,7 @@ class FitConfig(FitterConfig):
 class McapSinkConfig:
     path: str = ""  # "" = off
     scene: bool = True
-    images: bool = False  # camera images (JPEG) with overlays, when the source has video
+    images: bool = False  # camera images (JPEG) with overlays, when the source has video or camera nodes send them
     image_fps: float = 5.0  # 0 = every frame
     image_width: int = 640
     image_quality: int = 80

@@ -73,6 +73,9 @@ def run_camera_node(spec: str, camera: str, session_id: str, *, connect=(), list
     pace a file at its frame rate (default: yes for files; devices and streams are real time).
     send_images_fps: also send at most this many JPEG images per second, image_width pixels wide
     (0: none)."""
+    if send_images_fps < 0 or (send_images_fps and image_width < 16):
+        raise ValueError(f"camera {camera!r}: --send-images {send_images_fps:g} --image-width {image_width}: expected "
+                         "images per second >= 0 and a width >= 16 px")
     cap, is_file = open_input(spec, camera)
     pace = is_file if realtime is None else realtime
     period = 1.0 / (cap.get(cv2.CAP_PROP_FPS) or 30.0)
