@@ -219,7 +219,7 @@ def test_stalled_and_vanished_clients_do_not_hold_the_pipeline():
 
     # no fit: frames come fast, so the stalled client's buffers and its backlog in the server fill
     start = time.perf_counter()
-    outcome = _session(port, frames=STALL_FRAMES, on_frame=on_frame, fit=False)
+    outcome = _session(port, frames=STALL_FRAMES, on_frame=on_frame, fit=False, backlog=16)
     elapsed = time.perf_counter() - start
     done.set()
     clients.join(DEADLINE_S)
@@ -244,8 +244,14 @@ def test_a_bad_foxglove_address_is_a_config_error(listen):
         validate(({"sinks": {"foxglove": {"listen": listen}}}))
 
 
+def test_a_foxglove_backlog_below_one_message_is_a_config_error():
+    with pytest.raises(ConfigError, match="sinks.foxglove.backlog"):
+        validate({"sinks": {"foxglove": {"listen": "0", "backlog": 0}}})
+
+
 def test_the_live_output_flags_reach_the_configuration():
     config = config_for_run(["--source", "studio", "--foxglove", "0.0.0.0:9000", "--foxglove-meshes", "--vmc", "10.0.0.2:39539"])
-    assert config.to_dict()["sinks"]["foxglove"] == {"listen": "0.0.0.0:9000", "meshes": True, "mesh_fps": 10.0}
+    assert config.to_dict()["sinks"]["foxglove"] == {"listen": "0.0.0.0:9000", "meshes": True, "mesh_fps": 10.0,
+                                                         "backlog": 128}
     assert config.to_dict()["sinks"]["vmc"] == {"target": "10.0.0.2:39539", "max_people": 4}
     assert config_for_run(["--source", "studio"]).sinks.foxglove.listen == ""

@@ -31,7 +31,7 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
                   split ("" = one file; "1GB", "10min": rotate into <stem>-000.mcap, <stem>-001.mcap, ...;
                   CLI --mcap-split)
     [sinks.jsonl] path;  [sinks.npz] path (a folder)
-    [sinks.foxglove] listen = "[HOST:]PORT" ("" = off; loopback when no host), meshes, mesh_fps
+    [sinks.foxglove] listen = "[HOST:]PORT" ("" = off; loopback when no host), meshes, mesh_fps, backlog
     [sinks.vmc]   target = "HOST:PORT" ("" = off; person k goes to PORT + k), max_people
     [sinks.zenoh] enabled, listen = [...], connect = [...], history_size, congestion,
                   config = "FILE.json5" (a Zenoh config: TLS, authentication, access control; the
@@ -164,6 +164,7 @@ class FoxgloveSinkConfig:
     listen: str = ""  # "[HOST:]PORT", "" = off; loopback when no host; port 0 = a free one
     meshes: bool = False
     mesh_fps: float = 10.0  # 0 = every frame
+    backlog: int = 128  # messages buffered per client before its oldest are dropped (the SDK's message_backlog_size)
 
 
 @dataclass
@@ -285,7 +286,7 @@ def validate(config: PipelineConfig | dict, where: str = "configuration") -> Pip
     if not 1 <= sinks.mcap.image_quality <= 100:
         raise ConfigError(f"{where}: sinks.mcap.image_quality: expected a number >= 1 and <= 100, got {sinks.mcap.image_quality!r}")
     _at_least(where, "sinks.zenoh", sinks.zenoh, (("alive_grace_s", 1e-9),))
-    _at_least(where, "sinks.foxglove", sinks.foxglove, (("mesh_fps", 0),))
+    _at_least(where, "sinks.foxglove", sinks.foxglove, (("mesh_fps", 0), ("backlog", 1)))
     _at_least(where, "sinks.vmc", sinks.vmc, (("max_people", 1),))
     if sinks.foxglove.listen:
         parse_host_port(sinks.foxglove.listen, f"{where}: sinks.foxglove.listen", "8765 or 0.0.0.0:8765", allow_any_port=True)

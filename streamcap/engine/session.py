@@ -233,7 +233,7 @@ async def run_session_async(
 
                 host, port = parse_host_port(fox.listen, "sinks.foxglove.listen", "8765", allow_any_port=True)
                 live = FoxgloveLiveSink(host, port, session_id, source.rig, meshes=fox.meshes,
-                                        body_model=config.fit.body_model, mesh_fps=fox.mesh_fps)
+                                        body_model=config.fit.body_model, mesh_fps=fox.mesh_fps, backlog=fox.backlog)
                 encoded_sinks.append(live)
                 outcome.foxglove_url = live.url
             vmc = sc.vmc

@@ -12,9 +12,20 @@ Topics (the recording's names, so one Foxglove layout serves both live and recor
 
 All in the "world" frame (the calibration's world, metres, z up for the usual rigs).
 
-Nothing here blocks the pipeline: the SDK keeps a bounded backlog per client and drops its
-oldest messages for a client that does not keep up (message_backlog_size); messages go out only
-when a client subscribed; meshes are skinned on a worker thread fed through a one-slot queue
+Nothing here blocks the pipeline: `log()` only queues a message for each subscribed client, and
+messages go out only when a client subscribed. A client that does not keep up (slow link, stalled
+viewer) fills its socket buffers, then its backlog in the SDK: `backlog` messages
+([sinks.foxglove] backlog, the SDK's message_backlog_size, default here 128, the SDK's own 1024),
+after which the SDK drops that client's oldest queued data messages, every channel alike, to
+make room for the newest (it keeps no count of them: foxglove-sdk 0.30 has no drop counter,
+queue or status API, and no connect/disconnect callback; ServerListener only reports
+(un)subscriptions). So a slow client sees gaps but always the latest frames, other clients are
+unaffected, and a client's memory in the server stays bounded by `backlog` messages (meshes are
+the big ones: ~1 MB per person, measured). If its control queue (same size) fills, the SDK disconnects
+it. The one sign the SDK gives is an INFO log record "outbox for client <addr> full" (Rust
+logging, off unless foxglove.set_log_level() enables it for the whole process), at most once per
+rate-limit interval for all clients together (measured: one record for two clients stalled
+together for 3 s), so it cannot count drops either. Meshes are skinned on a worker thread fed through a one-slot queue
 whose overflow is dropped and counted ("foxglove_mesh_busy" in `dropped`, merged into the
 session's statistics). A port already in use is an error at start (`FoxgloveLiveSink(...)`
 raises OSError naming the address).
@@ -57,10 +68,11 @@ class FoxgloveLiveSink:
     """EncodedSink serving the session to Foxglove clients on ws://host:port."""
 
     def __init__(self, host: str, port: int, session_id: str, rig, *, meshes: bool = False, body_model: str = "default",
-                 mesh_fps: float = 10.0) -> None:
+                 mesh_fps: float = 10.0, backlog: int = 128) -> None:
         self._context = foxglove.Context()
         try:
-            self._server = foxglove.start_server(name=f"streamcap {session_id}", host=host, port=port, context=self._context)
+            self._server = foxglove.start_server(name=f"streamcap {session_id}", host=host, port=port, context=self._context,
+                                                 message_backlog_size=int(backlog))
         except RuntimeError as e:  # the SDK's FoxgloveError: "Failed to bind port: Address already in use"
             raise OSError(f"--foxglove {host}:{port}: cannot serve there ({e})") from None
         self.host, self.port = host, self._server.port
