@@ -22,8 +22,8 @@ from conftest import free_port
 from streamcap.cli import config_for_run, main
 from streamcap.engine.config import ConfigError, validate
 from streamcap.engine.session import run_session
-from streamcap.io.foxglove_live import TOPIC_CAMERAS, TOPIC_MESH
-from streamcap.io.recording import TOPIC_BODY, TOPIC_SCENE, TOPIC_STATS
+from streamcap.io.foxglove_live import TOPIC_MESH
+from streamcap.io.recording import TOPIC_BODY, TOPIC_CAMERAS, TOPIC_SCENE, TOPIC_STATS
 from streamcap.keypoints.evidence import MISSING
 
 FRAMES = 24

@@ -47,11 +47,10 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from streamcap.body import load_model
 from streamcap.io.foxglove_scene import MeshEntities, camera_frusta_scene_update
-from streamcap.io.recording import TOPIC_BODY, TOPIC_SCENE, TOPIC_STATS
+from streamcap.io.recording import TOPIC_BODY, TOPIC_CAMERAS, TOPIC_SCENE, TOPIC_STATS
 from streamcap.io.schema import pb
 from streamcap.io.sinks import SMPLX_PARAMS
 
-TOPIC_CAMERAS = "/streamcap/cameras"
 TOPIC_MESH = "/streamcap/mesh"
 STOP_WAIT_S = 2.0
 

@@ -54,6 +54,7 @@ TOPIC_ASSOCIATIONS = "/streamcap/associations"
 TOPIC_BODY = "/streamcap/body"  # every track on one topic; BodyFrame.track_id tells them apart
 TOPIC_STATS = "/streamcap/stats"
 TOPIC_SCENE = "/streamcap/scene"  # foxglove.SceneUpdate, so the file opens as a 3D scene
+TOPIC_CAMERAS = "/streamcap/cameras"  # foxglove.SceneUpdate: the camera frusta, once per file (and live)
 
 
 def camera_image_topic(camera: str) -> str:
@@ -71,6 +72,7 @@ TOPIC_TYPES: dict[str, str] = {
     TOPIC_BODY: "streamcap.v1.BodyFrame",
     TOPIC_STATS: "streamcap.v1.PipelineStats",
     TOPIC_SCENE: "foxglove.SceneUpdate",
+    TOPIC_CAMERAS: "foxglove.SceneUpdate",
 }
 
 PROFILE = ""  # no MCAP well-known profile: plain protobuf channels
@@ -518,5 +520,5 @@ def repair_recording(path: str | os.PathLike, out: str | os.PathLike, compressio
 __all__ = [
     "DEFAULT_CHUNK_SIZE", "DEFAULT_FLUSH_INTERVAL_S", "RecordedMessage", "RecordingError", "RecordingReader",
     "RecordingSummary", "RecordingWriter", "TOPIC_ASSOCIATIONS", "TOPIC_BODY", "TOPIC_INPUT_FRAMES", "TOPIC_RIG",
-    "TOPIC_SCENE", "TOPIC_SESSION", "TOPIC_SKELETON", "TOPIC_STATS", "TOPIC_TYPES", "camera_image_topic", "parse_split", "repair_recording",
+    "TOPIC_CAMERAS", "TOPIC_SCENE", "TOPIC_SESSION", "TOPIC_SKELETON", "TOPIC_STATS", "TOPIC_TYPES", "camera_image_topic", "parse_split", "repair_recording",
 ]

@@ -37,7 +37,7 @@ from streamcap.io.convert import (
     rig_from_proto,
     skeleton_to_proto,
 )
-from streamcap.io.foxglove_scene import skeleton_scene_update
+from streamcap.io.foxglove_scene import camera_frusta_scene_update, skeleton_scene_update
 from streamcap.io.schema import pb
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 
@@ -238,7 +238,8 @@ class McapSink:
     split: "" (one file) or a rotation limit (`recording.parse_split`: "1GB", "10min"): the
     recording is then `<stem>-000.mcap`, `<stem>-001.mcap`, ... (`paths`), a new file starting at
     the first frame past the limit; each file is complete on its own (session info, rig, the
-    template, every per-track skeleton so far and, with images, the cameras' calibrations).
+    template, every per-track skeleton so far, with the scene the camera frusta on
+    /streamcap/cameras, and, with images, the cameras' calibrations).
     images: keep the frames' camera images with overlays (streamcap.io.camera_images, its own
     thread, writing through `_CurrentPart`), None = not. image_feed: where a frame without images
     gets them (a live source's camera nodes: streamcap.io.zenoh_images.ZenohImageFeed, closed
@@ -262,10 +263,11 @@ class McapSink:
         self._part_lock = threading.Lock()  # rotation swaps the file the image thread writes to
         self.images = None
         self._image_feed = image_feed
+        # the frusta need the rig when it has cameras; images need it (an empty rig is then an error)
+        self._rig = rig_from_proto(session_info.rig, str(self.path)) if session_info.rig.cameras or images is not None else None
         self._writer = self._open_part()
         if images is not None:
-            self.images = CameraImageRecorder(_CurrentPart(self), rig_from_proto(session_info.rig, str(self.path)), images,
-                                              session_info.start_time_ns)
+            self.images = CameraImageRecorder(_CurrentPart(self), self._rig, images, session_info.start_time_ns)
 
     def _open_part(self):
         t = self._topics
@@ -273,6 +275,8 @@ class McapSink:
         writer = t.RecordingWriter(path, self._info)
         for track_id, skeleton in self._skeletons.items():
             writer.write(t.TOPIC_SKELETON, skeleton, self._info.start_time_ns if track_id is None else self._last_ts)
+        if self._scene and self._rig is not None:
+            writer.write(t.TOPIC_CAMERAS, camera_frusta_scene_update(self._rig, self._last_ts), self._last_ts)
         if self.images is not None:
             self.images.write_calibrations(writer, self._last_ts)
         self.paths.append(path)
