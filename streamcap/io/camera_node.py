@@ -48,10 +48,12 @@ class NodeStats:
     failed: int = 0  # frames the detector failed on (not published: the engine counts the view missing)
     loops: int = 0
     images: int = 0  # images sent (--send-images)
+    images_busy: int = 0  # images skipped while the encoder was busy with the previous one
 
     def summary(self) -> str:
         return (f"{self.captured} frames captured, {self.published} published, {self.skipped} skipped to keep real time, "
-                f"{self.failed} failed detections, {self.loops} loops, {self.images} images sent")
+                f"{self.failed} failed detections, {self.loops} loops, {self.images} images sent "
+                f"({self.images_busy} skipped: encoder busy)")
 
 
 def open_input(spec: str, camera: str) -> tuple[cv2.VideoCapture, bool]:
@@ -124,11 +126,12 @@ def run_camera_node(spec: str, camera: str, session_id: str, *, connect=(), list
                     continue
                 pub.publish(camera, camera_message(camera, stats.captured - 1, timestamp_ns, detections))
                 stats.published += 1
-                if images is not None:  # after the keypoints: they go out without waiting for the encoder
-                    stats.images += images.offer(timestamp_ns, image)
+                if images is not None:  # encoded on its own thread: the next capture does not wait for it
+                    images.offer(timestamp_ns, image)
             pub.close()
             if images is not None:
                 images.close()
+                stats.images, stats.images_busy = images.sent, images.busy
     finally:
         cap.release()
     return stats
