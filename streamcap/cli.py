@@ -13,7 +13,7 @@
     streamcap router --listen EP [--connect EP] [--config FILE]   (a Zenoh router in-process)
     streamcap certs DIR [--host NAME|IP ...] [--client NAME ...]   (a test CA and TLS certificates)
     streamcap detect <VIDEOS...> --out <DIR> [--body-only]   (OpenPose JSON folders from videos)
-    streamcap camera --input <INDEX|FILE|URL> --name CAM --session S --zenoh-connect EP   (a live camera node)
+    streamcap camera --input <INDEX|FILE|URL> --name CAM --session S --zenoh-connect EP [--send-images FPS]   (a live camera node)
     streamcap calibrate board|refine|floor|sync ...                  (make a calibration; see --help)
 
 Exit status (streamcap.console): 0 done; 1 failed, with a one-line reason on stderr (`--debug`, before
@@ -46,6 +46,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from streamcap import __version__
 from streamcap.console import exit_code_for_signal, run_guarded
+from streamcap.errors import ConfigError
 from streamcap.calibrate.arguments import add_arguments as add_calibrate_arguments
 from streamcap.results import FitStatus
 
@@ -66,7 +67,8 @@ def _add_engine_options(p: argparse.ArgumentParser, zenoh_help: str = "publish b
     p.add_argument("--solver", choices=("streaming", "paper"), help="fitting solver (default streaming)")
     p.add_argument("--mcap", metavar="OUT", help="write the MCAP recording here")
     p.add_argument("--mcap-images", action="store_true",
-                   help="the recording also keeps camera images (JPEG) with 2D detections and reprojected fit, when the source has video")
+                   help="the recording also keeps camera images (JPEG) with 2D detections and reprojected fit, when the source has video "
+                        "or camera nodes send images (--send-images)")
     p.add_argument("--mcap-split", metavar="SIZE|DURATION",
                    help="rotate the recording into OUT-000.mcap, OUT-001.mcap, ... every SIZE (e.g. 1GB, 500MB) "
                         "or DURATION of capture time (e.g. 10min, 30s, 1h)")
@@ -223,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
     camera.add_argument("--no-realtime", action="store_true", help="a file input as fast as it detects (default: at its frame rate)")
     camera.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames")
     camera.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the engine to subscribe")
+    camera.add_argument("--send-images", type=float, default=0.0, metavar="FPS",
+                        help="also send at most FPS JPEG images per second on streamcap/<session>/image/<name>, for an "
+                             "engine recording with --mcap-images (default: none)")
+    camera.add_argument("--image-width", type=int, default=640, metavar="PX",
+                        help="width of the sent images (aspect kept; default 640, the recording's sinks.mcap.image_width)")
     _add_detector_options(camera)
     _add_debug_option(camera)
 
@@ -233,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _config_from_args(args: argparse.Namespace, base):
     """Command-line flags, then --set, on top of a PipelineConfig (flags win over the TOML)."""
-    from streamcap.engine.config import ConfigError, apply_set, from_dict  # lazy: a sub-command loads only what it uses (start-up time)
+    from streamcap.engine.config import apply_set, from_dict  # lazy: a sub-command loads only what it uses (start-up time)
 
     over: dict = {"sinks": {}, "fit": {}, "engine": {}, "session": {}, "source": {}}
     if getattr(args, "body_model", None):
@@ -290,8 +297,6 @@ def _config_from_args(args: argparse.Namespace, base):
 
 def _camera_names(text: str) -> list[str]:
     """--cameras A,B,C -> ["A", "B", "C"] (ConfigError on an empty name)."""
-    from streamcap.errors import ConfigError
-
     names = [n.strip() for n in text.split(",")]
     if not names or not all(names):
         raise ConfigError(f"--cameras {text!r}: expected comma-separated camera names, e.g. --cameras cam_01,cam_03")
@@ -299,7 +304,6 @@ def _camera_names(text: str) -> list[str]:
 
 
 def _source_config(spec: str, args: argparse.Namespace) -> dict:
-    from streamcap.engine.config import ConfigError  # lazy: a sub-command loads only what it uses (start-up time)
 
     kind, _, rest = spec.partition(":")
     src: dict = {"kind": kind}
@@ -480,7 +484,7 @@ def summary_lines(metrics: dict, policy: str) -> list[str]:
 def run_config(args: argparse.Namespace):
     """The validated configuration `streamcap run` builds from its parsed arguments (what
     tools/bench_realdata.py runs too, so that a benchmark and the command line cannot differ)."""
-    from streamcap.engine.config import ConfigError, from_dict, load_pipeline, validate  # lazy: a sub-command loads only what it uses (start-up time)
+    from streamcap.engine.config import from_dict, load_pipeline, validate  # lazy: a sub-command loads only what it uses (start-up time)
 
     if args.pipeline and args.source:
         raise ConfigError("give either a pipeline TOML or --source, not both")
@@ -776,7 +780,8 @@ def cmd_camera(args) -> int:
 
     stats = run_camera_node(args.input, args.name, args.session, connect=args.zenoh_connect, listen=args.zenoh_listen,
                             detector=detector_config(_detector_source(args)), realtime=False if args.no_realtime else None,
-                            loop=args.loop, max_frames=args.max_frames, wait_s=args.wait)
+                            loop=args.loop, max_frames=args.max_frames, wait_s=args.wait,
+                            send_images_fps=args.send_images, image_width=args.image_width)
     print(f"camera {args.name}: {stats.summary()} on streamcap/{args.session}/input/{args.name}")
     return 0
 
