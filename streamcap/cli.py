@@ -304,7 +304,6 @@ def _camera_names(text: str) -> list[str]:
 
 
 def _source_config(spec: str, args: argparse.Namespace) -> dict:
-
     kind, _, rest = spec.partition(":")
     src: dict = {"kind": kind}
     if kind in ("openpose", "video", "4da", "mcap"):
