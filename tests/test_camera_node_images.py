@@ -15,7 +15,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from conftest import free_port
 from streamcap.cameras.camera import Camera
 from streamcap.cli import main
-from streamcap.engine import run_session_async
+from streamcap.session import run_session_async
 from streamcap.io import recording as R
 from streamcap.io.camera_images import annotations_topic, calibration_topic, compressed_image, jpeg_size
 from streamcap.io.camera_node import run_camera_node

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from streamcap.engine import run_session
+from streamcap.session import run_session
 from streamcap.io import recording as R
 from streamcap.io.convert import rig_from_proto
 
