@@ -9,12 +9,13 @@ c + 1 (c inner corners per row) is black, like the top-left square of the printe
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from streamcap.toml_file import read_toml
 
 BOARD_KINDS = ("charuco", "checkerboard")
 # dictionaries tried when the spec's finds no marker, to name the one the board was printed with
@@ -120,12 +121,7 @@ def parse_squares(text: str) -> tuple[int, int]:
 def load_board(path: str | Path) -> BoardSpec:
     """A board spec from a TOML file: kind, squares = [cols, rows], square_m, marker_m, dictionary."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise BoardError(f"{path}: board file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise BoardError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, "board file", BoardError)
     data = data.get("board", data)
     known = {"kind", "squares", "square_m", "marker_m", "dictionary"}
     unknown = set(data) - known

@@ -20,13 +20,13 @@ at common time T is the one at its own time T + offset_s.
 from __future__ import annotations
 
 import json
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from streamcap.cameras.calibration import CalibrationError
+from streamcap.toml_file import read_toml
 
 
 @dataclass(frozen=True)
@@ -50,12 +50,7 @@ def save_time_offsets(path: str | Path, offsets: dict[str, TimeOffset], referenc
 def load_time_offsets(path: str | Path) -> tuple[dict[str, float], float]:
     """{camera: offset_frames}, fps of an offsets file (see the module doc)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: time offsets file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, "time offsets file", CalibrationError)
     fps = data.get("metadata", {}).get("fps")
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
         raise CalibrationError(f"{path}: metadata.fps: expected the frame rate (> 0), got {fps!r}")

@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from streamcap.errors import ConfigError
+from streamcap.toml_file import read_toml
 from streamcap.fitting.fitter import FitterConfig
 from streamcap.tracking.tracker import TrackerConfig
 
@@ -244,12 +245,7 @@ def load_pipeline(path: str | Path, overrides: list[str] = ()) -> PipelineConfig
     repository root, as the pipelines/ files expect).
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"pipeline file not found: {path}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, "pipeline file", ConfigError)
     config = from_dict(data, str(path))
     for a in overrides:
         config = apply_set(config, a)

@@ -1,14 +1,7 @@
 """Compiled (numba) energy systems of the streaming solver's Gauss-Newton step: the data term
 (reprojection), collisions and priors, each accumulated into the normal equations (A, g), and the
-reprojection error it reports.
-
-The torch version of these loops ran thousands of tiny tensor ops per frame (per-op overhead, not
-arithmetic, dominated). Each kernel here is one call per frame over all persons; the torch energy
-of `streamcap.fitting.solver.evaluate` stays the reference (the paper solver differentiates it with
-autograd, and the tests check these kernels' gradients against it).
-
-Parameter layout of a person's vector x (n = 165 + 3 + L): pose axis-angle (55 x 3), translation
-(3), coefficients [betas, expression] (L).
+reprojection error it reports. Why compiled, the torch reference and the layout of a person's
+parameter vector: streamcap.fitting.kinematics_kernels.
 """
 
 from __future__ import annotations
