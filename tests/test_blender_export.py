@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from conftest import load_tool
+from streamcap.body import load_model_data
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.client import open_stream
 from streamcap.session import run_session
@@ -29,7 +30,7 @@ pytestmark = pytest.mark.skipif(not BLENDER_PYTHON.is_file(),
                                 reason=f"no Blender Python at {BLENDER_PYTHON} (`make blender` installs bpy 5.0.1 there)")
 
 # Joints the default model moves with facial expression (its expression blend shapes reach the
-# joint regressor): a skeleton, one set of bone lengths for the whole clip, cannot follow them.
+# joint regressor): the BVH gives them position channels, so they must match like the others.
 EXPRESSION_JOINTS = ("head", "jaw", "left_eye", "right_eye")
 FRAMES, VIEWS = 40, 4
 
@@ -53,8 +54,9 @@ def session(tmp_path_factory):
         tracks: dict[int, list] = {}
         for b in stream:
             tracks.setdefault(b.track_id, []).append(b)
-        revisions = {t: stream.skeleton(t)["revision"] for t in tracks}
-    return {"dir": d, "recording": rec, "joints": joints, "tracks": tracks, "revisions": revisions}
+        skeletons = {t: stream.skeleton(t) for t in tracks}
+    revisions = {t: skeleton["revision"] for t, skeleton in skeletons.items()}
+    return {"dir": d, "recording": rec, "joints": joints, "tracks": tracks, "revisions": revisions, "skeletons": skeletons}
 
 
 def blender_joints(path: Path, frames: list[int], out: Path) -> dict:
@@ -89,10 +91,13 @@ def test_blender_imports_the_bvh_with_the_engines_joints_rate_length_and_floor(s
         blender = np.stack([np.array(got["bones"][n]["head"]) for n in names], axis=1)  # (F, 55, 3) metres, Z up
         engine = np.stack([session["joints"][(samples[0].frame_index + f, track_id)] for f in frames])
         err_mm = np.linalg.norm(blender - engine, axis=-1) * 1000
-        body = [j for j, n in enumerate(JOINT_NAMES) if n not in EXPRESSION_JOINTS]
-        assert err_mm[:, body].max() < 1.0, (track_id, err_mm[:, body].max(axis=0))
+        assert err_mm.max() < 1.0, (track_id, dict(zip(JOINT_NAMES, err_mm.max(axis=0).round(3))))
+        # and not trivially: this take's expressions move those joints' offsets by millimetres
+        dirs = retarget.expression_offsets(load_model_data("default"), session["skeletons"][track_id])
+        expression = np.stack([samples[f].params["expression"] for f in frames])
+        shift_mm = np.linalg.norm(np.einsum("jkl,fl->fjk", dirs[:, :, :expression.shape[1]], expression), axis=-1) * 1000
         face = [JOINT_NAMES.index(n) for n in EXPRESSION_JOINTS]
-        assert err_mm[:, face].max() < 40.0, err_mm[:, face]  # expression moves them: bounded, not followed
+        assert shift_mm[:, face].max() > 5.0, shift_mm[:, face].max()
         # on the floor: the lowest bone end of each frame (toe tips, heels of the End Sites) at z ~ 0
         ends = np.stack([np.array(b[k]) for b in got["bones"].values() for k in ("head", "tail")], axis=1)
         lowest = ends[..., 2].min(axis=1)
@@ -104,9 +109,17 @@ def test_export_fbx_gives_blender_the_same_armature_and_animation(session, tmp_p
     out = tmp_path / "fbx"
     track_id = min(session["tracks"])
     assert export.main([str(session["recording"]), "--out", str(out), "--blender", str(BLENDER_PYTHON)]) == 0
-    frames = [0, FRAMES // 2, FRAMES - 1]
+    samples = session["tracks"][track_id]
+    frames = sorted({0, FRAMES - 1, *sampled_frames(samples, session["revisions"][track_id])})
     bvh = blender_joints(out / f"track_{track_id}.bvh", frames, tmp_path / "bvh.json")
     fbx = blender_joints(out / f"track_{track_id}.fbx", frames, tmp_path / "fbx.json")
+    # the FBX's joints are the engine's fitted joints too (at the frames posed with the final skeleton)
+    final = [i for i, f in enumerate(frames) if samples[f].skeleton_revision == session["revisions"][track_id]]
+    names = [load_tool("retarget_bvh").BVH_NAMES[n] for n in JOINT_NAMES]
+    got = np.stack([np.array(fbx["bones"][n]["head"])[final] for n in names], axis=1)
+    engine = np.stack([session["joints"][(samples[0].frame_index + frames[i], track_id)] for i in final])
+    err_mm = np.linalg.norm(got - engine, axis=-1) * 1000
+    assert len(final) >= 4 and err_mm.max() < 1.0, dict(zip(JOINT_NAMES, err_mm.max(axis=0).round(3)))
     assert fbx["frames"] == bvh["frames"] == FRAMES and fbx["fps"] == pytest.approx(bvh["fps"], rel=1e-6)
     leaves = {n for n in bvh["bones"] if f"{n}_end" in fbx["bones"]}
     assert set(fbx["bones"]) == set(bvh["bones"]) | {f"{n}_end" for n in leaves} and len(leaves) == 15

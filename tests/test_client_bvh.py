@@ -9,10 +9,13 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from engine_scene import people_at
+from streamcap.body import BodyModel, load_model_data
 from streamcap.body.skeleton import PARENTS
+from streamcap.io.convert import rest_offsets_from_joints, skeleton_arrays, skeleton_to_proto
 
 REPO = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("retarget_bvh", REPO / "tools" / "retarget_bvh.py")
@@ -28,7 +31,9 @@ def elementary(axis: str, deg: float) -> np.ndarray:
 
 
 def parse_and_pose(text: str) -> tuple[list[str], np.ndarray]:
-    """Minimal BVH reader + forward kinematics: (joint names incl. 'End Site of X', positions (T, N, 3))."""
+    """Minimal BVH reader + forward kinematics: (joint names incl. 'End Site of X', positions (T, N, 3)).
+    A joint's position channels are its translation in its parent's frame, in place of its OFFSET
+    (how Blender's and three.js's importers read them)."""
     tokens = text.split("MOTION")
     nodes, stack = [], []  # (name, parent index, offset, channels)
     for line in tokens[0].splitlines():
@@ -52,17 +57,17 @@ def parse_and_pose(text: str) -> tuple[list[str], np.ndarray]:
         R = [None] * len(nodes)
         for n, (name, parent, offset, channels) in enumerate(nodes):
             Rp = R[parent] if parent >= 0 else np.eye(3)
-            pos = (out[t, parent] if parent >= 0 else 0) + Rp @ offset
+            translation = offset.copy() if not any(ch.endswith("position") for ch in channels) else np.zeros(3)
             local = np.eye(3)
             for ch in channels:
                 v = values[k]
                 k += 1
                 if ch.endswith("position"):
-                    pos = pos + v * np.eye(3)["XYZ".index(ch[0])]
+                    translation["XYZ".index(ch[0])] = v
                 else:
                     local = local @ elementary(ch[0], v)
             R[n] = Rp @ local
-            out[t, n] = pos
+            out[t, n] = (out[t, parent] if parent >= 0 else 0) + Rp @ translation
     return [n[0] for n in nodes], out
 
 
@@ -112,6 +117,60 @@ def test_fitted_retargeting_follows_the_stream_rotations(rng):
             np.testing.assert_allclose(pos[:, n], expected[:, int(name[1:])], atol=1e-4, err_msg=name)
 
 
+def test_joints_whose_offset_moves_with_expression_get_position_channels_that_follow_it(rng):
+    rest = np.cumsum(rng.normal(0, 0.1, (55, 3)), axis=0)
+    offsets = rest.copy()
+    offsets[1:] = rest[1:] - rest[PARENTS[1:]]
+    skeleton = {"parents": PARENTS, "rest_offsets": offsets, "joint_names": [f"j{i}" for i in range(55)]}
+    dirs = np.zeros((55, 3, 4))
+    moved = (15, 22, 23)  # head, jaw, left eye
+    dirs[list(moved)] = rng.normal(0, 0.01, (len(moved), 3, 4))
+    samples, expected = [], []
+    for f in range(6):
+        q = Rotation.from_rotvec(rng.normal(0, 0.4, (55, 3))).as_quat()
+        root, expression = rng.normal(0, 1, 3), rng.normal(0, 1.5, 4)
+        samples.append(SimpleNamespace(local_rotations=q, root_translation=root, keypoints3d=np.zeros((135, 4)),
+                                       frame_index=f, timestamp_ns=f * 10**7, params={"expression": expression}))
+        frame_offsets = offsets + dirs @ expression
+        Rl = Rotation.from_quat(q).as_matrix()
+        W, P = [None] * 55, np.zeros((55, 3))
+        for j in range(55):
+            if PARENTS[j] < 0:
+                W[j], P[j] = Rl[j], root
+            else:
+                W[j] = W[PARENTS[j]] @ Rl[j]
+                P[j] = P[PARENTS[j]] + W[PARENTS[j]] @ frame_offsets[j]
+        expected.append(P)
+    text = bvh.bvh_from_fitted(skeleton, samples, np.eye(3), scale=1.0, expression_dirs=dirs)
+    names, pos = parse_and_pose(text)
+    for n, name in enumerate(names):
+        if not name.startswith("End Site"):
+            np.testing.assert_allclose(pos[:, n], np.stack(expected)[:, int(name[1:])], atol=1e-4, err_msg=name)
+    joints = [line.split()[1] for line in text.split("MOTION")[0].splitlines() if line.split()[0] in ("ROOT", "JOINT")]
+    channels = [line for line in text.split("MOTION")[0].splitlines() if "CHANNELS" in line]
+    with_positions = [j for j, c in zip(joints, channels) if "Xposition" in c]
+    assert with_positions == ["j0", "j15", "j22", "j23"]  # the root and the moved joints only
+
+
+def test_expression_offsets_are_the_body_models(rng):
+    data = load_model_data("default")
+    model = BodyModel(data, dtype=torch.float64)
+    betas, expression = rng.normal(0, 0.8, (1, 10)), rng.normal(0, 1.0, (1, data.num_expression))
+    with torch.no_grad():  # the zero pose: the posed joints are the rest joints
+        neutral = model.forward(betas=torch.as_tensor(betas), keypoints_only=True).joints[0].numpy()
+        moved = model.forward(betas=torch.as_tensor(betas), expression=torch.as_tensor(expression), keypoints_only=True).joints[0].numpy()
+    skeleton = skeleton_arrays(skeleton_to_proto("default", neutral, betas=betas[0]))
+    dirs = bvh.expression_offsets(data, skeleton)
+    got = skeleton["rest_offsets"] + dirs @ expression[0]
+    want = rest_offsets_from_joints(moved, PARENTS)
+    np.testing.assert_allclose(got[1:], want[1:], atol=1e-5)
+    shift = np.linalg.norm(want - rest_offsets_from_joints(neutral, PARENTS), axis=1)
+    assert shift[[15, 22]].min() > 1e-3 and dirs[0].max() == 0  # head and jaw move mm, the root row is the stream's
+    wrong = dict(skeleton, rest_joints=skeleton["rest_joints"] + 0.01)
+    with pytest.raises(ValueError, match="not the one the skeleton was made with"):
+        bvh.expression_offsets(data, wrong)
+
+
 def test_world_up_mapping():
     np.testing.assert_allclose(bvh.world_to_bvh("z") @ [0, 0, 1], [0, 1, 0], atol=1e-12)
     np.testing.assert_allclose(bvh.world_to_bvh("y"), np.eye(3))
@@ -126,19 +185,21 @@ def test_fitted_bvh_of_a_recording_names_joints_like_the_keypoint_bvh_and_ends_w
         samples = [b for b in stream if b.track_id == 0]
         skeleton = stream.skeleton(0)
     w2b = bvh.world_to_bvh("z")
-    text = bvh.bvh_from_fitted(skeleton, samples, w2b, scale=100.0)
+    text = bvh.bvh_from_fitted(skeleton, samples, w2b, scale=100.0,
+                               expression_dirs=bvh.expression_offsets(load_model_data("default"), skeleton))
     names, pos = parse_and_pose(text)
     keypoint_names = {j[0] for j in bvh.KEYPOINT_SKELETON}
     assert keypoint_names - {"Head", "RightHand", "LeftHand", "RightToe", "LeftToe"} < set(names)  # one scheme
     assert {"Hips", "Spine2", "LeftHandIndex3", "RightHandThumb1", "Jaw", "LeftEye"} < set(names)
     # End Sites: where the fitted body's toe tips, fingertips and chin are (skinned vertices, so not
-    # rigidly on the leaf's frame: within 1.5 cm)
+    # rigidly on the leaf's frame: within 1.5 cm; the chin also moves with expression against the
+    # jaw joint, which an End Site, fixed in its joint's frame, cannot follow: within 2 cm)
     kp = np.stack([s.keypoints3d[:, :3] for s in samples]) @ w2b.T * 100
-    for leaf, keypoints in (("LeftToe", ("left_big_toe", "left_small_toe")), ("RightHandIndex3", ("right_hand_index4",)),
-                            ("Jaw", ("face_08",))):
+    for leaf, keypoints, bound_cm in (("LeftToe", ("left_big_toe", "left_small_toe"), 1.5),
+                                      ("RightHandIndex3", ("right_hand_index4",), 1.5), ("Jaw", ("face_08",), 2.0)):
         end = pos[:, names.index(f"End Site of {leaf}")]
         target = kp[:, [NAMES.index(k) for k in keypoints]].mean(axis=1)
-        assert np.linalg.norm(end - target, axis=1).max() < 1.5, leaf
+        assert np.linalg.norm(end - target, axis=1).max() < bound_cm, leaf
     assert text.count("End Site") == 2 + 1 + 2 + 10  # toes, jaw, eyes, fingertips
 
 

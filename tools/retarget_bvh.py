@@ -26,8 +26,12 @@ else --up (z for Shelf, Pose2Sim and the studio).
 
 A fitted track's BVH joints are the engine's fitted joints for the frames posed with the track's
 latest skeleton revision (BodyFrame.skeleton_revision): earlier frames, while the fitter was still
-estimating the body's shape, had other bone lengths. Head, jaw and eyes of the default model move
-with facial expression, which a skeleton cannot carry (docs/SCHEMA.md, "Retargeting").
+estimating the body's shape, had other bone lengths. Facial expression moves the head, jaw and eye
+joints (and, by fractions of a millimetre, neck and collars) in the body model's rest pose, so
+their offsets change per frame: those joints get position channels (Xposition Yposition
+Zposition: the joint's offset in its parent's frame that frame, replacing its OFFSET, which is
+the expression-neutral rest offset), computed from the frame's BodyFrame.expression and the body
+model (--body-model, default the session's: SessionInfo.body_model).
 """
 
 from __future__ import annotations
@@ -117,9 +121,12 @@ def _euler_zxy(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler("ZXY", degrees=True).reshape(R.shape[:-2] + (3,))
 
 
-def _write(names, parents, offsets, root_pos, rotations, frame_time: float, leaves: dict[int, np.ndarray]) -> str:
+def _write(names, parents, offsets, root_pos, rotations, frame_time: float, leaves: dict[int, np.ndarray],
+           moving: dict[int, np.ndarray] | None = None) -> str:
     """BVH text. names/parents (J,), offsets (J, 3) (root: 0), root_pos (T, 3), rotations (T, J, 3, 3)
-    local; leaves: joint index -> End Site offset."""
+    local; leaves: joint index -> End Site offset; moving: non-root joint index -> (T, 3) its offset
+    per frame (position channels)."""
+    moving = moving or {}
     children: dict[int, list[int]] = {j: [] for j in range(len(names))}
     for j, p in enumerate(parents):
         if p >= 0:
@@ -134,8 +141,8 @@ def _write(names, parents, offsets, root_pos, rotations, frame_time: float, leav
         lines.append(f"{pad}{kind} {names[j]}")
         lines.append(f"{pad}{{")
         lines.append(f"{pad}  OFFSET {offsets[j][0]:.6f} {offsets[j][1]:.6f} {offsets[j][2]:.6f}")
-        ch = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if parents[j] < 0 else \
-            "CHANNELS 3 Zrotation Xrotation Yrotation"
+        ch = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if parents[j] < 0 or j in moving \
+            else "CHANNELS 3 Zrotation Xrotation Yrotation"
         lines.append(f"{pad}  {ch}")
         for c in children[j]:
             emit(c, depth + 1)
@@ -145,11 +152,13 @@ def _write(names, parents, offsets, root_pos, rotations, frame_time: float, leav
         lines.append(f"{pad}}}")
 
     emit(0, 0)
-    angles = _euler_zxy(rotations)[:, order]  # (T, J, 3)
+    angles = _euler_zxy(rotations)  # (T, J, 3)
+    columns = [root_pos, angles[:, 0]]
+    for j in order[1:]:
+        columns += [moving[j], angles[:, j]] if j in moving else [angles[:, j]]
     lines += ["MOTION", f"Frames: {len(root_pos)}", f"Frame Time: {frame_time:.8f}"]
-    for t in range(len(root_pos)):
-        vals = list(root_pos[t]) + list(angles[t].ravel())
-        lines.append(" ".join(f"{v:.5f}" for v in vals))
+    for row in np.concatenate(columns, axis=1):
+        lines.append(" ".join(f"{v:.5f}" for v in row))
     return "\n".join(lines) + "\n"
 
 
@@ -167,15 +176,38 @@ def contiguous(samples: list) -> tuple[list, float]:
 
 
 def _forward(parents: np.ndarray, offsets: np.ndarray, root: np.ndarray, local: np.ndarray):
-    """offsets (J, 3), root (T, 3), local (T, J, 3, 3) -> world rotations (T, J, 3, 3), positions (T, J, 3)."""
+    """offsets (T, J, 3), root (T, 3), local (T, J, 3, 3) -> world rotations (T, J, 3, 3), positions (T, J, 3)."""
     W, P = np.empty_like(local), np.empty(local.shape[:2] + (3,))
     for j, p in enumerate(parents):
         if p < 0:
-            W[:, j], P[:, j] = local[:, j], root + offsets[j]
+            W[:, j], P[:, j] = local[:, j], root + offsets[:, j]
         else:
             W[:, j] = W[:, p] @ local[:, j]
-            P[:, j] = P[:, p] + W[:, p] @ offsets[j]
+            P[:, j] = P[:, p] + np.einsum("tik,tk->ti", W[:, p], offsets[:, j])
     return W, P
+
+
+# a joint whose offset moves by more than this over the take (metres) gets position channels
+MOVING_OFFSET_M = 1e-5
+
+
+def expression_offsets(data, skeleton: dict) -> np.ndarray:
+    """(J, 3, E) how each joint's rest offset (model frame, metres; the root's row zero: the root
+    position is the stream's) moves per unit of each expression coefficient, for BodyModelData
+    `data`: the joint regressor applied to its expression blend shapes. Raises ValueError when
+    `data`'s rest joints for the skeleton's betas are not the skeleton's (another body model)."""
+    betas = np.asarray(skeleton["betas"], dtype=np.float64)
+    j_reg = np.asarray(data.J_regressor, dtype=np.float64)
+    rest = j_reg @ (data.v_template + np.asarray(data.shapedirs)[:, :, :betas.size] @ betas)
+    gap = np.abs(rest - skeleton["rest_joints"]).max()
+    if gap > 1e-4:
+        raise ValueError(f"body model {data.name!r} is not the one the skeleton was made with "
+                         f"(rest joints {gap * 1000:.1f} mm apart)")
+    joints = np.einsum("jv,vkl->jkl", j_reg, np.asarray(data.exprdirs, dtype=np.float64))
+    parents = np.asarray(skeleton["parents"])
+    out = joints - joints[np.maximum(parents, 0)]
+    out[parents < 0] = 0
+    return out
 
 
 def end_sites(names, parents, W: np.ndarray, P: np.ndarray, targets: dict[int, np.ndarray], offsets: np.ndarray):
@@ -192,10 +224,13 @@ def end_sites(names, parents, W: np.ndarray, P: np.ndarray, targets: dict[int, n
     return out
 
 
-def bvh_from_fitted(skeleton: dict, samples: list, w2b: np.ndarray, scale: float = 100.0) -> str:
+def bvh_from_fitted(skeleton: dict, samples: list, w2b: np.ndarray, scale: float = 100.0,
+                    expression_dirs: np.ndarray | None = None) -> str:
     """SMPL-X hierarchy from skeleton arrays (streamcap.io.convert.skeleton_arrays) and BodySamples
-    with frame_index, timestamp_ns, local_rotations (55, 4) xyzw, root_translation (3,) and
-    keypoints3d (135, 4) (NaN or conf-0-without-position rows: missing; for the End Sites)."""
+    with frame_index, timestamp_ns, local_rotations (55, 4) xyzw, root_translation (3,),
+    keypoints3d (135, 4) (NaN or conf-0-without-position rows: missing; for the End Sites) and
+    params["expression"] (E,). expression_dirs (J, 3, E') (expression_offsets): the offsets' change
+    per expression coefficient; None: the offsets do not depend on expression."""
     from streamcap.keypoints.wholebody135 import NAMES
 
     frames, period = contiguous(samples)
@@ -203,10 +238,19 @@ def bvh_from_fitted(skeleton: dict, samples: list, w2b: np.ndarray, scale: float
     offsets = np.asarray(skeleton["rest_offsets"], dtype=np.float64) * scale
     offsets[0] = 0
     T = len(frames)
+    per_frame = np.repeat(offsets[None], T, axis=0)  # (T, J, 3)
+    if expression_dirs is not None:
+        expression = np.zeros((T, expression_dirs.shape[2]))
+        for t, s in enumerate(frames):
+            e = np.asarray(s.params.get("expression", ()), dtype=np.float64)[:expression.shape[1]]
+            expression[t, :e.size] = e
+        per_frame += np.einsum("jkl,tl->tjk", expression_dirs, expression) * scale
+    moving = {j: per_frame[:, j] for j in range(1, len(parents))
+              if np.abs(per_frame[:, j] - offsets[j]).max() > MOVING_OFFSET_M * scale}
     R = Rotation.from_quat(np.stack([s.local_rotations for s in frames]).reshape(-1, 4)).as_matrix().reshape(T, -1, 3, 3)
     R[:, 0] = w2b @ R[:, 0]  # joint 0's local rotation is global_orient: model frame -> world
     root = np.stack([w2b @ s.root_translation for s in frames]) * scale
-    W, P = _forward(parents, offsets, root, R)
+    W, P = _forward(parents, per_frame, root, R)
     smplx_names = list(skeleton["joint_names"])
     kp = np.stack([np.asarray(s.keypoints3d, dtype=np.float64) for s in frames])  # (T, 135, 4)
     evidence = [getattr(s, "keypoint_evidence", None) for s in frames]
@@ -215,7 +259,7 @@ def bvh_from_fitted(skeleton: dict, samples: list, w2b: np.ndarray, scale: float
     targets = {smplx_names.index(j): np.mean(np.stack([kp[:, NAMES.index(k), :3] for k in ks]), axis=0) @ w2b.T * scale
                for j, ks in END_SITE_KEYPOINTS.items() if j in smplx_names}
     leaves = end_sites(smplx_names, parents, W, P, targets, offsets)
-    return _write([BVH_NAMES.get(n, n) for n in smplx_names], parents, offsets, root, R, period, leaves)
+    return _write([BVH_NAMES.get(n, n) for n in smplx_names], parents, offsets, root, R, period, leaves, moving)
 
 
 def bvh_from_keypoints(samples: list, w2b: np.ndarray, scale: float = 100.0) -> str:
@@ -294,9 +338,12 @@ def main(argv=None) -> int:
     p.add_argument("--up", choices=("z", "y"), default="z", help="world up axis when the session does not say")
     p.add_argument("--scale", type=float, default=100.0, help="BVH units per metre (100: centimetres)")
     p.add_argument("--min-frames", type=int, default=10, help="skip tracks with fewer frames")
+    p.add_argument("--body-model", help="the session's body model (\"default\" or its SMPL-X file), for the "
+                                        "expression-dependent head, jaw and eye offsets (default: SessionInfo.body_model)")
     args = p.parse_args(argv)
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from streamcap.body import load_model_data
     from streamcap.client import open_stream
 
     live = args.uri.startswith("zenoh:")
@@ -320,12 +367,23 @@ def main(argv=None) -> int:
     w2b = world_to_bvh(up)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    model = None
     for track_id, samples in sorted(tracks.items()):
         if len(samples) < args.min_frames:
             print(f"track {track_id}: {len(samples)} frames, skipped (< --min-frames)")
             continue
         fitted = all(s.local_rotations is not None and s.root_translation is not None for s in samples)
-        text = bvh_from_fitted(skeletons[track_id], samples, w2b, args.scale) if fitted else bvh_from_keypoints(samples, w2b, args.scale)
+        if fitted:
+            spec = args.body_model or info.body_model or "default"
+            try:
+                model = model or load_model_data(spec)
+                dirs = expression_offsets(model, skeletons[track_id])
+            except Exception as e:  # a missing file, another model: say which and how to name the right one
+                raise RuntimeError(f"track {track_id}: body model {spec!r}: {e}; pass --body-model with the session's "
+                                   f"model (its expression moves the head, jaw and eye joints)") from e
+            text = bvh_from_fitted(skeletons[track_id], samples, w2b, args.scale, dirs)
+        else:
+            text = bvh_from_keypoints(samples, w2b, args.scale)
         path = out / f"track_{track_id}.bvh"
         path.write_text(text)
         print(f"track {track_id}: {len(samples)} frames -> {path} ({'SMPL-X rotations' if fitted else 'solved from keypoints'})")
