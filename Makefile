@@ -13,12 +13,16 @@ NODE_STAMP := $(NODE_DIR)/.installed-stamp
 # its own environment (measured: ~40 s to install, ~1 GB on disk).
 BPY_VENV := .cache/bpy-venv
 BPY_STAMP := $(BPY_VENV)/.installed-stamp
+# A second FBX reader, independent of Blender's, for the FBX cross-check test: assimp 6.0.5's
+# command-line tool from the cmeel-assimp wheel (~45 MB); optional: without it that test skips.
+ASSIMP_DIR := .cache/assimp
+ASSIMP_STAMP := $(ASSIMP_DIR)/.installed-stamp
 
 # The built-in detector's TFLite models, extracted from a registry wheel (streamcap/detect/models.py).
 MODELS_DIR := .cache/models
 MODELS_STAMP := $(MODELS_DIR)/.installed-stamp
 
-.PHONY: demo test test-stress bench clean blender models
+.PHONY: demo test test-stress bench clean blender models assimp
 
 $(RUNTIME_STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -54,13 +58,19 @@ $(BPY_STAMP):
 
 blender: $(BPY_STAMP)
 
-test: $(STAMP) $(NODE_STAMP) $(BPY_STAMP) $(MODELS_STAMP)
+$(ASSIMP_STAMP): $(RUNTIME_STAMP)
+	@$(PY) -m pip install -q --no-deps --target $(ASSIMP_DIR) cmeel-assimp==6.0.5 >/dev/null 2>&1 \
+	  && touch $(ASSIMP_STAMP) || echo "note: pip install of cmeel-assimp failed; the assimp FBX test will skip"
+
+assimp: $(ASSIMP_STAMP)
+
+test: $(STAMP) $(NODE_STAMP) $(BPY_STAMP) $(ASSIMP_STAMP) $(MODELS_STAMP)
 	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q
 
 # The whole suite with two CPU-burning processes beside it, as on a busy 2-core machine: tests wait
 # on events and conditions with generous deadlines, never on fixed sleeps, so it must pass too.
 # PYTEST_ARGS narrows it, e.g. make test-stress PYTEST_ARGS=tests/test_client_live.py
-test-stress: $(STAMP) $(NODE_STAMP) $(BPY_STAMP) $(MODELS_STAMP)
+test-stress: $(STAMP) $(NODE_STAMP) $(BPY_STAMP) $(ASSIMP_STAMP) $(MODELS_STAMP)
 	@$(PY) -c 'while True: pass' & b1=$$!; $(PY) -c 'while True: pass' & b2=$$!; \
 	trap 'kill $$b1 $$b2' EXIT; \
 	STREAMCAP_NODE_MODULES=$(CURDIR)/$(NODE_DIR)/node_modules $(PY) -m pytest -q $(PYTEST_ARGS)

@@ -1,7 +1,8 @@
 """BVH and FBX that a real tool imports: Blender's own importers (bpy, its own environment:
 `make blender`) read tools/retarget_bvh.py's BVH and tools/export_fbx.py's FBX of an engine session,
 and the armature Blender builds has the engine's fitted joints, the source's frame rate and frame
-count, and stands on the floor.
+count, and stands on the floor. A second FBX reader, independent of Blender's (assimp, `make
+assimp`), finds the same joints in the FBX, in the axes and units Unity and Unreal convert from.
 
 Frames: the project's world is Z up (the studio's floor is z = 0); a BVH is Y up (the tool maps
 the world's up onto +y); Blender is Z up again (its importer maps BVH +y to +z), so Blender's
@@ -12,11 +13,13 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from conftest import load_tool
 from streamcap.body import load_model_data
@@ -28,6 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 BLENDER_PYTHON = Path(os.environ.get("STREAMCAP_BLENDER_PYTHON") or REPO / ".cache" / "bpy-venv" / "bin" / "python")
 pytestmark = pytest.mark.skipif(not BLENDER_PYTHON.is_file(),
                                 reason=f"no Blender Python at {BLENDER_PYTHON} (`make blender` installs bpy 5.0.1 there)")
+ASSIMP = Path(os.environ.get("STREAMCAP_ASSIMP") or REPO / ".cache" / "assimp" / "cmeel.prefix" / "bin" / "assimp")
 
 # Joints the default model moves with facial expression (its expression blend shapes reach the
 # joint regressor): the BVH gives them position channels, so they must match like the others.
@@ -57,6 +61,14 @@ def session(tmp_path_factory):
         skeletons = {t: stream.skeleton(t) for t in tracks}
     revisions = {t: skeleton["revision"] for t, skeleton in skeletons.items()}
     return {"dir": d, "recording": rec, "joints": joints, "tracks": tracks, "revisions": revisions, "skeletons": skeletons}
+
+
+@pytest.fixture(scope="module")
+def fbx_dir(session):
+    """tools/export_fbx.py's output for the session: track_<id>.bvh and track_<id>.fbx."""
+    out = session["dir"] / "fbx"
+    assert load_tool("export_fbx").main([str(session["recording"]), "--out", str(out), "--blender", str(BLENDER_PYTHON)]) == 0
+    return out
 
 
 def blender_joints(path: Path, frames: list[int], out: Path) -> dict:
@@ -104,11 +116,9 @@ def test_blender_imports_the_bvh_with_the_engines_joints_rate_length_and_floor(s
         assert np.all(np.abs(lowest) < 0.04), lowest
 
 
-def test_export_fbx_gives_blender_the_same_armature_and_animation(session, tmp_path):
-    export = load_tool("export_fbx")
-    out = tmp_path / "fbx"
+def test_export_fbx_gives_blender_the_same_armature_and_animation(session, fbx_dir, tmp_path):
+    out = fbx_dir
     track_id = min(session["tracks"])
-    assert export.main([str(session["recording"]), "--out", str(out), "--blender", str(BLENDER_PYTHON)]) == 0
     samples = session["tracks"][track_id]
     frames = sorted({0, FRAMES - 1, *sampled_frames(samples, session["revisions"][track_id])})
     bvh = blender_joints(out / f"track_{track_id}.bvh", frames, tmp_path / "bvh.json")
@@ -128,3 +138,85 @@ def test_export_fbx_gives_blender_the_same_armature_and_animation(session, tmp_p
         if name in leaves:  # the BVH End Site, kept as a leaf bone
             np.testing.assert_allclose(fbx["bones"][f"{name}_end"]["head"], bone["tail"], atol=1e-3, err_msg=name)
 
+
+
+def fbx_properties(path: Path, names: tuple[str, ...]) -> dict:
+    """Values of the named properties (GlobalSettings: UpAxis, UnitScaleFactor...) of a binary FBX:
+    each is a property record "name", type, label, flags (strings), then an int32 or a double."""
+    data = path.read_bytes()
+    assert data.startswith(b"Kaydara FBX Binary"), f"{path}: not a binary FBX"
+    out = {}
+    for name in names:
+        i = data.find(b"S" + struct.pack("<I", len(name)) + name.encode())
+        assert i >= 0, f"{path}: no property {name}"
+        i += 5 + len(name)
+        for _ in range(3):
+            assert data[i:i + 1] == b"S", name
+            i += 5 + struct.unpack_from("<I", data, i + 1)[0]
+        out[name] = struct.unpack_from({b"I": "<i", b"D": "<d"}[data[i:i + 1]], data, i + 1)[0]
+    return out
+
+
+def assimp_joints(fbx: Path, out: Path, fps: float, frames: int) -> dict[str, np.ndarray]:
+    """Every node's position (frames, 3) in the FBX file's own frame and units, as assimp reads the
+    file (its JSON export: node hierarchy, rest transforms, one animation with per-node keys),
+    composed here from the root down."""
+    env = dict(os.environ, LD_LIBRARY_PATH=str(ASSIMP.parents[1] / "lib"))  # the wheel's libassimp
+    done = subprocess.run([str(ASSIMP), "export", str(fbx), str(out), "-fassjson"], capture_output=True, text=True,
+                          timeout=120, env=env)
+    assert done.returncode == 0, (done.stdout + done.stderr)[-2000:]
+    scene = json.loads(out.read_text())
+    assert len(scene["animations"]) == 1, [a["name"] for a in scene["animations"]]
+    anim = scene["animations"][0]
+    ticks = np.arange(frames) * anim["tickspersecond"] / fps
+    channels = {c["name"]: c for c in anim["channels"]}
+
+    def keyed(keys):  # one key per source frame, at that frame's time
+        assert len(keys) == frames and np.allclose([k[0] for k in keys], ticks), (len(keys), keys[:2])
+        return np.array([k[1] for k in keys], dtype=np.float64)
+
+    def local(node) -> np.ndarray:  # (frames, 4, 4)
+        c = channels.get(node["name"])
+        if c is None:
+            return np.repeat(np.array(node["transformation"], dtype=np.float64).reshape(1, 4, 4), frames, axis=0)
+        wxyz = keyed(c["rotationkeys"])
+        m = np.tile(np.eye(4), (frames, 1, 1))
+        m[:, :3, :3] = Rotation.from_quat(wxyz[:, [1, 2, 3, 0]]).as_matrix() * keyed(c["scalingkeys"])[:, None, :]
+        m[:, :3, 3] = keyed(c["positionkeys"])
+        return m
+
+    positions: dict[str, np.ndarray] = {}
+
+    def walk(node, parent: np.ndarray) -> None:
+        world = parent @ local(node)
+        positions[node["name"]] = world[:, :3, 3]
+        for child in node.get("children", []):
+            walk(child, world)
+
+    walk(scene["rootnode"], np.tile(np.eye(4), (frames, 1, 1)))
+    return positions
+
+
+@pytest.mark.skipif(not ASSIMP.is_file(), reason=f"no assimp at {ASSIMP} (`make assimp` installs it from the cmeel-assimp wheel)")
+def test_assimp_reads_the_fbx_with_the_engines_joints_in_y_up_metres(session, fbx_dir, tmp_path):
+    names = [load_tool("retarget_bvh").BVH_NAMES[n] for n in JOINT_NAMES]
+    for track_id, samples in session["tracks"].items():
+        fbx = fbx_dir / f"track_{track_id}.fbx"
+        # what Unity's and Unreal's importers convert from: Y up, Z front, X right (right-handed),
+        # 1 file unit = 100 cm
+        settings = fbx_properties(fbx, ("UpAxis", "UpAxisSign", "FrontAxis", "FrontAxisSign", "CoordAxis",
+                                        "CoordAxisSign", "UnitScaleFactor"))
+        assert settings == {"UpAxis": 1, "UpAxisSign": 1, "FrontAxis": 2, "FrontAxisSign": 1, "CoordAxis": 0,
+                            "CoordAxisSign": 1, "UnitScaleFactor": 100.0}
+        ts = np.array([s.timestamp_ns for s in samples], dtype=np.float64)
+        got = assimp_joints(fbx, tmp_path / f"track_{track_id}.json", 1e9 / np.median(np.diff(ts)), FRAMES)
+        assert set(names) <= set(got) and sum(n.endswith("_end") for n in got) == 15
+        frames = sampled_frames(samples, session["revisions"][track_id])
+        fbx_xyz = np.stack([got[n][frames] for n in names], axis=1)  # (F, 55, 3) metres, FBX frame
+        world = fbx_xyz @ np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # (X, Y, Z) -> world (X, -Z, Y): Z up
+        engine = np.stack([session["joints"][(samples[0].frame_index + f, track_id)] for f in frames])
+        err_mm = np.linalg.norm(world - engine, axis=-1) * 1000
+        assert err_mm.max() < 1.0, (track_id, dict(zip(JOINT_NAMES, err_mm.max(axis=0).round(3))))
+        bones = names + [n for n in got if n.endswith("_end")]
+        lowest = np.stack([got[n] for n in bones], axis=1)[..., 1].min(axis=1)  # per frame: toe tips on the floor, FBX y = 0
+        assert np.all(np.abs(lowest) < 0.04), lowest
