@@ -7,10 +7,12 @@ Blender's own BVH importer and FBX exporter.
 Writes out/fbx/track_<id>.fbx (and the track_<id>.bvh it was made from): tools/retarget_bvh.py's
 BVH (same joint names, End Sites, frame rate; options after `--` go to it), imported by Blender at
 1 unit = 1 m and written Y up / -Z forward with every bone keyed on every frame; the End Sites
-become leaf bones named <joint>_end (tools/blender_bvh.py says how). In Unity: import the file,
-Rig -> Animation Type Humanoid (the joint names map automatically); in Unreal: import as a
-Skeletal Mesh with animations. --blender names a Python with `bpy` (default: the one
-`make blender` installs, or $STREAMCAP_BLENDER_PYTHON).
+become leaf bones named <joint>_end (tools/blender_bvh.py says how). Unity (Rig -> Animation
+Type Humanoid: the joint names map automatically) and Unreal (animations onto a Skeleton): what
+to set, and what was verified with which reader, in docs/CONVENTIONS.md ("BVH and FBX files").
+Options after `--` go to tools/retarget_bvh.py (e.g. `-- --body-model PATH` for a session fitted
+with an SMPL-X file). --blender names a Python with `bpy` (default: the one `make blender`
+installs, or $STREAMCAP_BLENDER_PYTHON).
 """
 
 from __future__ import annotations
