@@ -222,3 +222,8 @@ def test_export_fbx_without_blender_says_how_to_get_it(tmp_path):
     with pytest.raises(SystemExit, match="no Blender Python at .*make blender"):
         export.main([str(REPO / "recordings" / "demo.mcap"), "--out", str(tmp_path), "--blender", str(tmp_path / "nope")])
     assert not list(tmp_path.iterdir())  # nothing written before the check
+
+
+def test_a_body_model_that_is_not_the_sessions_is_a_clear_error(tmp_path):
+    with pytest.raises(RuntimeError, match=r"track 0: body model '.*nope.npz'.*pass --body-model"):
+        bvh.main([str(REPO / "recordings" / "demo.mcap"), "--out", str(tmp_path), "--body-model", str(tmp_path / "nope.npz")])
