@@ -460,7 +460,7 @@ def summary_lines(metrics: dict, policy: str) -> list[str]:
     counts = ", ".join(f"{s.value.replace('_', ' ')} {by_status[s.value]}" for s in FitStatus if by_status.get(s.value))
     lines = [f"body frames by status: {counts or 'none'}  (what each means: docs/OUTPUTS.md)"]
     fitted = by_status.get(FitStatus.FITTED.value, 0) + by_status.get(FitStatus.INCONSISTENT.value, 0)
-    to_fit = metrics["bodies_out"] - by_status.get(FitStatus.TRIANGULATED.value, 0)
+    to_fit = metrics["bodies_out"] - by_status.get(FitStatus.TRIANGULATED.value, 0) - by_status.get(FitStatus.SINGLE_VIEW.value, 0)
     if to_fit and fitted < to_fit / 2:
         lines.append(f"WARNING: only {fitted} of {to_fit} body frames were fitted: check the keypoint layout (--layout), "
                      "the calibration and the cameras")

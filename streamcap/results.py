@@ -70,6 +70,9 @@ class FitStatus(str, enum.Enum):
     # fitted, but a fitted body joint disagrees with a joint triangulated from >= 3 views by more
     # than the fitter's stated bound even after a re-initialisation; the fit is published, flagged
     INCONSISTENT = "inconsistent"
+    # seen by one view only (snapshot mode): keypoints placed on their rays at a depth taken from the
+    # floor or the body's size (streamcap.tracking.single_view), no body-model fit
+    SINGLE_VIEW = "single_view"
 
 
 @dataclass

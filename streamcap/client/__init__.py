@@ -6,7 +6,7 @@
         for body in stream:                     # BodySample per person per frame, in order
             body.keypoints3d                    # (135, 4) x, y, z, conf (metres, world)
             body.local_rotations                # (55, 4) quaternions x, y, z, w, or None
-            body.keypoint_evidence              # (135,) uint8 MISSING 0 / MODEL 1 / PREDICTED 2 / MEASURED 3, or None
+            body.keypoint_evidence              # (135,) uint8 MISSING 0 / MODEL 1 / PREDICTED 2 / MEASURED 3 / SINGLE_VIEW 4, or None
 
 Through a Zenoh router (README "Deploying across machines"): connect in client mode, with a Zenoh
 JSON5 config file for TLS and authentication, as keyword arguments or in the URI's query:
@@ -73,14 +73,14 @@ class BodySample:
     from `params` (e.g. no SMPL-X parameters when the engine passed triangulated keypoints).
 
     keypoint_evidence: (135,) uint8, what each keypoint rests on (streamcap.keypoints.evidence:
-    MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3; docs/CONVENTIONS.md), None when the frame carries
+    MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3, SINGLE_VIEW 4; docs/CONVENTIONS.md), None when the frame carries
     none (older engines/recordings: then confidence 0 means missing). keypoints3d is as on the
     wire: a MISSING keypoint is (0, 0, 0, 0), a MODEL one has its position and confidence 0."""
 
     track_id: int
     frame_index: int
     timestamp_ns: int
-    status: str  # "fitted" | "triangulated" | "predicted" | "rolled_back" | "inconsistent"
+    status: str  # "fitted" | "triangulated" | "predicted" | "rolled_back" | "inconsistent" | "single_view"
     keypoints3d: np.ndarray | None
     local_rotations: np.ndarray | None
     root_translation: np.ndarray | None

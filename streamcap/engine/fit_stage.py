@@ -10,6 +10,7 @@ import torch
 
 from streamcap.body import load_model
 from streamcap.cameras.camera import Rig
+from streamcap.engine.stages import TriangulatedPassThrough
 from streamcap.fitting.fitter import FitterConfig, MultiPersonFitter, PersonObservation
 from streamcap.frames import MultiViewFrame
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
@@ -60,6 +61,14 @@ class EngineFitter:
         return self._fitter
 
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
+        """A person seen by one view (`TrackedPerson.single_view`) is not fitted: one view leaves the
+        body's depth and size to each other, so its placed keypoints go out as they are (SINGLE_VIEW)."""
+        single = [p for p in people if getattr(p, "single_view", False)]
+        out = list(TriangulatedPassThrough().fit(single, frame)) if single else []
+        people = [p for p in people if not getattr(p, "single_view", False)]
+        return out + self._fit_multi_view(people, frame) if people else out
+
+    def _fit_multi_view(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
         fitter = self._get()
         names = fitter.rig_t.names
         obs = []

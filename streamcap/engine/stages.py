@@ -61,7 +61,8 @@ def shin_lengths(keypoints3d: np.ndarray) -> list[float]:
 
 
 class TriangulatedPassThrough:
-    """The fit stage when no fitter is configured: confirmed tracks' triangulated keypoints."""
+    """The fit stage when no fitter is configured: confirmed tracks' triangulated keypoints (a
+    person seen by one view: its placed keypoints, status SINGLE_VIEW)."""
 
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list[PersonFit]:
         out = []
@@ -71,7 +72,7 @@ class TriangulatedPassThrough:
                 PersonFit(
                     track_id=int(p.track_id),
                     keypoints3d=kp,
-                    status=FitStatus.TRIANGULATED,
+                    status=FitStatus.SINGLE_VIEW if getattr(p, "single_view", False) else FitStatus.TRIANGULATED,
                     detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
                     quality={"views_used": len(getattr(p, "detections", {}) or {})},
                     keypoint_evidence=getattr(p, "keypoint_evidence", None),

@@ -53,6 +53,7 @@ FIT_STATUS = {
     "rolled_back": pb.FIT_STATUS_ROLLED_BACK,
     "triangulated": pb.FIT_STATUS_TRIANGULATED,
     "inconsistent": pb.FIT_STATUS_INCONSISTENT,
+    "single_view": pb.FIT_STATUS_SINGLE_VIEW,
 }
 TRACK_STATE = {
     "tentative": pb.TRACK_STATE_TENTATIVE,
@@ -283,7 +284,7 @@ def skeleton_arrays(msg: pb.SkeletonDefinition, where: str = "") -> dict[str, An
 
 def evidence_array(value: Any, field: str = "keypoint_evidence", where: str = "") -> np.ndarray | None:
     """None -> None; 135 evidence codes (array-like or bytes) -> (135,) uint8; ValueError naming
-    `field` on a wrong length or a code other than MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3."""
+    `field` on a wrong length or a code other than MISSING 0, MODEL 1, PREDICTED 2, MEASURED 3, SINGLE_VIEW 4."""
     if value is None:
         return None
     if isinstance(value, (bytes, bytearray, memoryview)):
@@ -291,13 +292,13 @@ def evidence_array(value: Any, field: str = "keypoint_evidence", where: str = ""
     else:
         raw = np.asarray(value)
         if raw.dtype.kind not in "biu" or (raw.size and (raw.min() < 0 or raw.max() > 255)):
-            raise ValueError(f"{_prefix(where)}{field}: expected integer evidence codes 0..3, got {raw.dtype} values")
+            raise ValueError(f"{_prefix(where)}{field}: expected integer evidence codes 0..{len(kp_evidence.NAMES) - 1}, got {raw.dtype} values")
         a = raw.astype(np.uint8).ravel()
     if a.size != NUM_KEYPOINTS:
         raise ValueError(f"{_prefix(where)}{field}: expected {NUM_KEYPOINTS} evidence codes (one per keypoint), got {a.size}")
-    bad = np.flatnonzero(a > kp_evidence.MEASURED)
+    bad = np.flatnonzero(a >= len(kp_evidence.NAMES))
     if bad.size:
-        raise ValueError(f"{_prefix(where)}{field}[{bad[0]}]: expected an evidence code 0..3 "
+        raise ValueError(f"{_prefix(where)}{field}[{bad[0]}]: expected an evidence code 0..{len(kp_evidence.NAMES) - 1} "
                          f"({', '.join(kp_evidence.NAMES)}), got {a[bad[0]]}")
     return a.copy()
 

@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from streamcap.io import recording as R  # noqa: E402
 from streamcap.io.foxglove_scene import track_color  # noqa: E402
 
-NOT_FITTED = ("predicted", "rolled_back", "inconsistent")
+NOT_FITTED = ("predicted", "rolled_back", "inconsistent", "single_view")
 
 
 def session_series(path: str | Path) -> dict:

@@ -6,6 +6,8 @@ PREDICTED: carried from the track (a joint missing this frame filled with the tr
 or a whole body predicted from its motion); its confidence is the track's, scaled down.
 MODEL: placed by the body model only (no view, or one view, saw it this frame: fingers of an unseen
 hand, the face of a person seen from behind); its confidence is 0.
+SINGLE_VIEW: seen by one view only this frame; its depth is not measured but taken from the floor
+or the body's size (streamcap.tracking.single_view); its confidence is the detection's, scaled down.
 MISSING: no position at all (NaN xyz).
 
 Carried by PersonFit.keypoint_evidence, BodyFrame.keypoint_evidence (bytes, enum KeypointEvidence
@@ -17,14 +19,15 @@ from __future__ import annotations
 
 import numpy as np
 
-MISSING, MODEL, PREDICTED, MEASURED = 0, 1, 2, 3
-NAMES = ("missing", "model", "predicted", "measured")
+MISSING, MODEL, PREDICTED, MEASURED, SINGLE_VIEW = 0, 1, 2, 3, 4
+NAMES = ("missing", "model", "predicted", "measured", "single_view")
 # one character per keypoint in JSON Lines ("evidence": "mmmi-...")
-LETTERS = "-ipm"
+LETTERS = "-ipms"
 
 
 def to_letters(evidence: np.ndarray) -> str:
-    """(135,) codes -> a string of one letter per keypoint ('m' measured, 'p' predicted, 'i' implied by the model, '-' missing)."""
+    """(135,) codes -> a string of one letter per keypoint ('m' measured, 'p' predicted, 'i' implied by the model,
+    's' seen by a single view, '-' missing)."""
     return "".join(LETTERS[int(e)] for e in np.asarray(evidence).reshape(-1))
 
 

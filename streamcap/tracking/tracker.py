@@ -35,10 +35,11 @@ from streamcap.association.associator import Association, AssociationConfig, Ass
 from streamcap.cameras.camera import Rig
 from streamcap.cameras.triangulation import triangulate
 from streamcap.frames import Detection2D, MultiViewFrame
-from streamcap.keypoints.evidence import MEASURED, MISSING, PREDICTED
+from streamcap.keypoints.evidence import MEASURED, MISSING, PREDICTED, SINGLE_VIEW
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 from streamcap.results import CONFIRMED, LOST, TENTATIVE
 from streamcap.tracking.kalman import JointFilter, RootFilter
+from streamcap.tracking.single_view import SingleViewConfig, explained_by, lift_single_view
 
 # BODY_25 bones used as the person's shape signature: arms, legs, shoulder and hip width, trunk.
 SHAPE_BONES = np.array([(2, 3), (3, 4), (5, 6), (6, 7), (9, 10), (10, 11), (12, 13), (13, 14), (2, 5), (9, 12), (1, 8)])
@@ -76,6 +77,7 @@ class TrackerConfig:
     default_dt: frame interval used when timestamps do not advance.
     independent_frames: snapshot data (frames unrelated in time): no state across frames, every
       person is new in every frame and published at once, ids are per frame, nothing is filled.
+    single_view: with independent_frames, people only one camera sees (streamcap.tracking.single_view).
     """
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -103,6 +105,7 @@ class TrackerConfig:
     fill_confidence: float = 0.5
     default_dt: float = 1.0 / 30.0
     independent_frames: bool = False
+    single_view: SingleViewConfig = field(default_factory=SingleViewConfig)
 
 
 @dataclass
@@ -137,6 +140,7 @@ class TrackedPerson:
     lost_s: float
     keypoint_evidence: np.ndarray | None = None
     inlier_views: np.ndarray | None = None
+    single_view: bool = False  # seen by one view; keypoints placed by streamcap.tracking.single_view
 
     @property
     def observed(self) -> bool:
@@ -623,6 +627,11 @@ class Tracker:
         # a detection owned by a track that could not be triangulated stays reported by that track
         owned = {vi for tr in self.tracks for vi in track_views.get(tr.id, {}).items()}
         unassigned = sorted({u for u in unassigned if u not in owned})
+        if c.independent_frames and c.single_view.enabled and unassigned:
+            singles = self._single_view_people(frame, unassigned, people)
+            people += singles
+            used = {(self.rig.index(cam), i) for p in singles for cam, i in p.detections.items()}
+            unassigned = [u for u in unassigned if u not in used]
         return TrackedFrame(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
 
     def _triangulate(self, frame: MultiViewFrame, owners: list[dict[int, int]]
@@ -672,6 +681,51 @@ class Tracker:
                     kept[p] = kept_views[n]
             todo = retry
         return out, kept, removed
+
+    def _single_view_people(self, frame: MultiViewFrame, unassigned: list[tuple[int, int]],
+                            people: list[TrackedPerson]) -> list[TrackedPerson]:
+        """Snapshot mode: the people among the detections nobody owns (view index, detection index)
+        that one camera sees alone (streamcap.tracking.single_view): detections with enough joints
+        that no captured person's reprojection explains, placed by the floor or the body's size;
+        the fullest first, each in turn explaining the later ones as a captured person does."""
+        c, sv = self.config, self.config.single_view
+        names = self.rig.names
+        captured = [p.keypoints3d[:25, :3] for p in people if p.observed]
+        candidates = []
+        for v, i in unassigned:
+            kp = frame.views[names[v]][i].keypoints
+            n = int((kp[:25, 2] > c.min_confidence).sum())
+            if n >= sv.min_joints:
+                candidates.append((n, v, i))
+        out = []
+        for _, v, i in sorted(candidates, key=lambda x: (-x[0], x[1], x[2])):
+            cam = self.rig.cameras[v]
+            kp = frame.views[cam.name][i].keypoints
+            confident = kp[:25, 2] > c.min_confidence
+            projected = self.associator._project(np.stack(captured))[v] if captured else np.zeros((0, 25, 2))
+            if explained_by(kp[:25], confident, projected, sv.explained_fraction, sv.explained_radius):
+                continue
+            points, _ = lift_single_view(cam, kp, c.min_confidence, sv)
+            if points is None:
+                continue
+            placed = np.isfinite(points[:, 0])
+            kp3 = _missing()
+            kp3[placed, :3] = points[placed]
+            kp3[placed, 3] = kp[placed, 2] * sv.confidence
+            evidence = np.where(placed, SINGLE_VIEW, MISSING).astype(np.uint8)
+            inlier_views = np.zeros((len(names), NUM_KEYPOINTS), dtype=bool)
+            inlier_views[v] = placed
+            root = root_position(kp3[:, :3])
+            zero = np.zeros(3)
+            out.append(TrackedPerson(
+                track_id=self._next_id, status=CONFIRMED, detections={cam.name: i}, keypoints3d=kp3,
+                predicted_keypoints3d=_missing(), num_views=1, last_keypoints3d=kp3.copy(),
+                bone_lengths=bone_lengths(kp3[:, :3]), appearance=None, root_position=root,
+                root_velocity=zero, root_covariance=np.zeros((6, 6)), age_s=0.0, lost_s=0.0,
+                keypoint_evidence=evidence, inlier_views=inlier_views, single_view=True))
+            self._next_id += 1
+            captured.append(kp3[:25, :3])
+        return out
 
     def _in_capture_volume(self, keypoints3d: np.ndarray) -> bool:
         root = root_position(keypoints3d[:, :3])

@@ -12,6 +12,7 @@ class SchemaVersion(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     SCHEMA_VERSION_UNSPECIFIED: _ClassVar[SchemaVersion]
     SCHEMA_VERSION_1: _ClassVar[SchemaVersion]
     SCHEMA_VERSION_2: _ClassVar[SchemaVersion]
+    SCHEMA_VERSION_3: _ClassVar[SchemaVersion]
     SCHEMA_VERSION_CURRENT: _ClassVar[SchemaVersion]
 
 class FitStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
@@ -22,6 +23,7 @@ class FitStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     FIT_STATUS_ROLLED_BACK: _ClassVar[FitStatus]
     FIT_STATUS_TRIANGULATED: _ClassVar[FitStatus]
     FIT_STATUS_INCONSISTENT: _ClassVar[FitStatus]
+    FIT_STATUS_SINGLE_VIEW: _ClassVar[FitStatus]
 
 class KeypointEvidence(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -29,6 +31,7 @@ class KeypointEvidence(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     KEYPOINT_EVIDENCE_MODEL: _ClassVar[KeypointEvidence]
     KEYPOINT_EVIDENCE_PREDICTED: _ClassVar[KeypointEvidence]
     KEYPOINT_EVIDENCE_MEASURED: _ClassVar[KeypointEvidence]
+    KEYPOINT_EVIDENCE_SINGLE_VIEW: _ClassVar[KeypointEvidence]
 
 class TrackState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -39,6 +42,7 @@ class TrackState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
 SCHEMA_VERSION_UNSPECIFIED: SchemaVersion
 SCHEMA_VERSION_1: SchemaVersion
 SCHEMA_VERSION_2: SchemaVersion
+SCHEMA_VERSION_3: SchemaVersion
 SCHEMA_VERSION_CURRENT: SchemaVersion
 FIT_STATUS_UNSPECIFIED: FitStatus
 FIT_STATUS_FITTED: FitStatus
@@ -46,10 +50,12 @@ FIT_STATUS_PREDICTED: FitStatus
 FIT_STATUS_ROLLED_BACK: FitStatus
 FIT_STATUS_TRIANGULATED: FitStatus
 FIT_STATUS_INCONSISTENT: FitStatus
+FIT_STATUS_SINGLE_VIEW: FitStatus
 KEYPOINT_EVIDENCE_MISSING: KeypointEvidence
 KEYPOINT_EVIDENCE_MODEL: KeypointEvidence
 KEYPOINT_EVIDENCE_PREDICTED: KeypointEvidence
 KEYPOINT_EVIDENCE_MEASURED: KeypointEvidence
+KEYPOINT_EVIDENCE_SINGLE_VIEW: KeypointEvidence
 TRACK_STATE_UNSPECIFIED: TrackState
 TRACK_STATE_TENTATIVE: TrackState
 TRACK_STATE_CONFIRMED: TrackState
