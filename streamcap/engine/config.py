@@ -24,7 +24,8 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
                max_input_bytes (one file or camera message), image_margin,
                independent_frames (snapshot data: frames unrelated in time; the tracker and the
                fitter keep no state across frames; CLI --independent-frames)
-    [tracking] streamcap.tracking.TrackerConfig ([tracking.association]: AssociationConfig)
+    [tracking] streamcap.tracking.TrackerConfig ([tracking.association]: AssociationConfig;
+               [tracking.single_view]: SingleViewConfig, people one camera sees, snapshot mode)
     [fit]      enabled, body_model = "default" | path, and streamcap.fitting.FitterConfig
                (solver = "streaming" | "paper", iterations, ...; [fit.priors]: PriorWeights)
     [sinks.mcap]  path ("" = off), scene, images (camera images + overlays when the source has
