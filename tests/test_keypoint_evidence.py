@@ -177,7 +177,7 @@ def test_jsonl_reader_names_file_line_and_field_for_bad_evidence(tmp_path):
 
     check({**good, "evidence": "m" * 134}, r"bad.jsonl:2: people\[0\].evidence must be a string of 135 letters .*got 134 letters")
     check({**good, "evidence": 3}, r"bad.jsonl:2: people\[0\].evidence must be a string of 135 letters .*got int")
-    check({**good, "evidence": "m" * 10 + "x" + "m" * 124}, r"bad.jsonl:2: people\[0\].evidence\[10\]: expected one of '-ipm', got 'x'")
+    check({**good, "evidence": "m" * 10 + "x" + "m" * 124}, r"bad.jsonl:2: people\[0\].evidence\[10\]: expected one of '-ipms', got 'x'")
     check({**good, "evidence": "-" + "m" * 134}, r"bad.jsonl:2: people\[0\].evidence\[0\]: '-' contradicts keypoints3d\[0\]")
     check({**good, "keypoints3d": [None] + rows[1:]}, r"bad.jsonl:2: people\[0\].evidence\[0\]: 'm' contradicts keypoints3d\[0\] = null")
 
@@ -273,7 +273,7 @@ def test_bad_evidence_is_refused_naming_the_field():
         convert.body_frame_to_proto(keypoint_evidence=np.zeros(25, np.uint8), **kw)
     codes = np.zeros(N, np.uint8)
     codes[17] = 7
-    with pytest.raises(ValueError, match=r"BodyFrame.keypoint_evidence\[17\]: expected an evidence code 0..3"):
+    with pytest.raises(ValueError, match=r"BodyFrame.keypoint_evidence\[17\]: expected an evidence code 0..4"):
         convert.body_frame_to_proto(keypoint_evidence=codes, **kw)
     with pytest.raises(ValueError, match="expected integer evidence codes"):
         convert.body_frame_to_proto(keypoint_evidence=np.zeros(N), **kw)

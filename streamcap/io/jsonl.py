@@ -6,7 +6,8 @@ in `wholebody135` order, metres, the calibration's world frame.
 "evidence" (when the producer said what each keypoint rests on; docs/CONVENTIONS.md "Keypoint
 evidence and confidence"): 135 letters, one per keypoint, `m` measured (>= 2 views this frame),
 `p` predicted (from the track, confidence scaled down), `i` implied by the body model only
-(confidence 0, its xyz given), `-` missing. With it, a row is `null` exactly where the letter is
+(confidence 0, its xyz given), `s` seen by a single view (depth from the floor or the body's size),
+`-` missing. With it, a row is `null` exactly where the letter is
 `-`. Without it (older files, producers that do not say) a row is `null` where the joint is
 missing or its confidence <= 0.
 """
