@@ -15,7 +15,8 @@ docs/TRACKING.md):
 - deleted: lost for longer than `delete_lost_s`.
 
 With `independent_frames` (snapshot data) nothing is kept between frames: every group is a new
-person, confirmed at once, ids count from 0 in each frame, no joint is filled from a track.
+person, confirmed at once, ids count from 0 in each frame, no joint is filled from a track; a
+person only one camera sees is placed from that view (`single_view`, streamcap.tracking.single_view).
 
 "Observed" means owning detections in >= `min_views` views that triangulate to >= `min_valid_joints`
 body joints. A track owning a detection in one view only is not triangulated (that frame is a miss).
