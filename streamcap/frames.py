@@ -49,12 +49,44 @@ class Detection2D:
         return np.concatenate([xy.min(axis=0), xy.max(axis=0)])
 
 
+@dataclass(frozen=True, eq=False)
+class KeypointCandidates:
+    """One view's candidate peaks from a bottom-up detector: every peak it found, not only those
+    its per-view assembly gave a person (the tracker re-chooses among them across views).
+
+    keypoint: (N,) int64 wholebody135 index of each peak, ascending. xy_score: (N, 3) float64
+    `(x_px, y_px, score)`, finite, score >= 0. detection: (N,) int64 index into the view's Detection2D
+    list of the person whose keypoint the peak is, -1 for a peak no person uses.
+    """
+
+    keypoint: np.ndarray
+    xy_score: np.ndarray
+    detection: np.ndarray
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.keypoint, dtype=np.int64).reshape(-1)
+        xy = np.asarray(self.xy_score, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(self.detection, dtype=np.int64).reshape(-1)
+        if not (len(k) == len(xy) == len(d)):
+            raise ValueError(f"KeypointCandidates: keypoint, xy_score and detection must have one row per peak, got "
+                             f"{len(k)}, {len(xy)}, {len(d)}")
+        if len(k) and (k.min() < 0 or k.max() >= NUM_KEYPOINTS or np.any(np.diff(k) < 0)):
+            raise ValueError(f"KeypointCandidates.keypoint: expected ascending indices in 0..{NUM_KEYPOINTS - 1}")
+        if not np.isfinite(xy).all() or (xy[:, 2] < 0).any():
+            raise ValueError("KeypointCandidates.xy_score: expected finite values and scores >= 0")
+        object.__setattr__(self, "keypoint", k)
+        object.__setattr__(self, "xy_score", xy)
+        object.__setattr__(self, "detection", d)
+
+
 @dataclass
 class MultiViewFrame:
     """All 2D detections of one capture instant, keyed by camera name (rig order).
 
     images: optional per-camera BGR uint8 images (H, W, 3) for appearance descriptors.
     rejected: human-readable reasons for detections or views dropped while reading this frame.
+    candidates: optional per-camera KeypointCandidates (bottom-up sources: 4D Association files);
+    None when the source has only per-person detections.
     """
 
     index: int
@@ -62,6 +94,7 @@ class MultiViewFrame:
     views: dict[str, list[Detection2D]]
     images: dict[str, np.ndarray] | None = None
     rejected: list[str] = field(default_factory=list)
+    candidates: dict[str, KeypointCandidates] | None = None
 
     @property
     def num_detections(self) -> int:

@@ -22,7 +22,8 @@ SKELETON_BETAS_TOLERANCE = 1e-3
 
 class EngineFitter:
     """fit(people: TrackedPerson-like (track_id, detections {camera: index}, keypoints3d (135, 4),
-    root_velocity (3,)), frame) -> list[PersonFit]; one fitter state per session, frames in order.
+    root_velocity (3,), optionally keypoints2d (V, 135, 3) the 2D keypoints its triangulation used, in
+    place of its detections'), frame) -> list[PersonFit]; one fitter state per session, frames in order.
     num_betas / num_expression: the coefficients it fits (the published params' sizes)."""
 
     num_betas = 10
@@ -64,11 +65,15 @@ class EngineFitter:
         names = fitter.rig_t.names
         obs = []
         for p in people:
-            kp2 = np.zeros((len(names), NUM_KEYPOINTS, 3))
-            for cam, idx in dict(getattr(p, "detections", {}) or {}).items():
-                dets = frame.views.get(cam, [])
-                if cam in names and 0 <= int(idx) < len(dets):
-                    kp2[names.index(cam)] = dets[int(idx)].keypoints
+            given = getattr(p, "keypoints2d", None)
+            if given is not None and np.shape(given) == (len(names), NUM_KEYPOINTS, 3):
+                kp2 = np.array(given, dtype=np.float64)  # what the triangulation used (re-chosen candidate peaks included)
+            else:
+                kp2 = np.zeros((len(names), NUM_KEYPOINTS, 3))
+                for cam, idx in dict(getattr(p, "detections", {}) or {}).items():
+                    dets = frame.views.get(cam, [])
+                    if cam in names and 0 <= int(idx) < len(dets):
+                        kp2[names.index(cam)] = dets[int(idx)].keypoints
             inliers = getattr(p, "inlier_views", None)
             views = None
             if inliers is not None and np.shape(inliers) == kp2.shape[:2]:

@@ -70,4 +70,6 @@ def cap_frame(frame: MultiViewFrame, limits: InputLimits) -> MultiViewFrame:
         views[cam] = []
     if not rejected:
         return frame
-    return dataclasses.replace(frame, views=views, rejected=[*frame.rejected, *rejected])
+    # a left-out view's candidate peaks name detections that are gone
+    candidates = {c: k for c, k in frame.candidates.items() if views.get(c)} if frame.candidates else frame.candidates
+    return dataclasses.replace(frame, views=views, rejected=[*frame.rejected, *rejected], candidates=candidates)

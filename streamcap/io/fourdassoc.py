@@ -26,7 +26,7 @@ import numpy as np
 
 from streamcap.cameras.calibration import load_calibration
 from streamcap.cameras.camera import Rig
-from streamcap.frames import Detection2D, MultiViewFrame
+from streamcap.frames import Detection2D, KeypointCandidates, MultiViewFrame
 from streamcap.io.sources import select_cameras
 from streamcap.keypoints.maps import to_wholebody135
 
@@ -238,8 +238,20 @@ def assemble_people(
     return AssembledPeople(kp, cand, score)
 
 
+def keypoint_candidates(det: BottomUpDetections, people: AssembledPeople) -> KeypointCandidates:
+    """One view's peaks as KeypointCandidates (BODY_25 joint j is wholebody135 keypoint j), each with the
+    assembled person that uses it (-1 none)."""
+    keypoint = np.repeat(np.arange(NUM_JOINTS), [len(c) for c in det.joints])
+    detection = np.full(len(keypoint), -1, dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum([len(c) for c in det.joints])])
+    person, joint = np.nonzero(people.candidates >= 0)
+    detection[start[joint] + people.candidates[person, joint]] = person
+    return KeypointCandidates(keypoint, np.concatenate(det.joints).reshape(-1, 3), detection)
+
+
 class FourDAssocFrames(Sequence[MultiViewFrame]):
-    """The frames of a 4DA dataset as MultiViewFrame (assembled people in wholebody135).
+    """The frames of a 4DA dataset as MultiViewFrame (assembled people in wholebody135, and every
+    view's peaks as `candidates`).
 
     detections[camera][frame]: the raw BottomUpDetections; people[camera][frame]: AssembledPeople
     (Detection2D.source_index is the person's index there).
@@ -268,12 +280,13 @@ class FourDAssocFrames(Sequence[MultiViewFrame]):
         if not -self.num_frames <= i < self.num_frames:
             raise IndexError(f"frame {i} out of range 0..{self.num_frames - 1}")
         i %= self.num_frames
-        views = {}
+        views, candidates = {}, {}
         for cam in self.camera_names:
             ppl = self.people(cam, i)
             wb = to_wholebody135(ppl.keypoints, "body25")
             views[cam] = [Detection2D(wb[k], source_index=k) for k in range(len(wb))]
-        return MultiViewFrame(index=i, timestamp_ns=round(i * 1e9 / self.fps), views=views)
+            candidates[cam] = keypoint_candidates(self.detections[cam][i], ppl)
+        return MultiViewFrame(index=i, timestamp_ns=round(i * 1e9 / self.fps), views=views, candidates=candidates)
 
     def __iter__(self) -> Iterator[MultiViewFrame]:
         for i in range(self.num_frames):

@@ -59,11 +59,13 @@ def select_cameras(rig: Rig, cameras: Iterable[str] | None, where: str = "source
 
 
 def only_views(frames: Iterable[MultiViewFrame], names: Sequence[str]) -> Iterator[MultiViewFrame]:
-    """The frames with only the views (and images) of cameras `names`."""
+    """The frames with only the views (and images, candidate peaks) of cameras `names`."""
     keep = set(names)
     for f in frames:
         images = {c: im for c, im in f.images.items() if c in keep} if f.images else f.images
-        yield dataclasses.replace(f, views={c: v for c, v in f.views.items() if c in keep}, images=images)
+        candidates = {c: k for c, k in f.candidates.items() if c in keep} if f.candidates else f.candidates
+        yield dataclasses.replace(f, views={c: v for c, v in f.views.items() if c in keep}, images=images,
+                                  candidates=candidates)
 
 
 def _cameras_note(cameras, rig: Rig) -> str:

@@ -19,6 +19,10 @@ person, confirmed at once, ids count from 0 in each frame, no joint is filled fr
 
 "Observed" means owning detections in >= `min_views` views that triangulate to >= `min_valid_joints`
 body joints. A track owning a detection in one view only is not triangulated (that frame is a miss).
+
+A frame with candidate peaks (bottom-up sources, `MultiViewFrame.candidates`) gets a second pass:
+each triangulated person's body joints take, per view, the peak nearest their projection
+(`streamcap.tracking.candidates`), and are triangulated again from those.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints.evidence import MEASURED, MISSING, PREDICTED
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 from streamcap.results import CONFIRMED, LOST, TENTATIVE
+from streamcap.tracking.candidates import choose_peaks, stack_candidates
 from streamcap.tracking.kalman import JointFilter, RootFilter
 
 # BODY_25 bones used as the person's shape signature: arms, legs, shoulder and hip width, trunk.
@@ -119,6 +124,9 @@ class TrackedPerson:
     frame, PREDICTED where a missing joint was filled from the track, MISSING elsewhere.
     inlier_views (V, 135) bool, rig order: the views whose detection of the keypoint the
     triangulation kept (all False where it was not triangulated this frame).
+    keypoints2d (V, 135, 3) px, rig order: the 2D keypoints the triangulation was given (its
+    detections', with re-chosen candidate peaks where the frame has them; zeros elsewhere), None
+    when not observed.
     """
 
     track_id: int
@@ -137,6 +145,7 @@ class TrackedPerson:
     lost_s: float
     keypoint_evidence: np.ndarray | None = None
     inlier_views: np.ndarray | None = None
+    keypoints2d: np.ndarray | None = None
 
     @property
     def observed(self) -> bool:
@@ -237,6 +246,7 @@ class _Track:
         self.last_root = root_position(keypoints3d[:, :3])
         self.measured = np.isfinite(keypoints3d[:, 0]) & (keypoints3d[:, 3] > 0)  # this frame, not filled
         self.inliers: np.ndarray | None = None  # (V, 135) views kept by this frame's triangulation
+        self.keypoints2d: np.ndarray | None = None  # (V, 135, 3) what this frame's triangulation was given
 
     def update_appearance(self, appearance: np.ndarray | None, config: TrackerConfig) -> None:
         if appearance is not None:
@@ -480,6 +490,8 @@ class Tracker:
         _predict_tracks([track], c.default_dt)
         self.associator.associate(frame, [TrackPrediction(track.predicted)])
         self._triangulate(frame, [dict.fromkeys(range(len(self.rig)), 0)])
+        choose_peaks(np.zeros((1, len(self.rig), 25, 2)), np.zeros(1, dtype=np.int64), np.zeros((1, 3)),
+                     np.zeros((len(self.rig), 26), dtype=np.int64), 1.0, np.empty((1, len(self.rig), 25), dtype=np.int64))
         _update_tracks([track], [keypoints3d], [None], c.default_dt, c)
 
     def reset(self) -> None:
@@ -530,7 +542,9 @@ class Tracker:
 
         # triangulate every multi-view track and group in one batch
         owners = [dict(d) for d in assoc.tracks] + [dict(g) for g in assoc.groups]
-        points, inliers, removed = self._triangulate(frame, owners)
+        points, inliers, keypoints2d, removed = self._triangulate(frame, owners)
+        if frame.candidates:
+            self._rechoose_peaks(frame, owners, points, inliers, keypoints2d)
         unassigned = list(assoc.unassigned) + removed
         observed: set[int] = set()
         track_views: dict[int, dict[int, int]] = {}
@@ -543,7 +557,7 @@ class Tracker:
         _update_tracks([active[k] for k in seen_k], [points[k] for k in seen_k],
                        [self._mean_descriptor(owners[k], assoc.descriptors) for k in seen_k], t, c)
         for k in seen_k:
-            active[k].inliers = inliers[k]
+            active[k].inliers, active[k].keypoints2d = inliers[k], keypoints2d[k]
         # new groups: re-identify lost tracks first, else start tentative tracks
         births = []
         for g in range(len(assoc.groups)):
@@ -573,7 +587,7 @@ class Tracker:
                     tr.status = CONFIRMED
                 self._next_id += 1
                 self.tracks.append(tr)
-            tr.inliers = inliers[k]
+            tr.inliers, tr.keypoints2d = inliers[k], keypoints2d[k]
             observed.add(tr.id)
             track_views[tr.id] = owners[k]
 
@@ -597,9 +611,10 @@ class Tracker:
             kp = tr.last.copy() if seen else _missing()
             if seen:
                 evidence = np.where(tr.measured, MEASURED, np.where(np.isfinite(kp[:, 0]), PREDICTED, MISSING)).astype(np.uint8)
-                inlier_views = tr.inliers.copy()
+                inlier_views, keypoints2d_seen = tr.inliers.copy(), tr.keypoints2d.copy()
             else:
                 evidence, inlier_views = np.zeros(NUM_KEYPOINTS, dtype=np.uint8), np.zeros((len(names), NUM_KEYPOINTS), dtype=bool)
+                keypoints2d_seen = None
             people.append(
                 TrackedPerson(
                     track_id=tr.id,
@@ -618,6 +633,7 @@ class Tracker:
                     lost_s=t - tr.last_seen,
                     keypoint_evidence=evidence,
                     inlier_views=inlier_views,
+                    keypoints2d=keypoints2d_seen,
                 )
             )
         # a detection owned by a track that could not be triangulated stays reported by that track
@@ -626,17 +642,19 @@ class Tracker:
         return TrackedFrame(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
 
     def _triangulate(self, frame: MultiViewFrame, owners: list[dict[int, int]]
-                     ) -> tuple[list[np.ndarray | None], list[np.ndarray | None], list[tuple[int, int]]]:
+                     ) -> tuple[list[np.ndarray | None], list[np.ndarray | None], list[np.ndarray | None], list[tuple[int, int]]]:
         """Triangulate each owner's views (edited in place when a view is rejected) in one batch.
 
         -> per owner keypoints3d (135, 4) or None (too few views / joints), its inlier views (V, 135)
-        bool or None, and the rejected detections.
+        bool or None, the 2D keypoints (V, 135, 3) it was triangulated from or None, and the
+        rejected detections.
         """
         c = self.config
         V, P = len(self.rig), len(owners)
         names = self.rig.names
         out: list[np.ndarray | None] = [None] * P
         kept: list[np.ndarray | None] = [None] * P
+        given: list[np.ndarray | None] = [None] * P
         removed: list[tuple[int, int]] = []
         todo = [p for p in range(P) if len(owners[p]) >= c.min_views]
         for _ in range(V):  # each pass may remove one view per person
@@ -646,18 +664,7 @@ class Tracker:
             for n, p in enumerate(todo):
                 for v, i in owners[p].items():
                     kp4[v, n] = frame.views[names[v]][i].keypoints
-            cols = _solvable_joints(kp4, float(c.min_confidence), int(c.min_views))
-            kp = kp4.reshape(V, -1, 3)
-            scale = _median_body_scale(kp4, float(c.min_confidence))
-            gate = float(max(c.outlier_px, c.outlier_ratio * scale))
-            two_view_gate = float(min(gate, max(c.two_view_outlier_px, c.two_view_outlier_ratio * scale)))
-            tri = triangulate(self.rig, kp[:, cols], c.min_views, gate, c.min_confidence)
-            result = np.empty((len(todo), NUM_KEYPOINTS, 4))
-            fraction, n_valid = np.empty((len(todo), V)), np.empty(len(todo), dtype=np.int64)
-            kept_views = np.empty((len(todo), V, NUM_KEYPOINTS), dtype=bool)
-            _people_from_points(kp4, cols, tri.points, tri.confidence, tri.inliers, tri.reprojection_px, gate, two_view_gate,
-                                float(c.min_confidence), result, fraction, n_valid, kept_views)
-            _drop_implausible_limbs(result, kept_views, float(c.max_limb_asymmetry), n_valid)
+            result, fraction, n_valid, kept_views = self._solve(kp4)
             frac, n_valid = fraction.tolist(), n_valid.tolist()  # [P][V], [P]
             retry = []
             for n, p in enumerate(todo):
@@ -670,8 +677,67 @@ class Tracker:
                 if n_valid[n] >= c.min_valid_joints:
                     out[p] = result[n]
                     kept[p] = kept_views[n]
+                    given[p] = kp4[:, n].copy()
             todo = retry
-        return out, kept, removed
+        return out, kept, given, removed
+
+    def _outlier_gates(self, kp4: np.ndarray) -> tuple[float, float]:
+        """kp4 (V, P, 135, 3) px -> the triangulation's outlier gate and two-view gate (px) for these people."""
+        c = self.config
+        scale = _median_body_scale(kp4, float(c.min_confidence))
+        gate = float(max(c.outlier_px, c.outlier_ratio * scale))
+        return gate, float(min(gate, max(c.two_view_outlier_px, c.two_view_outlier_ratio * scale)))
+
+    def _solve(self, kp4: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """kp4 (V, P, 135, 3) px the people's 2D keypoints -> result (P, 135, 4) [x, y, z, conf] m, each
+        view's inlier fraction (P, V), body joints kept (P,), inlier views (P, V, 135)."""
+        c = self.config
+        V, P = kp4.shape[:2]
+        cols = _solvable_joints(kp4, float(c.min_confidence), int(c.min_views))
+        gate, two_view_gate = self._outlier_gates(kp4)
+        tri = triangulate(self.rig, kp4.reshape(V, -1, 3)[:, cols], c.min_views, gate, c.min_confidence)
+        result = np.empty((P, NUM_KEYPOINTS, 4))
+        fraction, n_valid = np.empty((P, V)), np.empty(P, dtype=np.int64)
+        kept_views = np.empty((P, V, NUM_KEYPOINTS), dtype=bool)
+        _people_from_points(kp4, cols, tri.points, tri.confidence, tri.inliers, tri.reprojection_px, gate, two_view_gate,
+                            float(c.min_confidence), result, fraction, n_valid, kept_views)
+        _drop_implausible_limbs(result, kept_views, float(c.max_limb_asymmetry), n_valid)
+        return result, fraction, n_valid, kept_views
+
+    def _rechoose_peaks(self, frame: MultiViewFrame, owners: list[dict[int, int]], points: list[np.ndarray | None],
+                        inliers: list[np.ndarray | None], keypoints2d: list[np.ndarray | None]) -> None:
+        """The candidate-peak pass (module docstring): for every triangulated owner, its body joints'
+        2D keypoints become the peaks nearest their projections within the outlier gate (a peak of a
+        detection another owner holds is not theirs), and it is triangulated again; a person left with
+        fewer than min_valid_joints keeps the first triangulation. Edits the lists in place."""
+        c = self.config
+        solved = [p for p in range(len(owners)) if points[p] is not None]
+        if not solved:
+            return
+        names = self.rig.names
+        peak_xy, peak_detection, start = stack_candidates(frame.candidates, names, 25)
+        if not len(peak_xy):
+            return
+        owner_of = {(v, i): n for n, p in enumerate(solved) for v, i in owners[p].items()}
+        rows = np.repeat(np.arange(len(names)), start[:, -1] - start[:, 0])
+        peak_owner = np.array([owner_of.get((int(v), int(d)), -1) if d >= 0 else -1 for v, d in zip(rows, peak_detection)],
+                              dtype=np.int64)
+        body = np.stack([points[p][:25, :3] for p in solved])  # (S, 25, 3), NaN where not triangulated
+        uv = np.ascontiguousarray(self.rig.project(body).transpose(1, 0, 2, 3))  # (S, V, 25, 2)
+        kp4 = np.stack([keypoints2d[p] for p in solved], axis=1)  # (V, S, 135, 3)
+        gate, _ = self._outlier_gates(kp4)
+        choice = np.empty(uv.shape[:3], dtype=np.int64)
+        choose_peaks(uv, peak_owner, peak_xy, start, gate, choice)
+        # only views that came with candidates are re-chosen (a view without any keeps its detections)
+        with_candidates = np.array([name in frame.candidates for name in names])
+        has_uv = np.isfinite(uv).all(-1).transpose(1, 0, 2) & with_candidates[:, None, None]  # (V, S, 25)
+        chosen = choice.transpose(1, 0, 2)
+        kp4[:, :, :25] = np.where(has_uv[..., None], np.where(chosen[..., None] >= 0, peak_xy[np.maximum(chosen, 0)], 0.0),
+                                  kp4[:, :, :25])
+        result, _, n_valid, kept_views = self._solve(kp4)
+        for n, p in enumerate(solved):
+            if n_valid[n] >= c.min_valid_joints:
+                points[p], inliers[p], keypoints2d[p] = result[n], kept_views[n], kp4[:, n].copy()
 
     def _in_capture_volume(self, keypoints3d: np.ndarray) -> bool:
         root = root_position(keypoints3d[:, :3])
