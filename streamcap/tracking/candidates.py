@@ -24,19 +24,19 @@ def stack_candidates(candidates: Mapping[str, KeypointCandidates], names: Sequen
     """Per-view candidates in rig order `names` -> (xy_score (N, 3), detection (N,), start (V, num_keypoints + 1)):
     view v's peaks of keypoint k are rows start[v, k]:start[v, k + 1] (keypoints >= num_keypoints are left
     out; a view without candidates has none)."""
-    xy, det, start = [], [], np.zeros((len(names), num_keypoints + 1), dtype=np.int64)
+    xy, det, start = [], [], np.empty((len(names), num_keypoints + 1), dtype=np.int64)
     offset = 0
+    bounds = np.arange(num_keypoints + 1)
     for v, name in enumerate(names):
         c = candidates.get(name)
         if c is None:
             start[v] = offset
             continue
-        keep = c.keypoint < num_keypoints
-        counts = np.bincount(c.keypoint[keep], minlength=num_keypoints)
-        start[v] = offset + np.concatenate([[0], np.cumsum(counts)])
-        xy.append(c.xy_score[keep])
-        det.append(c.detection[keep])
-        offset += int(keep.sum())
+        start[v] = offset + np.searchsorted(c.keypoint, bounds)  # keypoints are ascending
+        n = int(start[v, -1] - offset)
+        xy.append(c.xy_score[:n])
+        det.append(c.detection[:n])
+        offset += n
     if not xy:
         return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), start
     return np.concatenate(xy), np.concatenate(det), start

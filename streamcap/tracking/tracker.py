@@ -718,10 +718,12 @@ class Tracker:
         peak_xy, peak_detection, start = stack_candidates(frame.candidates, names, 25)
         if not len(peak_xy):
             return
-        owner_of = {(v, i): n for n, p in enumerate(solved) for v, i in owners[p].items()}
+        owner_of = np.full((len(names), 1 + max(len(frame.views.get(name, ())) for name in names)), -1, dtype=np.int64)
+        for n, p in enumerate(solved):
+            for v, i in owners[p].items():
+                owner_of[v, i] = n
         rows = np.repeat(np.arange(len(names)), start[:, -1] - start[:, 0])
-        peak_owner = np.array([owner_of.get((int(v), int(d)), -1) if d >= 0 else -1 for v, d in zip(rows, peak_detection)],
-                              dtype=np.int64)
+        peak_owner = owner_of[rows, peak_detection]  # detection -1 reads the last column: nobody
         body = np.stack([points[p][:25, :3] for p in solved])  # (S, 25, 3), NaN where not triangulated
         uv = np.ascontiguousarray(self.rig.project(body).transpose(1, 0, 2, 3))  # (S, V, 25, 2)
         kp4 = np.stack([keypoints2d[p] for p in solved], axis=1)  # (V, S, 135, 3)
