@@ -707,10 +707,9 @@ class Tracker:
     def _rechoose_peaks(self, frame: MultiViewFrame, owners: list[dict[int, int]], points: list[np.ndarray | None],
                         inliers: list[np.ndarray | None], keypoints2d: list[np.ndarray | None]) -> None:
         """The candidate-peak pass (module docstring): for every triangulated owner, its body joints'
-        2D keypoints become the peaks nearest their projections within the outlier gate (a peak of a
-        detection another owner holds is not theirs), and it is triangulated again; a person left with
-        fewer than min_valid_joints keeps the first triangulation. Edits the lists in place."""
-        c = self.config
+        2D keypoints become the peaks nearest their projections within the outlier gate (a peak another
+        owner's triangulation kept is not theirs), and it is triangulated again; a joint keeps the first
+        triangulation unless the second keeps all of its views. Edits the lists in place."""
         solved = [p for p in range(len(owners)) if points[p] is not None]
         if not solved:
             return
@@ -724,6 +723,10 @@ class Tracker:
                 owner_of[v, i] = n
         rows = np.repeat(np.arange(len(names)), start[:, -1] - start[:, 0])
         peak_owner = owner_of[rows, peak_detection]  # detection -1 reads the last column: nobody
+        # a peak stays its owner's only where the owner's triangulation kept it (an inlier view of that joint)
+        keypoint = np.concatenate([np.repeat(np.arange(25), np.diff(start[v])) for v in range(len(names))])
+        kept = np.stack([inliers[p][:, :25] for p in solved])  # (S, V, 25)
+        peak_owner = np.where((peak_owner >= 0) & kept[np.maximum(peak_owner, 0), rows, keypoint], peak_owner, -1)
         body = np.stack([points[p][:25, :3] for p in solved])  # (S, 25, 3), NaN where not triangulated
         uv = np.ascontiguousarray(self.rig.project(body).transpose(1, 0, 2, 3))  # (S, V, 25, 2)
         kp4 = np.stack([keypoints2d[p] for p in solved], axis=1)  # (V, S, 135, 3)
@@ -736,10 +739,23 @@ class Tracker:
         chosen = choice.transpose(1, 0, 2)
         kp4[:, :, :25] = np.where(has_uv[..., None], np.where(chosen[..., None] >= 0, peak_xy[np.maximum(chosen, 0)], 0.0),
                                   kp4[:, :, :25])
-        result, _, n_valid, kept_views = self._solve(kp4)
+        result, _, _, kept_views = self._solve(kp4)
+        _, two_view_gate = self._outlier_gates(kp4)
+        residual = np.linalg.norm(self.rig.project(result[:, :25, :3]) - kp4[:, :, :25, :2], axis=-1)  # (V, S, 25) px
+        residual_first = np.linalg.norm(uv.transpose(1, 0, 2, 3) - np.stack([keypoints2d[p][:, :25, :2] for p in solved], axis=1),
+                                        axis=-1)
+        worse = ~(residual <= np.maximum(residual_first, two_view_gate))
         for n, p in enumerate(solved):
-            if n_valid[n] >= c.min_valid_joints:
-                points[p], inliers[p], keypoints2d[p] = result[n], kept_views[n], kp4[:, n].copy()
+            # a joint takes the second triangulation only where it keeps every view of the first and none of
+            # these fits worse than before or the strict two-view gate: the pass adds support, never trades it
+            # (a peak nearly along a view's ray can pull the point far off while fitting the other views)
+            first = inliers[p][:, :25]
+            lost = (first & (~kept_views[n][:, :25] | worse[:, n])).any(0)
+            take = np.zeros(NUM_KEYPOINTS, dtype=bool)
+            take[:25] = np.isfinite(result[n, :25, 0]) & ~lost
+            points[p] = np.where(take[:, None], result[n], points[p])
+            inliers[p] = np.where(take[None], kept_views[n], inliers[p])
+            keypoints2d[p] = np.where(take[None, :, None], kp4[:, n], keypoints2d[p])
 
     def _in_capture_volume(self, keypoints3d: np.ndarray) -> bool:
         root = root_position(keypoints3d[:, :3])
