@@ -544,7 +544,9 @@ class Tracker:
         owners = [dict(d) for d in assoc.tracks] + [dict(g) for g in assoc.groups]
         points, inliers, keypoints2d, removed = self._triangulate(frame, owners)
         if frame.candidates:
-            self._rechoose_peaks(frame, owners, points, inliers, keypoints2d)
+            # a track's joint missing this frame but seen within fill_missing_s is looked for at its prediction
+            recent = [np.where((t - tr.joint_seen <= c.fill_missing_s + 1e-9)[:, None], tr.predicted[:, :3], np.nan) for tr in active]
+            self._rechoose_peaks(frame, owners, points, inliers, keypoints2d, recent + [None] * len(assoc.groups))
         unassigned = list(assoc.unassigned) + removed
         observed: set[int] = set()
         track_views: dict[int, dict[int, int]] = {}
@@ -705,11 +707,13 @@ class Tracker:
         return result, fraction, n_valid, kept_views
 
     def _rechoose_peaks(self, frame: MultiViewFrame, owners: list[dict[int, int]], points: list[np.ndarray | None],
-                        inliers: list[np.ndarray | None], keypoints2d: list[np.ndarray | None]) -> None:
+                        inliers: list[np.ndarray | None], keypoints2d: list[np.ndarray | None],
+                        predicted: list[np.ndarray | None]) -> None:
         """The candidate-peak pass (module docstring): for every triangulated owner, its body joints'
         2D keypoints become the peaks nearest their projections within the outlier gate (a peak another
         owner's triangulation kept is not theirs), and it is triangulated again; a joint keeps the first
-        triangulation unless the second keeps all of its views. Edits the lists in place."""
+        triangulation unless the second keeps all of its views. predicted: per owner (135, 3) m or None,
+        where to look for a joint the first triangulation lacks (NaN: nowhere). Edits the lists in place."""
         solved = [p for p in range(len(owners)) if points[p] is not None]
         if not solved:
             return
@@ -727,7 +731,9 @@ class Tracker:
         keypoint = np.concatenate([np.repeat(np.arange(25), np.diff(start[v])) for v in range(len(names))])
         kept = np.stack([inliers[p][:, :25] for p in solved])  # (S, V, 25)
         peak_owner = np.where((peak_owner >= 0) & kept[np.maximum(peak_owner, 0), rows, keypoint], peak_owner, -1)
-        body = np.stack([points[p][:25, :3] for p in solved])  # (S, 25, 3), NaN where not triangulated
+        body = np.stack([points[p][:25, :3] if predicted[p] is None else
+                         np.where(np.isfinite(points[p][:25, :1]), points[p][:25, :3], predicted[p][:25])
+                         for p in solved])  # (S, 25, 3), NaN where neither triangulated nor predicted
         uv = np.ascontiguousarray(self.rig.project(body).transpose(1, 0, 2, 3))  # (S, V, 25, 2)
         kp4 = np.stack([keypoints2d[p] for p in solved], axis=1)  # (V, S, 135, 3)
         gate, _ = self._outlier_gates(kp4)
