@@ -12,6 +12,7 @@ from conftest import load_tool, shared_path
 from engine_scene import capture, people_at
 from streamcap.frames import KeypointCandidates
 from streamcap.io.fourdassoc import load_fourdassoc_dataset
+from streamcap.keypoints.evidence import MEASURED, PREDICTED
 from streamcap.tracking import Tracker, TrackerConfig
 from streamcap.tracking.candidates import choose_peaks, stack_candidates
 
@@ -131,6 +132,39 @@ def test_tracker_takes_a_free_peak_the_per_view_assembly_left_out():
     for v, cam in enumerate(rig.names[:4]):
         np.testing.assert_allclose(chosen.keypoints2d[v, wrist, :2], extra[cam][0][1:])  # the true peak, not the distractor
     assert np.linalg.norm(chosen.keypoints3d[wrist, :3] - truth) <= np.linalg.norm(plain.keypoints3d[wrist, :3] - truth) + 1e-3
+
+
+def test_tracker_looks_for_a_joint_no_detection_has_at_the_tracks_prediction():
+    """Person 0's left wrist is in none of its detections this frame; 3 views hold its true peak
+    unassigned. The track saw the wrist on the frames before, so the pass looks for it at the
+    prediction and triangulates it from those peaks (measured), where without candidates it is only
+    filled from the prediction."""
+    rig, frames = capture(num_frames=3, num_views=6, seed=4)
+    wrist = 7
+    truth = people_at(2)[0]
+    extra, views = {}, {}
+    for v, cam in enumerate(rig.names):
+        dets = list(frames[2].views[cam])
+        i = min(range(len(dets)), key=lambda i: np.linalg.norm(dets[i].keypoints[8, :2] - cam_uv(rig, v, truth[8])))
+        kp = dets[i].keypoints.copy()
+        if v < 3:
+            extra[cam] = [(wrist, *kp[wrist, :2])]
+        kp[wrist] = 0.0
+        dets[i] = dataclasses.replace(dets[i], keypoints=kp)
+        views[cam] = dets
+    frame = dataclasses.replace(frames[2], views=views)
+
+    def person0(f):
+        tracker = Tracker(rig, TrackerConfig())
+        for g in frames[:2]:
+            tracker.step(g)
+        return min(tracker.step(f).observed, key=lambda p: np.linalg.norm(p.keypoints3d[8, :3] - truth[8]))
+
+    plain, chosen = person0(frame), person0(_with_candidates(frame, extra))
+    assert plain.inlier_views[:, wrist].sum() == 0 and plain.keypoint_evidence[wrist] == PREDICTED
+    assert chosen.inlier_views[:3, wrist].all() and chosen.inlier_views[3:, wrist].sum() == 0
+    assert chosen.keypoint_evidence[wrist] == MEASURED
+    assert np.linalg.norm(chosen.keypoints3d[wrist, :3] - truth[wrist]) < 0.01
 
 
 def cam_uv(rig, v, X):
