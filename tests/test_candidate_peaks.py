@@ -10,7 +10,9 @@ import pytest
 
 from conftest import load_tool, shared_path
 from engine_scene import capture, people_at
+from streamcap.engine.limits import InputLimits, cap_frame
 from streamcap.frames import KeypointCandidates
+from streamcap.io.sources import only_views
 from streamcap.io.fourdassoc import load_fourdassoc_dataset
 from streamcap.keypoints.evidence import MEASURED, PREDICTED
 from streamcap.tracking import Tracker, TrackerConfig
@@ -231,3 +233,27 @@ def test_real_shelf_second_pass_moves_peaks_to_better_supported_ones_and_pcp_hol
 
     assert inlier_observations(chosen) > inlier_observations(plain)
     assert pcp(chosen) >= pcp(plain)
+
+
+def test_shelf_candidates_are_every_peak_with_the_assembled_person_using_it(shelf_dir):
+    rig, seq = load_fourdassoc_dataset(shelf_dir, cameras=["0", "3"])
+    frame = seq[100]
+    assert set(frame.candidates) == {"0", "3"}
+    for cam, dets in frame.views.items():
+        c = frame.candidates[cam]
+        raw = seq.detections[cam][100]
+        assert len(c.keypoint) == sum(len(j) for j in raw.joints)
+        for i, d in enumerate(dets):  # each person's keypoints are exactly the peaks marked as its own
+            mine = c.detection == i
+            np.testing.assert_array_equal(d.keypoints[c.keypoint[mine]], c.xy_score[mine])
+            assert mine.sum() == (d.keypoints[:25, 2] > 0).sum()
+
+
+def test_a_view_left_out_for_a_cap_loses_its_candidates_too():
+    rig, frames = capture(num_frames=1, num_views=3, seed=0)
+    frame = _with_candidates(frames[0], {})
+    capped = cap_frame(frame, InputLimits(max_people_per_view=64, max_detections_per_frame=4))
+    kept = [c for c, d in capped.views.items() if d]
+    assert len(kept) == 2 and set(capped.candidates) == set(kept)
+    only = next(only_views([frame], rig.names[:1]))
+    assert set(only.candidates) == {rig.names[0]}
