@@ -2,11 +2,12 @@
 
 A bottom-up detector (OpenPose as 4D Association ships it) finds every peak of every joint type in a
 view and assembles people per view from part affinities; that per-view choice knows nothing of the
-other views. Once a person is triangulated, each view's peak of a joint is re-chosen as the one
-nearest the projection of the person's 3D joint: a peak the assembly gave to nobody, or to a detection
-no other person owns, may now serve (a view the association did not give the person, a joint the
-assembly left out), and the person's own peak loses to a nearer one. Within one view and joint the
-choice is one-to-one over people, nearest pairs first; a peak farther than the gate serves nobody.
+other views. Once people are triangulated, each view's peak of a joint is re-chosen as the one
+nearest the projection of the person's 3D joint (the caller's Tracker: docs/TRACKING.md, step 5), so
+a peak the assembly gave to nobody, or one in a view the association did not give the person, may
+now serve, and the person's own peak loses to a nearer one. Within one view and joint the choice is
+one-to-one over people, nearest pairs first; a peak reserved for one person serves no other; a peak
+farther than the gate serves nobody.
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ def stack_candidates(candidates: Mapping[str, KeypointCandidates], names: Sequen
 @numba.njit(cache=True)
 def choose_peaks(uv: np.ndarray, peak_owner: np.ndarray, peak_xy: np.ndarray, start: np.ndarray, gate: float,
                  choice: np.ndarray) -> None:
-    """uv (P, V, K, 2) px each person's projected 3D joints (NaN where not triangulated); peak_owner (N,)
-    the person owning each peak's detection (-1 nobody), so it serves only that person; peak_xy (N, >= 2)
+    """uv (P, V, K, 2) px where to look for each person's joints (NaN: nowhere); peak_owner (N,) the
+    person each peak is reserved for (-1 nobody), so it serves only that person; peak_xy (N, >= 2)
     px; start (V, K + 1) peak rows per view and keypoint (stack_candidates); gate px -> choice (P, V, K)
     peak row per person, view and keypoint, -1 where none lies within the gate (or uv is NaN)."""
     P, V, K = uv.shape[0], uv.shape[1], uv.shape[2]

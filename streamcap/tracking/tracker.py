@@ -21,8 +21,9 @@ person, confirmed at once, ids count from 0 in each frame, no joint is filled fr
 body joints. A track owning a detection in one view only is not triangulated (that frame is a miss).
 
 A frame with candidate peaks (bottom-up sources, `MultiViewFrame.candidates`) gets a second pass:
-each triangulated person's body joints take, per view, the peak nearest their projection
-(`streamcap.tracking.candidates`), and are triangulated again from those.
+each triangulated person's body joints take, per view, the peak nearest their projection (a track's
+joint missing this frame: its prediction's; `streamcap.tracking.candidates`), and are triangulated
+again from those where that keeps the first triangulation's views (docs/TRACKING.md, step 5).
 """
 
 from __future__ import annotations
@@ -545,7 +546,8 @@ class Tracker:
         points, inliers, keypoints2d, removed = self._triangulate(frame, owners)
         if frame.candidates:
             # a track's joint missing this frame but seen within fill_missing_s is looked for at its prediction
-            recent = [np.where((t - tr.joint_seen <= c.fill_missing_s + 1e-9)[:, None], tr.predicted[:, :3], np.nan) for tr in active]
+            recent = [np.where((t - tr.joint_seen <= c.fill_missing_s + 1e-9)[:, None], tr.predicted[:, :3], np.nan)
+                      for tr in active]
             self._rechoose_peaks(frame, owners, points, inliers, keypoints2d, recent + [None] * len(assoc.groups))
         unassigned = list(assoc.unassigned) + removed
         observed: set[int] = set()
@@ -746,7 +748,7 @@ class Tracker:
         kp4[:, :, :25] = np.where(has_uv[..., None], np.where(chosen[..., None] >= 0, peak_xy[np.maximum(chosen, 0)], 0.0),
                                   kp4[:, :, :25])
         result, _, _, kept_views = self._solve(kp4)
-        _, two_view_gate = self._outlier_gates(kp4)
+        _, two_view_gate = self._outlier_gates(kp4)  # the one the second triangulation used
         residual = np.linalg.norm(self.rig.project(result[:, :25, :3]) - kp4[:, :, :25, :2], axis=-1)  # (V, S, 25) px
         residual_first = np.linalg.norm(uv.transpose(1, 0, 2, 3) - np.stack([keypoints2d[p][:, :25, :2] for p in solved], axis=1),
                                         axis=-1)
