@@ -20,6 +20,11 @@ person only one camera sees is placed from that view (`single_view`, streamcap.t
 
 "Observed" means owning detections in >= `min_views` views that triangulate to >= `min_valid_joints`
 body joints. A track owning a detection in one view only is not triangulated (that frame is a miss).
+
+A frame with candidate peaks (bottom-up sources, `MultiViewFrame.candidates`) gets a second pass:
+each triangulated person's body joints take, per view, the peak nearest their projection (a track's
+joint missing this frame: its prediction's; `streamcap.tracking.candidates`), and are triangulated
+again from those where that keeps the first triangulation's views (docs/TRACKING.md, step 5).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from streamcap.frames import Detection2D, MultiViewFrame
 from streamcap.keypoints.evidence import MEASURED, MISSING, PREDICTED, SINGLE_VIEW
 from streamcap.keypoints.wholebody135 import NUM_KEYPOINTS
 from streamcap.results import CONFIRMED, LOST, TENTATIVE
+from streamcap.tracking.candidates import choose_peaks, stack_candidates
 from streamcap.tracking.kalman import JointFilter, RootFilter
 from streamcap.tracking.single_view import SingleViewConfig, explained_by, lift_single_view
 
@@ -123,6 +129,9 @@ class TrackedPerson:
     frame, PREDICTED where a missing joint was filled from the track, MISSING elsewhere.
     inlier_views (V, 135) bool, rig order: the views whose detection of the keypoint the
     triangulation kept (all False where it was not triangulated this frame).
+    keypoints2d (V, 135, 3) px, rig order: the 2D keypoints the triangulation was given (its
+    detections', with re-chosen candidate peaks where the frame has them; zeros elsewhere), None
+    when not observed.
     """
 
     track_id: int
@@ -142,6 +151,7 @@ class TrackedPerson:
     keypoint_evidence: np.ndarray | None = None
     inlier_views: np.ndarray | None = None
     single_view: bool = False  # seen by one view; keypoints placed by streamcap.tracking.single_view
+    keypoints2d: np.ndarray | None = None
 
     @property
     def observed(self) -> bool:
@@ -242,6 +252,7 @@ class _Track:
         self.last_root = root_position(keypoints3d[:, :3])
         self.measured = np.isfinite(keypoints3d[:, 0]) & (keypoints3d[:, 3] > 0)  # this frame, not filled
         self.inliers: np.ndarray | None = None  # (V, 135) views kept by this frame's triangulation
+        self.keypoints2d: np.ndarray | None = None  # (V, 135, 3) what this frame's triangulation was given
 
     def update_appearance(self, appearance: np.ndarray | None, config: TrackerConfig) -> None:
         if appearance is not None:
@@ -485,6 +496,8 @@ class Tracker:
         _predict_tracks([track], c.default_dt)
         self.associator.associate(frame, [TrackPrediction(track.predicted)])
         self._triangulate(frame, [dict.fromkeys(range(len(self.rig)), 0)])
+        choose_peaks(np.zeros((1, len(self.rig), 25, 2)), np.zeros(1, dtype=np.int64), np.zeros((1, 3)),
+                     np.zeros((len(self.rig), 26), dtype=np.int64), 1.0, np.empty((1, len(self.rig), 25), dtype=np.int64))
         _update_tracks([track], [keypoints3d], [None], c.default_dt, c)
 
     def reset(self) -> None:
@@ -535,7 +548,12 @@ class Tracker:
 
         # triangulate every multi-view track and group in one batch
         owners = [dict(d) for d in assoc.tracks] + [dict(g) for g in assoc.groups]
-        points, inliers, removed = self._triangulate(frame, owners)
+        points, inliers, keypoints2d, removed = self._triangulate(frame, owners)
+        if frame.candidates:
+            # a track's joint missing this frame but seen within fill_missing_s is looked for at its prediction
+            recent = [np.where((t - tr.joint_seen <= c.fill_missing_s + 1e-9)[:, None], tr.predicted[:, :3], np.nan)
+                      for tr in active]
+            self._rechoose_peaks(frame, owners, points, inliers, keypoints2d, recent + [None] * len(assoc.groups))
         unassigned = list(assoc.unassigned) + removed
         observed: set[int] = set()
         track_views: dict[int, dict[int, int]] = {}
@@ -548,7 +566,7 @@ class Tracker:
         _update_tracks([active[k] for k in seen_k], [points[k] for k in seen_k],
                        [self._mean_descriptor(owners[k], assoc.descriptors) for k in seen_k], t, c)
         for k in seen_k:
-            active[k].inliers = inliers[k]
+            active[k].inliers, active[k].keypoints2d = inliers[k], keypoints2d[k]
         # new groups: re-identify lost tracks first, else start tentative tracks
         births = []
         for g in range(len(assoc.groups)):
@@ -578,7 +596,7 @@ class Tracker:
                     tr.status = CONFIRMED
                 self._next_id += 1
                 self.tracks.append(tr)
-            tr.inliers = inliers[k]
+            tr.inliers, tr.keypoints2d = inliers[k], keypoints2d[k]
             observed.add(tr.id)
             track_views[tr.id] = owners[k]
 
@@ -602,9 +620,10 @@ class Tracker:
             kp = tr.last.copy() if seen else _missing()
             if seen:
                 evidence = np.where(tr.measured, MEASURED, np.where(np.isfinite(kp[:, 0]), PREDICTED, MISSING)).astype(np.uint8)
-                inlier_views = tr.inliers.copy()
+                inlier_views, keypoints2d_seen = tr.inliers.copy(), tr.keypoints2d.copy()
             else:
                 evidence, inlier_views = np.zeros(NUM_KEYPOINTS, dtype=np.uint8), np.zeros((len(names), NUM_KEYPOINTS), dtype=bool)
+                keypoints2d_seen = None
             people.append(
                 TrackedPerson(
                     track_id=tr.id,
@@ -623,6 +642,7 @@ class Tracker:
                     lost_s=t - tr.last_seen,
                     keypoint_evidence=evidence,
                     inlier_views=inlier_views,
+                    keypoints2d=keypoints2d_seen,
                 )
             )
         # a detection owned by a track that could not be triangulated stays reported by that track
@@ -636,17 +656,19 @@ class Tracker:
         return TrackedFrame(frame.index, frame.timestamp_ns, people, [(names[v], i) for v, i in unassigned])
 
     def _triangulate(self, frame: MultiViewFrame, owners: list[dict[int, int]]
-                     ) -> tuple[list[np.ndarray | None], list[np.ndarray | None], list[tuple[int, int]]]:
+                     ) -> tuple[list[np.ndarray | None], list[np.ndarray | None], list[np.ndarray | None], list[tuple[int, int]]]:
         """Triangulate each owner's views (edited in place when a view is rejected) in one batch.
 
         -> per owner keypoints3d (135, 4) or None (too few views / joints), its inlier views (V, 135)
-        bool or None, and the rejected detections.
+        bool or None, the 2D keypoints (V, 135, 3) it was triangulated from or None, and the
+        rejected detections.
         """
         c = self.config
         V, P = len(self.rig), len(owners)
         names = self.rig.names
         out: list[np.ndarray | None] = [None] * P
         kept: list[np.ndarray | None] = [None] * P
+        given: list[np.ndarray | None] = [None] * P
         removed: list[tuple[int, int]] = []
         todo = [p for p in range(P) if len(owners[p]) >= c.min_views]
         for _ in range(V):  # each pass may remove one view per person
@@ -656,18 +678,7 @@ class Tracker:
             for n, p in enumerate(todo):
                 for v, i in owners[p].items():
                     kp4[v, n] = frame.views[names[v]][i].keypoints
-            cols = _solvable_joints(kp4, float(c.min_confidence), int(c.min_views))
-            kp = kp4.reshape(V, -1, 3)
-            scale = _median_body_scale(kp4, float(c.min_confidence))
-            gate = float(max(c.outlier_px, c.outlier_ratio * scale))
-            two_view_gate = float(min(gate, max(c.two_view_outlier_px, c.two_view_outlier_ratio * scale)))
-            tri = triangulate(self.rig, kp[:, cols], c.min_views, gate, c.min_confidence)
-            result = np.empty((len(todo), NUM_KEYPOINTS, 4))
-            fraction, n_valid = np.empty((len(todo), V)), np.empty(len(todo), dtype=np.int64)
-            kept_views = np.empty((len(todo), V, NUM_KEYPOINTS), dtype=bool)
-            _people_from_points(kp4, cols, tri.points, tri.confidence, tri.inliers, tri.reprojection_px, gate, two_view_gate,
-                                float(c.min_confidence), result, fraction, n_valid, kept_views)
-            _drop_implausible_limbs(result, kept_views, float(c.max_limb_asymmetry), n_valid)
+            result, fraction, n_valid, kept_views = self._solve(kp4)
             frac, n_valid = fraction.tolist(), n_valid.tolist()  # [P][V], [P]
             retry = []
             for n, p in enumerate(todo):
@@ -680,8 +691,89 @@ class Tracker:
                 if n_valid[n] >= c.min_valid_joints:
                     out[p] = result[n]
                     kept[p] = kept_views[n]
+                    given[p] = kp4[:, n].copy()
             todo = retry
-        return out, kept, removed
+        return out, kept, given, removed
+
+    def _outlier_gates(self, kp4: np.ndarray) -> tuple[float, float]:
+        """kp4 (V, P, 135, 3) px -> the triangulation's outlier gate and two-view gate (px) for these people."""
+        c = self.config
+        scale = _median_body_scale(kp4, float(c.min_confidence))
+        gate = float(max(c.outlier_px, c.outlier_ratio * scale))
+        return gate, float(min(gate, max(c.two_view_outlier_px, c.two_view_outlier_ratio * scale)))
+
+    def _solve(self, kp4: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """kp4 (V, P, 135, 3) px the people's 2D keypoints -> result (P, 135, 4) [x, y, z, conf] m, each
+        view's inlier fraction (P, V), body joints kept (P,), inlier views (P, V, 135)."""
+        c = self.config
+        V, P = kp4.shape[:2]
+        cols = _solvable_joints(kp4, float(c.min_confidence), int(c.min_views))
+        gate, two_view_gate = self._outlier_gates(kp4)
+        tri = triangulate(self.rig, kp4.reshape(V, -1, 3)[:, cols], c.min_views, gate, c.min_confidence)
+        result = np.empty((P, NUM_KEYPOINTS, 4))
+        fraction, n_valid = np.empty((P, V)), np.empty(P, dtype=np.int64)
+        kept_views = np.empty((P, V, NUM_KEYPOINTS), dtype=bool)
+        _people_from_points(kp4, cols, tri.points, tri.confidence, tri.inliers, tri.reprojection_px, gate, two_view_gate,
+                            float(c.min_confidence), result, fraction, n_valid, kept_views)
+        _drop_implausible_limbs(result, kept_views, float(c.max_limb_asymmetry), n_valid)
+        return result, fraction, n_valid, kept_views
+
+    def _rechoose_peaks(self, frame: MultiViewFrame, owners: list[dict[int, int]], points: list[np.ndarray | None],
+                        inliers: list[np.ndarray | None], keypoints2d: list[np.ndarray | None],
+                        predicted: list[np.ndarray | None]) -> None:
+        """The candidate-peak pass (module docstring): for every triangulated owner, its body joints'
+        2D keypoints become the peaks nearest their projections within the outlier gate (a peak another
+        owner's triangulation kept is not theirs), and it is triangulated again; a joint keeps the first
+        triangulation unless the second keeps all of its views. predicted: per owner (135, 3) m or None,
+        where to look for a joint the first triangulation lacks (NaN: nowhere). Edits the lists in place."""
+        solved = [p for p in range(len(owners)) if points[p] is not None]
+        if not solved:
+            return
+        names = self.rig.names
+        peak_xy, peak_detection, start = stack_candidates(frame.candidates, names, 25)
+        if not len(peak_xy):
+            return
+        owner_of = np.full((len(names), 1 + max(len(frame.views.get(name, ())) for name in names)), -1, dtype=np.int64)
+        for n, p in enumerate(solved):
+            for v, i in owners[p].items():
+                owner_of[v, i] = n
+        rows = np.repeat(np.arange(len(names)), start[:, -1] - start[:, 0])
+        peak_owner = owner_of[rows, peak_detection]  # detection -1 reads the last column: nobody
+        # a peak stays its owner's only where the owner's triangulation kept it (an inlier view of that joint)
+        keypoint = np.concatenate([np.repeat(np.arange(25), np.diff(start[v])) for v in range(len(names))])
+        kept = np.stack([inliers[p][:, :25] for p in solved])  # (S, V, 25)
+        peak_owner = np.where((peak_owner >= 0) & kept[np.maximum(peak_owner, 0), rows, keypoint], peak_owner, -1)
+        body = np.stack([points[p][:25, :3] if predicted[p] is None else
+                         np.where(np.isfinite(points[p][:25, :1]), points[p][:25, :3], predicted[p][:25])
+                         for p in solved])  # (S, 25, 3), NaN where neither triangulated nor predicted
+        uv = np.ascontiguousarray(self.rig.project(body).transpose(1, 0, 2, 3))  # (S, V, 25, 2)
+        kp4 = np.stack([keypoints2d[p] for p in solved], axis=1)  # (V, S, 135, 3)
+        gate, _ = self._outlier_gates(kp4)
+        choice = np.empty(uv.shape[:3], dtype=np.int64)
+        choose_peaks(uv, peak_owner, peak_xy, start, gate, choice)
+        # only views that came with candidates are re-chosen (a view without any keeps its detections)
+        with_candidates = np.array([name in frame.candidates for name in names])
+        has_uv = np.isfinite(uv).all(-1).transpose(1, 0, 2) & with_candidates[:, None, None]  # (V, S, 25)
+        chosen = choice.transpose(1, 0, 2)
+        kp4[:, :, :25] = np.where(has_uv[..., None], np.where(chosen[..., None] >= 0, peak_xy[np.maximum(chosen, 0)], 0.0),
+                                  kp4[:, :, :25])
+        result, _, _, kept_views = self._solve(kp4)
+        _, two_view_gate = self._outlier_gates(kp4)  # the one the second triangulation used
+        residual = np.linalg.norm(self.rig.project(result[:, :25, :3]) - kp4[:, :, :25, :2], axis=-1)  # (V, S, 25) px
+        residual_first = np.linalg.norm(uv.transpose(1, 0, 2, 3) - np.stack([keypoints2d[p][:, :25, :2] for p in solved], axis=1),
+                                        axis=-1)
+        worse = ~(residual <= np.maximum(residual_first, two_view_gate))
+        for n, p in enumerate(solved):
+            # a joint takes the second triangulation only where it keeps every view of the first and none of
+            # these fits worse than before or the strict two-view gate: the pass adds support, never trades it
+            # (a peak nearly along a view's ray can pull the point far off while fitting the other views)
+            first = inliers[p][:, :25]
+            lost = (first & (~kept_views[n][:, :25] | worse[:, n])).any(0)
+            take = np.zeros(NUM_KEYPOINTS, dtype=bool)
+            take[:25] = np.isfinite(result[n, :25, 0]) & ~lost
+            points[p] = np.where(take[:, None], result[n], points[p])
+            inliers[p] = np.where(take[None], kept_views[n], inliers[p])
+            keypoints2d[p] = np.where(take[None, :, None], kp4[:, n], keypoints2d[p])
 
     def _single_view_people(self, frame: MultiViewFrame, unassigned: list[tuple[int, int]],
                             people: list[TrackedPerson]) -> list[TrackedPerson]:
