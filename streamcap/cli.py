@@ -45,7 +45,7 @@ from pathlib import Path
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from streamcap import __version__
-from streamcap.console import exit_code_for_signal, run_guarded
+from streamcap.console import exit_code_for_signal, pause_gc, resume_gc, run_guarded
 from streamcap.errors import ConfigError
 from streamcap.calibrate.arguments import add_arguments as add_calibrate_arguments
 from streamcap.results import FitStatus
@@ -377,6 +377,7 @@ def _run_with_progress(config, quiet: bool, step=None, step_feedback=None):
             bar = state
 
     def announce(outcome, pipeline):  # the live outputs' addresses, as soon as they listen
+        resume_gc()  # the session is built: start-up is over
         if outcome.foxglove_url:
             sys.stderr.write(f"streamcap: Foxglove: open {outcome.foxglove_url} (3D panel, display frame \"world\")\n")
         if outcome.vmc_targets:
@@ -384,12 +385,17 @@ def _run_with_progress(config, quiet: bool, step=None, step_feedback=None):
         if "on_start" in callbacks:
             callbacks["on_start"](outcome, pipeline)
 
+    def compiling(note: str) -> None:  # numba compiles (a cold cache): it makes plenty of garbage
+        resume_gc()
+        if not quiet:
+            sys.stderr.write(note)
+
     if step_feedback is not None:  # a stepped replay prints each frame's line instead of a progress bar
         callbacks["on_frame"] = step_feedback
     # warnings (e.g. a rejected input file, named) go above the progress bar, not into it
     with logging_redirect_tqdm() if bar is not None else contextlib.nullcontext():
         try:
-            with announce_compilation() if not quiet else contextlib.nullcontext():
+            with announce_compilation(compiling):
                 outcome = asyncio.run(run_session_async(config, step=step, **{**callbacks, "on_start": announce}))
         finally:
             if bar and "bar" in bar:
@@ -791,6 +797,7 @@ def cmd_calibrate(args) -> int:
     return run(args)
 
 
+SESSION_COMMANDS = ("run", "demo", "replay")  # through `_run_with_progress`, which resumes garbage collection
 COMMANDS = {"run": cmd_run, "demo": cmd_demo, "replay": cmd_replay, "inspect": cmd_inspect, "repair": cmd_repair, "cameras": cmd_cameras,
             "render": cmd_render, "router": cmd_router, "certs": cmd_certs, "detect": cmd_detect, "camera": cmd_camera,
             "calibrate": cmd_calibrate}
@@ -811,9 +818,12 @@ def exit_now(code: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # the command itself (not a call from Python): the process ends with the command
+        pause_gc()  # until a session is built (`_run_with_progress`) or a command that builds none starts
         exit_now(main(sys.argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command not in SESSION_COMMANDS:
+        resume_gc()
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="streamcap: %(levelname)s: %(message)s")
     if args.command is None:
         parser.print_help()

@@ -3,10 +3,13 @@
 - a failure prints one line `<prog>: error: <reason>` on stderr and exits 1 (`--debug`: the traceback);
 - Ctrl-C exits 130 and SIGTERM 143, after the command's `with` blocks have closed its files;
 - a reader that closes stdout early (`| head`) ends the command quietly, exit 141 (as SIGPIPE would).
+
+And how a command starts: `pause_gc()` / `resume_gc()` keep the garbage collector out of its start-up.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -15,6 +18,30 @@ from collections.abc import Callable, Sequence
 
 EXIT_FAILURE = 1
 EXIT_SIGPIPE = 128 + signal.SIGPIPE
+
+
+_gc_paused = False
+
+
+def pause_gc() -> None:
+    """No garbage collection until `resume_gc()`. A command's start-up (torch, scipy, numba, the
+    body model) makes ~300k long-lived objects and little garbage (~9k objects); the collector's
+    full passes over them were 15 % of a warm `streamcap demo` start-up (0.8 s CPU, measured)."""
+    global _gc_paused
+    if gc.isenabled():
+        gc.disable()
+        _gc_paused = True
+
+
+def resume_gc() -> None:
+    """Start-up is over (or it compiles, which makes garbage): what it built is moved out of the
+    collector's way for good (`gc.freeze`, so later full passes do not scan it either) and
+    collection resumes. Does nothing unless `pause_gc()` paused it."""
+    global _gc_paused
+    if _gc_paused:
+        _gc_paused = False
+        gc.freeze()
+        gc.enable()
 
 
 def exit_code_for_signal(signum: int) -> int:

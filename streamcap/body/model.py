@@ -95,7 +95,7 @@ class BodyModel(nn.Module):
         L = dirs.shape[2]
         j_reg = np.asarray(data.J_regressor, dtype=np.float64)
         j_template = j_reg @ data.v_template
-        j_dirs = np.einsum("jv,vkl->jkl", j_reg, dirs)
+        j_dirs = (j_reg @ dirs.reshape(V, 3 * L)).reshape(J, 3, L)  # a BLAS product: einsum took 0.15 s here
 
         # Keypoint geometry: which vertices the keypoints read.
         kvw = np.asarray(data.keypoint_vertex_weights, dtype=np.float64)

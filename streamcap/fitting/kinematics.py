@@ -100,7 +100,7 @@ class KeypointKinematics:
         L = dirs.shape[2]
         j_reg = np.asarray(data.J_regressor, dtype=np.float64)
         self.j_template = t(j_reg @ data.v_template)
-        jd = np.einsum("jv,vkl->jkl", j_reg, dirs)  # (J, 3, L)
+        jd = (j_reg @ dirs.reshape(-1, 3 * L)).reshape(J, 3, L)  # (J, 3, L); a BLAS product (einsum: 0.05 s)
         self.j_dirs_t = t(jd.reshape(J * 3, L).T)  # (L, J*3)
         self.num_coeffs = L
         self.num_betas = data.num_betas
@@ -128,16 +128,11 @@ class KeypointKinematics:
             static_rows[_CONTOUR:_CONTOUR + 17] = False
 
         # static pairs (k, i): vertex part M_p (Np, Nsub) and joint weight
-        pk, pi, rows, jw = [], [], [], []
-        for k in np.flatnonzero(static_rows):
-            mv = kvw[k][:, None] * lbs  # (Nsub, J)
-            for i in range(J):
-                if np.any(mv[:, i] != 0) or kjw[k, i] != 0:
-                    pk.append(k)
-                    pi.append(i)
-                    rows.append(mv[:, i])
-                    jw.append(kjw[k, i])
-        M = np.array(rows).reshape(len(rows), n_sub)
+        static_k = np.flatnonzero(static_rows)
+        mv = kvw[static_k][:, None, :] * lbs.T[None]  # (K static, J, Nsub)
+        pair_k, pair_i = np.nonzero(np.any(mv != 0, axis=2) | (kjw[static_k] != 0))  # sorted by k, then joint
+        M = mv[pair_k, pair_i].reshape(len(pair_k), n_sub)
+        pk, pi, jw = static_k[pair_k].tolist(), pair_i.tolist(), kjw[static_k[pair_k], pair_i].tolist()
         self.static_M = t(M)
         nz = M != 0
         self.static_M_csr = (np.concatenate([[0], np.cumsum(nz.sum(1))]).astype(np.int64), np.nonzero(nz)[1].astype(np.int64),
@@ -183,7 +178,8 @@ class KeypointKinematics:
         self.joint_offset_dirs = np.ascontiguousarray(jd - jd[np.where(parents < 0, 0, parents)] * (parents >= 0)[:, None, None])
         self.joint_dirs = np.ascontiguousarray(jd)
         # static pairs' c_p shape derivative: M_p @ sub_dirs - m_p * jd_i  (Np_s, 3, L)
-        self.static_c_dirs = np.ascontiguousarray(np.einsum("pv,vcl->pcl", M, dirs[sub]) - M.sum(1)[:, None, None] * jd[np.array(pi[:n_static], dtype=np.int64)])
+        self.static_c_dirs = np.ascontiguousarray((M @ dirs[sub].reshape(n_sub, 3 * L)).reshape(-1, 3, L)
+                                                  - M.sum(1)[:, None, None] * jd[np.array(pi[:n_static], dtype=np.int64)])
         self.sub_dirs = np.ascontiguousarray(dirs[sub], dtype=np.float64)  # (Nsub, 3, L)
         self.pair_i_np = np.array(pi, dtype=np.int64)
         self.pair_k_np = np.array(pk, dtype=np.int64)
