@@ -68,3 +68,45 @@ def test_the_command_ends_at_once_with_its_recordings_complete(tmp_path):
     with RecordingReader(mcap) as reader:
         assert not reader.summary().truncated
     assert len(jsonl.read_text().splitlines()) == 3
+
+
+def test_garbage_collection_pauses_for_start_up_only():
+    import gc
+
+    from streamcap.console import pause_gc, resume_gc
+
+    assert gc.isenabled()
+    resume_gc()  # not paused: nothing to do
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    pause_gc()
+    try:
+        assert not gc.isenabled()
+    finally:
+        resume_gc()
+    try:
+        assert gc.isenabled() and gc.get_freeze_count() > 0  # what start-up built is out of the collector's way
+    finally:
+        gc.unfreeze()
+
+
+def test_the_session_runs_with_garbage_collection_on(tmp_path):
+    # the command itself (argv from sys.argv) pauses collection for its start-up; the session's
+    # frames run with it on again, the start-up's objects frozen
+    probe = textwrap.dedent("""
+        import atexit, gc, sys
+        from streamcap.engine.pipeline import Pipeline
+        seen = {}
+        run = Pipeline.run
+        async def probed(self):
+            seen.update(enabled=gc.isenabled(), frozen=gc.get_freeze_count())
+            return await run(self)
+        Pipeline.run = probed
+        atexit.register(lambda: print("PROBE", seen["enabled"], seen["frozen"] > 10000))
+        sys.argv = ["streamcap", "demo", "--frames", "2", "--views", "3", "--no-fit", "--no-zenoh", "--quiet",
+                    "--mcap", sys.argv[1]]
+        import streamcap.cli
+        streamcap.cli.main()
+    """)
+    res = subprocess.run([sys.executable, "-c", probe, str(tmp_path / "d.mcap")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "PROBE True True" in res.stdout, res.stdout

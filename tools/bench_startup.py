@@ -14,7 +14,7 @@ before/after on one machine at one time). The first frame is when the progress b
 1/N on stderr. CPU seconds (user + system of the whole process, from wait4) move less with the
 machine's load than wall-clock seconds. Import time is a second launch of the same command under
 `python -X importtime`: the sum of its top-level imports' cumulative times (every import of the
-run, including those a session makes lazily). Run each case once beforehand so numba's cache is
+run, including those a session makes lazily), and each package's share (its modules' own times). Run each case once beforehand so numba's cache is
 warm: that is the start-up a user has every day.
 """
 
@@ -37,7 +37,7 @@ sys.path.insert(0, str(REPO))  # streamcap.console of this checkout, without an 
 
 from streamcap.console import run_tool  # noqa: E402
 CASES = ("demo", "4da", "pose2sim")
-_IMPORT_LINE = re.compile(rb"^import time:\s+\d+ \|\s+(\d+) \| (\S.*)$")  # depth 0: no indent after "| "
+_IMPORT_LINE = re.compile(rb"^import time:\s+(\d+) \|\s+(\d+) \|( *)(\S+)$")
 
 
 def case_command(case: str, repo: Path, out: Path) -> list[str] | None:
@@ -92,7 +92,13 @@ def one_run(repo: Path, args: list[str], importtime: bool = False) -> dict:
         raise RuntimeError(f"{repo}: streamcap {' '.join(args)} failed (exit {code}): {text[-500:]}")
     marks["cpu_s"] = usage.ru_utime + usage.ru_stime
     if importtime:
-        marks["import_s"] = sum(int(m.group(1)) for ln in err.splitlines() if (m := _IMPORT_LINE.match(ln))) * 1e-6
+        lines = [m for ln in err.splitlines() if (m := _IMPORT_LINE.match(ln))]
+        marks["import_s"] = sum(int(m.group(2)) for m in lines if len(m.group(3)) == 1) * 1e-6  # top level: cumulative
+        by_package: dict[str, float] = {}
+        for m in lines:  # each module's own time, by top-level package
+            package = m.group(4).decode().split(".")[0]
+            by_package[package] = by_package.get(package, 0.0) + int(m.group(1)) * 1e-6
+        marks["import_by_package_s"] = by_package
     return marks
 
 
@@ -149,11 +155,21 @@ def main(argv: list[str] | None = None) -> int:
         s = summarise(plain)
         if timed:
             s["import_s"] = summarise(timed)["import_s"]
+            packages = {p for x in timed for p in x["import_by_package_s"]}
+            s["import_by_package_median_s"] = dict(sorted(
+                ((p, statistics.median(x["import_by_package_s"].get(p, 0.0) for x in timed)) for p in packages),
+                key=lambda kv: -kv[1]))
         table.setdefault(case, {})[str(r)] = {"summary": s, "runs": rs}
         imports = f"{s['import_s']['median']:11.2f}" if "import_s" in s else f"{'-':>11s}"
         print(f"{case:9s} {str(r)[-28:]:28s} {s['first_frame_s']['median']:11.2f} ({s['first_frame_s']['p90']:5.2f}) "
               f"{s['cpu_s']['median']:11.2f} {imports} {s['summary_s']['median']:10.2f} {s['exit_s']['median']:7.2f} "
               f"{s['exit_after_summary_s']:14.2f} {s['compile_note_runs']}/{len(plain)} runs")
+    if not args.no_imports:
+        print("\nimport time by package (median s, each module's own time; -X importtime launches)")
+        for case, repos_ in table.items():
+            for r, entry in repos_.items():
+                top = list(entry["summary"].get("import_by_package_median_s", {}).items())[:8]
+                print(f"{case:9s} {r[-28:]:28s} " + "  ".join(f"{p} {t:.2f}" for p, t in top))
     if args.json:
         args.json.write_text(json.dumps({"runs_per_case": args.runs, "load_average": os.getloadavg(), "cases": table}, indent=2))
     return 0

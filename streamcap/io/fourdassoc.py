@@ -108,9 +108,13 @@ class _Tokens:
         return int(v)
 
     def take(self, n: int, field: str, *args) -> np.ndarray:
+        return self.values[self.skip(n, field, *args) : self.pos]
+
+    def skip(self, n: int, field: str, *args) -> int:
+        """Step over n values; -> the position of the first."""
         self._need(n, field, args)
         self.pos += n
-        return self.values[self.pos - n : self.pos]
+        return self.pos - n
 
     def finish(self) -> None:
         if self.pos != self.values.size:
@@ -132,22 +136,31 @@ def read_detections(path: str | Path, image_size: tuple[int, int]) -> list[Botto
     if skel_type != BODY25_SKEL_TYPE:
         raise FourDAssocFormatError(f"{path}: header skelType: expected {BODY25_SKEL_TYPE} (BODY25), got {skel_type}")
     num_frames = tok.count("header frameCount")
-    scale = np.array([image_size[0] - 1, image_size[1] - 1], dtype=np.float64)
-    frames = []
+    # one pass over the grammar (validating it) that notes where each joint block starts, then every
+    # candidate of the file gathered in one step (per-block numpy calls were most of a Shelf start-up)
+    counts, starts, pafs = [], [], []
     for f in range(num_frames):
-        joints = []
+        n_frame = []
         for j in range(NUM_JOINTS):
             n = tok.count("frame %d joint %d candidate count", f, j)
-            block = tok.take(3 * n, "frame %d joint %d candidates", f, j).reshape(3, n).T.copy()
-            block[:, :2] *= scale
-            joints.append(block)
-        pafs = []
+            starts.append(tok.skip(3 * n, "frame %d joint %d candidates", f, j))
+            n_frame.append(n)
+        counts += n_frame
         for p, (a, b) in enumerate(PAF_PAIRS):
-            na, nb = len(joints[a]), len(joints[b])
+            na, nb = n_frame[a], n_frame[b]
             pafs.append(tok.take(na * nb, "frame %d PAF %d (%d-%d) %dx%d matrix", f, p, a, b, na, nb).reshape(na, nb))
-        frames.append(BottomUpDetections(tuple(joints), tuple(pafs)))
     tok.finish()
-    return frames
+    n = np.array(counts, dtype=np.int64)
+    block = np.repeat(np.arange(len(n)), n)  # candidate -> its block
+    first = np.repeat(np.cumsum(n) - n, n)  # the block's first candidate
+    start = np.array(starts, dtype=np.int64)[block] + np.arange(len(block)) - first
+    # block layout: x[n], y[n], score[n] -> rows (x, y, score)
+    candidates = tok.values[start[:, None] + n[block][:, None] * np.arange(3)]
+    candidates[:, :2] *= np.array([image_size[0] - 1, image_size[1] - 1], dtype=np.float64)
+    ends = np.cumsum(n).tolist()
+    joints = [candidates[e - k:e] for e, k in zip(ends, counts)]
+    return [BottomUpDetections(tuple(joints[f * NUM_JOINTS:(f + 1) * NUM_JOINTS]), tuple(pafs[f * len(PAF_PAIRS):(f + 1) * len(PAF_PAIRS)]))
+            for f in range(num_frames)]
 
 
 def read_skeleton_file(path: str | Path) -> list[dict[int, np.ndarray]]:
