@@ -159,6 +159,25 @@ def default_session_id(config: PipelineConfig) -> str:
     return f"{src.kind}-{time.strftime('%Y%m%dT%H%M%S')}"
 
 
+class StartupClock:
+    """Wall and CPU seconds of a session's start-up stages, for `--debug`'s `start-up:` line
+    (tools/bench_startup.py --stages reads it). The CPU seconds before the first stage are the
+    process's until the session began: its imports and configuration."""
+
+    def __init__(self) -> None:
+        self.stages: list[tuple[str, float, float]] = [("before the session", 0.0, time.process_time())]
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+
+    def mark(self, stage: str) -> None:
+        wall, cpu = time.perf_counter(), time.process_time()
+        self.stages.append((stage, wall - self._wall, cpu - self._cpu))
+        self._wall, self._cpu = wall, cpu
+
+    def __str__(self) -> str:
+        return ", ".join(f"{name} {wall:.3f} s wall {cpu:.3f} s CPU" if wall else f"{name} {cpu:.3f} s CPU"
+                         for name, wall, cpu in self.stages)
+
+
 async def run_session_async(
     config: PipelineConfig | dict,
     *,
@@ -173,6 +192,7 @@ async def run_session_async(
     from streamcap.io import sources  # lazy: a session loads only the source, sinks and model its configuration names
     from streamcap.io.zenoh_transport import ZENOH_MESSAGE_HEADROOM, Keys, open_session, zenoh_config  # lazy: a session loads only the source, sinks and model its configuration names
 
+    clock = StartupClock()
     config = validate(config)
     config.session.id = session_id = default_session_id(config)
     zcfg = config.sinks.zenoh
@@ -186,11 +206,15 @@ async def run_session_async(
             zsession = stack.enter_context(open_session(zenoh_config(
                 listen=zcfg.listen, connect=zcfg.connect, mode=zcfg.mode or None, config_file=zcfg.config or None,
                 max_message_bytes=config.engine.max_input_bytes + ZENOH_MESSAGE_HEADROOM)))
+        clock.mark("configuration" + (" and Zenoh" if use_zenoh else ""))
         source = build_source(config, zsession, step)
         check_capture_rig(source.rig, source.description)
+        clock.mark("source")
         independent = config.engine.independent_frames
         fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent)
+        clock.mark("fitter")
         tracker = create_tracker(source.rig, config.tracking, independent_frames=independent)
+        clock.mark("tracker")
         # a fitter may fit fewer shape/expression coefficients than the model has
         skeleton, skeleton_note = skeleton_template(config.fit.body_model, getattr(fitter, "num_betas", None),
                                                     getattr(fitter, "num_expression", None), model=getattr(fitter, "model", None))
@@ -259,6 +283,8 @@ async def run_session_async(
                             max_frames=config.engine.max_frames or None, stats_every=config.engine.stats_every,
                             stats_interval_s=config.engine.stats_interval_s,
                             limits=InputLimits.from_config(config.engine), on_frame=on_frame)
+        clock.mark("skeleton and sinks")
+        log.debug("start-up: %s", clock)
         loop = asyncio.get_running_loop()
         signals_installed = []
         if handle_signals:

@@ -9,7 +9,7 @@ Cases (each a fresh process, progress bar on, no Zenoh):
   4da       `streamcap run --source 4da:<data>/shelf-4dassoc --max-frames 5` (Shelf, 5 views)
   pose2sim  `streamcap run pipelines/openpose.toml --max-frames 5` (the Pose2Sim demo with its videos)
 <data> is ../shared/data beside each checkout; a file case whose data is missing is skipped, said so.
-Each run is launched from DIR (default this checkout; several --repo alternate run by run, for a
+Each run is launched (with --debug, whose `start-up:` line gives the session's stages) from DIR (default this checkout; several --repo alternate run by run, for a
 before/after on one machine at one time). The first frame is when the progress bar first shows
 1/N on stderr. CPU seconds (user + system of the whole process, from wait4) move less with the
 machine's load than wall-clock seconds. Import time is a second launch of the same command under
@@ -60,7 +60,7 @@ def one_run(repo: Path, args: list[str], importtime: bool = False) -> dict:
     """Launch `streamcap <args>` once from `repo` -> {"first_frame_s", "summary_s", "exit_s",
     "cpu_s", "compile_note"} (+ "import_s" under -X importtime)."""
     t0 = time.monotonic()
-    proc = subprocess.Popen([sys.executable, *(["-X", "importtime"] if importtime else []), "-m", "streamcap.cli", *args],
+    proc = subprocess.Popen([sys.executable, *(["-X", "importtime"] if importtime else []), "-m", "streamcap.cli", *args, "--debug"],
                             cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             env={**os.environ, "PYTHONPATH": str(repo), "OMP_NUM_THREADS": "1"})
     sel = selectors.DefaultSelector()
@@ -91,6 +91,10 @@ def one_run(repo: Path, args: list[str], importtime: bool = False) -> dict:
         text = b"\n".join(ln for ln in err.splitlines() if not ln.startswith(b"import time:")).decode(errors="replace")
         raise RuntimeError(f"{repo}: streamcap {' '.join(args)} failed (exit {code}): {text[-500:]}")
     marks["cpu_s"] = usage.ru_utime + usage.ru_stime
+    stages = re.search(rb"start-up: (.*)", err)
+    if stages:  # "NAME W s wall C s CPU" or "NAME C s CPU", comma-separated
+        marks["stages_cpu_s"] = {m.group(1).decode(): float(m.group(2))
+                                 for m in re.finditer(rb"([a-zA-Z ]+?) (?:[\d.]+ s wall )?([\d.]+) s CPU(?:, |$)", stages.group(1))}
     if importtime:
         lines = [m for ln in err.splitlines() if (m := _IMPORT_LINE.match(ln))]
         marks["import_s"] = sum(int(m.group(2)) for m in lines if len(m.group(3)) == 1) * 1e-6  # top level: cumulative
@@ -153,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         plain = [x for x in rs if not x.get("importtime_launch")]
         timed = [x for x in rs if x.get("importtime_launch")]
         s = summarise(plain)
+        if all("stages_cpu_s" in x for x in plain):
+            s["stages_cpu_median_s"] = {k: statistics.median(x["stages_cpu_s"][k] for x in plain) for k in plain[0]["stages_cpu_s"]}
         if timed:
             s["import_s"] = summarise(timed)["import_s"]
             packages = {p for x in timed for p in x["import_by_package_s"]}
@@ -164,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{case:9s} {str(r)[-28:]:28s} {s['first_frame_s']['median']:11.2f} ({s['first_frame_s']['p90']:5.2f}) "
               f"{s['cpu_s']['median']:11.2f} {imports} {s['summary_s']['median']:10.2f} {s['exit_s']['median']:7.2f} "
               f"{s['exit_after_summary_s']:14.2f} {s['compile_note_runs']}/{len(plain)} runs")
+    print("\nstart-up stages (median CPU s; `streamcap ... --debug` prints them as `start-up:`)")
+    for case, repos_ in table.items():
+        for r, entry in repos_.items():
+            stages = entry["summary"].get("stages_cpu_median_s")
+            print(f"{case:9s} {r[-28:]:28s} " + ("  ".join(f"{k} {v:.2f}" for k, v in stages.items()) if stages else "not reported by this checkout"))
     if not args.no_imports:
         print("\nimport time by package (median s, each module's own time; -X importtime launches)")
         for case, repos_ in table.items():
