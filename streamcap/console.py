@@ -26,7 +26,7 @@ _gc_paused = False
 def pause_gc() -> None:
     """No garbage collection until `resume_gc()`. A command's start-up (torch, scipy, numba, the
     body model) makes ~300k long-lived objects and little garbage (~9k objects); the collector's
-    full passes over them were 15 % of a warm `streamcap demo` start-up (0.8 s CPU, measured)."""
+    passes over them were 15 % of a warm `streamcap demo` start-up (0.86 s CPU; docs/STARTUP.md)."""
     global _gc_paused
     if gc.isenabled():
         gc.disable()

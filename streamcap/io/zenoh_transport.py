@@ -132,6 +132,9 @@ def _is_set(cfg: zenoh.Config, key: str) -> bool:
     return json.loads(cfg.get_json(key)) != json.loads(_ZENOH_DEFAULTS.get_json(key))
 
 
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+
+
 def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None,
                  config_file: str | Path | None = None, max_message_bytes: int | None = None) -> zenoh.Config:
     """A Zenoh config that listens only where told: multicast and gossip scouting off unless asked.
@@ -178,6 +181,10 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    if not _is_set(cfg, "connect/retry"):
+        # an endpoint that is not up yet is tried every 0.5 s at most (zenoh's default backs off to
+        # 4 s, longer than a short session lives: a client started before its engine missed it)
+        cfg.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     _warn_if_exposed(cfg, str(config_file or "flags"))
     return cfg
 
