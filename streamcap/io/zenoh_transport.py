@@ -145,7 +145,7 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     what it sets is kept, except that streamcap never inherits zenoh's own defaults of listening
     on every interface and scouting the network. mode: "peer" | "client" | "router" (default: the
     file's, else peer). A connect endpoint that does not answer yet is retried in the background
-    (start order does not matter); one that cannot resolve is an error. max_message_bytes: the
+    every 0.5 s at most (CONNECT_RETRY, unless the file sets connect/retry; start order does not matter); one that cannot resolve is an error. max_message_bytes: the
     largest message Zenoh reassembles for this session (transport/link/rx/max_message_size, zenoh's
     default 1 GiB; the file's value wins): a bigger one is dropped by Zenoh, link kept, before it
     costs its size in memory.
