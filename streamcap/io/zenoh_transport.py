@@ -132,6 +132,9 @@ def _is_set(cfg: zenoh.Config, key: str) -> bool:
     return json.loads(cfg.get_json(key)) != json.loads(_ZENOH_DEFAULTS.get_json(key))
 
 
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+
+
 def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None,
                  config_file: str | Path | None = None, max_message_bytes: int | None = None) -> zenoh.Config:
     """A Zenoh config that listens only where told: multicast and gossip scouting off unless asked.
@@ -142,7 +145,7 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     what it sets is kept, except that streamcap never inherits zenoh's own defaults of listening
     on every interface and scouting the network. mode: "peer" | "client" | "router" (default: the
     file's, else peer). A connect endpoint that does not answer yet is retried in the background
-    (start order does not matter); one that cannot resolve is an error. max_message_bytes: the
+    every 0.5 s at most (CONNECT_RETRY, unless the file sets connect/retry; start order does not matter); one that cannot resolve is an error. max_message_bytes: the
     largest message Zenoh reassembles for this session (transport/link/rx/max_message_size, zenoh's
     default 1 GiB; the file's value wins): a bigger one is dropped by Zenoh, link kept, before it
     costs its size in memory.
@@ -178,6 +181,10 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    if not _is_set(cfg, "connect/retry"):
+        # an endpoint that is not up yet is tried every 0.5 s at most (zenoh's default backs off to
+        # 4 s, longer than a short session lives: a client started before its engine missed it)
+        cfg.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     _warn_if_exposed(cfg, str(config_file or "flags"))
     return cfg
 
