@@ -336,9 +336,11 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
     process, every node a Zenoh client with its own TLS link (test CA from `streamcap certs`), on
     loopback. The router, the engine and each client are separate processes; the camera nodes are
     sessions of this process (eight more interpreters would spend the run starting up on a small
-    machine). The take is recordings/demo.mcap (studio hug, 2 people x 8 views) looped to n ticks,
-    published in step and stamped with each tick's time, so a client's latency is its arrival time
-    minus the body frame's capture timestamp."""
+    machine). The take is recordings/demo.mcap (studio hug, 2 people x 8 views) played forward and
+    backward to n ticks (`ping_pong`: continuous motion; a plain loop would teleport both people
+    every 2 s and time the fitter's restarts instead of its streaming), published in step and
+    stamped with each tick's time, so a client's latency is its arrival time minus the body frame's
+    capture timestamp."""
     import subprocess
 
     from streamcap.io import recording as R
@@ -350,9 +352,11 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
     take = repo / "recordings" / "demo.mcap"
     with R.RecordingReader(take) as reader:
         names = [c.name for c in reader.session_info().rig.cameras][:cameras]
-        frames = [frame_from_proto(m.message) for m in reader.messages(R.TOPIC_INPUT_FRAMES)]
+        frames = list(ping_pong([frame_from_proto(m.message) for m in reader.messages(R.TOPIC_INPUT_FRAMES)], n, fps))
     camera_bytes = np.mean([len(camera_message(c, 0, 0, f.views.get(c, []))) for f in frames for c in names])
-    env = dict(os.environ, PYTHONPATH=str(repo), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    # no thread settings of its own: the engine runs with what `streamcap run` sets (fit.threads, OpenBLAS)
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    env["PYTHONPATH"] = str(repo)
     py = sys.executable
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -395,11 +399,13 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
                     for i in range(n):
                         at = t0 + i / fps
                         time.sleep(max(0.0, at - time.time()))
-                        pub.publish(cam, camera_message(cam, i, int(at * 1e9), frames[i % len(frames)].views.get(cam, [])))
+                        pub.publish(cam, camera_message(cam, i, int(at * 1e9), frames[i].views.get(cam, [])))
 
                 threads = [threading.Thread(target=camera_node, args=(p_, c)) for p_, c in zip(pubs, names)]
                 time.sleep(max(0.0, t0 - time.time()))
-                cpu0, wall0 = cpu_s(router.pid), time.monotonic()
+                watched = {"router": [router], "engine": [engine], "clients": client_procs}
+                cpu0, wall0 = {k: [cpu_s(q.pid) for q in v] for k, v in watched.items()}, time.monotonic()
+                nodes0 = time.process_time()
                 for t in threads:
                     t.start()
                 for t in threads:
@@ -409,7 +415,9 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             finally:
                 for sess in sessions:
                     sess.close()
-            router_cpu = (cpu_s(router.pid) - cpu0) / (time.monotonic() - wall0)
+            wall = time.monotonic() - wall0
+            cpu = {k: sum(cpu_s(q.pid) - c0 for q, c0 in zip(v, cpu0[k])) / wall for k, v in watched.items()}
+            cpu["camera_nodes"] = (time.process_time() - nodes0) / wall
             engine.wait(timeout=120)
             for c in client_procs:
                 c.terminate()
@@ -427,6 +435,7 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
     per_client_frames = [len(set(r[:, 2].tolist())) for r in rows]
     body_bytes = [r[:, 4].sum() / max(1, len(set(r[:, 2].tolist()))) for r in rows]
     dropped = {d_.reason: d_.count for d_ in stats.dropped_by_reason}
+    stages = {s_.stage: [round(s_.p50_ns / 1e6, 2), round(s_.p99_ns / 1e6, 2)] for s_ in stats.latency}
     return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps,
             "ticks": n, "frames_processed": stats.frames_processed, "frames_delivered_per_client": per_client_frames,
             "delivered_fps_per_client": [round(f / (n / fps), 1) for f in per_client_frames], "dropped": dropped,
@@ -434,7 +443,12 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             "latency_ms_p99": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 99)), 2),
             "bytes_per_frame": {"camera_to_router_per_camera": int(camera_bytes),
                                 "router_to_client": int(np.mean(body_bytes)) if body_bytes else 0},
-            "router_cpu_percent_of_a_core": round(100 * router_cpu, 1)}
+            "router_cpu_percent_of_a_core": round(100 * cpu["router"], 1),
+            # what each process (the 3 clients together) spent while the cameras published, and the
+            # engine's own stage times over its last window (p50, p99 ms): where a frame's budget goes
+            "cpu_percent_of_a_core": {k: round(100 * v, 1) for k, v in cpu.items()},
+            "cpu_ms_per_tick": {k: round(1e3 * v / fps, 2) for k, v in cpu.items()},
+            "engine_stage_ms_p50_p99": stages}
 
 
 def cap_cost(capture, per_view: int, steps: int = 3) -> dict:

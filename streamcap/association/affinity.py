@@ -24,14 +24,14 @@ def detection_scale(keypoints: np.ndarray, min_confidence: float) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _detection_scales(keypoints: np.ndarray, min_confidence: float, out: np.ndarray) -> None:
     """keypoints (D, J, 3) px -> out (D,) detection_scale."""
     for d in range(keypoints.shape[0]):
         out[d] = _box_diagonal(keypoints[d], keypoints.shape[1], min_confidence)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _box_diagonal(keypoints: np.ndarray, num_joints: int, min_confidence: float) -> float:
     """keypoints (>= num_joints, 3) px -> diagonal of the box of the first num_joints keypoints with
     conf > min_confidence, at least 1 (1 when none is)."""
@@ -71,7 +71,7 @@ def ray_pair_affinity(
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ray_pair_affinity(origins, directions, confidence, view, max_distance, min_common_joints, out):
     """ray_pair_affinity into out (D, D) (zeros on entry). Ray distances in Plucker form: with moments
     m = o x d, |d_a . m_b + d_b . m_a| / |d_a x d_b|, and |d_a x d_b|^2 = 1 - (d_a . d_b)^2."""
@@ -139,7 +139,7 @@ def reprojection_affinity(
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _reprojection_affinity(projected, predicted_valid, keypoints, scale, max_normalized_error, min_common_joints, out):
     """reprojection_affinity into out (T, D)."""
     T, D, J = projected.shape[0], projected.shape[1], projected.shape[2]

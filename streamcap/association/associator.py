@@ -271,7 +271,7 @@ class Associator:
         return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _validation_scores(owner, temporal, pair, view, num_views, spatial_weight, min_linkage, out):
     """Associator._validate's scores: owner (D,) track per detection or -1, temporal (T, D), pair (D, D),
     view (D,) -> out (T, D) (1 - w) temporal + w support, w = spatial_weight where the track owns
@@ -299,7 +299,7 @@ def _validation_scores(owner, temporal, pair, view, num_views, spatial_weight, m
             out[t, d] = score if temporal[t, d] > 0 or support >= min_linkage else 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _gate_confidence(body, min_confidence, min_joints, usable):
     """In place: body (D, J, 3) confidences at or below min_confidence set to 0 -> usable (D,) detections
     with >= min_joints confident joints."""
@@ -312,7 +312,7 @@ def _gate_confidence(body, min_confidence, min_joints, usable):
         usable[d] = n >= min_joints
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _world_to_normalized(X, R, t, out):
     """World points X (M, 3) m, camera rotations R (V, 3, 3), translations t (V, 3) -> out (V, M, 2)
     normalized coordinates (x / z, y / z) of R X + t; NaN behind a camera (z <= 1e-9)."""
@@ -328,7 +328,7 @@ def _world_to_normalized(X, R, t, out):
                 out[v, m, 0] = out[v, m, 1] = np.nan
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _normalized_to_pixels(K, xn):
     """In place: xn (V, M, 2) (distorted) normalized coordinates -> pixels by K (V, 3, 3)."""
     for v in range(xn.shape[0]):
@@ -338,7 +338,7 @@ def _normalized_to_pixels(K, xn):
             xn[v, m, 1] = K[v, 1, 0] * x + K[v, 1, 1] * y + K[v, 1, 2]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pixels_to_normalized(uv, view, K_inv, out):
     """uv (D, J, >= 2) px of detections in views view (D,), inverse intrinsics K_inv (V, 3, 3) -> out
     (D, J, 2) normalized coordinates, lens distortion ignored."""
@@ -350,7 +350,7 @@ def _pixels_to_normalized(uv, view, K_inv, out):
             out[d, j, 1] = k[1, 0] * u + k[1, 1] * w + k[1, 2]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _unit_directions(xn, view, R, out):
     """Normalized coordinates xn (D, J, 2) of detections in views view (D,), camera rotations R (V, 3, 3)
     -> out (D, J, 3) unit world directions R^T [x, y, 1] / |.|."""

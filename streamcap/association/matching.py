@@ -44,7 +44,7 @@ def per_view_assignment(affinity: np.ndarray, view: np.ndarray, num_views: int, 
     return owner
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _gated_view_blocks(affinity, view, num_views, min_affinity, block):
     """affinity (T, D), view (D,) -> block (T * num_views, D), zeros on entry: row t * num_views + v holds
     person t's affinities (0 below min_affinity) to the detections of view v."""
@@ -54,7 +54,7 @@ def _gated_view_blocks(affinity, view, num_views, min_affinity, block):
             block[t * num_views + view[d], d] = a if a >= min_affinity else 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _owners(block, rows, cols, num_views, owner):
     """Assignment rows, cols of block (see _gated_view_blocks) -> owner (D,) person per assigned
     detection (pairs of affinity 0, which the solver may return, are no assignment)."""

@@ -159,7 +159,7 @@ def pose_capsules_batch(capsules: list[Capsules], rot_world: torch.Tensor, joint
     return torch.einsum("bnij,bnej->bnei", rot_world[:, joint], ends) + joints[:, joint, None]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pose_ends(rot_world, joints, joint, ends):
     """rot_world (B, J, 3, 3), joints (B, J, 3) m, joint (N,) owning joints, ends (B, N, 2, 3) rest-frame
     end points m -> (B, N, 2, 3) posed end points G_j end + P_j."""
@@ -175,7 +175,7 @@ def _pose_ends(rot_world, joints, joint, ends):
     return out
 
 
-@numba.njit(cache=True, inline="always")  # inlined into the pair loops (a call there costs more than it)
+@numba.njit(cache=True, nogil=True, inline="always")  # inlined into the pair loops (a call there costs more than it)
 def _closest(a0, a1, b0, b1):
     """End points (3,) of segments a0-a1, b0-b1 -> (s, t) in [0, 1]: the closest points' parameters
     a0 + s (a1 - a0), b0 + t (b1 - b0) (Ericson, Real-Time Collision Detection, 5.1.9; degenerate
@@ -208,14 +208,14 @@ def _closest(a0, a1, b0, b1):
     return sm, min(max(tm, 0.0), 1.0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _closest_parameters(a0, a1, b0, b1, s, t):
     """(M, 3) segment end points a0-a1, b0-b1 -> fills s, t (M,) (see _closest)."""
     for m in range(a0.shape[0]):
         s[m], t[m] = _closest(a0[m], a1[m], b0[m], b1[m])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _capsule_contacts(ends, other, radius, self_pairs, self_collision, s, t, depth):
     """ends (B, N, 2, 3) m own capsules, other (B, N, 2, 3) the others', radius (B, N) m, self_pairs
     (B, N, N) -> fills, per [a, b, i, j] (b == a: a's own pairs, only if self_collision and

@@ -33,7 +33,7 @@ class Triangulation:
 
 
 # helpers are inlined into the kernel (numba IR inlining): no array views or calls per point and view
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _view_terms(P: np.ndarray, view: int, u: float, v: float, w: float, terms: np.ndarray) -> None:
     """P (V, 3, 4), undistorted pixel u, v, weight w -> terms[view] (10,) this view's share of A^T A,
     upper triangle row-major (00 01 02 03 11 12 13 22 23 33): its rows u P3 - P1, v P3 - P2, each
@@ -59,7 +59,7 @@ def _view_terms(P: np.ndarray, view: int, u: float, v: float, w: float, terms: n
         terms[view, 9] += s * r3 * r3
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _solve_normal(M: np.ndarray, enough: bool, X: np.ndarray) -> None:
     """M (10,) unique entries of A^T A -> X (3,) minimising |A [X; 1]| (3x3 normal equations by the
     adjugate); NaN when not enough views or the system is singular."""
@@ -76,7 +76,7 @@ def _solve_normal(M: np.ndarray, enough: bool, X: np.ndarray) -> None:
     X[2] = (adj02 * m0 + adj12 * m1 + adj22 * m2) * inv
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _projection_error(P: np.ndarray, view: int, X: np.ndarray, u: float, v: float) -> float:
     """P (V, 3, 4), X (3,) m, undistorted u, v px -> px distance of X's projection in view; inf behind
     the camera or for non-finite X."""
@@ -92,7 +92,7 @@ def _projection_error(P: np.ndarray, view: int, X: np.ndarray, u: float, v: floa
     return err if err == err else np.inf  # NaN only for an overflowed X
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _solve_and_score(P, terms, skip, weighted, inliers, n, u, v, M, X, e) -> float:
     """Solve point n from the views' terms (V, 10) leaving out view `skip` (-1: none), with M (10,)
     as scratch -> X (3,), e (V,) px errors in the inlier views used (-inf in the others); returns
@@ -118,7 +118,7 @@ def _solve_and_score(P, terms, skip, weighted, inliers, n, u, v, M, X, e) -> flo
     return worst
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _triangulate_points(P, kp, uv, min_confidence, min_views, outlier_px, points, confidence, inliers, errors, count, reprojection):
     """P (V, 3, 4); kp (V, N, 3) [x, y, conf] raw px; uv (V, N, >= 2) the same pixels undistorted
     -> points (N, 3) m (NaN where unsolved), confidence (N,), inliers (V, N), errors (V, N)

@@ -25,7 +25,8 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
                independent_frames (snapshot data: frames unrelated in time; the tracker and the
                fitter keep no state across frames; CLI --independent-frames)
     [tracking] streamcap.tracking.TrackerConfig ([tracking.association]: AssociationConfig)
-    [fit]      enabled, body_model = "default" | path, and streamcap.fitting.FitterConfig
+    [fit]      enabled, body_model = "default" | path, threads (torch intra-op threads of the fit
+               stage, default 1; 0 = torch's default, one per core), and streamcap.fitting.FitterConfig
                (solver = "streaming" | "paper", iterations, ...; [fit.priors]: PriorWeights)
     [sinks.mcap]  path ("" = off), scene, images (camera images + overlays when the source has
                   video; CLI --mcap-images), image_fps (0 = every frame), image_width, image_quality,
@@ -124,6 +125,10 @@ class FitConfig(FitterConfig):
 
     enabled: bool = True
     body_model: str = "default"
+    # torch intra-op threads (0 = torch's default, one per core). 1: the fit's ops are too small to
+    # split, and idle OpenMP workers spin on the cores the receive, track and publish stages need
+    # (measured 2 people x 8 views, 2 cores: 12 ms per frame with 1 thread, 39 ms with 2)
+    threads: int = 1
 
 
 @dataclass
@@ -277,6 +282,7 @@ def validate(config: PipelineConfig | dict, where: str = "configuration") -> Pip
                                      ("max_detections_per_frame", 1), ("max_input_bytes", 1), ("stats_interval_s", 1e-9),
                                      ("image_margin", 1e-9)))
     sinks = config.sinks
+    _at_least(where, "fit", config.fit, (("threads", 0),))
     _at_least(where, "sinks.mcap", sinks.mcap, (("image_fps", 0), ("image_width", 16)))
     if not 1 <= sinks.mcap.image_quality <= 100:
         raise ConfigError(f"{where}: sinks.mcap.image_quality: expected a number >= 1 and <= 100, got {sinks.mcap.image_quality!r}")

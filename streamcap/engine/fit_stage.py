@@ -3,6 +3,7 @@ protocol (tracked people + frame -> `PersonFit`s). The rig comes from the sessio
 
 from __future__ import annotations
 
+import threading
 from typing import Any, Sequence
 
 import numpy as np
@@ -23,14 +24,17 @@ SKELETON_BETAS_TOLERANCE = 1e-3
 class EngineFitter:
     """fit(people: TrackedPerson-like (track_id, detections {camera: index}, keypoints3d (135, 4),
     root_velocity (3,)), frame) -> list[PersonFit]; one fitter state per session, frames in order.
-    num_betas / num_expression: the coefficients it fits (the published params' sizes)."""
+    num_betas / num_expression: the coefficients it fits (the published params' sizes). threads:
+    torch intra-op threads of the thread that fits (0: torch's default, one per core)."""
 
     num_betas = 10
     num_expression = 10
 
     def __init__(self, solver: str = "streaming", body_model: str = "default", rig: Rig | None = None,
-                 config: FitterConfig | None = None):
+                 config: FitterConfig | None = None, threads: int = 1):
         self.config = config or FitterConfig(solver=solver)
+        self.threads = threads
+        self._threads_set_in: int | None = None  # the thread whose torch thread count is set
         self.config.solver = solver
         self.body_model = body_model
         self._model = None
@@ -61,6 +65,10 @@ class EngineFitter:
 
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
         fitter = self._get()
+        if self.threads and self._threads_set_in != threading.get_ident():
+            # OpenMP's thread count is per calling thread: set where the fit runs (the pipeline's fit worker)
+            torch.set_num_threads(self.threads)
+            self._threads_set_in = threading.get_ident()
         names = fitter.rig_t.names
         obs = []
         for p in people:
@@ -116,10 +124,12 @@ def _wire_quality(q: dict) -> dict:
             "iterations": int(q["iterations"]), "converged": bool(q["converged"])}
 
 
-def create_engine_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None) -> EngineFitter:
+def create_engine_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None,
+                         threads: int = 1) -> EngineFitter:
     """What streamcap.engine.stages.create_fitter calls (imported there, when a fit is asked for): a fitter for `solver` ("streaming" | "paper")
     and `body_model` ("default" | SMPL-X path); `config`: FitterConfig options (its solver is set to
-    `solver`), default FitterConfig(solver=solver). The model loads when the session sets the rig."""
+    `solver`), default FitterConfig(solver=solver); threads: torch intra-op threads of the fit (0: torch's
+    default). The model loads when the session sets the rig."""
     if solver not in ("streaming", "paper"):
         raise ValueError(f"fit.solver: expected 'streaming' or 'paper', got {solver!r}")
-    return EngineFitter(solver, body_model, config=config)
+    return EngineFitter(solver, body_model, config=config, threads=threads)

@@ -40,13 +40,13 @@ class InputLimits:
 
 def outside_image(detections: list[Detection2D], size: tuple[int, int], margin: float) -> bool:
     """True when a confident keypoint lies more than `margin` image sizes outside the image."""
+    if not detections:
+        return False
     w, h = size
-    for d in detections:
-        kp = d.keypoints[d.keypoints[:, 2] > 0]
-        if kp.size and (np.any(kp[:, 0] < -margin * w) or np.any(kp[:, 0] > (1 + margin) * w)
-                        or np.any(kp[:, 1] < -margin * h) or np.any(kp[:, 1] > (1 + margin) * h)):
-            return True
-    return False
+    kp = np.stack([d.keypoints for d in detections])  # (N, 135, 3): one vectorised check per view
+    x, y = kp[..., 0], kp[..., 1]
+    outside = (x < -margin * w) | (x > (1 + margin) * w) | (y < -margin * h) | (y > (1 + margin) * h)
+    return bool((outside & (kp[..., 2] > 0)).any())
 
 
 def cap_frame(frame: MultiViewFrame, limits: InputLimits) -> MultiViewFrame:

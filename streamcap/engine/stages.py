@@ -86,7 +86,8 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
 
     `enabled=False` (CLI `--no-fit`) selects the pass-through explicitly. Otherwise the fitter
     comes from `streamcap.engine.fit_stage.create_engine_fitter(solver, body_model, config)` with the table's
-    FitterConfig options and gets the session's rig through its `set_rig(rig)`.
+    FitterConfig options and its torch thread count (`threads`), and gets the session's rig through
+    its `set_rig(rig)`.
     `independent_frames` (engine.independent_frames, CLI --independent-frames): every person is
     fitted from scratch in every frame. Imported here, not at module level, so a `--no-fit` session
     never builds the fitter.
@@ -96,7 +97,7 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
     from streamcap.engine.fit_stage import create_engine_fitter  # lazy: torch and the body model only when fitting
 
     options = replace(config, independent_frames=independent_frames)
-    fitter = create_engine_fitter(config.solver, config.body_model, config=options)
+    fitter = create_engine_fitter(config.solver, config.body_model, config=options, threads=config.threads)
     if rig is not None:
         fitter.set_rig(rig)
     return fitter, f"{config.solver} solver, body model {config.body_model}" + (", independent frames" if independent_frames else "")

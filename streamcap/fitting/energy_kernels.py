@@ -15,7 +15,7 @@ from streamcap.fitting.kinematics_kernels import NP
 from streamcap.fitting.projection import MIN_DEPTH
 
 
-@numba.njit(cache=True, inline="always")  # inlined into the per-view loops: ~3x faster than a call there
+@numba.njit(cache=True, nogil=True, inline="always")  # inlined into the per-view loops: ~3x faster than a call there
 def _project_point(X, R, t, K, dist, jac):
     """X (3,) world m, one camera R (3,3) t (3,) K (3,3) dist (5,) OpenCV -> (u, v, ok); fills jac
     (2, 3) d (u, v) / d X px/m when ok (in front of the camera)."""
@@ -63,7 +63,7 @@ class DataTermInputs(NamedTuple):
     coeff_start: np.ndarray  # (B,)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def data_system(keypoints, blocks, jcoef, kp_block_ptr, block_joint, inputs, with_system, energy, A, g):
     """The data term (Eq. 9, Geman-McClure, sigma px; or with target3d (B, K, 4) non-empty its 3D
     version, sigma m) and its Gauss-Newton normal equations, robust weights by IRLS.
@@ -177,7 +177,7 @@ def data_system(keypoints, blocks, jcoef, kp_block_ptr, block_joint, inputs, wit
                     A[b, j, i] = A[b, i, j]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def collision_system(pen, s, t, ends, other, cap_joint, joints, axes, joint_coeff_jac, ancestors, weight, A, g):
     """Gauss-Newton rows of the collision energy weight * sum pen^2 (pen (B, B, N, N) m, see
     streamcap.body.collision.pairwise_penetration, with its closest-point parameters s, t).
@@ -248,7 +248,7 @@ def collision_system(pen, s, t, ends, other, cap_joint, joints, axes, joint_coef
                             A[a_, cu, nz[v]] += ru * row[nz[v]]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def prior_system(x, body_start, means, chol, const, prec, body_weight, limits, limit_weight, l2, betas_ref, mu,
                  shape_eps, pose_ref, transl_ref, smooth_pose, smooth_transl, prior, shape, smooth, A, g):
     """The priors (Eq. 11), the temporal shape term (Eq. 13) and the pose smoothness term, their
@@ -340,7 +340,7 @@ def prior_system(x, body_start, means, chol, const, prec, body_weight, limits, l
             smooth[b] = e_s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def reprojection_error(keypoints, cam_R, cam_t, cam_K, cam_dist, observed, min_conf, part, total, count):
     """keypoints (B, K, 3) m, cameras as data_system's, observed (B, V, K, 3) px + confidence; part
     (K,) the keypoint's part (0..P-1; -1 none) -> adds, per person and part, the reprojection error

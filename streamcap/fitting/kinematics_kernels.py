@@ -26,7 +26,7 @@ def as_array(x: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def pose_blocks(q, a, joints, axes, ent_p, ent_j, ent_block, block_joint):
     """q (B, Np, 3) pair points m, a (B, Np) pair weights, joints (B, J, 3) m, axes (B, J, 3, 3)
     G_j Jr(theta_j), entries (Ne,) x3 (pair, ancestor joint, block), block_joint (Nb,) -> (B, Nb, 3, 3)
@@ -53,7 +53,7 @@ def pose_blocks(q, a, joints, axes, ent_p, ent_j, ent_block, block_joint):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def kinematic_jacobians(pose, rot_world, joints, q, a, parent, joint_offset_dirs, ancestors, ent_p, ent_j, ent_block,
                         block_joint, static_c_dirs, pair_i, pair_k, num_keypoints, contour_vid, contour_coef, sub_dirs,
                         joint_dirs):
@@ -148,7 +148,7 @@ def kinematic_jacobians(pose, rot_world, joints, q, a, parent, joint_offset_dirs
     return axes, blocks, joint_coeff, keypoint_coeff
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def keypoint_forward(pose, transl, coeffs, fk_order, parents, j_template, j_dirs_t, sub_v_template, sub_dirs_t,
                      sub_posedirs_t, m_ptr, m_col, m_val, static_m, static_a, pair_i, pair_k, num_keypoints,
                      contour_vid_table, contour_coef_table, neck):

@@ -8,7 +8,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def eliminate_blocks(A, g, damp, core, block_start, block_size, group_blocks, S, rhs, chol, X, w, cols, count):
     """Block elimination of one person's damped system (A (n, n) + diag(damp (n,))) x = g (n,):
     the small diagonal blocks of block_size columns from block_start (Nb,) (the fingers) are
@@ -95,7 +95,7 @@ def eliminate_blocks(A, g, damp, core, block_start, block_size, group_blocks, S,
     return 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def back_substitute_blocks(x_core, block_start, block_size, group_blocks, chol, X, w, cols, count, x):
     """The eliminated blocks' part of the solution (see eliminate_blocks): per block,
     x_block = L^-T (w - X x_core[cols]), written into x (n,)."""
@@ -117,7 +117,7 @@ def back_substitute_blocks(x_core, block_start, block_size, group_blocks, chol, 
             x[s0 + i] = acc / L[i, i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cholesky_solve(M, b, x):
     """M (n, n) symmetric, b (n,) -> x (n,) = M^-1 b and True; False (x untouched) where M is not
     positive definite. LAPACK's Cholesky (numba's np.linalg.cholesky, ~4x a plain-loop one here),
@@ -142,7 +142,7 @@ def _cholesky_solve(M, b, x):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def damped_solve(A, g, lam, core, block_start, block_size, group_blocks, dx):
     """One person's LM step: dx (n,) = -(A + lam (diag A + 1e-6) + 1e-9)^-1 g for A (n, n) symmetric,
     g (n,); dx untouched if that is not positive definite. The blocks of block_size columns from

@@ -9,6 +9,7 @@ streamcap/io/schema/streamcap.proto.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -70,7 +71,7 @@ def _array(values: Iterable[float], shape: tuple[int, ...] | None, field: str, w
     a = np.asarray(values, dtype=dtype)
     if shape is None:
         return a
-    expected = int(np.prod(shape))
+    expected = math.prod(shape)  # np.prod costs more than the conversion (called per detection)
     if a.size != expected:
         dims = "×".join(map(str, shape))
         raise ValueError(f"{_prefix(where)}{field}: expected {expected} values ({dims}), got {a.size}")

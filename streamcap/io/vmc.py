@@ -120,7 +120,7 @@ class BundleTemplate:
         return self._buffer.tobytes()
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _bundle_values(q, p, parents, w2u, hips_turn, t_s):
     """The kernel of people_bundle_values (a few microseconds where numpy's per-call overhead on
     55 tiny rotations costs ~0.3 ms per person)."""

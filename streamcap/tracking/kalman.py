@@ -69,7 +69,7 @@ class RootFilter:
         return float(np.sqrt(np.trace(self.kf.P[:3, :3]) / 3))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _inverse_3x3(S: np.ndarray) -> np.ndarray:
     """S (3, 3) -> (3, 3) inverse by the adjugate (the innovation covariance: symmetric positive definite)."""
     a, b, c = S[0, 0], S[0, 1], S[0, 2]
@@ -127,7 +127,7 @@ class JointFilter:
         return self.position + self.velocity * dt
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _joint_predict(position, velocity, p_pp, p_pv, p_vv, dt, q_pp, q_pv, q_vv):
     """In place: position, velocity (N, 3) m, m/s and covariance entries (N,) advanced by dt s
     (F P F^T + Q with F = [[1, dt], [0, 1]], written out per element)."""
@@ -139,7 +139,7 @@ def _joint_predict(position, velocity, p_pp, p_pv, p_vv, dt, q_pp, q_pv, q_vv):
         p_vv[j] = p_vv[j] + q_vv
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _joint_update(points, confidence, position, velocity, p_pp, p_pv, p_vv, valid, meas_var, init_vel_var, observed):
     """In place: the filters of points (N, 3) m (NaN unobserved), confidence (N,) (0 unobserved)
     -> observed (N,) bool. A valid joint gets the Kalman update with measurement variance

@@ -179,7 +179,7 @@ def bone_lengths(points: np.ndarray) -> np.ndarray:
     return out.reshape(points.shape[:-2] + (len(SHAPE_BONES),))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _bone_lengths(points: np.ndarray, out: np.ndarray) -> None:
     """points (135 or 25, >= 3) m, NaN missing -> out (len(SHAPE_BONES),) lengths, NaN where an end is missing."""
     for b in range(_BONE_A.shape[0]):
@@ -189,7 +189,7 @@ def _bone_lengths(points: np.ndarray, out: np.ndarray) -> None:
         out[b] = np.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _root_position(points: np.ndarray, out: np.ndarray) -> bool:
     """points (135 or 25, >= 3) m, NaN missing -> out (3,) the mean of the valid hip/torso joints, else of
     all valid body joints; returns False (out NaN) when no body joint is valid."""
@@ -254,7 +254,7 @@ def _predict_tracks(tracks: list[_Track], dt: float) -> None:
         _predicted_keypoints(tr.joints.position, tr.joints.valid, tr.last, tr.predicted)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _predicted_keypoints(position: np.ndarray, valid: np.ndarray, last: np.ndarray, out: np.ndarray) -> None:
     """Joint filter position (135, 3) m, valid (135,), last keypoints3d (135, 4) -> out (135, 4) the
     prediction: the filter's position, confidence the last one (at least 0.05) where valid, else 0."""
@@ -284,7 +284,7 @@ def _update_tracks(tracks: list[_Track], keypoints3d: list[np.ndarray], appearan
             tr.status = CONFIRMED
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _absorb_observation(points, seen, joint_valid, predicted, joint_seen, bones, t, fill_s, fill_confidence, bone_momentum, root) -> bool:
     """One track's observation points (135, 4) [x, y, z, conf] m, seen (135,) joints observed, joint_valid
     (135,) joints its filter knows, predicted (135, 4) this frame's prediction, t s -> in place:
@@ -310,7 +310,7 @@ def _absorb_observation(points, seen, joint_valid, predicted, joint_seen, bones,
     return has_root
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _solvable_joints(kp: np.ndarray, min_confidence: float, min_views: int) -> np.ndarray:
     """kp (V, P, 135, 3) px (finite: Detection2D guarantees it; zeros where unseen) -> (C,) flat indices
     p * 135 + joint of the joints seen (conf > min_confidence) by >= min_views views: only those are
@@ -329,7 +329,7 @@ def _solvable_joints(kp: np.ndarray, min_confidence: float, min_views: int) -> n
     return cols[:n]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _median_body_scale(kp: np.ndarray, min_confidence: float) -> float:
     """kp (V, P, 135, 3) px -> median box diagonal (px, see detection_scale) of the body detections
     present (>= 2 body joints above min_confidence); 0 when none is."""
@@ -351,7 +351,7 @@ def _median_body_scale(kp: np.ndarray, min_confidence: float) -> float:
     return scales[mid] if n % 2 else (scales[mid - 1] + scales[mid]) / 2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _people_from_points(kp, cols, points, confidence, inliers, reprojection, gate, two_view_gate, min_confidence, result,
                         fraction, n_valid, kept_views):
     """Split a batch triangulation back into people. kp (V, P, 135, 3) the people's 2D keypoints;
@@ -400,7 +400,7 @@ _LIMB_MIRRORS = np.array([(3, 2, 6, 5), (4, 3, 7, 6), (6, 5, 3, 2), (7, 6, 4, 3)
 _LIMB_TO_TRUNK = np.array([0.54, 0.48, 0.54, 0.48, 0.77, 0.75, 0.77, 0.75])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _drop_implausible_limbs(result, kept_views, max_ratio, n_valid):
     """result (P, 135, 4), kept_views (P, V, 135): drop (NaN, conf 0, no views) each two-view limb
     joint whose bone to its parent is over max_ratio times longer or shorter than the mirror bone,
