@@ -63,31 +63,62 @@ def _tree_distance() -> np.ndarray:
     return d
 
 
-_OWNER_CACHE: dict[int, tuple[object, np.ndarray]] = {}
+_TREE_DISTANCE = _tree_distance()
 
 
-def _owner(data: BodyModelData) -> np.ndarray:
-    """(V,) the joint that skins each vertex most (cached per model data)."""
-    hit = _OWNER_CACHE.get(id(data))
+@dataclass(frozen=True)
+class _ModelParts:
+    """What build_capsules needs of a model that does not depend on the shape, in float64: the rest
+    template and shape directions (V*3 rows), and per joint the indices of the vertices it skins most."""
+
+    v_template: np.ndarray  # (V, 3)
+    shapedirs: np.ndarray  # (S, V * 3): the first b rows of it are one contiguous block
+    J_regressor: np.ndarray  # (J, V)
+    vertices: dict[int, np.ndarray]  # joint -> vertex indices it owns
+
+
+_PARTS_CACHE: dict[int, tuple[object, _ModelParts]] = {}
+
+
+def _model_parts(data: BodyModelData) -> _ModelParts:
+    """_ModelParts of `data` (cached per model data: a birth and a shape freeze build capsules in the
+    fit of a live frame, and converting the model's arrays cost more than the capsules themselves)."""
+    hit = _PARTS_CACHE.get(id(data))
     if hit is None or hit[0] is not data:
-        hit = (data, np.asarray(data.lbs_weights).argmax(axis=1))
-        _OWNER_CACHE[id(data)] = hit
+        shapedirs = np.asarray(data.shapedirs, dtype=np.float64)
+        owner = np.asarray(data.lbs_weights).argmax(axis=1)  # the joint that skins each vertex most
+        hit = (data, _ModelParts(np.asarray(data.v_template, dtype=np.float64),
+                                 np.ascontiguousarray(shapedirs.reshape(-1, shapedirs.shape[2]).T),
+                                 np.asarray(data.J_regressor, dtype=np.float64),
+                                 {j: np.flatnonzero(owner == j) for j in range(owner.max() + 1)}))
+        _PARTS_CACHE[id(data)] = hit
     return hit[1]
+
+
+def _percentiles(a: np.ndarray, q: list[float]) -> np.ndarray:
+    """np.percentile(a, q) of a 1-D array (its default "linear" method, the same numbers) by one
+    partition: np.percentile's own overhead was most of the capsules' cost."""
+    virtual = np.asarray(q, dtype=np.float64) / 100 * (a.size - 1)
+    lower = np.floor(virtual).astype(np.intp)
+    upper = np.minimum(lower + 1, a.size - 1)
+    part = np.partition(a, np.unique(np.concatenate([lower, upper])))
+    lo, hi = part[lower], part[upper]
+    t = virtual - lower
+    return np.where(t >= 0.5, hi - (hi - lo) * (1 - t), lo + (hi - lo) * t)
 
 
 def build_capsules(data: BodyModelData, betas: np.ndarray | None = None, parts: tuple[str, ...] = BODY_PARTS,
                    dtype: torch.dtype = torch.float64) -> Capsules:
     """Capsules of `parts` for the rest mesh of `data` with shape `betas` (S,) (None = mean shape)."""
-    v = np.asarray(data.v_template, dtype=np.float64)
+    model = _model_parts(data)
+    v = model.v_template
     if betas is not None:
         b = np.asarray(betas, dtype=np.float64).ravel()
-        v = v + np.asarray(data.shapedirs[:, :, : b.size], dtype=np.float64) @ b
-    j_rest = np.asarray(data.J_regressor, dtype=np.float64) @ v
-    owner = _owner(data)
+        v = v + (b @ model.shapedirs[: b.size]).reshape(v.shape)
     joints, ends, radii, names = [], [], [], []
     for name in parts:
         j = JOINT_NAMES.index(name)
-        pts = v[owner == j]
+        pts = v[model.vertices.get(j, np.zeros(0, dtype=np.int64))]
         if len(pts) < 8:
             continue
         center = pts.mean(0)
@@ -95,11 +126,11 @@ def build_capsules(data: BodyModelData, betas: np.ndarray | None = None, parts: 
         axis = vt[0]
         s = (pts - center) @ axis
         perp = np.linalg.norm((pts - center) - s[:, None] * axis, axis=1)
-        r = float(np.percentile(perp, 70))
-        lo, hi = np.percentile(s, [5, 95])
+        r = float(_percentiles(perp, [70])[0])
+        lo, hi = _percentiles(s, [5, 95])
         # the capsule's round caps cover the last radius of the axis
         lo, hi = min(lo + r, 0.5 * (lo + hi)), max(hi - r, 0.5 * (lo + hi))
-        e = np.stack([center + lo * axis, center + hi * axis]) - j_rest[j]
+        e = np.stack([center + lo * axis, center + hi * axis]) - model.J_regressor[j] @ v
         joints.append(j)
         ends.append(e)
         radii.append(r)
@@ -108,8 +139,8 @@ def build_capsules(data: BodyModelData, betas: np.ndarray | None = None, parts: 
     joint = np.array(joints, dtype=np.int64)
     ends_a = np.array(ends).reshape(n, 2, 3)
     radius = np.array(radii)
-    tree = _tree_distance()[np.ix_(joint, joint)]
-    world = ends_a + j_rest[joint][:, None]
+    tree = _TREE_DISTANCE[np.ix_(joint, joint)]
+    world = ends_a + (model.J_regressor[joint] @ v)[:, None]
     d, _, _ = segment_distance(*(torch.as_tensor(x) for x in (world[:, None, 0], world[:, None, 1], world[None, :, 0], world[None, :, 1])))
     rest_overlap = d.numpy() < radius[:, None] + radius[None, :]
     self_pairs = (tree > 2) & ~rest_overlap
