@@ -23,7 +23,9 @@
    restart must stay flat (it grew ~20 MB per restart while Zenoh shared memory was on).
 --multihost instead: 8 camera nodes -> engine -> 3 clients, each its own process, through one
 `streamcap router` with TLS on every link: frames/s delivered per client, camera -> client latency
-p50/p99, payload bytes per frame per link, router CPU (see multihost_run).
+p50/p99 (also after the first second, when the fitter's births are over), payload bytes per frame
+per link, CPU per process (router, engine, the clients, the camera nodes) and the engine's stage
+times (see multihost_run).
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
 "with fitting" uses `streamcap.engine.stages.create_fitter` (the engine's EngineFitter) when it exists; otherwise that row says the
@@ -432,6 +434,11 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
         rows = [np.loadtxt(out, dtype=np.int64, ndmin=2) if out.stat().st_size else np.zeros((0, 5), np.int64) for out in outs]
     lat = np.concatenate([(r[:, 0] - r[:, 1]) / 1e6 for r in rows])
     lat_steady = np.concatenate([(r[r[:, 2] >= 10, 0] - r[r[:, 2] >= 10, 1]) / 1e6 for r in rows])  # after warm-up
+    # after the first second: the fitter's births (and the restarts the frames they made the live
+    # policy drop bring about) are over; reported beside the whole run, not instead of it
+    settled = int(fps)
+    lat_settled = np.concatenate([(r[r[:, 2] >= settled, 0] - r[r[:, 2] >= settled, 1]) / 1e6 for r in rows])
+    missing_settled = [len(set(range(settled, n)) - set(r[:, 2].tolist())) for r in rows]
     per_client_frames = [len(set(r[:, 2].tolist())) for r in rows]
     body_bytes = [r[:, 4].sum() / max(1, len(set(r[:, 2].tolist()))) for r in rows]
     dropped = {d_.reason: d_.count for d_ in stats.dropped_by_reason}
@@ -441,6 +448,9 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             "delivered_fps_per_client": [round(f / (n / fps), 1) for f in per_client_frames], "dropped": dropped,
             "latency_ms_p50": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 50)), 2),
             "latency_ms_p99": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 99)), 2),
+            "after_first_second": {"latency_ms_p50": round(float(np.percentile(lat_settled, 50)), 2) if len(lat_settled) else None,
+                                   "latency_ms_p99": round(float(np.percentile(lat_settled, 99)), 2) if len(lat_settled) else None,
+                                   "ticks_not_delivered_per_client": missing_settled},
             "bytes_per_frame": {"camera_to_router_per_camera": int(camera_bytes),
                                 "router_to_client": int(np.mean(body_bytes)) if body_bytes else 0},
             "router_cpu_percent_of_a_core": round(100 * cpu["router"], 1),
@@ -616,6 +626,11 @@ def multihost_main(args) -> int:
         print(f"{r['fit']:10s} {r['ticks']:6d} {r['frames_processed']:9d} {str(r['delivered_fps_per_client']):>18s} "
               f"{r['latency_ms_p50']:7.1f} {r['latency_ms_p99']:7.1f} {r['bytes_per_frame']['camera_to_router_per_camera']:9d} "
               f"{r['bytes_per_frame']['router_to_client']:11d} {r['router_cpu_percent_of_a_core']:9.1f}%  {r['dropped'] or 'none'}")
+    print("\nafter the first second; CPU per tick (ms; the budget is 2 cores x 1000/fps), engine stages p50/p99 ms")
+    for r in runs:
+        a = r["after_first_second"]
+        print(f"{r['fit']:10s} p50 {a['latency_ms_p50']} p99 {a['latency_ms_p99']} not delivered {a['ticks_not_delivered_per_client']}  "
+              f"CPU {r['cpu_ms_per_tick']} (sum {sum(r['cpu_ms_per_tick'].values()):.1f})  stages {r['engine_stage_ms_p50_p99']}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"multihost": runs}, indent=2))

@@ -125,9 +125,9 @@ class FitConfig(FitterConfig):
 
     enabled: bool = True
     body_model: str = "default"
-    # torch intra-op threads (0 = torch's default, one per core). 1: the fit's ops are too small to
-    # split, and idle OpenMP workers spin on the cores the receive, track and publish stages need
-    # (measured 2 people x 8 views, 2 cores: 12 ms per frame with 1 thread, 39 ms with 2)
+    # torch intra-op threads of the fit worker (0 = torch's default, one per core). 1: the fit's ops
+    # are too small to split, and idle OpenMP workers spin on the cores the other stages need
+    # (docs/FITTING.md "BLAS threads")
     threads: int = 1
 
 
