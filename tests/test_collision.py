@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from streamcap.body import load_model
-from streamcap.body.collision import (build_capsules, capsule_penetration, collision_term, mesh_penetration,
+from streamcap.body.collision import (_percentiles, build_capsules, capsule_penetration, collision_term, mesh_penetration,
                                       pairwise_penetration, pose_capsules, pose_capsules_batch, segment_distance)
 from streamcap.body.skeleton import JOINT_NAMES
 from streamcap.fitting.kinematics import KeypointKinematics
@@ -154,3 +154,10 @@ def test_mesh_penetration_metric(model):
     apart = mesh_penetration(v, v + np.array([3.0, 0.0, 0.0]), faces)
     assert overlap["inside_fraction"] > 0.01 and 0 < overlap["max_depth_m"] < 0.3
     assert apart == {"inside_fraction": 0.0, "max_depth_m": 0.0, "mean_depth_m": 0.0}
+
+
+def test_capsule_percentiles_are_numpys(rng):
+    for n in (8, 9, 100, 1007, 3925):
+        a = rng.normal(size=n)
+        for q in ([70], [5, 95], [0, 100], [50]):
+            assert np.array_equal(_percentiles(a, q), np.percentile(a, q))

@@ -3,14 +3,17 @@ unknown keys name the closest valid key, wrong types name the expected type."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
+import torch
 
 from conftest import ring_rig
 from streamcap.cli import config_for_run, main
 from streamcap.engine.config import ConfigError, PipelineConfig, apply_set, load_pipeline, validate
 from streamcap.engine.stages import create_fitter, create_tracker
+from streamcap.frames import MultiViewFrame
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -81,3 +84,18 @@ def test_flags_win_over_the_file_and_set_wins_over_flags(tmp_path):
 def test_every_pipeline_file_loads_and_round_trips_through_a_dict(toml):
     c = load_pipeline(toml)
     assert validate(c.to_dict(), str(toml)) == c
+
+
+def test_fit_threads_are_set_where_the_fit_runs_and_checked():
+    with pytest.raises(ConfigError, match=r"fit.threads: expected a number >= 0, got -1"):
+        validate(apply_set(PipelineConfig(), "fit.threads=-1"))
+    fitter, _ = create_fitter(apply_set(PipelineConfig(), "fit.threads=1").fit, rig=ring_rig(3))
+    assert fitter.threads == 1
+
+    def fit_in_a_fresh_thread():  # like the pipeline's fit worker, started after the fitter was built
+        torch.set_num_threads(2)  # what torch picks on two cores
+        fitter.fit([], MultiViewFrame(index=0, timestamp_ns=0, views={}))
+        return torch.get_num_threads()
+
+    with ThreadPoolExecutor(max_workers=1) as worker:
+        assert worker.submit(fit_in_a_fresh_thread).result() == 1
