@@ -23,7 +23,9 @@
    restart must stay flat (it grew ~20 MB per restart while Zenoh shared memory was on).
 --multihost instead: 8 camera nodes -> engine -> 3 clients, each its own process, through one
 `streamcap router` with TLS on every link: frames/s delivered per client, camera -> client latency
-p50/p99, payload bytes per frame per link, router CPU (see multihost_run).
+p50/p99 (also after the first second, when the fitter's births are over), payload bytes per frame
+per link, CPU per process (router, engine, the clients, the camera nodes) and the engine's stage
+times (see multihost_run).
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
 "with fitting" uses `streamcap.engine.stages.create_fitter` (the engine's EngineFitter) when it exists; otherwise that row says the
@@ -336,9 +338,11 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
     process, every node a Zenoh client with its own TLS link (test CA from `streamcap certs`), on
     loopback. The router, the engine and each client are separate processes; the camera nodes are
     sessions of this process (eight more interpreters would spend the run starting up on a small
-    machine). The take is recordings/demo.mcap (studio hug, 2 people x 8 views) looped to n ticks,
-    published in step and stamped with each tick's time, so a client's latency is its arrival time
-    minus the body frame's capture timestamp."""
+    machine). The take is recordings/demo.mcap (studio hug, 2 people x 8 views) played forward and
+    backward to n ticks (`ping_pong`: continuous motion; a plain loop would teleport both people
+    every 2 s and time the fitter's restarts instead of its streaming), published in step and
+    stamped with each tick's time, so a client's latency is its arrival time minus the body frame's
+    capture timestamp."""
     import subprocess
 
     from streamcap.io import recording as R
@@ -350,9 +354,11 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
     take = repo / "recordings" / "demo.mcap"
     with R.RecordingReader(take) as reader:
         names = [c.name for c in reader.session_info().rig.cameras][:cameras]
-        frames = [frame_from_proto(m.message) for m in reader.messages(R.TOPIC_INPUT_FRAMES)]
+        frames = list(ping_pong([frame_from_proto(m.message) for m in reader.messages(R.TOPIC_INPUT_FRAMES)], n, fps))
     camera_bytes = np.mean([len(camera_message(c, 0, 0, f.views.get(c, []))) for f in frames for c in names])
-    env = dict(os.environ, PYTHONPATH=str(repo), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    # no thread settings of its own: the engine runs with what `streamcap run` sets (fit.threads, OpenBLAS)
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    env["PYTHONPATH"] = str(repo)
     py = sys.executable
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -395,11 +401,13 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
                     for i in range(n):
                         at = t0 + i / fps
                         time.sleep(max(0.0, at - time.time()))
-                        pub.publish(cam, camera_message(cam, i, int(at * 1e9), frames[i % len(frames)].views.get(cam, [])))
+                        pub.publish(cam, camera_message(cam, i, int(at * 1e9), frames[i].views.get(cam, [])))
 
                 threads = [threading.Thread(target=camera_node, args=(p_, c)) for p_, c in zip(pubs, names)]
                 time.sleep(max(0.0, t0 - time.time()))
-                cpu0, wall0 = cpu_s(router.pid), time.monotonic()
+                watched = {"router": [router], "engine": [engine], "clients": client_procs}
+                cpu0, wall0 = {k: [cpu_s(q.pid) for q in v] for k, v in watched.items()}, time.monotonic()
+                nodes0 = time.process_time()
                 for t in threads:
                     t.start()
                 for t in threads:
@@ -409,7 +417,9 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             finally:
                 for sess in sessions:
                     sess.close()
-            router_cpu = (cpu_s(router.pid) - cpu0) / (time.monotonic() - wall0)
+            wall = time.monotonic() - wall0
+            cpu = {k: sum(cpu_s(q.pid) - c0 for q, c0 in zip(v, cpu0[k])) / wall for k, v in watched.items()}
+            cpu["camera_nodes"] = (time.process_time() - nodes0) / wall
             engine.wait(timeout=120)
             for c in client_procs:
                 c.terminate()
@@ -424,17 +434,31 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
         rows = [np.loadtxt(out, dtype=np.int64, ndmin=2) if out.stat().st_size else np.zeros((0, 5), np.int64) for out in outs]
     lat = np.concatenate([(r[:, 0] - r[:, 1]) / 1e6 for r in rows])
     lat_steady = np.concatenate([(r[r[:, 2] >= 10, 0] - r[r[:, 2] >= 10, 1]) / 1e6 for r in rows])  # after warm-up
+    # after the first second: the fitter's births (and the restarts the frames they made the live
+    # policy drop bring about) are over; reported beside the whole run, not instead of it
+    settled = int(fps)
+    lat_settled = np.concatenate([(r[r[:, 2] >= settled, 0] - r[r[:, 2] >= settled, 1]) / 1e6 for r in rows])
+    missing_settled = [len(set(range(settled, n)) - set(r[:, 2].tolist())) for r in rows]
     per_client_frames = [len(set(r[:, 2].tolist())) for r in rows]
     body_bytes = [r[:, 4].sum() / max(1, len(set(r[:, 2].tolist()))) for r in rows]
     dropped = {d_.reason: d_.count for d_ in stats.dropped_by_reason}
+    stages = {s_.stage: [round(s_.p50_ns / 1e6, 2), round(s_.p99_ns / 1e6, 2)] for s_ in stats.latency}
     return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps,
             "ticks": n, "frames_processed": stats.frames_processed, "frames_delivered_per_client": per_client_frames,
             "delivered_fps_per_client": [round(f / (n / fps), 1) for f in per_client_frames], "dropped": dropped,
             "latency_ms_p50": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 50)), 2),
             "latency_ms_p99": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 99)), 2),
+            "after_first_second": {"latency_ms_p50": round(float(np.percentile(lat_settled, 50)), 2) if len(lat_settled) else None,
+                                   "latency_ms_p99": round(float(np.percentile(lat_settled, 99)), 2) if len(lat_settled) else None,
+                                   "ticks_not_delivered_per_client": missing_settled},
             "bytes_per_frame": {"camera_to_router_per_camera": int(camera_bytes),
                                 "router_to_client": int(np.mean(body_bytes)) if body_bytes else 0},
-            "router_cpu_percent_of_a_core": round(100 * router_cpu, 1)}
+            "router_cpu_percent_of_a_core": round(100 * cpu["router"], 1),
+            # what each process (the 3 clients together) spent while the cameras published, and the
+            # engine's own stage times over its last window (p50, p99 ms): where a frame's budget goes
+            "cpu_percent_of_a_core": {k: round(100 * v, 1) for k, v in cpu.items()},
+            "cpu_ms_per_tick": {k: round(1e3 * v / fps, 2) for k, v in cpu.items()},
+            "engine_stage_ms_p50_p99": stages}
 
 
 def cap_cost(capture, per_view: int, steps: int = 3) -> dict:
@@ -602,6 +626,11 @@ def multihost_main(args) -> int:
         print(f"{r['fit']:10s} {r['ticks']:6d} {r['frames_processed']:9d} {str(r['delivered_fps_per_client']):>18s} "
               f"{r['latency_ms_p50']:7.1f} {r['latency_ms_p99']:7.1f} {r['bytes_per_frame']['camera_to_router_per_camera']:9d} "
               f"{r['bytes_per_frame']['router_to_client']:11d} {r['router_cpu_percent_of_a_core']:9.1f}%  {r['dropped'] or 'none'}")
+    print("\nafter the first second; CPU per tick (ms; the budget is 2 cores x 1000/fps), engine stages p50/p99 ms")
+    for r in runs:
+        a = r["after_first_second"]
+        print(f"{r['fit']:10s} p50 {a['latency_ms_p50']} p99 {a['latency_ms_p99']} not delivered {a['ticks_not_delivered_per_client']}  "
+              f"CPU {r['cpu_ms_per_tick']} (sum {sum(r['cpu_ms_per_tick'].values()):.1f})  stages {r['engine_stage_ms_p50_p99']}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"multihost": runs}, indent=2))
