@@ -43,7 +43,7 @@ def stack_candidates(candidates: Mapping[str, KeypointCandidates], names: Sequen
     return np.concatenate(xy), np.concatenate(det), start
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def choose_peaks(uv: np.ndarray, peak_owner: np.ndarray, peak_xy: np.ndarray, start: np.ndarray, gate: float,
                  choice: np.ndarray) -> None:
     """uv (P, V, K, 2) px where to look for each person's joints (NaN: nowhere); peak_owner (N,) the
