@@ -68,6 +68,10 @@ class EngineFitter:
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
         """A person seen by one view (`TrackedPerson.single_view`) is not fitted: one view leaves the
         body's depth and size to each other, so its placed keypoints go out as they are (SINGLE_VIEW)."""
+        if self.threads and self._threads_set_in != threading.get_ident():
+            # OpenMP's thread count is per calling thread: set where the fit runs (the pipeline's fit worker)
+            torch.set_num_threads(self.threads)
+            self._threads_set_in = threading.get_ident()
         single = [p for p in people if getattr(p, "single_view", False)]
         out = list(TriangulatedPassThrough().fit(single, frame)) if single else []
         people = [p for p in people if not getattr(p, "single_view", False)]
@@ -75,10 +79,6 @@ class EngineFitter:
 
     def _fit_multi_view(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
         fitter = self._get()
-        if self.threads and self._threads_set_in != threading.get_ident():
-            # OpenMP's thread count is per calling thread: set where the fit runs (the pipeline's fit worker)
-            torch.set_num_threads(self.threads)
-            self._threads_set_in = threading.get_ident()
         names = fitter.rig_t.names
         obs = []
         for p in people:
