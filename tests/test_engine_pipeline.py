@@ -177,5 +177,34 @@ def test_live_policy_drops_in_front_of_a_slow_fit_stage():
     m = run(Pipeline(ListSource(80, interval_s=0.004), CountingTracker(), SlowFit(), [sink], policy="live", queue_size=4))
     assert m.dropped["live_queue_full:fit"] > 0  # the tracker keeps up; frames are dropped where the work piles up
     assert m.frames_out + sum(m.dropped.values()) == 80
-    assert max(r.timing.queue_depth["fit"] for r in sink.results) <= 1
+    assert max(r.timing.queue_depth["fit"] for r in sink.results) <= 2  # live_stage_slots
     assert [r.frame.index for r in sink.results][-1] == 79
+
+
+@pytest.mark.parametrize("slots", [1, 2])
+def test_live_stage_slots_absorb_one_slow_frame(slots):
+    """Frame 0's fit is slow (a birth): it holds until frames 1 and 2 have reached the fit stage's
+    queue. With 2 slots both wait and nothing is lost; with 1 the newer frame replaces the older,
+    counted. (Waits on the queue's state, not on the clock.)"""
+    pipeline = None
+
+    class FirstFitHolds(TriangulatedPassThrough):
+        def fit(self, people, frame):
+            if frame.index == 0:
+                deadline = time.monotonic() + 60
+                while not (pipeline.queue_depths()["fit"][0] == 2 if slots == 2 else pipeline.metrics.dropped["live_queue_full:fit"] == 1):
+                    assert time.monotonic() < deadline, "frames 1 and 2 never reached the fit stage"
+                    time.sleep(0.001)  # polling the queue's state inside the deadline loop
+            return super().fit(people, frame)
+
+    sink = MemorySink()
+    pipeline = Pipeline(ListSource(3), CountingTracker(), FirstFitHolds(), [sink], policy="live", queue_size=4,
+                        live_stage_slots=slots)
+    m = run(pipeline)
+    assert [r.frame.index for r in sink.results] == ([0, 1, 2] if slots == 2 else [0, 2])
+    assert m.dropped["live_queue_full:fit"] == (0 if slots == 2 else 1)
+
+
+def test_live_stage_slots_must_be_positive():
+    with pytest.raises(ValueError, match="live_stage_slots"):
+        Pipeline(ListSource(1), CountingTracker(), TriangulatedPassThrough(), [], policy="live", live_stage_slots=0)

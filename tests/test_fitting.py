@@ -297,6 +297,21 @@ def test_streaming_fit_recovers_exact_keypoints(model, capture):
         assert set(r.params) >= {"global_orient", "body_pose", "left_hand_pose", "betas", "expression", "transl"}
 
 
+def test_a_birth_budget_fits_one_new_person_per_frame_and_the_other_next(model, capture):
+    """births_per_frame=1 (a live session's frame budget): of two people new in frame 0 one is
+    fitted, the other goes out as its triangulation, then is fitted in frame 1 like a birth."""
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig(), births_per_frame=1)
+    first = {r.track_id: r for r in fitter.fit_frame(_observations(capture, 0), capture.frames[0].timestamp_ns)}
+    assert sorted(r.status for r in first.values()) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED])
+    deferred = next(t for t, r in first.items() if r.status == FitStatus.TRIANGULATED)
+    assert not first[deferred].params and set(fitter.tracks) == set(first) - {deferred}
+    second = fitter.fit_frame(_observations(capture, 1), capture.frames[1].timestamp_ns)
+    assert [r.status for r in second] == [FitStatus.FITTED, FitStatus.FITTED]
+    late = next(r for r in second if r.track_id == deferred)
+    err = np.linalg.norm(late.joints3d[:22] - capture.people.joints[deferred, 1][:22], axis=1).mean()
+    assert err < 0.005, f"the deferred birth's body joint error {err * 1000:.1f} mm"
+
+
 def test_paper_solver_lbfgs_reduces_the_energy(kin, capture):
     obs = torch.as_tensor(_observations(capture, 10)[0].keypoints2d[None])
     gt = _params_from_truth([capture.truth[10].people[0].params], kin)

@@ -19,6 +19,8 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
                zenoh: calibration, fps, tolerance_s, max_wait_s, idle_timeout_s, max_clock_offset_s
                  (a camera message stamped further than this from the engine's clock is dropped)
     [engine]   policy = "replay" | "live" (default: live for zenoh, replay otherwise), queue_size,
+               live_stage_slots (live: frames waiting before the fit and publish stages),
+               live_births_per_frame (live: new people fitted per frame, the rest next frames; 0 = all),
                max_frames (0 = all), stats_every, stats_interval_s (statistics also on this timer),
                input caps (streamcap.engine.limits): max_people_per_view, max_detections_per_frame,
                max_input_bytes (one file or camera message), image_margin,
@@ -109,6 +111,13 @@ class SourceConfig:
 class EngineConfig:
     policy: Literal["", "live", "replay"] = ""  # "" = live for a zenoh source, replay otherwise
     queue_size: int = 4
+    # live: frames that may wait in front of the fit and publish stages. 2 absorbs one slow frame
+    # (a birth or a restart, 2-3 frame times) without dropping the next, which would widen the
+    # track's gap and cost a restart itself; 1 always takes the newest frame (lowest latency)
+    live_stage_slots: int = 2
+    # live: new people fitted in one frame (a birth is ~35 ms of CPU, a frame 33 ms at 30 fps); the
+    # others go out triangulated (status "triangulated") and are fitted in the next frames. 0 = all
+    live_births_per_frame: int = 1
     max_frames: int = 0  # 0 = all
     stats_every: int = 30
     independent_frames: bool = False
@@ -279,7 +288,7 @@ def validate(config: PipelineConfig | dict, where: str = "configuration") -> Pip
         eng.policy = "live" if src.kind == "zenoh" else "replay"
     _at_least(where, "source", src, (("redetect_every", 1), ("max_people", 1), ("tile_size", 0), ("threads", 1), ("hands_face_every", 1),
                                      ("max_clock_offset_s", 1e-9)))
-    _at_least(where, "engine", eng, (("queue_size", 1), ("stats_every", 1), ("max_frames", 0), ("max_people_per_view", 1),
+    _at_least(where, "engine", eng, (("queue_size", 1), ("live_stage_slots", 1), ("live_births_per_frame", 0), ("stats_every", 1), ("max_frames", 0), ("max_people_per_view", 1),
                                      ("max_detections_per_frame", 1), ("max_input_bytes", 1), ("stats_interval_s", 1e-9),
                                      ("image_margin", 1e-9)))
     sinks = config.sinks

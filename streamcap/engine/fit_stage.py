@@ -27,15 +27,17 @@ class EngineFitter:
     root_velocity (3,), optionally keypoints2d (V, 135, 3) the 2D keypoints its triangulation used, in
     place of its detections'), frame) -> list[PersonFit]; one fitter state per session, frames in order.
     num_betas / num_expression: the coefficients it fits (the published params' sizes). threads:
-    torch intra-op threads of the thread that fits (0: torch's default, one per core)."""
+    torch intra-op threads of the thread that fits (0: torch's default, one per core). births_per_frame:
+    MultiPersonFitter's (0: every new person in its first frame)."""
 
     num_betas = 10
     num_expression = 10
 
     def __init__(self, solver: str = "streaming", body_model: str = "default", rig: Rig | None = None,
-                 config: FitterConfig | None = None, threads: int = 1):
+                 config: FitterConfig | None = None, threads: int = 1, births_per_frame: int = 0):
         self.config = config or FitterConfig(solver=solver)
         self.threads = threads
+        self.births_per_frame = births_per_frame
         self._threads_set_in: int | None = None  # the thread whose torch thread count is set
         self.config.solver = solver
         self.body_model = body_model
@@ -62,7 +64,7 @@ class EngineFitter:
                 raise RuntimeError("EngineFitter: no camera rig; the session must call set_rig(rig) before fitting")
             if self._model is None:
                 self._model = load_model(self.body_model, num_betas=self.num_betas, num_expression=self.num_expression)
-            self._fitter = MultiPersonFitter(self._model, self.rig, self.config)
+            self._fitter = MultiPersonFitter(self._model, self.rig, self.config, births_per_frame=self.births_per_frame)
         return self._fitter
 
     def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
@@ -139,11 +141,11 @@ def _wire_quality(q: dict) -> dict:
 
 
 def create_engine_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None,
-                         threads: int = 1) -> EngineFitter:
+                         threads: int = 1, births_per_frame: int = 0) -> EngineFitter:
     """What streamcap.engine.stages.create_fitter calls (imported there, when a fit is asked for): a fitter for `solver` ("streaming" | "paper")
     and `body_model` ("default" | SMPL-X path); `config`: FitterConfig options (its solver is set to
     `solver`), default FitterConfig(solver=solver); threads: torch intra-op threads of the fit (0: torch's
-    default). The model loads when the session sets the rig."""
+    default); births_per_frame: new people fitted per frame (0: all). The model loads when the session sets the rig."""
     if solver not in ("streaming", "paper"):
         raise ValueError(f"fit.solver: expected 'streaming' or 'paper', got {solver!r}")
-    return EngineFitter(solver, body_model, config=config, threads=threads)
+    return EngineFitter(solver, body_model, config=config, threads=threads, births_per_frame=births_per_frame)

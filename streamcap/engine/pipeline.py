@@ -104,7 +104,8 @@ class _StageQueue:
 class Pipeline:
     """source: an async iterator of `SourceItem`s (streamcap.io.sources); tracker: association +
     tracking; fitter: `Fitter`; sinks: `FrameSink`s; policy: "replay" or "live"; queue_size:
-    capacity of every inter-stage queue; stats_every: frames between statistics messages;
+    capacity of every inter-stage queue (live: of the first; live_stage_slots: of the fit and publish
+    stages' queues, whose overflow drops the oldest frame, counted); stats_every: frames between statistics messages;
     stats_interval_s: a statistics message also goes out when this long passed without one, frames
     or not (an outage or garbage-only input is reported while it lasts); limits: the input caps
     (`streamcap.engine.limits`), applied to every frame before tracking; on_frame: optional
@@ -119,6 +120,7 @@ class Pipeline:
         *,
         policy: str = "replay",
         queue_size: int = 4,
+        live_stage_slots: int = 2,
         max_frames: int | None = None,
         stats_every: int = 30,
         stats_interval_s: float = 1.0,
@@ -129,12 +131,15 @@ class Pipeline:
             raise ValueError(f"engine policy: expected one of {POLICIES}, got {policy!r}")
         if queue_size < 1:
             raise ValueError(f"engine queue_size: expected >= 1, got {queue_size}")
+        if live_stage_slots < 1:
+            raise ValueError(f"engine live_stage_slots: expected >= 1, got {live_stage_slots}")
         self.source = source
         self.tracker = tracker
         self.fitter = fitter
         self.sinks = list(sinks)
         self.policy = policy
         self.queue_size = queue_size
+        self.live_stage_slots = live_stage_slots
         self.max_frames = max_frames
         self.stats_every = max(1, stats_every)
         self.stats_interval_s = float(stats_interval_s)
@@ -157,9 +162,9 @@ class Pipeline:
     async def run(self) -> SessionMetrics:
         """Run until the source ends, `max_frames` frames were read, or `request_stop()`; always
         closes the sinks."""
-        # live: the frames between stages are single slots, so a slow stage always takes the
-        # newest frame (latency stays near one stage time instead of a queue's worth)
-        inner = 1 if self.policy == "live" else self.queue_size
+        # live: few slots between stages, so a slow stage soon takes the newest frame (latency stays
+        # near a stage time or two instead of a queue's worth)
+        inner = self.live_stage_slots if self.policy == "live" else self.queue_size
         self._queues = {
             "track": _StageQueue(self.queue_size, self.policy, self.metrics, "live_queue_full"),
             "fit": _StageQueue(inner, self.policy, self.metrics, "live_queue_full:fit"),

@@ -81,7 +81,7 @@ class TriangulatedPassThrough:
         return out
 
 
-def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False) -> tuple[Fitter, str]:
+def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False, births_per_frame: int = 0) -> tuple[Fitter, str]:
     """The fitter the pipeline's `[fit]` table (streamcap.engine.config.FitConfig) asks for, and a
     one-line description of it.
 
@@ -90,7 +90,8 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
     FitterConfig options and its torch thread count (`threads`), and gets the session's rig through
     its `set_rig(rig)`.
     `independent_frames` (engine.independent_frames, CLI --independent-frames): every person is
-    fitted from scratch in every frame. Imported here, not at module level, so a `--no-fit` session
+    fitted from scratch in every frame. `births_per_frame` (engine.live_births_per_frame, live
+    sessions): new people fitted per frame, 0 = all. Imported here, not at module level, so a `--no-fit` session
     never builds the fitter.
     """
     if not config.enabled:
@@ -98,7 +99,8 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
     from streamcap.engine.fit_stage import create_engine_fitter  # lazy: torch and the body model only when fitting
 
     options = replace(config, independent_frames=independent_frames)
-    fitter = create_engine_fitter(config.solver, config.body_model, config=options, threads=config.threads)
+    fitter = create_engine_fitter(config.solver, config.body_model, config=options, threads=config.threads,
+                                  births_per_frame=births_per_frame)
     if rig is not None:
         fitter.set_rig(rig)
     return fitter, f"{config.solver} solver, body model {config.body_model}" + (", independent frames" if independent_frames else "")

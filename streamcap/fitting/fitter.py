@@ -197,7 +197,9 @@ class _Solved:
 class MultiPersonFitter:
     """See the module docstring. model: a BodyModel (any dtype; the fitter works in float64)."""
 
-    def __init__(self, model: BodyModel, rig: Rig, config: FitterConfig | None = None):
+    def __init__(self, model: BodyModel, rig: Rig, config: FitterConfig | None = None, births_per_frame: int = 0):
+        """births_per_frame: new people fitted in one frame (0: all); the others go out triangulated
+        and are born in the next frames (a live session's frame budget: a birth is ~35 ms of CPU)."""
         if (config or FitterConfig()).solver not in ("streaming", "paper"):
             raise ValueError(f"fitter solver: expected 'streaming' or 'paper', got {config.solver!r}")
         self.model = model
@@ -208,6 +210,7 @@ class MultiPersonFitter:
         self._cameras = tuple(as_array(x) for x in (self.rig_t.R, self.rig_t.t, self.rig_t.K, self.rig_t.dist))
         self.pose_prior = load_pose_prior().to(torch.float64)
         self.tracks: dict[int, _Track] = {}
+        self.births_per_frame = births_per_frame
         self.num_betas = self.kin.num_betas
         self.num_coeffs = self.kin.num_coeffs
         with torch.no_grad():
@@ -265,6 +268,10 @@ class MultiPersonFitter:
                 births.append(_Entry(p, obs, views, None, init))
             else:
                 warm.append(_Entry(p, obs, views, tr, None))
+        if self.births_per_frame and not c.independent_frames:
+            for e in births[self.births_per_frame:]:
+                results[e.person.track_id] = self._predicted(e.person, None, t_s, FitStatus.TRIANGULATED, e.views)
+            births = births[:self.births_per_frame]
         if not births and not warm:
             return [results[p.track_id] for p in people]
 
