@@ -90,6 +90,20 @@ def test_keypoint_retargeting_reproduces_the_skeleton():
     assert "MOTION" in bvh.bvh_from_keypoints(samples, w2b) and len(pos) == 20
 
 
+def _posed_joints(quats: np.ndarray, root: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """World joint positions of the 55-joint chain from local rotations, the root's position and the
+    joints' offsets in their parents' frames (world frame = model frame here: w2b = identity)."""
+    Rl = Rotation.from_quat(quats).as_matrix()
+    W, P = [None] * 55, np.zeros((55, 3))
+    for j in range(55):
+        if PARENTS[j] < 0:
+            W[j], P[j] = Rl[j], root
+        else:
+            W[j] = W[PARENTS[j]] @ Rl[j]
+            P[j] = P[PARENTS[j]] + W[PARENTS[j]] @ offsets[j]
+    return P
+
+
 def test_fitted_retargeting_follows_the_stream_rotations(rng):
     rest = np.cumsum(rng.normal(0, 0.1, (55, 3)), axis=0)  # any rest pose will do
     offsets = rest.copy()
@@ -101,15 +115,7 @@ def test_fitted_retargeting_follows_the_stream_rotations(rng):
         root = rng.normal(0, 1, 3)
         samples.append(SimpleNamespace(local_rotations=q, root_translation=root, keypoints3d=np.zeros((135, 4)),
                                        frame_index=f, timestamp_ns=f * 10**7))
-        Rl = Rotation.from_quat(q).as_matrix()
-        W, P = [None] * 55, np.zeros((55, 3))
-        for j in range(55):  # world frame = model frame here (w2b = identity)
-            if PARENTS[j] < 0:
-                W[j], P[j] = Rl[j], root
-            else:
-                W[j] = W[PARENTS[j]] @ Rl[j]
-                P[j] = P[PARENTS[j]] + W[PARENTS[j]] @ offsets[j]
-        expected.append(P)
+        expected.append(_posed_joints(q, root, offsets))
     names, pos = parse_and_pose(bvh.bvh_from_fitted(skeleton, samples, np.eye(3), scale=1.0))
     expected = np.stack(expected)
     for n, name in enumerate(names):
@@ -132,15 +138,7 @@ def test_joints_whose_offset_moves_with_expression_get_position_channels_that_fo
         samples.append(SimpleNamespace(local_rotations=q, root_translation=root, keypoints3d=np.zeros((135, 4)),
                                        frame_index=f, timestamp_ns=f * 10**7, params={"expression": expression}))
         frame_offsets = offsets + dirs @ expression
-        Rl = Rotation.from_quat(q).as_matrix()
-        W, P = [None] * 55, np.zeros((55, 3))
-        for j in range(55):
-            if PARENTS[j] < 0:
-                W[j], P[j] = Rl[j], root
-            else:
-                W[j] = W[PARENTS[j]] @ Rl[j]
-                P[j] = P[PARENTS[j]] + W[PARENTS[j]] @ frame_offsets[j]
-        expected.append(P)
+        expected.append(_posed_joints(q, root, frame_offsets))
     text = bvh.bvh_from_fitted(skeleton, samples, np.eye(3), scale=1.0, expression_dirs=dirs)
     names, pos = parse_and_pose(text)
     for n, name in enumerate(names):
