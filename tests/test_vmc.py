@@ -48,6 +48,8 @@ class Receiver:
     def __init__(self, port: int) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # room for a burst of bundles while this thread waits for the GIL on a busy machine
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         self.sock.bind(("127.0.0.1", port))
         self.sock.settimeout(0.05)
         self.bundles: list[list] = []
@@ -230,24 +232,28 @@ def test_slots_overflow_release_and_nonfinite_fits_are_counted():
     bad = _fitted(9, 9)
     bad.local_rotations[3] = np.nan
 
-    def frame(i, people):
+    expected = 0
+
+    def frame(i, people, bundles):
+        """Send frame i and wait until its `bundles` arrived (UDP: a burst could overflow a receiver
+        that a busy machine keeps from reading; the test is about ports, not throughput)."""
+        nonlocal expected
         ts = int(i * 1e9 / FPS)
         sink.write(ProcessedFrame(frame=MultiViewFrame(index=i, timestamp_ns=ts, views={}), timing=FrameTiming(received_ns=0),
                                people=people), EncodedFrame(i, ts, None, None, [], [], None))
+        expected += bundles
+        deadline = time.monotonic() + 30
+        while sum(map(len, (r.bundles for r in receivers))) < expected and time.monotonic() < deadline:
+            time.sleep(0.005)  # polling the receivers inside the deadline loop
 
     for i in range(3):
-        frame(i, [_fitted(1, i), _fitted(2, i), _fitted(3, i), bad])  # three people, two ports
+        frame(i, [_fitted(1, i), _fitted(2, i), _fitted(3, i), bad], 2)  # three people, two ports
     assert sink.dropped == {"vmc_no_port": 3, "vmc_nonfinite": 3}
     for i in range(3, 3 + int(1.5 * FPS)):
-        frame(i, [_fitted(2, i)])  # track 1 gone for more than release_s: its port is freed
-    frame(60, [_fitted(2, 60), _fitted(3, 60)])
+        frame(i, [_fitted(2, i)], 1)  # track 1 gone for more than release_s: its port is freed
+    frame(60, [_fitted(2, 60), _fitted(3, 60)], 2)
     sink.close()
     assert sink.dropped["vmc_no_port"] == 3
-    for r in receivers:
-        r.sock.settimeout(0.5)
-    deadline = time.monotonic() + 30
-    while sum(map(len, (r.bundles for r in receivers))) < 3 + 3 + 45 + 2 and time.monotonic() < deadline:
-        time.sleep(0.05)
     for r in receivers:
         r.close()
     frames0 = [_frame_of(b) for b in receivers[0].bundles]
