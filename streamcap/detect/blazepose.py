@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from streamcap.keypoints.wholebody135 import BODY_25_NAMES
@@ -161,6 +162,44 @@ def roi_to_image(points: np.ndarray, roi: Roi) -> np.ndarray:
     return np.array([roi.cx, roi.cy]) + (p[..., :1] - 0.5) * u + (p[..., 1:2] - 0.5) * v
 
 
+def image_to_roi(points: np.ndarray, roi: Roi) -> np.ndarray:
+    """(..., 2) image pixels -> normalised crop coordinates of `roi` (the inverse of roi_to_image)."""
+    u, v = roi.axes()
+    d = np.asarray(points, dtype=np.float64) - np.array([roi.cx, roi.cy])
+    return np.stack([d @ u / (u @ u), d @ v / (v @ v)], axis=-1) + 0.5
+
+
+def on_mask(points: np.ndarray, roi: Roi, logits: np.ndarray) -> np.ndarray:
+    """(N,) bool: which (N, 2) image points fall on the person of a segmentation (logits > 0, the
+    body model's (S, S) output for the crop of `roi`); points outside the crop are off it."""
+    size = logits.shape[0]
+    ij = np.floor(image_to_roi(points, roi) * size).astype(int)
+    inside = ((ij >= 0) & (ij < size)).all(axis=1)
+    out = np.zeros(len(ij), dtype=bool)
+    out[inside] = logits[ij[inside, 1], ij[inside, 0]] > 0
+    return out
+
+
+def segment_distances(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """(N, M) distances from (N, 2) points to the M segments starts[m] -> ends[m] ((M, 2) each)."""
+    d = ends - starts
+    t = np.einsum("nmk,mk->nm", points[:, None, :] - starts[None], d) / np.maximum((d * d).sum(1), 1e-12)
+    nearest = starts[None] + np.clip(t, 0.0, 1.0)[..., None] * d[None]
+    return np.linalg.norm(points[:, None, :] - nearest, axis=2)
+
+
+def mask_in_roi(logits: np.ndarray, source: Roi, target: Roi, size: int) -> np.ndarray:
+    """(size, size) bool: the person of a segmentation made in the crop of `source` (logits > 0),
+    as seen in the size x size crop of `target`."""
+    s = logits.shape[0]
+    to_source = np.vstack([roi_affine(source, s), [0.0, 0.0, 1.0]])
+    to_target = np.vstack([roi_affine(target, size), [0.0, 0.0, 1.0]])
+    source_to_target = (to_target @ np.linalg.inv(to_source))[:2]
+    warped = cv2.warpAffine(logits.astype(np.float32), source_to_target, (size, size), flags=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    return warped > 0
+
+
 def roi_shift(a: Roi, b: Roi) -> float:
     """How far ROI b is from ROI a: the largest displacement of a corner, as a fraction of a's width
     (covers moving, scaling and turning)."""
@@ -177,6 +216,12 @@ BLAZEPOSE_TO_BODY25 = {
 }
 # BODY_25 points that are midpoints of two BlazePose landmarks
 BLAZEPOSE_MIDPOINTS = {"neck": (11, 12), "mid_hip": (23, 24)}
+# BlazePose landmarks of the arms and legs below the shoulders and hips (elbows, wrists, hand
+# points, knees, ankles, heels, foot index): the ones that can stray onto another person's limb
+BLAZEPOSE_LIMB_POINTS = (13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 25, 26, 27, 28, 29, 30, 31, 32)
+# BlazePose limb bones (upper arms, forearms, thighs, shanks, heel-ankle-foot index), as landmark pairs
+BLAZEPOSE_LIMB_BONES = ((11, 13), (13, 15), (12, 14), (14, 16), (23, 25), (25, 27), (24, 26), (26, 28),
+                        (27, 29), (29, 31), (27, 31), (28, 30), (30, 32), (28, 32))
 # per side: (wrist, pinky, index) BlazePose landmarks, for the hand ROI
 BLAZEPOSE_HAND_POINTS = {"left": (15, 17, 19), "right": (16, 18, 20)}
 

@@ -60,6 +60,13 @@ class DetectorConfig:
     # moved by more than refresh_motion of its width since its model last ran is refreshed early.
     hands_face_every: int = 1
     refresh_motion: float = 0.25
+    # people in contact: a person's limb points that lie on another person's limb (on their
+    # segmentation and within contact_radius of their box from one of their limb bones) are
+    # re-estimated once with the other people blanked out of the crop; points that stay on the
+    # other person elsewhere get contact_confidence, under the tracker's 0.2 (docs/DETECTOR.md)
+    separate_contacts: bool = True
+    contact_radius: float = 0.05
+    contact_confidence: float = 0.1
 
 
 class TfliteModel:
@@ -122,6 +129,9 @@ class Person:
     bbox: np.ndarray
     score: float
     landmarks: np.ndarray = field(repr=False)  # (39, 2) BlazePose landmarks, pixels (33, 34: hip centre, body circle)
+    confidence: np.ndarray = field(repr=False)  # (39,) their confidences
+    roi: bp.Roi = field(repr=False)  # the crop the body model saw
+    segmentation: np.ndarray = field(repr=False)  # (S, S) the body model's segmentation logits in that crop
     parts: dict[str, PartResult] = field(default_factory=dict, repr=False)
     carried: list[str] = field(default_factory=list)
 
@@ -148,6 +158,7 @@ class WholeBodyDetector:
         self._previous: list[Person] = []  # the last image's people, whose parts can be carried forward
         self.frames = 0
         self.timings = dict.fromkeys(STAGES, 0.0)
+        self.contact_reruns = 0  # body model re-runs for people in contact (separate_contacts), all calls
 
     def warm_up(self) -> None:
         """Run every model once on a blank input (the first inference sets up the interpreters),
@@ -178,6 +189,8 @@ class WholeBodyDetector:
             person = self._body_landmarks(image_bgr, roi)
             if person is not None and not any(_same_person(person, q) for q in people):
                 people.append(person)
+        if cfg.separate_contacts and len(people) > 1:
+            people = self._separate_contacts(image_bgr, people)
         self.timings["body"] = (time.perf_counter() - t1) * 1e3
         h, w = image_bgr.shape[:2]
         for person, last in zip(people, _match_previous(people, self._previous)):
@@ -215,8 +228,13 @@ class WholeBodyDetector:
                                 cfg.nms_iou, cfg.max_people)
         return [bp.pose_roi(k) for _, k, _ in found]
 
-    def _body_landmarks(self, image: np.ndarray, roi: bp.Roi) -> Person | None:
-        out = self._body(crop(image, roi, self._body.size, (0.0, 1.0)))
+    def _body_landmarks(self, image: np.ndarray, roi: bp.Roi, blank: np.ndarray | None = None) -> Person | None:
+        """The body model's person in `roi`, None when it finds none; `blank`: (S, S) bool crop
+        pixels replaced by the crop's mean colour first (other people, see _separate_contacts)."""
+        x = crop(image, roi, self._body.size, (0.0, 1.0))
+        if blank is not None:
+            x[blank] = x.reshape(-1, 3).mean(0)
+        out = self._body(x)
         presence = float(out["Identity_1"].reshape(-1)[0])
         if presence < self.config.min_pose_presence:
             return None
@@ -225,14 +243,47 @@ class WholeBodyDetector:
         confidence = bp.sigmoid(raw[:, 3]) * presence
         if confidence[:33].mean() < self.config.min_body_confidence:
             return None
-        h, w = image.shape[:2]
-        kp = np.zeros((wb.NUM_KEYPOINTS, 3))
-        kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, (w, h))
-        seen = kp[wb.BODY][kp[wb.BODY][:, 2] > 0, :2]
-        if len(seen) == 0:
-            return None
-        box = np.concatenate([seen.min(0), seen.max(0)])
-        return Person(kp, box, presence, points)
+        return _person(points, confidence, presence, roi, out["Identity_2"][..., 0], image.shape[1::-1])
+
+    def _separate_contacts(self, image: np.ndarray, people: list[Person]) -> list[Person]:
+        """People in contact: where a person's limb landmarks lie on another person's limb (the
+        landmark model can follow the nearer person's leg), the body model runs again on that
+        person's crop with the other people's segmentation blanked out (the crop's mean colour).
+        The person's own segmentation is no guide: it follows their landmarks onto the other's leg,
+        so whose limb it is comes from the re-run:
+        - the flagged points come off the others' limbs: the re-run is kept;
+        - they stay where they were (within contact_radius): the limb is the person's own, visible
+          with the other blanked out (crossed legs, a hand on a shoulder): the first result is kept;
+        - otherwise (moved but still on someone, or no person): the first result, its flagged
+          points at contact_confidence, so that the tracker does not use them.
+        People are taken most flagged points first, each checked against the others as they are
+        by then: the other person of a pair whose limbs coincide (their points lie on the wrong
+        limbs too) is usually clear once the one that took the wrong limb is re-estimated."""
+        cfg = self.config
+        size = self._body.size
+        current = list(people)
+        flags = [_on_other_limbs(a, people[:i] + people[i + 1:], cfg.contact_radius) for i, a in enumerate(people)]
+        for i in sorted(range(len(people)), key=lambda i: -int(flags[i].sum())):
+            a, others = current[i], current[:i] + current[i + 1:]
+            flagged = _on_other_limbs(a, others, cfg.contact_radius)
+            if not flagged.any():
+                continue
+            self.contact_reruns += 1
+            blank = np.zeros((size, size), dtype=bool)
+            for b in others:
+                blank |= bp.mask_in_roi(b.segmentation, b.roi, a.roi, size)
+            again = self._body_landmarks(image, a.roi, blank)
+            if again is not None:
+                if not _on_other_limbs(again, others, cfg.contact_radius)[flagged].any():
+                    current[i] = again
+                    continue
+                moved = np.linalg.norm(again.landmarks[flagged] - a.landmarks[flagged], axis=1)
+                if (moved < cfg.contact_radius * _box_size(a)).all():
+                    continue
+            confidence = a.confidence.copy()
+            confidence[flagged] = np.minimum(confidence[flagged], cfg.contact_confidence)
+            current[i] = _person(a.landmarks, confidence, a.score, a.roi, a.segmentation, image.shape[1::-1])
+        return current
 
     def part_roi(self, person: Person, name: str) -> bp.Roi:
         """The crop where the hand (left_hand, right_hand) or face model looks, from the body landmarks."""
@@ -259,6 +310,37 @@ class WholeBodyDetector:
             points = out["Identity"].reshape(21, 3)[:, :2] / self._hand.size
             found = presence >= cfg.min_hand_presence
         return PartResult(roi, points if found else None, presence)
+
+
+def _person(points: np.ndarray, confidence: np.ndarray, presence: float, roi: bp.Roi, segmentation: np.ndarray,
+            image_size: tuple[int, int]) -> Person | None:
+    """A Person from the body model's 39 landmarks (pixels) and confidences; None when no BODY_25
+    point is inside the image."""
+    kp = np.zeros((wb.NUM_KEYPOINTS, 3))
+    kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, image_size)
+    seen = kp[wb.BODY][kp[wb.BODY][:, 2] > 0, :2]
+    if len(seen) == 0:
+        return None
+    box = np.concatenate([seen.min(0), seen.max(0)])
+    return Person(kp, box, presence, points, confidence, roi, segmentation)
+
+
+_BONES = np.array(bp.BLAZEPOSE_LIMB_BONES)
+
+
+def _on_other_limbs(person: Person, others: list[Person], radius: float) -> np.ndarray:
+    """(39,) bool: the person's limb landmarks (BLAZEPOSE_LIMB_POINTS) that lie on another
+    person's limb: on that person's segmentation and within `radius` of their box size from one
+    of their limb bones."""
+    limbs = np.array(bp.BLAZEPOSE_LIMB_POINTS)
+    points = person.landmarks[limbs]
+    on_limb = np.zeros(len(limbs), dtype=bool)
+    for b in others:
+        near = bp.segment_distances(points, b.landmarks[_BONES[:, 0]], b.landmarks[_BONES[:, 1]]).min(1)
+        on_limb |= (near < radius * _box_size(b)) & bp.on_mask(points, b.roi, b.segmentation)
+    out = np.zeros(len(person.landmarks), dtype=bool)
+    out[limbs] = on_limb
+    return out
 
 
 def _inside(points: np.ndarray, confidence: float, w: int, h: int) -> np.ndarray:
