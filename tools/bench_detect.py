@@ -18,11 +18,18 @@ demo subject in a 1280 x 720 image), and frames/s per camera (one core each), fo
 frame, two interpreter threads), checked against issue 11's targets. Then each model's invoke on
 its own (one thread, a batch of two, XNNPACK off / with its latest features) and the crops.
 
+People in contact (DetectorConfig.separate_contacts), on the composited two-person demo
+(multi_person_SEMISYNTHETIC: the balancing video with a rendered woman composited in): the
+references are single-person detections, the woman's on her pixels alone (composite minus the
+real video, dilated, on grey) and the subject's on the real video without her; per person the
+BODY_25 distances to them with the contact separation off and on, and the CPU time of the
+re-runs.
+
 Carrying hands and face forward (DetectorConfig.hands_face_every): on real consecutive demo
 frames (60 and 30 frames/s), the share of hand / face results carried and their distance to what
 the models give on that frame, as a fraction of the hand crop's width.
 
-    python tools/bench_detect.py [--frames N] [--ours DIR] [--skip-speed] [--skip-carry] [--json out.json]
+    python tools/bench_detect.py [--frames N] [--ours DIR] [--skip-speed] [--skip-carry] [--skip-contact] [--json out.json]
 """
 
 from __future__ import annotations
@@ -57,6 +64,8 @@ from streamcap.keypoints.wholebody135 import BODY_25_NAMES  # noqa: E402
 DEMO = Path(os.environ.get("STREAMCAP_SHARED_DATA", REPO.parent / "shared" / "data")) / "pose2sim-demo" / "single_person_balancing"
 CAMERAS = ("cam01", "cam02", "cam03", "cam04")
 CALIBRATION = DEMO.parent / "calibration" / "Calib_qualisys.toml"
+TRACKER_MIN_CONFIDENCE = 0.2  # TrackerConfig.min_confidence: keypoints at or below it are not triangulated
+COMPOSITED = DEMO.parent / "multi_person_SEMISYNTHETIC" / "videos_with_CG_avatar_composited"
 
 
 def read_frames(video: Path, step: int, count: int) -> list[tuple[int, np.ndarray]]:
@@ -327,6 +336,90 @@ def carry_accuracy(frames: int) -> list[dict]:
     return rows
 
 
+def composited_alone(composite: np.ndarray, real: np.ndarray, dilate: int = 41) -> np.ndarray:
+    """The composited person alone: the pixels where the composite differs from the real video
+    (the largest blob, dilated so that the floor around the feet stays), on grey. The composites
+    of cam01 and cam02 are 8 px wider than the real videos (1088 vs 1080): the real video matches
+    their left part (fewest differing pixels of left, right, centred and resized)."""
+    composite = composite[:, :real.shape[1]]
+    diff = np.abs(composite.astype(np.int16) - real.astype(np.int16)).max(axis=2)
+    mask = cv2.morphologyEx((diff > 30).astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
+    out = np.full_like(composite, 127)
+    if n > 1:
+        blob = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
+        keep = cv2.dilate(blob, np.ones((dilate, dilate), np.uint8)) > 0
+        out[keep] = composite[keep]
+    return out
+
+
+def contact_accuracy(frames: int) -> dict:
+    """The composited woman and the subject against their single-person references (see the
+    module docstring), with DetectorConfig.separate_contacts off and on, on the points the
+    tracker uses (confidence above its 0.2). Per person, on all images and on the images where
+    the two settings differ (elsewhere the keypoints are the same): the median distance and PCK
+    over all BODY_25 points, the ankles used and how many of them lie more than 10 % of the box
+    from the reference; per differing image both people's median and worst ankle distance and the
+    body-model re-runs; the CPU ms of detect_people on the differing images."""
+    cv2.setNumThreads(1)
+    body = dict(hands=False, face=False)
+    samples: dict = {(key, who): [] for key in ("off", "on") for who in ("woman", "subject")}
+    images, cpu, changed = 0, {"off": [], "on": []}, []
+    ankles = [BODY_25_NAMES.index("right_ankle"), BODY_25_NAMES.index("left_ankle")]
+    for cam in CAMERAS:
+        single = WholeBodyDetector(DetectorConfig(**body, separate_contacts=False))
+        detectors = {"off": WholeBodyDetector(DetectorConfig(**body, separate_contacts=False)),
+                     "on": WholeBodyDetector(DetectorConfig(**body))}
+        pairs = zip(read_frames(COMPOSITED / f"{cam}.mp4", max(1, 100 // frames), frames),
+                    read_frames(DEMO / "videos" / f"{cam}.mp4", max(1, 100 // frames), frames))
+        for (index, composite), (_, real) in pairs:
+            woman = max(single.detect_people(composited_alone(composite, real)), key=lambda p: p.score, default=None)
+            subject = max(single.detect_people(real), key=lambda p: p.score, default=None)
+            if woman is None or subject is None:
+                continue
+            images += 1
+            references = [_as_detection(woman), _as_detection(subject)]
+            reruns = detectors["on"].contact_reruns
+            here, found, ms = {}, {}, {}
+            for key, detector in detectors.items():
+                t = time.process_time()
+                people = [_as_detection(p) for p in detector.detect_people(composite)]
+                ms[key] = (time.process_time() - t) * 1e3
+                found[key] = np.array([p.keypoints for p in people])
+                for p in people:
+                    p.keypoints[p.keypoints[:, 2] <= TRACKER_MIN_CONFIDENCE] = 0.0
+                for i, j in pair_people(people, references):
+                    who = "woman" if j == 0 else "subject"
+                    d, size = body_distances(people[i].keypoints, references[j].keypoints)
+                    here[(key, who)] = (d, size)
+            differs = found["on"].shape != found["off"].shape or not np.array_equal(found["on"], found["off"])
+            for k, (d, size) in here.items():
+                samples[k].append((d, size, differs))
+            if differs:
+                for key in cpu:
+                    cpu[key].append(ms[key])
+                worst = {f"{who}_{key}": [round(float(np.nanmedian(d)), 1),
+                                          round(float(np.nanmax(d[ankles])), 1) if np.isfinite(d[ankles]).any() else None]
+                         for (key, who), (d, _) in here.items()}
+                changed.append({"image": f"{cam}:{index}", "reruns": detectors["on"].contact_reruns - reruns,
+                                "median_and_worst_ankle_px": worst})
+    out: dict = {"images": images, "changed_images": len(changed), "changed_at": changed,
+                 "cpu_ms_changed_images": {k: float(np.mean(v)) if v else float("nan") for k, v in cpu.items()}}
+    for (key, who), rows in samples.items():
+        for subset in ("all", "changed"):
+            picked = [(d, size) for d, size, differs in rows if subset == "all" or differs]
+            if not picked:
+                continue
+            d, s = np.array([r[0] for r in picked]), np.array([r[1] for r in picked])
+            a = d[:, ankles]
+            out[f"{who}_{key}_{subset}"] = {
+                "samples": len(d), "median_px": float(np.nanmedian(d)),
+                "pck05": float(np.nanmean(np.where(np.isnan(d), np.nan, d <= 0.05 * s[:, None]))),
+                "pck10": float(np.nanmean(np.where(np.isnan(d), np.nan, d <= 0.10 * s[:, None]))),
+                "ankles": int((~np.isnan(a)).sum()), "ankles_over_10pct": int((a > 0.10 * s[:, None]).sum())}
+    return out
+
+
 def _as_detection(person: Person) -> Detection2D:
     return Detection2D(person.keypoints, bbox=person.bbox)
 
@@ -343,6 +436,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--skip-carry", action="store_true", help="skip the hands/face carry-forward accuracy part")
     p.add_argument("--carry-frames", type=int, default=20, help="consecutive frames per camera for the carry part")
+    p.add_argument("--skip-contact", action="store_true", help="skip the people-in-contact part (composited demo)")
+    p.add_argument("--contact-frames", type=int, default=100, help="frames per camera for the contact part (of 100)")
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
     if not DEMO.is_dir():
@@ -355,6 +450,8 @@ def main(argv: list[str] | None = None) -> int:
             result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
     if not args.skip_carry:
         result["carry"] = carry_accuracy(args.carry_frames)
+    if not args.skip_contact:
+        result["contact"] = contact_accuracy(args.contact_frames)
     if not args.skip_speed:
         result["speed"] = speed(args.repeats)
         result["stages"] = model_costs(args.repeats)
@@ -364,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
         print_engine(result["engine"])
     if "carry" in result:
         print_carry(result["carry"])
+    if "contact" in result:
+        print_contact(result["contact"])
     if "speed" in result:
         print_speed(result["speed"])
         print_stages(result["stages"])
@@ -426,6 +525,27 @@ def print_stages(stages: dict) -> None:
         print(f"{name:>20s} {r['xnnpack']:8.1f} {r['batch2_per_image']:8.1f} {r['threads2']:8.1f} {r['latest_features']:8.1f} "
               f"{r['no_xnnpack']:8.1f}")
     print("crops from a 1280 x 720 image, CPU ms: " + "; ".join(f"{k} {v:.2f}" for k, v in stages["crops"].items()))
+
+
+def print_contact(c: dict) -> None:
+    print(f"\npeople in contact, composited two-person demo, {c['images']} images (4 cameras): distances to the "
+          "single-person references, contact separation off / on, points above the tracker's 0.2")
+    print(f"keypoints differ on {c['changed_images']} images; CPU ms per image there: "
+          f"{c['cpu_ms_changed_images']['off']:.1f} off, {c['cpu_ms_changed_images']['on']:.1f} on; "
+          "per person [median, worst ankle] px off -> on:")
+    for r in c["changed_at"]:
+        d = r["median_and_worst_ankle_px"]
+        print(f"  {r['image']:>9s} re-runs {r['reruns']} " + "; ".join(
+            f"{who} {d.get(who + '_off')} -> {d.get(who + '_on')}" for who in ("woman", "subject")))
+    print(f"{'images':>8s} {'person':>8s} {'sep.':>4s} {'n':>4s} {'median':>7s} {'PCK@5%':>7s} {'PCK@10%':>8s} "
+          f"{'ankles':>6s} {'>10% box':>8s}")
+    for subset in ("all", "changed"):
+        for who in ("woman", "subject"):
+            for key in ("off", "on"):
+                r = c.get(f"{who}_{key}_{subset}")
+                if r:
+                    print(f"{subset:>8s} {who:>8s} {key:>4s} {r['samples']:4d} {r['median_px']:7.1f} {r['pck05']:7.2f} "
+                          f"{r['pck10']:8.2f} {r['ankles']:6d} {r['ankles_over_10pct']:8d}")
 
 
 def print_carry(rows: list[dict]) -> None:

@@ -246,44 +246,51 @@ class WholeBodyDetector:
         return _person(points, confidence, presence, roi, out["Identity_2"][..., 0], image.shape[1::-1])
 
     def _separate_contacts(self, image: np.ndarray, people: list[Person]) -> list[Person]:
-        """People in contact: where a person's limb landmarks lie on another person's limb (the
-        landmark model can follow the nearer person's leg), the body model runs again on that
-        person's crop with the other people's segmentation blanked out (the crop's mean colour).
-        The person's own segmentation is no guide: it follows their landmarks onto the other's leg,
-        so whose limb it is comes from the re-run:
-        - the flagged points come off the others' limbs: the re-run is kept;
-        - they stay where they were (within contact_radius): the limb is the person's own, visible
-          with the other blanked out (crossed legs, a hand on a shoulder): the first result is kept;
-        - otherwise (moved but still on someone, or no person): the first result, its flagged
-          points at contact_confidence, so that the tracker does not use them.
-        People are taken most flagged points first, each checked against the others as they are
-        by then: the other person of a pair whose limbs coincide (their points lie on the wrong
-        limbs too) is usually clear once the one that took the wrong limb is re-estimated."""
+        """People in contact: the landmark model can follow another person's limb (measured on the
+        composited two-person demo: the rendered woman gets the subject's shank as hers). A
+        person's limb landmarks that lie on another person's limb (`_on_other_limbs`) are:
+        - one-sided (the other's points are not on this person's limbs): re-estimated by running
+          the body model again on the person's crop with those others' segmentation blanked out
+          (the crop's mean colour); the re-run is kept when the flagged points came off their
+          limbs, else the flagged points get contact_confidence;
+        - mutual (the two people's limbs lie on each other: one of them took the other's): given
+          contact_confidence on both sides, under the tracker's 0.2, so that the other views
+          decide. Nothing in one view tells whose limb it is: blanking either person and
+          re-running moves both people's points off (measured), and each segmentation follows
+          its own landmarks onto the contested limb (docs/DETECTOR.md)."""
         cfg = self.config
         size = self._body.size
-        current = list(people)
-        flags = [_on_other_limbs(a, people[:i] + people[i + 1:], cfg.contact_radius) for i, a in enumerate(people)]
-        for i in sorted(range(len(people)), key=lambda i: -int(flags[i].sum())):
-            a, others = current[i], current[:i] + current[i + 1:]
-            flagged = _on_other_limbs(a, others, cfg.contact_radius)
-            if not flagged.any():
-                continue
-            self.contact_reruns += 1
-            blank = np.zeros((size, size), dtype=bool)
-            for b in others:
-                blank |= bp.mask_in_roi(b.segmentation, b.roi, a.roi, size)
-            again = self._body_landmarks(image, a.roi, blank)
-            if again is not None:
-                if not _on_other_limbs(again, others, cfg.contact_radius)[flagged].any():
-                    current[i] = again
+        on = [[_on_other_limbs(a, [b], cfg.contact_radius) if b is not a else None for b in people] for a in people]
+        out = []
+        for i, a in enumerate(people):
+            mutual = np.zeros(len(a.landmarks), dtype=bool)
+            one_sided = []
+            for j, b in enumerate(people):
+                if j != i and on[i][j].any():
+                    if on[j][i].any():
+                        mutual |= on[i][j]
+                    else:
+                        one_sided.append(j)
+            lowered = mutual.copy()
+            if one_sided:
+                flagged = np.any([on[i][j] for j in one_sided], axis=0)
+                lowered |= flagged
+            if one_sided and not mutual.any():
+                self.contact_reruns += 1
+                front = [people[j] for j in one_sided]
+                blank = np.zeros((size, size), dtype=bool)
+                for b in front:
+                    blank |= bp.mask_in_roi(b.segmentation, b.roi, a.roi, size)
+                again = self._body_landmarks(image, a.roi, blank)
+                if again is not None and not _on_other_limbs(again, front, cfg.contact_radius)[flagged].any():
+                    out.append(again)
                     continue
-                moved = np.linalg.norm(again.landmarks[flagged] - a.landmarks[flagged], axis=1)
-                if (moved < cfg.contact_radius * _box_size(a)).all():
-                    continue
-            confidence = a.confidence.copy()
-            confidence[flagged] = np.minimum(confidence[flagged], cfg.contact_confidence)
-            current[i] = _person(a.landmarks, confidence, a.score, a.roi, a.segmentation, image.shape[1::-1])
-        return current
+            if lowered.any():
+                confidence = a.confidence.copy()
+                confidence[lowered] = np.minimum(confidence[lowered], cfg.contact_confidence)
+                a = _person(a.landmarks, confidence, a.score, a.roi, a.segmentation, image.shape[1::-1])
+            out.append(a)
+        return out
 
     def part_roi(self, person: Person, name: str) -> bp.Roi:
         """The crop where the hand (left_hand, right_hand) or face model looks, from the body landmarks."""
