@@ -60,12 +60,14 @@ class DetectorConfig:
     # moved by more than refresh_motion of its width since its model last ran is refreshed early.
     hands_face_every: int = 1
     refresh_motion: float = 0.25
-    # people in contact: a person's limb points that lie on another person's limb (on their
-    # segmentation and within contact_radius of their box from one of their limb bones) are
-    # re-estimated once with the other people blanked out of the crop; points that stay on the
-    # other person elsewhere get contact_confidence, under the tracker's 0.2 (docs/DETECTOR.md)
+    # people in contact (WholeBodyDetector._separate_contacts, docs/DETECTOR.md): limb points that
+    # lie on another person's limb (on their segmentation, within contact_radius of their box from
+    # one of their bones) are re-estimated with the other blanked out of the crop, or get
+    # contact_confidence (under the tracker's 0.2); contact_margin: of mean landmark confidence,
+    # under which a pair whose limbs lie on each other is too close to call
     separate_contacts: bool = True
     contact_radius: float = 0.05
+    contact_margin: float = 0.05  # mean landmark confidence
     contact_confidence: float = 0.1
 
 
@@ -247,37 +249,37 @@ class WholeBodyDetector:
 
     def _separate_contacts(self, image: np.ndarray, people: list[Person]) -> list[Person]:
         """People in contact: the landmark model can follow another person's limb (measured on the
-        composited two-person demo: the rendered woman gets the subject's shank as hers). A
-        person's limb landmarks that lie on another person's limb (`_on_other_limbs`) are:
-        - one-sided (the other's points are not on this person's limbs): re-estimated by running
-          the body model again on the person's crop with those others' segmentation blanked out
-          (the crop's mean colour); the re-run is kept when the flagged points came off their
-          limbs, else the flagged points get contact_confidence;
-        - mutual (the two people's limbs lie on each other: one of them took the other's): given
-          contact_confidence on both sides, under the tracker's 0.2, so that the other views
-          decide. Nothing in one view tells whose limb it is: blanking either person and
-          re-running moves both people's points off (measured), and each segmentation follows
-          its own landmarks onto the contested limb (docs/DETECTOR.md)."""
+        composited two-person demo: the rendered woman gets the subject's shank as hers). Where a
+        person's limb landmarks lie on another person's limb (`_on_other_limbs`), the person
+        yields when the other's points do not lie on theirs (one-sided), or when they do (the two
+        people's limbs on each other: one took the other's) and the person's mean landmark
+        confidence is under the other's by more than contact_margin (the model is less sure of
+        the one that took a limb: 26 of 31 such pairs on the demo; nothing else in one view tells
+        whose limb it is, see docs/DETECTOR.md). A person who yields is re-estimated: the body
+        model runs again on their crop with those others' segmentation blanked out (the crop's
+        mean colour), and the re-run is kept when the flagged points came off their limbs, else
+        the flagged points get contact_confidence (under the tracker's 0.2). A pair too close to
+        call gets contact_confidence on both sides, so that the other views decide."""
         cfg = self.config
         size = self._body.size
+        n = len(people)
         on = [[_on_other_limbs(a, [b], cfg.contact_radius) if b is not a else None for b in people] for a in people]
+        mean = [float(p.confidence[:33].mean()) for p in people]
         out = []
         for i, a in enumerate(people):
-            mutual = np.zeros(len(a.landmarks), dtype=bool)
-            one_sided = []
-            for j, b in enumerate(people):
-                if j != i and on[i][j].any():
-                    if on[j][i].any():
-                        mutual |= on[i][j]
-                    else:
-                        one_sided.append(j)
-            lowered = mutual.copy()
-            if one_sided:
-                flagged = np.any([on[i][j] for j in one_sided], axis=0)
-                lowered |= flagged
-            if one_sided and not mutual.any():
+            undecided = np.zeros(len(a.landmarks), dtype=bool)
+            yields_to = []
+            for j in range(n):
+                if j == i or not on[i][j].any():
+                    continue
+                if not on[j][i].any() or mean[i] + cfg.contact_margin < mean[j]:
+                    yields_to.append(j)
+                elif mean[j] + cfg.contact_margin >= mean[i]:
+                    undecided |= on[i][j]
+            flagged = np.any([on[i][j] for j in yields_to], axis=0) if yields_to else np.zeros_like(undecided)
+            if yields_to and not undecided.any():
                 self.contact_reruns += 1
-                front = [people[j] for j in one_sided]
+                front = [people[j] for j in yields_to]
                 blank = np.zeros((size, size), dtype=bool)
                 for b in front:
                     blank |= bp.mask_in_roi(b.segmentation, b.roi, a.roi, size)
@@ -285,6 +287,7 @@ class WholeBodyDetector:
                 if again is not None and not _on_other_limbs(again, front, cfg.contact_radius)[flagged].any():
                     out.append(again)
                     continue
+            lowered = undecided | flagged
             if lowered.any():
                 confidence = a.confidence.copy()
                 confidence[lowered] = np.minimum(confidence[lowered], cfg.contact_confidence)
