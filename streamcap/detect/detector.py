@@ -253,9 +253,10 @@ class WholeBodyDetector:
         person's limb landmarks lie on another person's limb (`_on_other_limbs`), the person
         yields when the other's points do not lie on theirs (one-sided), or when they do (the two
         people's limbs on each other: one took the other's) and the person's mean landmark
-        confidence is under the other's by more than contact_margin (the model is less sure of
-        the one that took a limb: 26 of 31 such pairs on the demo; nothing else in one view tells
-        whose limb it is, see docs/DETECTOR.md). A person who yields is re-estimated: the body
+        confidence is under the other's by more than contact_margin (the model tends to be less
+        sure of the one that took a limb: on the demo the woman yields in 19 of 31 such pairs, the
+        subject in 2, 10 are too close to call; nothing else measured in one view tells whose
+        limb it is, see docs/DETECTOR.md). A person who yields is re-estimated: the body
         model runs again on their crop with those others' segmentation blanked out (the crop's
         mean colour), and the re-run is kept when the flagged points came off their limbs, else
         the flagged points get contact_confidence (under the tracker's 0.2). A pair too close to
