@@ -273,7 +273,7 @@ class WholeBodyDetector:
             for j in range(n):
                 if j == i or not on[i][j].any():
                     continue
-                if not on[j][i].any() or mean[i] + cfg.contact_margin < mean[j]:
+                if mean[i] + cfg.contact_margin < mean[j] or (not on[j][i].any() and mean[j] + cfg.contact_margin >= mean[i]):
                     yields_to.append(j)
                 elif mean[j] + cfg.contact_margin >= mean[i]:
                     undecided |= on[i][j]
