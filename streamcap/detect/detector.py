@@ -250,17 +250,17 @@ class WholeBodyDetector:
     def _separate_contacts(self, image: np.ndarray, people: list[Person]) -> list[Person]:
         """People in contact: the landmark model can follow another person's limb (measured on the
         composited two-person demo: the rendered woman gets the subject's shank as hers). Where a
-        person's limb landmarks lie on another person's limb (`_on_other_limbs`), the person
-        yields when the other's points do not lie on theirs (one-sided), or when they do (the two
-        people's limbs on each other: one took the other's) and the person's mean landmark
-        confidence is under the other's by more than contact_margin (the model tends to be less
-        sure of the one that took a limb: on the demo the woman yields in 19 of 31 such pairs, the
-        subject in 2, 10 are too close to call; nothing else measured in one view tells whose
-        limb it is, see docs/DETECTOR.md). A person who yields is re-estimated: the body
-        model runs again on their crop with those others' segmentation blanked out (the crop's
-        mean colour), and the re-run is kept when the flagged points came off their limbs, else
-        the flagged points get contact_confidence (under the tracker's 0.2). A pair too close to
-        call gets contact_confidence on both sides, so that the other views decide."""
+        person's limb landmarks lie on another person's limb (`_on_other_limbs`), the less sure
+        of the two yields: the one whose mean landmark confidence is under the other's by more
+        than contact_margin (on the demo, of the 31 pairs whose limbs lie on each other, the woman
+        yields in 19, the subject in 2, 10 are too close to call; nothing else measured in one
+        view tells whose limb it is, see docs/DETECTOR.md); too close to call, the flagged person
+        yields when the other's points are not on theirs, and when they are (one of them took the
+        other's limb) both get contact_confidence there. A person who yields is re-estimated:
+        the body model runs again on their crop with those others' segmentation blanked out (the
+        crop's mean colour), and the re-run is kept when the flagged points came off their limbs,
+        else the flagged points get contact_confidence (under the tracker's 0.2, so that the
+        other views decide)."""
         cfg = self.config
         size = self._body.size
         n = len(people)
