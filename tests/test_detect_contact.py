@@ -10,8 +10,9 @@ import pytest
 from streamcap.detect import blazepose as bp
 from streamcap.detect.models import ModelsMissing, model_path
 from streamcap.keypoints.wholebody135 import BODY_25_NAMES
+from streamcap.tracking.tracker import TrackerConfig
 
-TRACKER_MIN_CONFIDENCE = 0.2  # TrackerConfig.min_confidence
+TRACKER_MIN_CONFIDENCE = TrackerConfig().min_confidence
 R_KNEE, R_ANKLE, L_ANKLE = (BODY_25_NAMES.index(n) for n in ("right_knee", "right_ankle", "left_ankle"))
 
 
