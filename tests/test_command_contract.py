@@ -24,9 +24,10 @@ import zenoh
 from conftest import free_port, ring_rig
 from engine_scene import cached_recording, write_openpose_dataset
 from streamcap.cli import build_parser, command_name, config_for_run, inspect_recording, main
-from streamcap.client import StreamError, open_recording, open_stream, subscribe
+from streamcap.client import StreamError, ZenohBodyStream, open_recording, open_stream, subscribe
 from streamcap.io.convert import body_frame_to_proto, session_info_to_proto, skeleton_to_proto
 from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
+from streamcap.io.schema import pb
 from streamcap.io.sources import studio_source
 from streamcap.io.zenoh_transport import BodyStreamPublisher, zenoh_config
 
@@ -180,6 +181,54 @@ def test_a_clean_end_ends_iteration_even_without_an_idle_timeout():
             reader.join(timeout=30)
             assert not reader.is_alive(), "iteration did not end at the session's end"
     assert got == list(range(6))
+
+
+def _end_with_the_last_frame_held_back(monkeypatch, last_frame_arrives: bool) -> list[int]:
+    """A session of 20 frames whose clean end reaches the client while the body subscriber's thread
+    still holds the last frame: each Zenoh subscriber calls back on a thread of its own, and on a
+    busy machine the end marker's thread can run first. The hold makes that order certain.
+    last_frame_arrives: False drops the held frame (as live congestion can) instead of passing it on."""
+    last = 19
+    ended = threading.Event()
+    on_body, on_session = ZenohBodyStream._on_sample, ZenohBodyStream._on_session_sample
+
+    def held_body(self, sample):
+        if pb.BodyFrame.FromString(sample.payload.to_bytes()).frame_index == last:
+            assert ended.wait(30), "the end marker did not come"
+            if not last_frame_arrives:
+                return
+        on_body(self, sample)
+
+    def marked_end(self, sample):
+        on_session(self, sample)
+        ended.set()
+
+    monkeypatch.setattr(ZenohBodyStream, "_on_sample", held_body)
+    monkeypatch.setattr(ZenohBodyStream, "_on_session_sample", marked_end)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    info = session_info_to_proto("s", 0, ring_rig(2), source="test")
+    with zenoh.open(zenoh_config(listen=[endpoint])) as session:
+        pub = BodyStreamPublisher(session, "s", info, skeleton_to_proto("test-model", np.zeros((55, 3))))
+        got: list[int] = []
+        with subscribe("s", connect=[endpoint], since=0, idle_timeout_s=None) as stream:
+            reader = threading.Thread(target=lambda: got.extend(b.frame_index for b in stream), daemon=True)
+            reader.start()
+            for f in range(last + 1):
+                pub.publish_frame(f, [(0, _body(f))])
+            pub.close()
+            reader.join(timeout=60)
+            assert not reader.is_alive(), "iteration did not end at the session's end"
+    return got
+
+
+def test_a_clean_end_that_overtakes_the_last_frame_still_delivers_it(monkeypatch):
+    """The end marker names the last body frame, and the client waits for it before ending."""
+    assert _end_with_the_last_frame_held_back(monkeypatch, last_frame_arrives=True) == list(range(20))
+
+
+def test_a_clean_end_whose_last_frame_never_comes_ends_after_a_grace(monkeypatch):
+    monkeypatch.setattr("streamcap.client.LAST_FRAME_GRACE_S", 0.5)
+    assert _end_with_the_last_frame_held_back(monkeypatch, last_frame_arrives=False) == list(range(19))
 
 
 # ---------------------------------------------------------------------------------------------

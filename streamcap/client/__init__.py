@@ -57,6 +57,10 @@ log = logging.getLogger(__name__)
 # after the engine's liveliness token goes, how long its end-of-session marker may still take to
 # arrive (the two travel on different Zenoh channels, so their order is not guaranteed)
 END_MARKER_GRACE_S = 2.0
+# after the end marker, how long the last body frame it names may still take: each Zenoh subscriber
+# calls back on a thread of its own, so a busy client can see the marker before body frames the
+# engine sent ahead of it (a frame dropped under live congestion is given up after this)
+LAST_FRAME_GRACE_S = 5.0
 
 
 class StreamError(RuntimeError):
@@ -209,11 +213,13 @@ class ZenohBodyStream(BodyStream):
 
         super().__init__()
         self._zenoh = zenoh
+        self._zt = zt
         self.keys = zt.Keys(session_id)
         self.rejected: Counter = Counter()  # reason -> count of live messages that could not be used
         self.idle_timeout_s = idle_timeout_s
-        # ("body", BodyFrame) | ("end", None): the engine ended the session | ("lost", None): its token went
-        self._queue: queue.Queue[tuple[str, pb.BodyFrame | None]] = queue.Queue()
+        # ("body", BodyFrame) | ("end", (frame_index, track_id) of its last body frame, or None): the
+        # engine ended the session | ("lost", None): its token went
+        self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         try:
             cfg = zt.zenoh_config(listen=listen, connect=connect, mode=mode, config_file=zenoh_config)
             self.endpoints = [*zt.connect_endpoints(cfg), *zt.listen_endpoints(cfg)]
@@ -245,8 +251,15 @@ class ZenohBodyStream(BodyStream):
         self._queue.put(("body", msg))
 
     def _on_session_sample(self, sample) -> None:  # zenoh thread
-        if sample.kind == self._zenoh.SampleKind.DELETE:
-            self._queue.put(("end", None))
+        if sample.kind != self._zenoh.SampleKind.DELETE:
+            return
+        last_body = None  # an engine that published no body frame names none
+        if sample.attachment is not None:
+            try:
+                last_body = self._zt.last_body_of_end_marker(sample.attachment.to_bytes())
+            except ValueError as e:  # counted; the end still ends the stream
+                self.rejected[f"{sample.key_expr}: {e}"] += 1
+        self._queue.put(("end", last_body))
 
     def _on_engine_token(self, sample) -> None:  # zenoh thread
         if sample.kind == self._zenoh.SampleKind.DELETE:
@@ -315,6 +328,10 @@ class ZenohBodyStream(BodyStream):
         """The message as a BodySample, or None when already delivered, out of order or unusable."""
         return self._sample(msg, where) if self._accept(msg.frame_index, msg.track_id) else None
 
+    def _received(self, frame_index: int, track_id: int) -> bool:
+        """Whether that body frame (or a later frame) came, delivered or rejected."""
+        return frame_index < self._last_frame or (frame_index, track_id) in self._delivered
+
     def _accept(self, frame_index: int, track_id: int) -> bool:
         key = (frame_index, track_id)
         if key in self._delivered or frame_index < self._last_frame:
@@ -331,26 +348,39 @@ class ZenohBodyStream(BodyStream):
             if (body := self._deliverable(self._backlog.pop(0), where)) is not None:
                 yield body
         lost_at = None  # monotonic time the engine's token went, while waiting for its end marker
+        ended_at = last_body = None  # when the end marker came, and the last body frame it names
         while True:
-            timeout = self.idle_timeout_s if lost_at is None else max(0.0, lost_at + END_MARKER_GRACE_S - time.monotonic())
-            try:
-                kind, msg = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                if lost_at is None:
-                    return  # idle timeout
-                when = f"after frame {self._last_frame}" if self._last_frame >= 0 else "before any frame"
-                raise EngineLost(f"session {self.keys.session_id!r}: the engine at {self._endpoints_text()} went away {when} "
-                                 "without ending the session (killed or disconnected)") from None
-            if kind == "end":
-                # frames published before the end arrived before it (one channel): deliver what is queued
-                while True:
+            if ended_at is not None and (last_body is None or self._received(*last_body)):
+                while True:  # the last body frame is in: deliver what is queued
                     try:
                         kind, msg = self._queue.get_nowait()
                     except queue.Empty:
                         return
                     if kind == "body" and (body := self._deliverable(msg, where)) is not None:
                         yield body
-            if kind == "lost":
+            if ended_at is not None:
+                timeout = max(0.0, ended_at + LAST_FRAME_GRACE_S - time.monotonic())
+            elif lost_at is not None:
+                timeout = max(0.0, lost_at + END_MARKER_GRACE_S - time.monotonic())
+            else:
+                timeout = self.idle_timeout_s
+            try:
+                kind, msg = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                if ended_at is not None:
+                    log.info("session %r ended after frame %d track %d, which did not come within %g s (dropped under "
+                             "congestion, or sent before this client subscribed)", self.keys.session_id, *last_body,
+                             LAST_FRAME_GRACE_S)
+                    return
+                if lost_at is None:
+                    return  # idle timeout
+                when = f"after frame {self._last_frame}" if self._last_frame >= 0 else "before any frame"
+                raise EngineLost(f"session {self.keys.session_id!r}: the engine at {self._endpoints_text()} went away {when} "
+                                 "without ending the session (killed or disconnected)") from None
+            if kind == "end":
+                if ended_at is None:
+                    ended_at, last_body = time.monotonic(), msg
+            elif kind == "lost":
                 lost_at = time.monotonic() if lost_at is None else lost_at
             elif (body := self._deliverable(msg, where)) is not None:
                 yield body

@@ -15,7 +15,9 @@ Key space of a session `<s>` (all payloads are streamcap.v1 protobuf messages):
     streamcap/<s>/alive/<track_id> liveliness token while the person is tracked
     streamcap/<s>/engine           liveliness token while the engine publishes the session; before
                                    withdrawing it at a clean end the engine puts a DELETE on
-                                   streamcap/<s>/session (so a client tells an end from a crash)
+                                   streamcap/<s>/session (so a client tells an end from a crash),
+                                   its attachment "<frame_index>/<track_id>" naming the last
+                                   BodyFrame published (none when there was none)
 
 Sessions are peer mode with multicast and gossip scouting off, shared memory off, and explicit endpoints only (the
 zenoh default scouts the network and listens on every interface); a standard Zenoh JSON5 config
@@ -259,6 +261,20 @@ def wait_until(predicate, timeout_s: float, interval_s: float = 0.005) -> bool:
 # Body stream publishing (the engine side)
 
 
+def end_marker(frame_index: int, track_id: int) -> bytes:
+    """The end marker's attachment: the session's last body frame, "<frame_index>/<track_id>"."""
+    return f"{int(frame_index)}/{int(track_id)}".encode()
+
+
+def last_body_of_end_marker(attachment: bytes) -> tuple[int, int]:
+    """(frame_index, track_id) an end marker's attachment names; ValueError when it is malformed."""
+    frame, _, track = attachment.decode(errors="replace").partition("/")
+    try:
+        return int(frame), int(track)
+    except ValueError:
+        raise ValueError(f"end marker attachment {attachment[:40]!r}: expected <frame_index>/<track_id>") from None
+
+
 class BodyStreamPublisher:
     """Publishes one session's body frames, stats, skeleton and session info on a Zenoh session.
 
@@ -295,6 +311,7 @@ class BodyStreamPublisher:
         self._publishers: dict[int, zenoh.Publisher] = {}
         self._tokens: dict[int, zenoh.LivelinessToken] = {}
         self._last_seen: dict[int, int] = {}
+        self._last_body: tuple[int, int] | None = None  # (frame_index, track_id) last put, named by the end marker
         self._last_seen_ns: dict[int, int] = {}
         self._alive_grace = alive_grace
         self._alive_grace_ns = int(alive_grace_s * 1e9)
@@ -346,6 +363,7 @@ class BodyStreamPublisher:
                 self._publishers[track_id] = pub
                 self._tokens[track_id] = self._session.liveliness().declare_token(self.keys.alive(track_id))
             pub.put(payload)
+            self._last_body = (frame_index, track_id)
             self._last_seen[track_id] = frame_index
             self._last_seen_ns[track_id] = now_ns()
         for track_id, last in list(self._last_seen.items()):
@@ -369,8 +387,14 @@ class BodyStreamPublisher:
         self.withdraw_stale()
 
     def close(self) -> None:
-        """End the session cleanly: the end marker, then every token, publisher and queryable."""
-        self._session.delete(self.keys.session)
+        """End the session cleanly: the end marker, then every token, publisher and queryable.
+
+        The marker names the last body frame: a client's Zenoh subscribers call back on threads of
+        their own, so the marker may reach it before body frames sent ahead of it (under load),
+        and the client waits for that frame. It blocks rather than drops under congestion: a
+        lost marker would read as a crash."""
+        end = None if self._last_body is None else end_marker(*self._last_body)
+        self._session.delete(self.keys.session, attachment=end, congestion_control=zenoh.CongestionControl.BLOCK)
         for token in self._tokens.values():
             token.undeclare()
         self._engine_token.undeclare()
