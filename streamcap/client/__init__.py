@@ -26,11 +26,12 @@ get them).
 Waiting and ending (live): the client asks for the session for up to `wait_s` seconds (default
 30), so it may start before the engine; one that had to wait also fetches the history from frame
 0, so it gets the whole take. No engine answering within `wait_s` raises `StreamError`. Iteration
-ends when the engine ends the session (a DELETE on streamcap/<s>/session) or after
-`idle_timeout_s` without a message (None: never); when the engine's liveliness token
-(streamcap/<s>/engine) goes away without that end, e.g. the engine was killed, iteration raises
-`EngineLost`. A truncated recording reads up to its last complete chunk: `stream.truncated` and
-`stream.recovery_note` say so (and a warning is logged).
+ends when the engine ends the session (a DELETE on streamcap/<s>/session, naming its last body
+frame: the client first waits up to LAST_FRAME_GRACE_S for that frame, which a busy client can
+see after the end) or after `idle_timeout_s` without a message (None: never); when the engine's
+liveliness token (streamcap/<s>/engine) goes away without that end, e.g. the engine was killed,
+iteration raises `EngineLost`. A truncated recording reads up to its last complete chunk:
+`stream.truncated` and `stream.recovery_note` say so (and a warning is logged).
 """
 
 from __future__ import annotations
