@@ -109,6 +109,9 @@ def _add_detector_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hands-face-every", type=int, metavar="N",
                    help="built-in detector: run the hand and face models every N frames, carrying their last result "
                         "forward in between (refreshed early when a part moves; default 1)")
+    p.add_argument("--body-every", type=int, metavar="N",
+                   help="built-in detector: run the body model on each person every N frames (staggered across people), "
+                        "carrying their landmarks by optical flow in between (default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -324,7 +327,7 @@ def _source_config(spec: str, args: argparse.Namespace) -> dict:
 
 
 def _detector_options(args: argparse.Namespace) -> dict:
-    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles / --hand-model / --detect-threads / --hands-face-every."""
+    """The built-in detector's source keys from --body-only / --redetect-every / --detect-tiles / --hand-model / --detect-threads / --hands-face-every / --body-every."""
     out: dict = {}
     if getattr(args, "body_only", False):
         out.update(hands=False, face=False)
@@ -338,6 +341,8 @@ def _detector_options(args: argparse.Namespace) -> dict:
         out["threads"] = args.detect_threads
     if getattr(args, "hands_face_every", None) is not None:
         out["hands_face_every"] = args.hands_face_every
+    if getattr(args, "body_every", None) is not None:
+        out["body_every"] = args.body_every
     return out
 
 

@@ -142,7 +142,7 @@ def detector_config(src: SourceConfig):
 
     return DetectorConfig(hands=src.hands, face=src.face, hand_model=src.hand_model, redetect_every=src.redetect_every,
                           tile_size=src.tile_size, max_people=src.max_people, threads=src.threads,
-                          hands_face_every=src.hands_face_every)
+                          hands_face_every=src.hands_face_every, body_every=src.body_every)
 
 
 def default_session_id(config: PipelineConfig) -> str:

@@ -254,3 +254,80 @@ def test_hands_and_face_every_other_frame_carry_the_last_result(pose2sim_dir):
             assert both.sum() >= 15
             width = ref.parts[name].roi.width
             assert np.median(np.linalg.norm(a[both, :2] - b[both, :2], axis=1)) < 0.15 * width
+
+
+def _subject(people):
+    return max(people, key=lambda p: p.score)
+
+
+def test_body_every_other_frame_is_carried_by_flow_onto_a_moved_image(pose2sim_dir):
+    """A real frame, then the same frame moved by a known shift: with body_every=2 the second
+    frame's body is carried by optical flow (listed in `carried`) and lands on the first frame's
+    landmarks plus the shift; the third frame runs the body model again."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    image = demo_frame(pose2sim_dir, "cam01", 40)
+    shift = np.array([14.0, -9.0])
+    moved = cv2.warpAffine(image, np.array([[1, 0, shift[0]], [0, 1, shift[1]]]), image.shape[1::-1])
+    detector = WholeBodyDetector(DetectorConfig(hands=False, face=False, redetect_every=10, body_every=2))
+    first = _subject(detector.detect_people(image))
+    carried = _subject(detector.detect_people(moved))
+    third = _subject(detector.detect_people(moved))
+    assert first.carried == [] and carried.carried == ["body"] and third.carried == []
+    body = wb.BODY
+    both = (first.keypoints[body, 2] > 0) & (carried.keypoints[body, 2] > 0)
+    assert both.sum() >= 20
+    error = np.linalg.norm(carried.keypoints[body][both, :2] - (first.keypoints[body][both, :2] + shift), axis=1)
+    assert np.median(error) < 2.0 and np.percentile(error, 90) < 5.0, error
+    # the box moves with the points; the model on the moved frame agrees (its own error, not the flow's)
+    np.testing.assert_allclose(carried.bbox, first.bbox + np.tile(shift, 2), atol=5.0)
+    assert np.median(np.linalg.norm(third.keypoints[body][both, :2] - carried.keypoints[body][both, :2], axis=1)) < 15.0
+
+
+def test_body_schedule_is_staggered_across_two_people(pose2sim_dir):
+    """The two-person video (cam04): with body_every=2 the body model runs on one person per frame
+    and the other is carried, alternating; with body_every=1 nobody is ever carried."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    cap = cv2.VideoCapture(str(pose2sim_dir / "multi_person_SEMISYNTHETIC" / "videos_with_CG_avatar_composited" / "cam04.mp4"))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, 30)
+    frames = [cap.read()[1] for _ in range(5)]
+    cap.release()
+    every2 = WholeBodyDetector(DetectorConfig(hands=False, face=False, redetect_every=10, body_every=2))
+    every1 = WholeBodyDetector(DetectorConfig(hands=False, face=False, redetect_every=10))
+    carried_boxes = []
+    for k, image in enumerate(frames):
+        ref, got = every1.detect_people(image), every2.detect_people(image)
+        assert len(ref) == 2 and len(got) == 2
+        assert all(p.carried == [] for p in ref)
+        carried = [p for p in got if "body" in p.carried]
+        assert len(carried) == (0 if k == 0 else 1), [p.carried for p in got]  # frame 0: both found by the model
+        if carried:
+            carried_boxes.append(carried[0].bbox)
+            # close to what the model gives on this frame: the same person, a few % of its box away
+            twin = min(ref, key=lambda p: np.linalg.norm(p.bbox - carried[0].bbox))
+            both = (twin.keypoints[:25, 2] > 0) & (carried[0].keypoints[:25, 2] > 0)
+            d = np.linalg.norm(twin.keypoints[:25][both, :2] - carried[0].keypoints[:25][both, :2], axis=1)
+            assert np.median(d) < 0.05 * float(max(twin.bbox[2:] - twin.bbox[:2]))
+    # the carried person alternates: consecutive carried boxes belong to different people
+    for a, b in zip(carried_boxes, carried_boxes[1:]):
+        assert float(bp.box_iou(a, b[None])[0]) < 0.5
+
+
+def test_body_carry_survives_bad_frames(pose2sim_dir):
+    """A blank frame where the body would be carried (the flow finds nothing: the model runs and
+    finds nobody), a frame of another size, and a schedule below 1, are handled."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    image = demo_frame(pose2sim_dir, "cam01", 40)
+    detector = WholeBodyDetector(DetectorConfig(hands=False, face=False, redetect_every=10, body_every=2))
+    assert detector.detect_people(image)
+    assert detector.detect_people(np.zeros_like(image)) == []
+    assert detector.detect_people(image)
+    smaller = detector.detect_people(image[:1000, :900].copy())  # due to be carried: the model runs instead
+    assert all("body" not in p.carried for p in smaller)
+    with pytest.raises(ValueError, match="body_every"):
+        WholeBodyDetector(DetectorConfig(body_every=0))

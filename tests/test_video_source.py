@@ -192,7 +192,8 @@ def test_closing_a_source_read_part_way_stops_its_workers(clips):
 def test_hands_face_every_reaches_the_detector_from_the_command_line(clips):
     folder, _, calibration = clips
     config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--cameras", "cam_01,cam_03",
-                             "--hands-face-every", "3"])
+                             "--hands-face-every", "3", "--body-every", "2"])
     source = build_source(config)
     assert source._frames._detectors["cam_01"].config.hands_face_every == 3
+    assert source._frames._detectors["cam_01"].config.body_every == 2
     asyncio.run(source.aclose())

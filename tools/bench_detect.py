@@ -47,7 +47,8 @@ sys.path.insert(0, str(REPO))
 from ai_edge_litert.interpreter import Interpreter, OpResolverType  # noqa: E402
 
 from streamcap.detect import blazepose as bp  # noqa: E402
-from streamcap.detect.detector import DetectorConfig, Person, WholeBodyDetector, crop  # noqa: E402
+from streamcap.detect import flow  # noqa: E402
+from streamcap.detect.detector import FLOW_MARGIN, DetectorConfig, Person, WholeBodyDetector, crop  # noqa: E402
 from streamcap.detect.models import model_path  # noqa: E402
 from streamcap.detect.evaluate import body_distances, pair_people, pck  # noqa: E402
 from streamcap.frames import Detection2D  # noqa: E402
@@ -325,6 +326,119 @@ def carry_accuracy(frames: int) -> list[dict]:
                          "compared": len(e), "median_error": float(np.median(e)) if len(e) else float("nan"),
                          "p90_error": float(np.percentile(e, 90)) if len(e) else float("nan")})
     return rows
+
+
+def _subject_frames(cam: str, step: int, count: int, **options) -> tuple[list[np.ndarray], list[Person | None], WholeBodyDetector]:
+    """Consecutive frames of one demo camera and the subject (the best-scored person) in each, body
+    model on every frame, people followed (redetect_every 10)."""
+    images = [im for _, im in read_frames(DEMO / "videos" / f"{cam}.mp4", step, count)]
+    detector = WholeBodyDetector(DetectorConfig(hands=False, face=False, redetect_every=10, **options))
+    subjects = []
+    for image in images:
+        people = detector.detect_people(image)
+        subjects.append(max(people, key=lambda q: q.score) if people else None)
+    return images, subjects, detector
+
+
+def _body_points(person_or_landmarks, confidence, image: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    return bp.blazepose_to_body25(person_or_landmarks, confidence, (w, h))
+
+
+BODY_FLOW = {"256 px, fb 1": dict(flow_size=256, flow_fb_error=1.0), "128 px, fb 1": dict(flow_size=128, flow_fb_error=1.0),
+             "512 px, fb 1": dict(flow_size=512, flow_fb_error=1.0), "256 px, fb 0.5": dict(flow_size=256, flow_fb_error=0.5),
+             "256 px, fb 2": dict(flow_size=256, flow_fb_error=2.0)}
+
+
+def body_carry_accuracy(frames: int) -> dict:
+    """Body landmarks carried by optical flow (DetectorConfig.body_every) vs the body model on
+    that frame, on consecutive demo frames of each camera (the subject), at 60 and 30 frames/s.
+
+    kernels: the flow kernels alone carry the model's landmarks of frame t - k (k = 1: what
+    body_every 2 carries, k = 2: body_every 3) to frame t, for several patch sizes and
+    forward-backward thresholds; error per BODY_25 point, px and as a fraction of the subject's box,
+    split into points that passed the forward-backward check (all k steps) and those that did not
+    (moved with the body); 'stale' = frame t - k's points as they are (no flow), for scale.
+    detector: the detector itself with body_every 2 and 3 against body_every 1 (share of the
+    subject's frames carried, error of the carried points)."""
+    cv2.setNumThreads(1)
+    kernels, detector_rows = [], []
+    for step, fps in ((1, 60), (2, 30)):
+        runs = {cam: _subject_frames(cam, step, frames) for cam in CAMERAS}
+        for k in (1, 2):
+            for variant, options in {"stale": None, **BODY_FLOW}.items():
+                errors = {"trusted": [], "untrusted": []}
+                sizes = {"trusted": [], "untrusted": []}
+                lost = total = 0
+                for cam, (images, subjects, _) in runs.items():
+                    for t in range(k, len(images)):
+                        chain = subjects[t - k:t + 1]
+                        if any(c is None for c in chain):
+                            continue
+                        total += 1
+                        points, trusted = chain[0].landmarks, np.ones(33, bool)
+                        if options is not None:
+                            for a in range(k):
+                                h, w = images[t - k + a].shape[:2]
+                                region = flow.flow_region(points[:33], (w, h), FLOW_MARGIN, options["flow_size"])
+                                tracked, ok, _ = flow.track_points(flow.grey_patch(images[t - k + a], region),
+                                                                   flow.grey_patch(images[t - k + a + 1], region),
+                                                                   points[:33], region, options["flow_fb_error"])
+                                moved = None if ok.mean() < 0.5 else flow.move_with_body(
+                                    points, np.vstack([tracked, points[33:]]), np.r_[ok, np.zeros(6, bool)])
+                                if moved is None:
+                                    break
+                                points, trusted = moved, trusted & ok
+                            else:
+                                moved = points
+                            if moved is None:
+                                lost += 1
+                                continue
+                        ref = chain[-1]
+                        ours = _body_points(points, np.where(trusted, 1.0, 0.5), images[t])
+                        fresh = _body_points(ref.landmarks, ref.confidence, images[t])
+                        both = (ours[:, 2] > 0) & (fresh[:, 2] > 0)
+                        d = np.linalg.norm(ours[:, :2] - fresh[:, :2], axis=1)
+                        box = _box_size(ref)
+                        for kind, mask in (("trusted", both & (ours[:, 2] == 1.0)), ("untrusted", both & (ours[:, 2] == 0.5))):
+                            errors[kind] += d[mask].tolist()
+                            sizes[kind] += [box] * int(mask.sum())
+                row = {"fps": fps, "carried_frames": k, "variant": variant, "carries": total, "lost": lost}
+                for kind in ("trusted", "untrusted", "all"):
+                    e = np.array(errors["trusted"] + errors["untrusted"] if kind == "all" else errors[kind])
+                    b = np.array(sizes["trusted"] + sizes["untrusted"] if kind == "all" else sizes[kind])
+                    row[kind] = _spread(e, e / b if len(e) else e)
+                kernels.append(row)
+        for every in (2, 3):
+            errors, boxes, carried, compared = [], [], 0, 0
+            for cam, (images, subjects, _) in runs.items():
+                _, ours, _ = _subject_frames(cam, step, frames, body_every=every)
+                for a, ref in zip(ours, subjects):
+                    if a is None or ref is None:
+                        continue
+                    compared += 1
+                    if "body" not in a.carried:
+                        continue
+                    carried += 1
+                    both = (a.keypoints[:25, 2] > 0) & (ref.keypoints[:25, 2] > 0)
+                    d = np.linalg.norm(a.keypoints[:25, :2][both] - ref.keypoints[:25, :2][both], axis=1)
+                    errors += d.tolist()
+                    boxes += [_box_size(ref)] * len(d)
+            e, b = np.array(errors), np.array(boxes)
+            detector_rows.append({"fps": fps, "body_every": every, "frames": compared, "carried_share": carried / max(compared, 1),
+                                  **_spread(e, e / b if len(e) else e)})
+    return {"kernels": kernels, "detector": detector_rows}
+
+
+def _spread(px: np.ndarray, fraction: np.ndarray) -> dict:
+    if not len(px):
+        return {"points": 0}
+    return {"points": int(len(px)), "median_px": float(np.median(px)), "p90_px": float(np.percentile(px, 90)),
+            "median_box": float(np.median(fraction)), "p90_box": float(np.percentile(fraction, 90))}
+
+
+def _box_size(person: Person) -> float:
+    return float(max(person.bbox[2:] - person.bbox[:2]))
 
 
 def _as_detection(person: Person) -> Detection2D:

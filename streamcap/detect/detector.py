@@ -21,12 +21,15 @@ import numpy as np
 from ai_edge_litert.interpreter import Interpreter
 
 from streamcap.detect import blazepose as bp
+from streamcap.detect import flow
 from streamcap.detect.face import FACE68_FROM_MESH
 from streamcap.detect.models import model_path
 from streamcap.frames import Detection2D
 from streamcap.keypoints import wholebody135 as wb
 
 STAGES = ("person", "body", "hands", "face")
+FLOW_MARGIN = 0.15  # the flow patch: the landmarks' box grown by this fraction of its longer side
+UNTRUSTED_CONFIDENCE = 0.5  # a carried point that failed the flow's forward-backward check: its confidence times this
 
 
 @dataclass
@@ -60,6 +63,14 @@ class DetectorConfig:
     # moved by more than refresh_motion of its width since its model last ran is refreshed early.
     hands_face_every: int = 1
     refresh_motion: float = 0.25
+    # body: run the body landmark model on each followed person at least every N-th frame (1: every
+    # frame), staggered across people (a person of phase k on the frames where (frame + k) % N == 0)
+    # so that each frame costs about the same; in between, the person's last landmarks are carried
+    # by optical flow (streamcap.detect.flow) and "body" is listed in Person.carried. A person whose
+    # flow lost more than half of the points is refreshed at once.
+    body_every: int = 1
+    flow_size: int = 256  # the flow runs on a grey patch around the person at most this many pixels long
+    flow_fb_error: float = 1.0  # forward-backward error (patch pixels) above which a point is not trusted
 
 
 class TfliteModel:
@@ -116,14 +127,28 @@ class Person:
     """One detected person: wholebody135 keypoints, box, and the landmarks that follow them.
 
     parts: the hand / face results behind the keypoints; carried: the parts whose keypoints are a
-    previous frame's result carried forward (DetectorConfig.hands_face_every)."""
+    previous frame's result carried forward ("body": DetectorConfig.body_every, the hands and face:
+    hands_face_every)."""
 
     keypoints: np.ndarray
     bbox: np.ndarray
     score: float
     landmarks: np.ndarray = field(repr=False)  # (39, 2) BlazePose landmarks, pixels (33, 34: hip centre, body circle)
+    confidence: np.ndarray = field(repr=False)  # (33,) the landmarks' confidences
     parts: dict[str, PartResult] = field(default_factory=dict, repr=False)
     carried: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Followed:
+    """A person followed to the next image: the last result, the phase of the body schedule
+    (body_every), and the grey patch of this image around the person when the next image carries
+    the body by flow."""
+
+    person: Person
+    phase: int
+    region: flow.Region | None = None
+    patch: np.ndarray | None = None
 
 
 class WholeBodyDetector:
@@ -137,15 +162,15 @@ class WholeBodyDetector:
         t = self.config.threads
         self._person = TfliteModel("pose_detection", t)
         self._body = TfliteModel("pose_landmark_full", t)
-        if self.config.hands_face_every < 1:
-            raise ValueError(f"DetectorConfig.hands_face_every: expected >= 1, got {self.config.hands_face_every}")
+        for name in ("hands_face_every", "body_every", "flow_size"):
+            if getattr(self.config, name) < 1:
+                raise ValueError(f"DetectorConfig.{name}: expected >= 1, got {getattr(self.config, name)}")
         if self.config.hand_model not in ("full", "lite"):
             raise ValueError(f"DetectorConfig.hand_model: expected 'full' or 'lite', got {self.config.hand_model!r}")
         self._hand = TfliteModel(f"hand_landmark_{self.config.hand_model}", t) if self.config.hands else None
         self._face = TfliteModel("face_landmark", t) if self.config.face else None
         self._anchors = bp.ssd_anchors(bp.POSE_DETECTOR_ANCHORS)
-        self._followed: list[bp.Roi] = []
-        self._previous: list[Person] = []  # the last image's people, whose parts can be carried forward
+        self._followed: list[_Followed] = []  # the last image's people: followed, their body and parts carried forward
         self.frames = 0
         self.timings = dict.fromkeys(STAGES, 0.0)
 
@@ -169,18 +194,29 @@ class WholeBodyDetector:
         t0 = time.perf_counter()
         if self.frames % cfg.redetect_every == 0 or not self._followed:
             rois = self.person_rois(image_bgr)
+            followed = _match_rois(rois, self._followed)
         else:
-            rois = self._followed
+            followed = list(self._followed)
+            rois = [bp.pose_roi(f.person.landmarks[33:35]) for f in followed]
         t1 = time.perf_counter()
         self.timings["person"] = (t1 - t0) * 1e3
         people: list[Person] = []
-        for roi in rois:
-            person = self._body_landmarks(image_bgr, roi)
+        phases = [f.phase for f in followed if f is not None]
+        kept_phases: list[int] = []
+        for roi, last in zip(rois, followed):
+            person = None
+            if last is not None and (self.frames + last.phase) % cfg.body_every != 0:
+                person = self._carry_body(image_bgr, last)
+            if person is None:
+                person = self._body_landmarks(image_bgr, roi)
             if person is not None and not any(_same_person(person, q) for q in people):
                 people.append(person)
+                if last is None:
+                    phases.append(min(range(cfg.body_every), key=phases.count))  # the least used: even cost per frame
+                kept_phases.append(last.phase if last is not None else phases[-1])
         self.timings["body"] = (time.perf_counter() - t1) * 1e3
         h, w = image_bgr.shape[:2]
-        for person, last in zip(people, _match_previous(people, self._previous)):
+        for person, last in zip(people, _match_previous(people, [f.person for f in self._followed])):
             for name, slot in PARTS.items():
                 stage = "face" if name == "face" else "hands"
                 if (self._face if stage == "face" else self._hand) is None:
@@ -193,8 +229,9 @@ class WholeBodyDetector:
                     if result.points is not None:
                         person.keypoints[slot] = _inside(bp.roi_to_image(result.points, roi), result.presence, w, h)
                 self.timings[stage] += (time.perf_counter() - t) * 1e3
-        self._followed = [bp.pose_roi(p.landmarks[33:35]) for p in people]
-        self._previous = people
+        t2 = time.perf_counter()
+        self._followed = [self._follow(image_bgr, p, phase) for p, phase in zip(people, kept_phases)]
+        self.timings["body"] += (time.perf_counter() - t2) * 1e3
         self.frames += 1
         return people
 
@@ -222,17 +259,43 @@ class WholeBodyDetector:
             return None
         raw = out["Identity"].reshape(39, 5)
         points = bp.roi_to_image(raw[:, :2] / self._body.size, roi)
-        confidence = bp.sigmoid(raw[:, 3]) * presence
-        if confidence[:33].mean() < self.config.min_body_confidence:
+        confidence = bp.sigmoid(raw[:33, 3]) * presence
+        if confidence.mean() < self.config.min_body_confidence:
             return None
+        return _person(points, confidence, presence, image.shape)
+
+    def _carry_body(self, image: np.ndarray, last: _Followed) -> Person | None:
+        """The last body landmarks carried into this image by optical flow (listed in
+        person.carried), or None when the flow lost more than half of them or the image changed
+        size (then the model runs)."""
+        if last.patch is None:
+            return None
+        current = flow.grey_patch(image, last.region)
+        if current.shape != last.patch.shape:
+            return None
+        previous = last.person.landmarks
+        tracked, trusted, _ = flow.track_points(last.patch, current, previous[:33], last.region, self.config.flow_fb_error)
+        if trusted.mean() < 0.5:
+            return None
+        # the ROI points (33-38) are not image features: they move with the body
+        moved = flow.move_with_body(previous, np.vstack([tracked, previous[33:]]), np.r_[trusted, np.zeros(6, bool)])
+        if moved is None:
+            return None
+        confidence = np.where(trusted, last.person.confidence, UNTRUSTED_CONFIDENCE * last.person.confidence)
+        person = _person(moved, confidence, last.person.score, image.shape)
+        if person is not None:
+            person.carried.append("body")
+        return person
+
+    def _follow(self, image: np.ndarray, person: Person, phase: int) -> _Followed:
+        """The person followed to the next image, with this image's grey patch around them when the
+        body schedule carries them there."""
+        cfg = self.config
+        if cfg.body_every == 1 or (self.frames + 1 + phase) % cfg.body_every == 0:
+            return _Followed(person, phase)
         h, w = image.shape[:2]
-        kp = np.zeros((wb.NUM_KEYPOINTS, 3))
-        kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, (w, h))
-        seen = kp[wb.BODY][kp[wb.BODY][:, 2] > 0, :2]
-        if len(seen) == 0:
-            return None
-        box = np.concatenate([seen.min(0), seen.max(0)])
-        return Person(kp, box, presence, points)
+        region = flow.flow_region(person.landmarks[:33], (w, h), FLOW_MARGIN, cfg.flow_size)
+        return _Followed(person, phase, region, None if region is None else flow.grey_patch(image, region))
 
     def part_roi(self, person: Person, name: str) -> bp.Roi:
         """The crop where the hand (left_hand, right_hand) or face model looks, from the body landmarks."""
@@ -259,6 +322,37 @@ class WholeBodyDetector:
             points = out["Identity"].reshape(21, 3)[:, :2] / self._hand.size
             found = presence >= cfg.min_hand_presence
         return PartResult(roi, points if found else None, presence)
+
+
+def _person(points: np.ndarray, confidence: np.ndarray, score: float, image_shape: tuple) -> Person | None:
+    """A Person from (39, 2) BlazePose landmarks (pixels) and their (33,) confidences; None when
+    no body point lies in the image."""
+    h, w = image_shape[:2]
+    kp = np.zeros((wb.NUM_KEYPOINTS, 3))
+    kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, (w, h))
+    seen = kp[wb.BODY][kp[wb.BODY][:, 2] > 0, :2]
+    if len(seen) == 0:
+        return None
+    return Person(kp, np.concatenate([seen.min(0), seen.max(0)]), score, points, confidence)
+
+
+def _match_rois(rois: list[bp.Roi], followed: list[_Followed], fraction: float = 0.25) -> list[_Followed | None]:
+    """For each ROI of the person detector, the followed person it finds again (the nearest
+    whose landmarks' ROI centre lies within `fraction` of the ROI's width, each used once), or None."""
+    candidates = []
+    for i, roi in enumerate(rois):
+        for j, f in enumerate(followed):
+            own = bp.pose_roi(f.person.landmarks[33:35])
+            d = float(np.hypot(own.cx - roi.cx, own.cy - roi.cy))
+            if d < fraction * roi.width:
+                candidates.append((d, i, j))
+    out: list[_Followed | None] = [None] * len(rois)
+    used: set[int] = set()
+    for _, i, j in sorted(candidates):
+        if out[i] is None and j not in used:
+            out[i] = followed[j]
+            used.add(j)
+    return out
 
 
 def _inside(points: np.ndarray, confidence: float, w: int, h: int) -> np.ndarray:

@@ -12,7 +12,7 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
                  time_offsets (a `streamcap calibrate sync` file: each camera's frames shifted by it)
                video: path (folder or glob of videos), calibration, fps (0 = the videos'), time_offsets,
                  hands, face (true: whole body), redetect_every, tile_size, max_people, hand_model, threads,
-                 hands_face_every (detector)
+                 hands_face_every, body_every (detector)
                4da: path, fps;  mcap: path, speed (0 = as fast as possible), step, start_s
                studio: scene, views, people, frames, seed, fps, detector (realistic | clean),
                  speed (0 = as fast as possible, 1 = the scene's frame rate, like a live take)
@@ -105,6 +105,7 @@ class SourceConfig:
     max_people: int = 6
     threads: int = 1
     hands_face_every: int = 1  # run the hand and face models every N frames (carried forward in between)
+    body_every: int = 1  # run the body model on each person every N frames (carried by optical flow in between)
 
 
 @dataclass
@@ -286,7 +287,7 @@ def validate(config: PipelineConfig | dict, where: str = "configuration") -> Pip
         raise ConfigError(f"{where}: source.fps: expected a frame rate > 0 (or 0 = the data's own), got {src.fps!r}")
     if not eng.policy:
         eng.policy = "live" if src.kind == "zenoh" else "replay"
-    _at_least(where, "source", src, (("redetect_every", 1), ("max_people", 1), ("tile_size", 0), ("threads", 1), ("hands_face_every", 1),
+    _at_least(where, "source", src, (("redetect_every", 1), ("max_people", 1), ("tile_size", 0), ("threads", 1), ("hands_face_every", 1), ("body_every", 1),
                                      ("max_clock_offset_s", 1e-9)))
     _at_least(where, "engine", eng, (("queue_size", 1), ("live_stage_slots", 1), ("live_births_per_frame", 0), ("stats_every", 1), ("max_frames", 0), ("max_people_per_view", 1),
                                      ("max_detections_per_frame", 1), ("max_input_bytes", 1), ("stats_interval_s", 1e-9),
