@@ -279,7 +279,7 @@ def test_body_every_other_frame_is_carried_by_flow_onto_a_moved_image(pose2sim_d
     both = (first.keypoints[body, 2] > 0) & (carried.keypoints[body, 2] > 0)
     assert both.sum() >= 20
     error = np.linalg.norm(carried.keypoints[body][both, :2] - (first.keypoints[body][both, :2] + shift), axis=1)
-    assert np.median(error) < 2.0 and np.percentile(error, 90) < 5.0, error
+    assert np.median(error) < 1.0 and np.percentile(error, 90) < 2.0, error
     # the box moves with the points; the model on the moved frame agrees (its own error, not the flow's)
     np.testing.assert_allclose(carried.bbox, first.bbox + np.tile(shift, 2), atol=5.0)
     assert np.median(np.linalg.norm(third.keypoints[body][both, :2] - carried.keypoints[body][both, :2], axis=1)) < 15.0

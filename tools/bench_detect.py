@@ -15,14 +15,22 @@ Speed (item 6): milliseconds per image by stage (person detection, body, hands, 
 (one TFLite thread), body-only and whole-body, for images holding 1, 2 and 4 people (copies of the
 demo subject in a 1280 x 720 image), and frames/s per camera (one core each), for the speed levers
 (following people instead of detecting them, the lite hand model, hands and face every 2nd / 3rd
-frame, two interpreter threads), checked against issue 11's targets. Then each model's invoke on
-its own (one thread, a batch of two, XNNPACK off / with its latest features) and the crops.
+frame, the body model every 2nd / 3rd frame, two interpreter threads), checked against issue 11's
+targets; the body-only rates again on real two-person video (the flow has real motion to follow).
+Then each model's invoke on its own (one thread, a batch of two, XNNPACK off / with its latest
+features) and the crops.
 
 Carrying hands and face forward (DetectorConfig.hands_face_every): on real consecutive demo
 frames (60 and 30 frames/s), the share of hand / face results carried and their distance to what
 the models give on that frame, as a fraction of the hand crop's width.
 
-    python tools/bench_detect.py [--frames N] [--ours DIR] [--skip-speed] [--skip-carry] [--json out.json]
+Carrying the body by optical flow (DetectorConfig.body_every): on real consecutive demo frames,
+the carried BODY_25 points' distance to what the body model gives on that frame (px and fraction
+of the box), for the flow's patch size and forward-backward threshold, and the detector's own
+schedule (body_every 2, 3). Accuracy against OpenPose with it: --body-every N.
+
+    python tools/bench_detect.py [--frames N] [--redetect-every N] [--body-every N] [--ours DIR]
+        [--skip-speed] [--skip-carry] [--skip-body-carry] [--json out.json]
 """
 
 from __future__ import annotations
@@ -79,6 +87,7 @@ def accuracy(frames_per_camera: int, config: DetectorConfig) -> dict:
     reference_people = found = 0
     for cam in CAMERAS:
         detector = WholeBodyDetector(config)
+        # frames evenly spread over the 100: consecutive at 100 (60 frames/s), every 2nd at 50 (30 frames/s)
         for index, image in read_frames(DEMO / "videos" / f"{cam}.mp4", max(1, 100 // frames_per_camera), frames_per_camera):
             ours = detector.detect(image)
             reference = parse_openpose_json(DEMO / "pose" / f"{cam}_json" / f"{cam}.{index:04d}.json", "body25b")
@@ -195,6 +204,8 @@ FOLLOW = 1_000_000  # redetect_every: the person detector on the first image onl
 VARIANTS = {  # name: detector options ("1/N": hands and face every N-th frame)
     "body": dict(hands=False, face=False),
     "body, follow": dict(hands=False, face=False, redetect_every=FOLLOW),
+    "body, follow, body 1/2": dict(hands=False, face=False, redetect_every=FOLLOW, body_every=2),
+    "body, follow, body 1/3": dict(hands=False, face=False, redetect_every=FOLLOW, body_every=3),
     "whole": dict(),
     "whole, follow": dict(redetect_every=FOLLOW),
     "whole, follow, 1/2": dict(redetect_every=FOLLOW, hands_face_every=2),
@@ -234,6 +245,34 @@ def speed(repeats: int) -> list[dict]:
                          **{f"{k}_ms": float(np.mean(v)) for k, v in stages.items()},
                          "total_ms": float(np.mean(totals)), "fps": 1000.0 / float(np.mean(totals)),
                          "cpu_ms": float(np.mean(cpu)), "fps_per_core": 1000.0 / float(np.mean(cpu))})
+    return rows
+
+
+VIDEO_VARIANTS = {"body, redetect 10": dict(hands=False, face=False, redetect_every=10),
+                  "body, redetect 10, body 1/2": dict(hands=False, face=False, redetect_every=10, body_every=2),
+                  "body, redetect 10, body 1/3": dict(hands=False, face=False, redetect_every=10, body_every=3)}
+
+
+def video_speed(frames: int) -> list[dict]:
+    """Body-only CPU ms per frame on real consecutive video with 2 people (the composited
+    two-person demo, cam04, scaled to 720 x 1280: 720p portrait), people found every 10th frame."""
+    cv2.setNumThreads(1)
+    video = DEMO.parent / "multi_person_SEMISYNTHETIC" / "videos_with_CG_avatar_composited" / "cam04.mp4"
+    images = [cv2.resize(im, (720, 1280), interpolation=cv2.INTER_AREA) for _, im in read_frames(video, 1, frames)]
+    rows = []
+    for variant, options in VIDEO_VARIANTS.items():
+        detector = WholeBodyDetector(DetectorConfig(**options))
+        detector.detect(images[0])
+        cpu, found, carried = [], [], 0
+        for image in images[1:]:
+            c = time.process_time()
+            people = detector.detect_people(image)
+            cpu.append((time.process_time() - c) * 1e3)
+            found.append(len(people))
+            carried += sum("body" in p.carried for p in people)
+        rows.append({"variant": variant, "frames": len(cpu), "mean_people": float(np.mean(found)),
+                     "carried_share": carried / max(sum(found), 1), "cpu_ms": float(np.mean(cpu)),
+                     "fps_per_core": 1000.0 / float(np.mean(cpu))})
     return rows
 
 
@@ -453,6 +492,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ours", metavar="DIR", help="our detections as OpenPose folders (streamcap detect ... --out DIR)")
     p.add_argument("--redetect-every", type=int, default=1,
                    help="accuracy part: find people every N frames and follow them in between (use with --frames 100)")
+    p.add_argument("--body-every", type=int, default=1,
+                   help="accuracy part: the body model every N frames per person, carried by flow in between "
+                        "(use with --frames 100 or 50 and --redetect-every 10)")
+    p.add_argument("--skip-body-carry", action="store_true", help="skip the body carry-forward (optical flow) part")
+    p.add_argument("--body-carry-frames", type=int, default=100, help="consecutive frames per camera for the body carry part")
+    p.add_argument("--video-frames", type=int, default=60, help="frames of real two-person video for the video speed part")
     p.add_argument("--skip-speed", action="store_true")
     p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--skip-carry", action="store_true", help="skip the hands/face carry-forward accuracy part")
@@ -463,32 +508,39 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Pose2Sim demo not found at {DEMO}", file=sys.stderr)
         return 1
     result = {} if args.skip_accuracy else {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False,
-                                                                                          redetect_every=args.redetect_every))}
+                                                                                          redetect_every=args.redetect_every,
+                                                                                          body_every=args.body_every))}
     if args.ours:
         with tempfile.TemporaryDirectory() as tmp:
             result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
     if not args.skip_carry:
         result["carry"] = carry_accuracy(args.carry_frames)
+    if not args.skip_body_carry:
+        result["body_carry"] = body_carry_accuracy(args.body_carry_frames)
     if not args.skip_speed:
         result["speed"] = speed(args.repeats)
+        result["video_speed"] = video_speed(args.video_frames)
         result["stages"] = model_costs(args.repeats)
     if "accuracy" in result:
-        print_accuracy(result["accuracy"], args.frames, args.redetect_every)
+        print_accuracy(result["accuracy"], args.frames, args.redetect_every, args.body_every)
     if "engine" in result:
         print_engine(result["engine"])
     if "carry" in result:
         print_carry(result["carry"])
+    if "body_carry" in result:
+        print_body_carry(result["body_carry"])
     if "speed" in result:
         print_speed(result["speed"])
+        print_video_speed(result["video_speed"])
         print_stages(result["stages"])
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
 
 
-def print_accuracy(acc: dict, frames: int, redetect_every: int) -> None:
+def print_accuracy(acc: dict, frames: int, redetect_every: int, body_every: int) -> None:
     print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {frames} frames x 4 cameras, people found every "
-          f"{redetect_every} frame(s): "
+          f"{redetect_every} frame(s), body model every {body_every} frame(s): "
           f"{acc['found']} of {acc['reference_people']} OpenPose people found; median box {acc['median_box_px']:.0f} px")
     print(f"{'joint':16s} {'median px':>9s} {'PCK@5%':>7s} {'PCK@10%':>8s} {'n':>4s}")
     for name, j in acc["joints"].items():
@@ -540,6 +592,35 @@ def print_stages(stages: dict) -> None:
         print(f"{name:>20s} {r['xnnpack']:8.1f} {r['batch2_per_image']:8.1f} {r['threads2']:8.1f} {r['latest_features']:8.1f} "
               f"{r['no_xnnpack']:8.1f}")
     print("crops from a 1280 x 720 image, CPU ms: " + "; ".join(f"{k} {v:.2f}" for k, v in stages["crops"].items()))
+
+
+def print_body_carry(r: dict) -> None:
+    print("\nbody landmarks carried by optical flow vs the body model on that frame (demo subject, consecutive frames,")
+    print("4 cameras; BODY_25 points; px of the 1080 x 1920 videos and fraction of the subject's box, median / 90th pct)")
+    print("kernels: the model's points of frame t - k carried to frame t (k = 1: body_every 2, k = 2: body_every 3);")
+    print("'stale': not moved; trusted / untrusted: passed / failed the forward-backward check (untrusted move with the body)")
+    print(f"{'fps':>4s} {'k':>2s} {'variant':>15s} {'lost':>5s} {'all px':>12s} {'all box':>13s} {'trusted px':>12s} "
+          f"{'untrusted px':>12s} {'untrusted':>9s}")
+
+    def pair(d, unit):
+        return f"{d[f'median_{unit}']:.{1 if unit == 'px' else 4}f}/{d[f'p90_{unit}']:.{1 if unit == 'px' else 4}f}" if d["points"] else "-"
+
+    for row in r["kernels"]:
+        share = row["untrusted"]["points"] / max(row["all"]["points"], 1)
+        print(f"{row['fps']:4d} {row['carried_frames']:2d} {row['variant']:>15s} {row['lost']:5d} {pair(row['all'], 'px'):>12s} "
+              f"{pair(row['all'], 'box'):>13s} {pair(row['trusted'], 'px'):>12s} {pair(row['untrusted'], 'px'):>12s} {share:9.3f}")
+    print("detector, body_every N vs 1 (people followed, redetect 10): carried frames' points")
+    print(f"{'fps':>4s} {'N':>2s} {'carried':>8s} {'px':>12s} {'box':>13s}")
+    for row in r["detector"]:
+        print(f"{row['fps']:4d} {row['body_every']:2d} {row['carried_share']:8.2f} {pair(row, 'px'):>12s} {pair(row, 'box'):>13s}")
+
+
+def print_video_speed(rows: list[dict]) -> None:
+    print("\nbody only on real video: the composited two-person demo (cam04) at 720 x 1280, consecutive frames, CPU ms per frame")
+    print(f"{'variant':>30s} {'frames':>6s} {'people':>6s} {'carried':>7s} {'cpu':>7s} {'fps/core':>8s}")
+    for r in rows:
+        print(f"{r['variant']:>30s} {r['frames']:6d} {r['mean_people']:6.2f} {r['carried_share']:7.2f} {r['cpu_ms']:7.1f} "
+              f"{r['fps_per_core']:8.1f}")
 
 
 def print_carry(rows: list[dict]) -> None:
