@@ -331,3 +331,24 @@ def test_body_carry_survives_bad_frames(pose2sim_dir):
     assert all("body" not in p.carried for p in smaller)
     with pytest.raises(ValueError, match="body_every"):
         WholeBodyDetector(DetectorConfig(body_every=0))
+
+
+def test_untrusted_points_move_with_the_body_and_patches_stay_small(rng):
+    """Pure flow kernels: points that failed the flow's check follow the trusted points' similarity
+    transform (a turn, a scale and a shift here); a large person's patch is halved to <= max_side."""
+    from streamcap.detect import flow
+
+    previous = rng.uniform(100, 500, size=(39, 2))
+    angle, scale, shift = 0.1, 1.05, np.array([12.0, -5.0])
+    rotation = scale * np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    truth = previous @ rotation.T + shift
+    trusted = np.zeros(39, bool)
+    trusted[:20] = True
+    tracked = np.where(trusted[:, None], truth, 0.0)  # the untrusted ones' tracked values are garbage
+    moved = flow.move_with_body(previous, tracked, trusted)
+    np.testing.assert_allclose(moved, truth, atol=1e-6)
+    assert flow.move_with_body(previous, tracked, np.arange(39) < 2) is None  # under 3 trusted points
+    region = flow.flow_region(np.array([[100.0, 200.0], [800.0, 1700.0]]), (1080, 1920), 0.15, 256)
+    assert (region.x0, region.y0, region.x1, region.y1) == (0, 0, 1025, 1920)
+    assert max(region.x1 - region.x0, region.y1 - region.y0) * region.scale <= 256 < 1920 * region.scale * 2
+    assert flow.flow_region(np.array([[2000.0, 100.0], [2100.0, 300.0]]), (1080, 1920), 0.15, 256) is None
