@@ -161,6 +161,7 @@ def test_bad_detector_options_name_the_key(clips):
 
     folder, _, calibration = clips
     for option, message in (("source.redetect_every=0", "source.redetect_every: expected a number >= 1, got 0"),
+                            ("source.body_every=0", "source.body_every: expected a number >= 1, got 0"),
                             ("source.hands=1", "source.hands: expected true or false, got 1"),
                             ("source.hand_model='tiny'", "source.hand_model: expected one of 'full', 'lite'")):
         with pytest.raises(ConfigError, match=message):
