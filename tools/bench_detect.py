@@ -379,9 +379,9 @@ def _subject_frames(cam: str, step: int, count: int, **options) -> tuple[list[np
     return images, subjects, detector
 
 
-def _body_points(person_or_landmarks, confidence, image: np.ndarray) -> np.ndarray:
+def _body_points(landmarks: np.ndarray, confidence: np.ndarray, image: np.ndarray) -> np.ndarray:
     h, w = image.shape[:2]
-    return bp.blazepose_to_body25(person_or_landmarks, confidence, (w, h))
+    return bp.blazepose_to_body25(landmarks, confidence, (w, h))
 
 
 BODY_FLOW = {"256 px, fb 1": dict(flow_size=256, flow_fb_error=1.0), "128 px, fb 1": dict(flow_size=128, flow_fb_error=1.0),
@@ -415,24 +415,12 @@ def body_carry_accuracy(frames: int) -> dict:
                         if any(c is None for c in chain):
                             continue
                         total += 1
-                        points, trusted = chain[0].landmarks, np.ones(33, bool)
-                        if options is not None:
-                            for a in range(k):
-                                h, w = images[t - k + a].shape[:2]
-                                region = flow.flow_region(points[:33], (w, h), FLOW_MARGIN, options["flow_size"])
-                                tracked, ok, _ = flow.track_points(flow.grey_patch(images[t - k + a], region),
-                                                                   flow.grey_patch(images[t - k + a + 1], region),
-                                                                   points[:33], region, options["flow_fb_error"])
-                                moved = None if ok.mean() < 0.5 else flow.move_with_body(
-                                    points, np.vstack([tracked, points[33:]]), np.r_[ok, np.zeros(6, bool)])
-                                if moved is None:
-                                    break
-                                points, trusted = moved, trusted & ok
-                            else:
-                                moved = points
-                            if moved is None:
-                                lost += 1
-                                continue
+                        carried = (chain[0].landmarks, np.ones(33, bool)) if options is None else \
+                            _carry_through(images[t - k:t + 1], chain[0].landmarks, **options)
+                        if carried is None:
+                            lost += 1
+                            continue
+                        points, trusted = carried
                         ref = chain[-1]
                         ours = _body_points(points, np.where(trusted, 1.0, 0.5), images[t])
                         fresh = _body_points(ref.landmarks, ref.confidence, images[t])
@@ -467,6 +455,22 @@ def body_carry_accuracy(frames: int) -> dict:
             detector_rows.append({"fps": fps, "body_every": every, "frames": compared, "carried_share": carried / max(compared, 1),
                                   **_spread(e, e / b if len(e) else e)})
     return {"kernels": kernels, "detector": detector_rows}
+
+
+def _carry_through(images: list[np.ndarray], landmarks: np.ndarray, flow_size: int,
+                   flow_fb_error: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The landmarks of images[0] carried by the flow kernels through the following images, as the
+    detector carries them (-> points, trusted in every step), or None when the flow lost them."""
+    points, trusted = landmarks, np.ones(33, bool)
+    for previous, current in zip(images, images[1:]):
+        h, w = previous.shape[:2]
+        region = flow.flow_region(points[:33], (w, h), FLOW_MARGIN, flow_size)
+        carried = flow.carry_landmarks(flow.grey_patch(previous, region), flow.grey_patch(current, region), points, 33,
+                                       region, flow_fb_error)
+        if carried is None:
+            return None
+        points, trusted = carried[0], trusted & carried[1]
+    return points, trusted
 
 
 def _spread(px: np.ndarray, fraction: np.ndarray) -> dict:

@@ -201,8 +201,8 @@ class WholeBodyDetector:
         t1 = time.perf_counter()
         self.timings["person"] = (t1 - t0) * 1e3
         people: list[Person] = []
-        phases = [f.phase for f in followed if f is not None]
-        kept_phases: list[int] = []
+        phases: list[int] = []  # the body schedule's phase of each of `people`
+        taken = [f.phase for f in followed if f is not None]
         for roi, last in zip(rois, followed):
             person = None
             if last is not None and (self.frames + last.phase) % cfg.body_every != 0:
@@ -211,9 +211,9 @@ class WholeBodyDetector:
                 person = self._body_landmarks(image_bgr, roi)
             if person is not None and not any(_same_person(person, q) for q in people):
                 people.append(person)
-                if last is None:
-                    phases.append(min(range(cfg.body_every), key=phases.count))  # the least used: even cost per frame
-                kept_phases.append(last.phase if last is not None else phases[-1])
+                if last is None:  # a new person: the least used phase, so that each frame costs the same
+                    taken.append(min(range(cfg.body_every), key=taken.count))
+                phases.append(last.phase if last is not None else taken[-1])
         self.timings["body"] = (time.perf_counter() - t1) * 1e3
         h, w = image_bgr.shape[:2]
         for person, last in zip(people, _match_previous(people, [f.person for f in self._followed])):
@@ -230,7 +230,7 @@ class WholeBodyDetector:
                         person.keypoints[slot] = _inside(bp.roi_to_image(result.points, roi), result.presence, w, h)
                 self.timings[stage] += (time.perf_counter() - t) * 1e3
         t2 = time.perf_counter()
-        self._followed = [self._follow(image_bgr, p, phase) for p, phase in zip(people, kept_phases)]
+        self._followed = [self._follow(image_bgr, p, phase) for p, phase in zip(people, phases)]
         self.timings["body"] += (time.perf_counter() - t2) * 1e3
         self.frames += 1
         return people
@@ -273,14 +273,11 @@ class WholeBodyDetector:
         current = flow.grey_patch(image, last.region)
         if current.shape != last.patch.shape:
             return None
-        previous = last.person.landmarks
-        tracked, trusted, _ = flow.track_points(last.patch, current, previous[:33], last.region, self.config.flow_fb_error)
-        if trusted.mean() < 0.5:
+        # the 33 landmarks are tracked; the ROI points (33-38) are not image features: they move with the body
+        carried = flow.carry_landmarks(last.patch, current, last.person.landmarks, 33, last.region, self.config.flow_fb_error)
+        if carried is None:
             return None
-        # the ROI points (33-38) are not image features: they move with the body
-        moved = flow.move_with_body(previous, np.vstack([tracked, previous[33:]]), np.r_[trusted, np.zeros(6, bool)])
-        if moved is None:
-            return None
+        moved, trusted = carried
         confidence = np.where(trusted, last.person.confidence, UNTRUSTED_CONFIDENCE * last.person.confidence)
         person = _person(moved, confidence, last.person.score, image.shape)
         if person is not None:

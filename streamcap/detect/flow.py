@@ -6,10 +6,9 @@ The flow runs on a grey patch around the person (the landmarks' box plus a margi
 its longer side is at most `max_side` pixels (halving by pixel averaging is OpenCV's fast path:
 0.1 ms where an arbitrary scale costs 2.4 ms for a 1 Mpx patch): the cost per person is bounded
 whatever the image's resolution, and the flow's error stays about a fixed fraction of the
-person's size. Each point is
-tracked forward (previous -> current) and back; a point that does not come back to within
-`max_fb_error` patch pixels of where it started is not trusted, and moves with the rest of the
-body instead (the similarity transform of the trusted points).
+person's size. Each point is tracked forward (previous -> current) and back; a point that does not
+come back to within `max_fb_error` patch pixels of where it started is not trusted, and moves with
+the rest of the body instead (the similarity transform of the trusted points).
 """
 
 from __future__ import annotations
@@ -65,9 +64,10 @@ def grey_patch(image_bgr: np.ndarray, region: Region) -> np.ndarray:
 
 
 def track_points(previous: np.ndarray, current: np.ndarray, points_px: np.ndarray, region: Region,
-                 max_fb_error: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 2) pixel points of the previous patch -> (their pixels in the current patch (N, 2),
-    trusted (N,) bool, forward-backward error in patch pixels (N,)). Both patches are of `region`."""
+                 max_fb_error: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) image pixels in the previous patch -> (their image pixels in the current patch (N, 2),
+    trusted (N,) bool: tracked both ways, inside the patch, back within max_fb_error patch pixels).
+    Both patches are of `region`."""
     offset = np.array([region.x0, region.y0], np.float64)
     p0 = ((points_px - offset) * region.scale).astype(np.float32).reshape(-1, 1, 2)
     lk = dict(winSize=(WINDOW, WINDOW), maxLevel=LEVELS, criteria=_CRITERIA)
@@ -77,8 +77,7 @@ def track_points(previous: np.ndarray, current: np.ndarray, points_px: np.ndarra
     size = np.array([current.shape[1], current.shape[0]])
     inside = ((p1.reshape(-1, 2) >= 0) & (p1.reshape(-1, 2) < size)).all(1)
     trusted = (forward.reshape(-1) == 1) & (backward.reshape(-1) == 1) & inside & (fb <= max_fb_error)
-    fb[~np.isfinite(fb)] = np.inf
-    return p1.reshape(-1, 2).astype(np.float64) / region.scale + offset, trusted, fb
+    return p1.reshape(-1, 2).astype(np.float64) / region.scale + offset, trusted
 
 
 def move_with_body(previous_px: np.ndarray, tracked_px: np.ndarray, trusted: np.ndarray) -> np.ndarray | None:
@@ -94,3 +93,17 @@ def move_with_body(previous_px: np.ndarray, tracked_px: np.ndarray, trusted: np.
     out = previous_px @ transform[:, :2].T + transform[:, 2]
     out[trusted] = tracked_px[trusted]
     return out
+
+
+def carry_landmarks(previous: np.ndarray, current: np.ndarray, landmarks_px: np.ndarray, features: int, region: Region,
+                    max_fb_error: float, min_trusted: float = 0.5) -> tuple[np.ndarray, np.ndarray] | None:
+    """(M, 2) landmarks of the previous patch -> (their positions in the current one (M, 2),
+    trusted (features,) bool). The first `features` landmarks are tracked; the rest (points that
+    are not image features, e.g. BlazePose's ROI points) move with the body. None when under
+    `min_trusted` of the tracked ones are trusted (the flow lost the person)."""
+    tracked, trusted = track_points(previous, current, landmarks_px[:features], region, max_fb_error)
+    if trusted.mean() < min_trusted:
+        return None
+    rest = len(landmarks_px) - features
+    moved = move_with_body(landmarks_px, np.vstack([tracked, landmarks_px[features:]]), np.r_[trusted, np.zeros(rest, bool)])
+    return None if moved is None else (moved, trusted)
