@@ -352,3 +352,17 @@ def test_untrusted_points_move_with_the_body_and_patches_stay_small(rng):
     assert (region.x0, region.y0, region.x1, region.y1) == (0, 0, 1025, 1920)
     assert max(region.x1 - region.x0, region.y1 - region.y0) * region.scale <= 256 < 1920 * region.scale * 2
     assert flow.flow_region(np.array([[2000.0, 100.0], [2100.0, 300.0]]), (1080, 1920), 0.15, 256) is None
+
+
+def test_a_person_found_again_by_the_person_detector_keeps_the_body_schedule(pose2sim_dir):
+    """Person detection every 3rd frame, body every 2nd: on frame 3 the detector runs, finds the
+    subject again (matched to the followed person) and the subject is carried as scheduled."""
+    models_or_skip()
+    from streamcap.detect.detector import DetectorConfig, WholeBodyDetector
+
+    detector = WholeBodyDetector(DetectorConfig(hands=False, face=False, redetect_every=3, body_every=2))
+    carried = []
+    for index in range(40, 45):
+        subject = _subject(detector.detect_people(demo_frame(pose2sim_dir, "cam01", index)))
+        carried.append(subject.carried)
+    assert carried == [[], ["body"], [], ["body"], []]  # frames 0 and 3 (40, 43): the person detector ran
