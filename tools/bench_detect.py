@@ -573,7 +573,7 @@ def print_speed(rows: list[dict]) -> None:
     print("(on real video a moving hand is refreshed early: see the carry table for the share carried);")
     print("'follow': people followed from their landmarks, no person detection (redetect_every large); "
           "'lite': the lite hand model, following; '1/N': hands and face every N-th frame, carried in between; "
-          "'2 thr': two interpreter threads (fps/core = frames per CPU-second, the camera gets 1000/wall)")
+          "'body 1/N': the body model every N-th frame per person, carried by optical flow in between; '2 thr': two interpreter threads (fps/core = frames per CPU-second, the camera gets 1000/wall)")
     print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>24s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
           f"{'cpu':>7s} {'fps/core':>8s}")
     for r in rows:
