@@ -29,13 +29,15 @@ class FrameTiming:
 
     stage_ms: stage name -> compute time; queue_ms: stage name -> time spent waiting in the
     stage's input queue; queue_depth: stage name -> items waiting in that queue when this frame
-    was put there; published_ns: monotonic time the publish stage finished (0 until then).
+    was put there; stage_busy: stage name -> whether the stage was still working on an earlier
+    frame then; published_ns: monotonic time the publish stage finished (0 until then).
     """
 
     received_ns: int
     stage_ms: dict[str, float] = field(default_factory=dict)
     queue_ms: dict[str, float] = field(default_factory=dict)
     queue_depth: dict[str, int] = field(default_factory=dict)
+    stage_busy: dict[str, bool] = field(default_factory=dict)
     published_ns: int = 0
 
     @property

@@ -211,8 +211,7 @@ async def run_session_async(
         check_capture_rig(source.rig, source.description)
         clock.mark("source")
         independent = config.engine.independent_frames
-        fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent,
-                                            births_per_frame=config.engine.live_births_per_frame if policy == "live" else 0)
+        fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent)
         clock.mark("fitter")
         tracker = create_tracker(source.rig, config.tracking, independent_frames=independent)
         clock.mark("tracker")
@@ -282,6 +281,7 @@ async def run_session_async(
                           extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.snapshot().items()}) if synchronizer else None)
         pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=config.engine.queue_size,
                             live_stage_slots=config.engine.live_stage_slots,
+                            live_births_per_frame=config.engine.live_births_per_frame,
                             max_frames=config.engine.max_frames or None, stats_every=config.engine.stats_every,
                             stats_interval_s=config.engine.stats_interval_s,
                             limits=InputLimits.from_config(config.engine), on_frame=on_frame)

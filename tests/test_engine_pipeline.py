@@ -143,7 +143,7 @@ def test_a_frame_that_breaks_the_tracker_is_counted_and_skipped_and_the_session_
 
 def test_a_frame_that_breaks_the_fitter_goes_out_triangulated_and_is_counted():
     class BrokenFitter:
-        def fit(self, people, frame):
+        def fit(self, people, frame, max_births=None):
             if frame.index == 3:
                 raise FloatingPointError("solver diverged into an exception")
             return TriangulatedPassThrough().fit(people, frame)
@@ -169,9 +169,9 @@ def test_bad_policy_is_rejected():
 
 def test_live_policy_drops_in_front_of_a_slow_fit_stage():
     class SlowFit(TriangulatedPassThrough):
-        def fit(self, people, frame):
+        def fit(self, people, frame, max_births=None):
             time.sleep(0.03)
-            return super().fit(people, frame)
+            return super().fit(people, frame, max_births)
 
     sink = MemorySink()
     m = run(Pipeline(ListSource(80, interval_s=0.004), CountingTracker(), SlowFit(), [sink], policy="live", queue_size=4))
@@ -189,13 +189,13 @@ def test_live_stage_slots_absorb_one_slow_frame(slots):
     pipeline = None
 
     class FirstFitHolds(TriangulatedPassThrough):
-        def fit(self, people, frame):
+        def fit(self, people, frame, max_births=None):
             if frame.index == 0:
                 deadline = time.monotonic() + 60
                 while not (pipeline.queue_depths()["fit"][0] == 2 if slots == 2 else pipeline.metrics.dropped["live_queue_full:fit"] == 1):
                     assert time.monotonic() < deadline, "frames 1 and 2 never reached the fit stage"
                     time.sleep(0.001)  # polling the queue's state inside the deadline loop
-            return super().fit(people, frame)
+            return super().fit(people, frame, max_births)
 
     sink = MemorySink()
     pipeline = Pipeline(ListSource(3), CountingTracker(), FirstFitHolds(), [sink], policy="live", queue_size=4,

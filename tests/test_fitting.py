@@ -297,18 +297,23 @@ def test_streaming_fit_recovers_exact_keypoints(model, capture):
         assert set(r.params) >= {"global_orient", "body_pose", "left_hand_pose", "betas", "expression", "transl"}
 
 
-def test_a_birth_budget_fits_one_new_person_per_frame_and_the_other_next(model, capture):
-    """births_per_frame=1 (a live session's frame budget): of two people new in frame 0 one is
-    fitted, the other goes out as its triangulation, then is fitted in frame 1 like a birth."""
-    fitter = MultiPersonFitter(model, capture.rig, FitterConfig(), births_per_frame=1)
-    first = {r.track_id: r for r in fitter.fit_frame(_observations(capture, 0), capture.frames[0].timestamp_ns)}
-    assert sorted(r.status for r in first.values()) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED])
-    deferred = next(t for t, r in first.items() if r.status == FitStatus.TRIANGULATED)
-    assert not first[deferred].params and set(fitter.tracks) == set(first) - {deferred}
-    second = fitter.fit_frame(_observations(capture, 1), capture.frames[1].timestamp_ns)
+def test_a_birth_budget_fits_one_new_person_per_frame_and_the_other_later(model, capture):
+    """max_births (a live engine's frame budget): with 1, of two people new in frame 0 one is fitted
+    and the other is left to the engine (None); with 0 in frame 1 it waits again while the first
+    is fitted warm; with 1 in frame 2 it is fitted like a birth."""
+    fitter = MultiPersonFitter(model, capture.rig, FitterConfig())
+    obs0 = _observations(capture, 0)
+    first = fitter.fit_frame(obs0, capture.frames[0].timestamp_ns, max_births=1)
+    assert sorted(r is None for r in first) == [False, True]
+    deferred = next(o.track_id for o, r in zip(obs0, first) if r is None)
+    assert next(r for r in first if r is not None).status == FitStatus.FITTED and deferred not in fitter.tracks
+    waiting = fitter.fit_frame(_observations(capture, 1), capture.frames[1].timestamp_ns, max_births=0)
+    assert [r is None for r in waiting] == [o.track_id == deferred for o in obs0]
+    assert next(r for r in waiting if r is not None).status == FitStatus.FITTED and deferred not in fitter.tracks
+    second = fitter.fit_frame(_observations(capture, 2), capture.frames[2].timestamp_ns, max_births=1)
     assert [r.status for r in second] == [FitStatus.FITTED, FitStatus.FITTED]
     late = next(r for r in second if r.track_id == deferred)
-    err = np.linalg.norm(late.joints3d[:22] - capture.people.joints[deferred, 1][:22], axis=1).mean()
+    err = np.linalg.norm(late.joints3d[:22] - capture.people.joints[deferred, 2][:22], axis=1).mean()
     assert err < 0.005, f"the deferred birth's body joint error {err * 1000:.1f} mm"
 
 

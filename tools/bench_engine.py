@@ -57,7 +57,7 @@ from streamcap.engine.config import FitConfig
 from streamcap.engine.pipeline import Pipeline
 from streamcap.session import skeleton_template
 from streamcap.engine.stages import create_fitter, create_tracker
-from streamcap.io.convert import session_info_to_proto
+from streamcap.io.convert import body_frame_arrays, session_info_to_proto
 from streamcap.io.sinks import Fanout, McapSink, ZenohSink
 from streamcap.io.sources import FrameSource
 from streamcap.console import run_tool
@@ -431,6 +431,8 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
                     p_.wait()
         with R.RecordingReader(d / "engine.mcap") as reader:
             stats = [m.message for m in reader.messages(R.TOPIC_STATS)][-1]
+            processed = {m.message.frame_index for m in reader.messages(R.TOPIC_INPUT_FRAMES)}
+            bodies = [body_frame_arrays(m.message) for m in reader.messages(R.TOPIC_BODY)]
         rows = [np.loadtxt(out, dtype=np.int64, ndmin=2) if out.stat().st_size else np.zeros((0, 5), np.int64) for out in outs]
     lat = np.concatenate([(r[:, 0] - r[:, 1]) / 1e6 for r in rows])
     lat_steady = np.concatenate([(r[r[:, 2] >= 10, 0] - r[r[:, 2] >= 10, 1]) / 1e6 for r in rows])  # after warm-up
@@ -442,12 +444,21 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
     per_client_frames = [len(set(r[:, 2].tolist())) for r in rows]
     body_bytes = [r[:, 4].sum() / max(1, len(set(r[:, 2].tolist()))) for r in rows]
     dropped = {d_.reason: d_.count for d_ in stats.dropped_by_reason}
+    # where the frames the engine did not process fall, and what its first frames cost: per tick of
+    # the first `detail` ticks, the engine's stage times (ms, from its recording) and its people's statuses
+    detail = min(n, 2 * int(fps))
+    first = {}
+    for b in bodies:
+        if b["frame_index"] < detail:
+            row = first.setdefault(b["frame_index"], {k: round(v / 1e6, 1) for k, v in b["latency_ns"].items()})
+            row.setdefault("statuses", []).append(b["status"])
     stages = {s_.stage: [round(s_.p50_ns / 1e6, 2), round(s_.p99_ns / 1e6, 2)] for s_ in stats.latency}
     return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps,
             "ticks": n, "frames_processed": stats.frames_processed, "frames_delivered_per_client": per_client_frames,
             "delivered_fps_per_client": [round(f / (n / fps), 1) for f in per_client_frames], "dropped": dropped,
             "latency_ms_p50": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 50)), 2),
             "latency_ms_p99": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 99)), 2),
+            "latency_ms_p99_every_tick": round(float(np.percentile(lat, 99)), 2),
             "after_first_second": {"latency_ms_p50": round(float(np.percentile(lat_settled, 50)), 2) if len(lat_settled) else None,
                                    "latency_ms_p99": round(float(np.percentile(lat_settled, 99)), 2) if len(lat_settled) else None,
                                    "ticks_not_delivered_per_client": missing_settled},
@@ -458,7 +469,10 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             # engine's own stage times over its last window (p50, p99 ms): where a frame's budget goes
             "cpu_percent_of_a_core": {k: round(100 * v, 1) for k, v in cpu.items()},
             "cpu_ms_per_tick": {k: round(1e3 * v / fps, 2) for k, v in cpu.items()},
-            "engine_stage_ms_p50_p99": stages}
+            "engine_stage_ms_p50_p99": stages,
+            "ticks_not_processed": sorted(set(range(n)) - processed),
+            "ticks_not_delivered": sorted(set().union(*(set(range(n)) - set(r[:, 2].tolist()) for r in rows))),
+            "first_ticks": {i: first.get(i) for i in range(detail)}}
 
 
 def cap_cost(capture, per_view: int, steps: int = 3) -> dict:
@@ -633,6 +647,8 @@ def multihost_main(args) -> int:
               f"CPU {r['cpu_ms_per_tick']} (sum {sum(r['cpu_ms_per_tick'].values()):.1f})  stages {r['engine_stage_ms_p50_p99']}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
+    for r in runs:
+        print(f"{r['fit']:10s} ticks not processed {r['ticks_not_processed']}, not delivered to some client {r['ticks_not_delivered']}")
     out.write_text(json.dumps({"multihost": runs}, indent=2))
     print(f"wrote {out} (target: no drops at 30 fps, p99 <= 50 ms)")
     return 0

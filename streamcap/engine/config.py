@@ -20,7 +20,8 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
                  (a camera message stamped further than this from the engine's clock is dropped)
     [engine]   policy = "replay" | "live" (default: live for zenoh, replay otherwise), queue_size,
                live_stage_slots (live: frames waiting before the fit and publish stages),
-               live_births_per_frame (live: new people fitted per frame, the rest next frames; 0 = all),
+               live_births_per_frame (live: new people fitted in a frame the fit stage has slack for,
+                 the rest later; 0 = all, always),
                max_frames (0 = all), stats_every, stats_interval_s (statistics also on this timer),
                input caps (streamcap.engine.limits): max_people_per_view, max_detections_per_frame,
                max_input_bytes (one file or camera message), image_margin,
@@ -115,8 +116,9 @@ class EngineConfig:
     # (a birth or a restart, 2-3 frame times) without dropping the next, which would widen the
     # track's gap and cost a restart itself; 1 always takes the newest frame (lowest latency)
     live_stage_slots: int = 2
-    # live: new people fitted in one frame (a birth is ~35 ms of CPU, a frame 33 ms at 30 fps); the
-    # others go out triangulated (status "triangulated") and are fitted in the next frames. 0 = all
+    # live: new people fitted in one frame, and only when the fit stage has slack (idle when the
+    # frame reached it, no frame waiting): a birth is ~40 ms of CPU, a frame 33 ms at 30 fps. The
+    # others go out triangulated (status "triangulated") and are fitted in a later frame. 0 = all, always
     live_births_per_frame: int = 1
     max_frames: int = 0  # 0 = all
     stats_every: int = 30

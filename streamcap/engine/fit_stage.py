@@ -27,17 +27,15 @@ class EngineFitter:
     root_velocity (3,), optionally keypoints2d (V, 135, 3) the 2D keypoints its triangulation used, in
     place of its detections'), frame) -> list[PersonFit]; one fitter state per session, frames in order.
     num_betas / num_expression: the coefficients it fits (the published params' sizes). threads:
-    torch intra-op threads of the thread that fits (0: torch's default, one per core). births_per_frame:
-    MultiPersonFitter's (0: every new person in its first frame)."""
+    torch intra-op threads of the thread that fits (0: torch's default, one per core)."""
 
     num_betas = 10
     num_expression = 10
 
     def __init__(self, solver: str = "streaming", body_model: str = "default", rig: Rig | None = None,
-                 config: FitterConfig | None = None, threads: int = 1, births_per_frame: int = 0):
+                 config: FitterConfig | None = None, threads: int = 1):
         self.config = config or FitterConfig(solver=solver)
         self.threads = threads
-        self.births_per_frame = births_per_frame
         self._threads_set_in: int | None = None  # the thread whose torch thread count is set
         self.config.solver = solver
         self.body_model = body_model
@@ -64,22 +62,27 @@ class EngineFitter:
                 raise RuntimeError("EngineFitter: no camera rig; the session must call set_rig(rig) before fitting")
             if self._model is None:
                 self._model = load_model(self.body_model, num_betas=self.num_betas, num_expression=self.num_expression)
-            self._fitter = MultiPersonFitter(self._model, self.rig, self.config, births_per_frame=self.births_per_frame)
+            self._fitter = MultiPersonFitter(self._model, self.rig, self.config)
         return self._fitter
 
-    def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
-        """A person seen by one view (`TrackedPerson.single_view`) is not fitted: one view leaves the
-        body's depth and size to each other, so its placed keypoints go out as they are (SINGLE_VIEW)."""
+    def fit(self, people: Sequence[Any], frame: MultiViewFrame, max_births: int | None = None) -> list:
+        """max_births: people new to the fitter it may fit this frame (None: all; `Fitter`). Who is
+        not fitted goes out through `TriangulatedPassThrough`: a person seen by one view
+        (`TrackedPerson.single_view`: one view leaves the body's depth and size to each other) with
+        its placed keypoints (SINGLE_VIEW), a birth over `max_births` with its triangulation
+        (TRIANGULATED, fitted in a later frame)."""
         if self.threads and self._threads_set_in != threading.get_ident():
             # OpenMP's thread count is per calling thread: set where the fit runs (the pipeline's fit worker)
             torch.set_num_threads(self.threads)
             self._threads_set_in = threading.get_ident()
-        single = [p for p in people if getattr(p, "single_view", False)]
-        out = list(TriangulatedPassThrough().fit(single, frame)) if single else []
-        people = [p for p in people if not getattr(p, "single_view", False)]
-        return out + self._fit_multi_view(people, frame) if people else out
+        multi = [p for p in people if not getattr(p, "single_view", False)]
+        fitted = self._fit_multi_view(multi, frame, max_births) if multi else []
+        passed = [p for p in people if getattr(p, "single_view", False)] + [p for p, r in zip(multi, fitted) if r is None]
+        out = list(TriangulatedPassThrough().fit(passed, frame)) if passed else []
+        return out + [r for r in fitted if r is not None]
 
-    def _fit_multi_view(self, people: Sequence[Any], frame: MultiViewFrame) -> list:
+    def _fit_multi_view(self, people: Sequence[Any], frame: MultiViewFrame, max_births: int | None) -> list:
+        """One PersonFit per person, None for a birth over max_births."""
         fitter = self._get()
         names = fitter.rig_t.names
         obs = []
@@ -106,9 +109,12 @@ class EngineFitter:
             obs.append(PersonObservation(int(p.track_id), kp2, None if kp3 is None else np.asarray(kp3, dtype=np.float64),
                                          None if vel is None else np.asarray(vel, dtype=np.float64), views,
                                          getattr(p, "keypoint_evidence", None)))
-        results = fitter.fit_frame(obs, frame.timestamp_ns)
+        results = fitter.fit_frame(obs, frame.timestamp_ns, max_births)
         out = []
         for p, r in zip(people, results):
+            if r is None:
+                out.append(None)
+                continue
             out.append(PersonFit(track_id=r.track_id, keypoints3d=r.keypoints3d, status=r.status,
                                  params=r.params, local_rotations=r.local_rotations, joints3d=r.joints3d,
                                  detections={str(k): int(v) for k, v in dict(getattr(p, "detections", {}) or {}).items()},
@@ -141,11 +147,11 @@ def _wire_quality(q: dict) -> dict:
 
 
 def create_engine_fitter(solver: str = "streaming", body_model: str = "default", config: FitterConfig | None = None,
-                         threads: int = 1, births_per_frame: int = 0) -> EngineFitter:
+                         threads: int = 1) -> EngineFitter:
     """What streamcap.engine.stages.create_fitter calls (imported there, when a fit is asked for): a fitter for `solver` ("streaming" | "paper")
     and `body_model` ("default" | SMPL-X path); `config`: FitterConfig options (its solver is set to
     `solver`), default FitterConfig(solver=solver); threads: torch intra-op threads of the fit (0: torch's
-    default); births_per_frame: new people fitted per frame (0: all). The model loads when the session sets the rig."""
+    default). The model loads when the session sets the rig."""
     if solver not in ("streaming", "paper"):
         raise ValueError(f"fit.solver: expected 'streaming' or 'paper', got {solver!r}")
-    return EngineFitter(solver, body_model, config=config, threads=threads, births_per_frame=births_per_frame)
+    return EngineFitter(solver, body_model, config=config, threads=threads)

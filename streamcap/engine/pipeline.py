@@ -10,7 +10,11 @@ Policies:
   output is deterministic (same input -> identical body frames).
 - ``live``: nothing upstream ever waits; when a stage's queue is full the oldest pending frame is
   dropped and counted ("live_queue_full" at the ingress, "live_queue_full:<stage>" further in),
-  so the engine never falls behind real time by more than one frame per queue slot.
+  so the engine never falls behind real time by more than one frame per queue slot. A birth (a
+  person's first fit, ~40 ms of CPU: more than a 30 fps frame) is only started when the fit stage
+  has slack — it was idle when the frame reached it and no newer frame waits — and then for at
+  most `live_births_per_frame` people; otherwise the new person goes out triangulated for that
+  frame and is fitted in a later one (`Fitter.fit`'s max_births). Replay fits every birth at once.
 
 Association and tracking share one worker (the update of frame t must precede the association of
 frame t+1); with a tracker that exposes both halves (`associate(frame)`, `update(frame,
@@ -39,6 +43,9 @@ log = logging.getLogger(__name__)
 
 POLICIES = ("replay", "live")
 STAGES = ("track", "fit", "publish")
+# live: a fit stage without slack this many frames in a row is behind anyway (frames are dropped
+# in front of it); a new person is then fitted rather than left triangulated for as long as that lasts
+LIVE_BIRTH_MAX_WAIT_FRAMES = 30
 
 
 class FrameSink(Protocol):
@@ -78,7 +85,8 @@ class _StageQueue:
         self._not_full.set()
 
     def qsize(self) -> int:
-        return len(self._items)
+        """Frames waiting (the end-of-stream sentinel is not one)."""
+        return len(self._items) - (bool(self._items) and self._items[-1] is None)
 
     async def put(self, item: Any) -> None:
         if item is not None and len(self._items) >= self.capacity:
@@ -105,7 +113,8 @@ class Pipeline:
     """source: an async iterator of `SourceItem`s (streamcap.io.sources); tracker: association +
     tracking; fitter: `Fitter`; sinks: `FrameSink`s; policy: "replay" or "live"; queue_size:
     capacity of every inter-stage queue (live: of the first; live_stage_slots: of the fit and publish
-    stages' queues, whose overflow drops the oldest frame, counted); stats_every: frames between statistics messages;
+    stages' queues, whose overflow drops the oldest frame, counted); live_births_per_frame: live,
+    new people fitted in a frame with slack (0: all, in every frame); stats_every: frames between statistics messages;
     stats_interval_s: a statistics message also goes out when this long passed without one, frames
     or not (an outage or garbage-only input is reported while it lasts); limits: the input caps
     (`streamcap.engine.limits`), applied to every frame before tracking; on_frame: optional
@@ -121,6 +130,7 @@ class Pipeline:
         policy: str = "replay",
         queue_size: int = 4,
         live_stage_slots: int = 2,
+        live_births_per_frame: int = 1,
         max_frames: int | None = None,
         stats_every: int = 30,
         stats_interval_s: float = 1.0,
@@ -133,6 +143,8 @@ class Pipeline:
             raise ValueError(f"engine queue_size: expected >= 1, got {queue_size}")
         if live_stage_slots < 1:
             raise ValueError(f"engine live_stage_slots: expected >= 1, got {live_stage_slots}")
+        if live_births_per_frame < 0:
+            raise ValueError(f"engine live_births_per_frame: expected >= 0, got {live_births_per_frame}")
         self.source = source
         self.tracker = tracker
         self.fitter = fitter
@@ -140,6 +152,7 @@ class Pipeline:
         self.policy = policy
         self.queue_size = queue_size
         self.live_stage_slots = live_stage_slots
+        self.live_births_per_frame = live_births_per_frame
         self.max_frames = max_frames
         self.stats_every = max(1, stats_every)
         self.stats_interval_s = float(stats_interval_s)
@@ -149,6 +162,8 @@ class Pipeline:
         self.metrics = SessionMetrics()
         self._stop = asyncio.Event()
         self._queues: dict[str, Any] = {}
+        self._busy = dict.fromkeys(STAGES, False)  # stage -> working on a frame now (event loop's view)
+        self._births_withheld = 0  # live: frames in a row the fit stage had no slack for a birth
         self._sequence = 0
 
     def request_stop(self) -> None:
@@ -244,11 +259,16 @@ class Pipeline:
             result, enqueued_ns = entry
             start = now_ns()
             result.timing.queue_ms[name] = (start - enqueued_ns) / 1e6
-            await loop.run_in_executor(executor, fn, result)
+            self._busy[name] = True
+            try:
+                await loop.run_in_executor(executor, fn, result)
+            finally:
+                self._busy[name] = False
             # a stage body that timed itself (track split into associate + track) keeps its numbers
             result.timing.stage_ms.setdefault(name, (now_ns() - start) / 1e6)
             if q_out is not None:
                 result.timing.queue_depth[next_name] = q_out.qsize()
+                result.timing.stage_busy[next_name] = self._busy[next_name]
                 await q_out.put((result, now_ns()))
             else:
                 self.metrics.record(result.timing, [FitStatus(p.status).value for p in result.people],
@@ -272,11 +292,26 @@ class Pipeline:
 
     def _fit(self, result: ProcessedFrame) -> None:
         published = [p for p in result.tracked if is_published(p)]
+        max_births = self._max_births(result.timing)
         try:
-            result.people = list(self.fitter.fit(published, result.frame)) if published else []
+            result.people = list(self.fitter.fit(published, result.frame, max_births)) if published else []
         except Exception as e:  # the frame goes out with its triangulated keypoints instead
             self._stage_failed("fit", result, e)
             result.people = list(TriangulatedPassThrough().fit(published, result.frame))
+
+    def _max_births(self, timing: FrameTiming) -> int | None:
+        """The births this frame's fit may start (None: all). Live: `live_births_per_frame` when
+        the fit stage has slack — it was idle when the frame reached it and no newer frame waits
+        behind it — else 0 (a birth would make this frame late and the next ones wait or drop),
+        until LIVE_BIRTH_MAX_WAIT_FRAMES frames in a row had none."""
+        if self.policy != "live" or not self.live_births_per_frame:
+            return None
+        slack = not timing.stage_busy.get("fit") and not timing.queue_depth.get("fit") and not self._queues["fit"].qsize()
+        if slack or self._births_withheld >= LIVE_BIRTH_MAX_WAIT_FRAMES:
+            self._births_withheld = 0
+            return self.live_births_per_frame
+        self._births_withheld += 1
+        return 0
 
     def _stage_failed(self, stage: str, result: ProcessedFrame, error: Exception) -> None:
         reason = f"stage_error:{stage}"

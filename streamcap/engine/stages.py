@@ -6,7 +6,7 @@ turns those into `PersonFit`s (one body per tracked person). Until a real fitter
 `TriangulatedPassThrough` publishes the tracker's triangulated keypoints with status
 TRIANGULATED, so every sink and client already works end to end.
 
-Plugging a fitter in: implement `Fitter.fit(people, frame) -> list[PersonFit]` (keep per-track
+Plugging a fitter in: implement `Fitter.fit(people, frame, max_births=None) -> list[PersonFit]` (keep per-track
 warm-start state inside the fitter; it is called from one worker thread, frames in order),
 optionally `set_rig(rig)` (called once with the session's rig), and expose
 `streamcap.engine.fit_stage.create_engine_fitter(solver: str, body_model: str) -> Fitter`;
@@ -41,9 +41,12 @@ class Tracker(Protocol):
 
 
 class Fitter(Protocol):
-    """Turns this frame's tracked people into bodies; called in frame order from one thread."""
+    """Turns this frame's tracked people into bodies; called in frame order from one thread.
+    max_births: how many people new to the fitter it may fit this frame (None: all) — a live
+    engine's budget (streamcap.engine.pipeline); the others go out triangulated (status
+    TRIANGULATED) and are fitted in a later frame. A fitter without births ignores it."""
 
-    def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list[PersonFit]: ...
+    def fit(self, people: Sequence[Any], frame: MultiViewFrame, max_births: int | None = None) -> list[PersonFit]: ...
 
 
 _SHINS = tuple((wb.index(f"{side}_knee"), wb.index(f"{side}_ankle")) for side in ("left", "right"))
@@ -62,9 +65,10 @@ def shin_lengths(keypoints3d: np.ndarray) -> list[float]:
 
 class TriangulatedPassThrough:
     """The fit stage when no fitter is configured: confirmed tracks' triangulated keypoints (a
-    person seen by one view: its placed keypoints, status SINGLE_VIEW)."""
+    person seen by one view: its placed keypoints, status SINGLE_VIEW); also who a fitter leaves
+    unfitted (single-view people, births over the live budget). It has no births: max_births is ignored."""
 
-    def fit(self, people: Sequence[Any], frame: MultiViewFrame) -> list[PersonFit]:
+    def fit(self, people: Sequence[Any], frame: MultiViewFrame, max_births: int | None = None) -> list[PersonFit]:
         out = []
         for p in people:
             kp = np.asarray(p.keypoints3d, dtype=np.float64)
@@ -81,7 +85,7 @@ class TriangulatedPassThrough:
         return out
 
 
-def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False, births_per_frame: int = 0) -> tuple[Fitter, str]:
+def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False) -> tuple[Fitter, str]:
     """The fitter the pipeline's `[fit]` table (streamcap.engine.config.FitConfig) asks for, and a
     one-line description of it.
 
@@ -90,8 +94,7 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False,
     FitterConfig options and its torch thread count (`threads`), and gets the session's rig through
     its `set_rig(rig)`.
     `independent_frames` (engine.independent_frames, CLI --independent-frames): every person is
-    fitted from scratch in every frame. `births_per_frame` (engine.live_births_per_frame, live
-    sessions): new people fitted per frame, 0 = all. Imported here, not at module level, so a `--no-fit` session
+    fitted from scratch in every frame. Imported here, not at module level, so a `--no-fit` session
     never builds the fitter.
     """
     if not config.enabled:
@@ -99,8 +102,7 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False,
     from streamcap.engine.fit_stage import create_engine_fitter  # lazy: torch and the body model only when fitting
 
     options = replace(config, independent_frames=independent_frames)
-    fitter = create_engine_fitter(config.solver, config.body_model, config=options, threads=config.threads,
-                                  births_per_frame=births_per_frame)
+    fitter = create_engine_fitter(config.solver, config.body_model, config=options, threads=config.threads)
     if rig is not None:
         fitter.set_rig(rig)
     return fitter, f"{config.solver} solver, body model {config.body_model}" + (", independent frames" if independent_frames else "")

@@ -197,9 +197,7 @@ class _Solved:
 class MultiPersonFitter:
     """See the module docstring. model: a BodyModel (any dtype; the fitter works in float64)."""
 
-    def __init__(self, model: BodyModel, rig: Rig, config: FitterConfig | None = None, births_per_frame: int = 0):
-        """births_per_frame: new people fitted in one frame (0: all); the others go out triangulated
-        and are born in the next frames (a live session's frame budget: a birth is ~35 ms of CPU)."""
+    def __init__(self, model: BodyModel, rig: Rig, config: FitterConfig | None = None):
         if (config or FitterConfig()).solver not in ("streaming", "paper"):
             raise ValueError(f"fitter solver: expected 'streaming' or 'paper', got {config.solver!r}")
         self.model = model
@@ -210,7 +208,6 @@ class MultiPersonFitter:
         self._cameras = tuple(as_array(x) for x in (self.rig_t.R, self.rig_t.t, self.rig_t.K, self.rig_t.dist))
         self.pose_prior = load_pose_prior().to(torch.float64)
         self.tracks: dict[int, _Track] = {}
-        self.births_per_frame = births_per_frame
         self.num_betas = self.kin.num_betas
         self.num_coeffs = self.kin.num_coeffs
         with torch.no_grad():
@@ -242,14 +239,18 @@ class MultiPersonFitter:
         self.tracks = {}
 
     # ------------------------------------------------------------------ public
-    def fit_frame(self, people: list[PersonObservation], timestamp_ns: int) -> list[PersonResult]:
+    def fit_frame(self, people: list[PersonObservation], timestamp_ns: int, max_births: int | None = None) -> list[PersonResult | None]:
+        """One result per person, in order. max_births: how many people new to the fitter it may fit
+        this frame (None: all; a live engine's frame budget, a birth being ~40 ms of CPU); the
+        others are not fitted and get None (the engine passes their triangulation through), and
+        are born in a later frame."""
         c = self.config
         t_s = timestamp_ns * 1e-9
         if c.independent_frames:
             self.tracks = {}
         for tid in [k for k, tr in self.tracks.items() if t_s - tr.time_s > 30.0]:
             del self.tracks[tid]  # long gone: forget its state
-        results: dict[int, PersonResult] = {}
+        results: dict[int, PersonResult | None] = {}
         births, warm = [], []
         for p in people:
             obs = _sanitize(p.keypoints2d)
@@ -268,10 +269,10 @@ class MultiPersonFitter:
                 births.append(_Entry(p, obs, views, None, init))
             else:
                 warm.append(_Entry(p, obs, views, tr, None))
-        if self.births_per_frame and not c.independent_frames:
-            for e in births[self.births_per_frame:]:
-                results[e.person.track_id] = self._predicted(e.person, None, t_s, FitStatus.TRIANGULATED, e.views)
-            births = births[:self.births_per_frame]
+        if max_births is not None and not c.independent_frames:
+            for e in births[max_births:]:
+                results[e.person.track_id] = None
+            births = births[:max_births]
         if not births and not warm:
             return [results[p.track_id] for p in people]
 

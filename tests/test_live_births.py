@@ -1,0 +1,183 @@
+"""The live policy's birth budget: a person new to the fitter is fitted only in a frame the fit
+stage has slack for (it was idle when the frame reached it, no newer frame waits); otherwise the
+person goes out triangulated and is fitted in a later frame. Replay fits every birth at once."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from streamcap.engine.config import FitConfig
+from streamcap.engine.pipeline import LIVE_BIRTH_MAX_WAIT_FRAMES, Pipeline
+from streamcap.engine.stages import TriangulatedPassThrough, create_fitter, create_tracker
+from streamcap.frames import MultiViewFrame
+from streamcap.io.convert import frame_from_proto, rig_from_proto
+from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
+from streamcap.results import FitStatus, SourceItem, now_ns
+
+DEMO = Path(__file__).resolve().parents[1] / "recordings" / "demo.mcap"
+DEADLINE_S = 120.0
+
+
+class CollectingSink:
+    def __init__(self):
+        self.results = []
+        self.published = {}  # frame index -> threading.Event, set once the frame went out
+
+    def write(self, result):
+        self.results.append(result)
+        self.published.setdefault(result.frame.index, threading.Event()).set()
+
+    def write_stats(self, metrics, queues):
+        pass
+
+    def close(self):
+        pass
+
+    def wait_published(self, index: int) -> bool:
+        return self.published.setdefault(index, threading.Event()).wait(DEADLINE_S)
+
+
+class GatedSource:
+    """The frames in order, stamped at their take's rate, frame i handed over once gates[i]()
+    (a blocking wait, run off the event loop) returns True."""
+
+    def __init__(self, frames, gates):
+        self.frames, self.gates = frames, gates
+
+    def __aiter__(self):
+        return self._gen()
+
+    async def _gen(self):
+        for i, frame in enumerate(self.frames):
+            if i in self.gates:
+                assert await asyncio.to_thread(self.gates[i]), f"frame {i}: the pipeline never got where the test waits"
+            yield SourceItem(frame, received_ns=now_ns())
+
+
+class BudgetRecorder:
+    """A fitter (the real one, or the pass-through) and what the pipeline allowed it per frame;
+    `hold(i)` keeps frame i's fit from starting until the returned wait is over."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.allowed: dict[int, int | None] = {}
+        self.started: dict[int, threading.Event] = {}
+        self.holds: dict[int, object] = {}
+
+    def started_event(self, index: int) -> threading.Event:
+        return self.started.setdefault(index, threading.Event())
+
+    def fit(self, people, frame, max_births=None):
+        self.allowed[frame.index] = max_births
+        self.started_event(frame.index).set()
+        if frame.index in self.holds:
+            self.holds[frame.index]()
+        return self.inner.fit(people, frame, max_births)
+
+
+def _wait_until(condition, what: str) -> None:
+    deadline = time.monotonic() + DEADLINE_S
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.001)  # polling the pipeline's state inside the deadline loop
+
+
+def test_a_newborn_waits_while_the_fit_stage_has_a_backlog_and_is_fitted_when_it_has_slack():
+    """The demo take (2 people x 8 views) through the real tracker and fitter, live policy, one
+    birth per frame. Frame 0 (stage idle): one of the two new people is fitted, the other goes out
+    triangulated (the count). Frame 1 reaches the fit stage while frame 0's birth is still being
+    fitted (a backlog): no birth, the waiting person stays triangulated. Frame 2 arrives after
+    frame 1 went out (slack): it is born. Nothing is dropped."""
+    with RecordingReader(DEMO) as reader:
+        rig = rig_from_proto(reader.session_info().rig)
+        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:6]
+    fitter, _ = create_fitter(FitConfig(), rig=rig)
+    fit = BudgetRecorder(fitter)
+    sink = CollectingSink()
+    pipeline = None
+    # frame 0's fit starts only once frame 1 waits in the fit stage's queue: frame 1 meets a busy stage
+    fit.holds[0] = lambda: _wait_until(lambda: pipeline.queue_depths()["fit"][0] == 1, "frame 1 never reached the fit queue")
+    gates = {1: lambda: fit.started_event(0).wait(DEADLINE_S)}
+    gates.update({i: (lambda i=i: sink.wait_published(i - 1)) for i in range(2, len(frames))})
+    pipeline = Pipeline(GatedSource(frames, gates), create_tracker(rig), fit, [sink], policy="live",
+                        live_births_per_frame=1)
+    m = asyncio.run(asyncio.wait_for(pipeline.run(), DEADLINE_S))
+
+    assert not m.dropped and [r.frame.index for r in sink.results] == list(range(len(frames)))
+    assert fit.allowed == {0: 1, 1: 0, **{i: 1 for i in range(2, len(frames))}}
+    status = [{p.track_id: p.status for p in r.people} for r in sink.results]
+    assert len(status[0]) == 2 and sorted(status[0].values()) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED])
+    waiting = next(t for t, s in status[0].items() if s is FitStatus.TRIANGULATED)
+    assert status[1][waiting] is FitStatus.TRIANGULATED and set(status[1].values()) == {FitStatus.FITTED, FitStatus.TRIANGULATED}
+    assert all(set(s.values()) == {FitStatus.FITTED} and set(s) == set(status[0]) for s in status[2:])
+    born = next(p for p in sink.results[2].people if p.track_id == waiting)
+    assert born.params and born.joints3d is not None
+    # while it waited it went out as its triangulation: the tracker's keypoints, no body-model parameters
+    passed = next(p for p in sink.results[1].people if p.track_id == waiting)
+    tracked = next(p for p in sink.results[1].tracked if p.track_id == waiting)
+    assert not passed.params and np.array_equal(passed.keypoints3d, np.asarray(tracked.keypoints3d, dtype=np.float64))
+
+
+class OnePersonTracker:
+    """One confirmed person per frame (the fit budget, not the tracking, is under test)."""
+
+    def step(self, frame):
+        kp = np.zeros((135, 4))
+        kp[:, 3] = 1
+        return [SimpleNamespace(track_id=1, status="confirmed", detections={"cam": 0}, keypoints3d=kp)]
+
+
+class ListSource:
+    def __init__(self, n, gate=None):
+        self.n, self.gate = n, gate
+
+    def __aiter__(self):
+        return self._gen()
+
+    async def _gen(self):
+        for i in range(self.n):
+            if self.gate is not None and i:
+                assert await asyncio.to_thread(self.gate, i), f"frame {i}: the fit of frame {i - 1} never started"
+            yield SourceItem(MultiViewFrame(index=i, timestamp_ns=i * 33_333_333, views={"cam": []}), received_ns=now_ns())
+
+
+def test_a_fit_stage_never_idle_still_allows_a_birth_after_the_wait_bound():
+    """Every frame reaches the fit stage while the previous one is being fitted: births are held
+    back, but not for longer than LIVE_BIRTH_MAX_WAIT_FRAMES frames in a row."""
+    n = 2 * LIVE_BIRTH_MAX_WAIT_FRAMES + 4
+    fit = BudgetRecorder(TriangulatedPassThrough())
+    pipeline = None
+    for i in range(n - 1):  # frame i's fit waits until frame i + 1 is in the queue: the stage is never idle
+        fit.holds[i] = lambda i=i: _wait_until(lambda: pipeline.queue_depths()["fit"][0] == 1,
+                                               f"frame {i + 1} never reached the fit queue")
+    pipeline = Pipeline(ListSource(n, gate=lambda i: fit.started_event(i - 1).wait(DEADLINE_S)), OnePersonTracker(), fit,
+                        [CollectingSink()], policy="live", live_births_per_frame=2)
+    m = asyncio.run(asyncio.wait_for(pipeline.run(), DEADLINE_S))
+    assert m.frames_out == n and not m.dropped
+    allowed = [fit.allowed[i] for i in range(n)]
+    k = LIVE_BIRTH_MAX_WAIT_FRAMES
+    assert allowed == [2] + ([0] * k + [2]) * 2 + [0] * (n - 2 * k - 3)
+
+
+@pytest.mark.parametrize("policy, per_frame, expected", [("replay", 1, None), ("live", 0, None), ("live", 3, 3)])
+def test_the_budget_is_the_live_policys_only(policy, per_frame, expected):
+    """Replay (and live with live_births_per_frame = 0) fits every birth in its first frame; live
+    with slack allows live_births_per_frame."""
+    fit = BudgetRecorder(TriangulatedPassThrough())
+    sink = CollectingSink()
+    gate = (lambda i: sink.wait_published(i - 1))  # every frame after the previous went out: slack
+    m = asyncio.run(asyncio.wait_for(Pipeline(ListSource(5, gate=gate), OnePersonTracker(), fit, [sink], policy=policy,
+                                              live_births_per_frame=per_frame).run(), DEADLINE_S))
+    assert m.frames_out == 5 and fit.allowed == dict.fromkeys(range(5), expected)
+
+
+def test_a_negative_birth_budget_is_rejected():
+    with pytest.raises(ValueError, match="live_births_per_frame"):
+        Pipeline(ListSource(1), OnePersonTracker(), TriangulatedPassThrough(), [], policy="live", live_births_per_frame=-1)
