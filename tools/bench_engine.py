@@ -432,7 +432,8 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
         with R.RecordingReader(d / "engine.mcap") as reader:
             stats = [m.message for m in reader.messages(R.TOPIC_STATS)][-1]
             processed = {m.message.frame_index for m in reader.messages(R.TOPIC_INPUT_FRAMES)}
-            bodies = [body_frame_arrays(m.message) for m in reader.messages(R.TOPIC_BODY)]
+            bodies = [{**body_frame_arrays(m.message), "iterations": m.message.quality.iterations}
+                      for m in reader.messages(R.TOPIC_BODY)]
         rows = [np.loadtxt(out, dtype=np.int64, ndmin=2) if out.stat().st_size else np.zeros((0, 5), np.int64) for out in outs]
     lat = np.concatenate([(r[:, 0] - r[:, 1]) / 1e6 for r in rows])
     lat_steady = np.concatenate([(r[r[:, 2] >= 10, 0] - r[r[:, 2] >= 10, 1]) / 1e6 for r in rows])  # after warm-up
@@ -452,6 +453,7 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
         if b["frame_index"] < detail:
             row = first.setdefault(b["frame_index"], {k: round(v / 1e6, 1) for k, v in b["latency_ns"].items()})
             row.setdefault("statuses", []).append(b["status"])
+            row.setdefault("iterations", []).append(int(b["iterations"]))  # a birth or a restart: 15-17, a warm fit: 2
     stages = {s_.stage: [round(s_.p50_ns / 1e6, 2), round(s_.p99_ns / 1e6, 2)] for s_ in stats.latency}
     return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps,
             "ticks": n, "frames_processed": stats.frames_processed, "frames_delivered_per_client": per_client_frames,
