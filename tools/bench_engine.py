@@ -24,8 +24,9 @@
 --multihost instead: 8 camera nodes -> engine -> 3 clients, each its own process, through one
 `streamcap router` with TLS on every link: frames/s delivered per client, camera -> client latency
 p50/p99 (also after the first second, when the fitter's births are over), payload bytes per frame
-per link, CPU per process (router, engine, the clients, the camera nodes) and the engine's stage
-times (see multihost_run).
+per link, CPU per process (router, engine, the clients, the camera nodes), the engine's stage
+times, the ticks it did not process (where drops fall) and, per tick of the first two seconds, its
+stage times, its people's statuses and fit iterations from its recording (see multihost_run).
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
 "with fitting" uses `streamcap.engine.stages.create_fitter` (the engine's EngineFitter) when it exists; otherwise that row says the
