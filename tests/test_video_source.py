@@ -161,6 +161,7 @@ def test_bad_detector_options_name_the_key(clips):
 
     folder, _, calibration = clips
     for option, message in (("source.redetect_every=0", "source.redetect_every: expected a number >= 1, got 0"),
+                            ("source.body_every=0", "source.body_every: expected a number >= 1, got 0"),
                             ("source.hands=1", "source.hands: expected true or false, got 1"),
                             ("source.hand_model='tiny'", "source.hand_model: expected one of 'full', 'lite'")):
         with pytest.raises(ConfigError, match=message):
@@ -192,7 +193,8 @@ def test_closing_a_source_read_part_way_stops_its_workers(clips):
 def test_hands_face_every_reaches_the_detector_from_the_command_line(clips):
     folder, _, calibration = clips
     config = config_for_run(["--source", f"video:{folder}", "--calibration", str(calibration), "--cameras", "cam_01,cam_03",
-                             "--hands-face-every", "3"])
+                             "--hands-face-every", "3", "--body-every", "2"])
     source = build_source(config)
     assert source._frames._detectors["cam_01"].config.hands_face_every == 3
+    assert source._frames._detectors["cam_01"].config.body_every == 2
     asyncio.run(source.aclose())

@@ -15,8 +15,10 @@ Speed (item 6): milliseconds per image by stage (person detection, body, hands, 
 (one TFLite thread), body-only and whole-body, for images holding 1, 2 and 4 people (copies of the
 demo subject in a 1280 x 720 image), and frames/s per camera (one core each), for the speed levers
 (following people instead of detecting them, the lite hand model, hands and face every 2nd / 3rd
-frame, two interpreter threads), checked against issue 11's targets. Then each model's invoke on
-its own (one thread, a batch of two, XNNPACK off / with its latest features) and the crops.
+frame, the body model every 2nd / 3rd frame, two interpreter threads), checked against issue 11's
+targets; the body-only rates again on real two-person video (the flow has real motion to follow).
+Then each model's invoke on its own (one thread, a batch of two, XNNPACK off / with its latest
+features) and the crops.
 
 People in contact (DetectorConfig.separate_contacts), on the composited two-person demo
 (multi_person_SEMISYNTHETIC: the balancing video with a rendered woman composited in): the
@@ -29,7 +31,13 @@ Carrying hands and face forward (DetectorConfig.hands_face_every): on real conse
 frames (60 and 30 frames/s), the share of hand / face results carried and their distance to what
 the models give on that frame, as a fraction of the hand crop's width.
 
-    python tools/bench_detect.py [--frames N] [--ours DIR] [--skip-speed] [--skip-carry] [--skip-contact] [--json out.json]
+Carrying the body by optical flow (DetectorConfig.body_every): on real consecutive demo frames,
+the carried BODY_25 points' distance to what the body model gives on that frame (px and fraction
+of the box), for the flow's patch size and forward-backward threshold, and the detector's own
+schedule (body_every 2, 3). Accuracy against OpenPose with it: --body-every N.
+
+    python tools/bench_detect.py [--frames N] [--redetect-every N] [--body-every N] [--ours DIR]
+        [--skip-speed] [--skip-carry] [--skip-body-carry] [--skip-contact] [--json out.json]
 """
 
 from __future__ import annotations
@@ -54,7 +62,8 @@ sys.path.insert(0, str(REPO))
 from ai_edge_litert.interpreter import Interpreter, OpResolverType  # noqa: E402
 
 from streamcap.detect import blazepose as bp  # noqa: E402
-from streamcap.detect.detector import DetectorConfig, Person, WholeBodyDetector, crop  # noqa: E402
+from streamcap.detect import flow  # noqa: E402
+from streamcap.detect.detector import FLOW_MARGIN, DetectorConfig, Person, WholeBodyDetector, crop  # noqa: E402
 from streamcap.detect.models import model_path  # noqa: E402
 from streamcap.detect.evaluate import body_distances, pair_people, pck  # noqa: E402
 from streamcap.frames import Detection2D  # noqa: E402
@@ -87,6 +96,7 @@ def accuracy(frames_per_camera: int, config: DetectorConfig) -> dict:
     reference_people = found = 0
     for cam in CAMERAS:
         detector = WholeBodyDetector(config)
+        # frames evenly spread over the 100: consecutive at 100 (60 frames/s), every 2nd at 50 (30 frames/s)
         for index, image in read_frames(DEMO / "videos" / f"{cam}.mp4", max(1, 100 // frames_per_camera), frames_per_camera):
             ours = detector.detect(image)
             reference = parse_openpose_json(DEMO / "pose" / f"{cam}_json" / f"{cam}.{index:04d}.json", "body25b")
@@ -203,6 +213,8 @@ FOLLOW = 1_000_000  # redetect_every: the person detector on the first image onl
 VARIANTS = {  # name: detector options ("1/N": hands and face every N-th frame)
     "body": dict(hands=False, face=False),
     "body, follow": dict(hands=False, face=False, redetect_every=FOLLOW),
+    "body, follow, body 1/2": dict(hands=False, face=False, redetect_every=FOLLOW, body_every=2),
+    "body, follow, body 1/3": dict(hands=False, face=False, redetect_every=FOLLOW, body_every=3),
     "whole": dict(),
     "whole, follow": dict(redetect_every=FOLLOW),
     "whole, follow, 1/2": dict(redetect_every=FOLLOW, hands_face_every=2),
@@ -242,6 +254,34 @@ def speed(repeats: int) -> list[dict]:
                          **{f"{k}_ms": float(np.mean(v)) for k, v in stages.items()},
                          "total_ms": float(np.mean(totals)), "fps": 1000.0 / float(np.mean(totals)),
                          "cpu_ms": float(np.mean(cpu)), "fps_per_core": 1000.0 / float(np.mean(cpu))})
+    return rows
+
+
+VIDEO_VARIANTS = {"body, redetect 10": dict(hands=False, face=False, redetect_every=10),
+                  "body, redetect 10, body 1/2": dict(hands=False, face=False, redetect_every=10, body_every=2),
+                  "body, redetect 10, body 1/3": dict(hands=False, face=False, redetect_every=10, body_every=3)}
+
+
+def video_speed(frames: int) -> list[dict]:
+    """Body-only CPU ms per frame on real consecutive video with 2 people (the composited
+    two-person demo, cam04, scaled to 720 x 1280: 720p portrait), people found every 10th frame."""
+    cv2.setNumThreads(1)
+    video = DEMO.parent / "multi_person_SEMISYNTHETIC" / "videos_with_CG_avatar_composited" / "cam04.mp4"
+    images = [cv2.resize(im, (720, 1280), interpolation=cv2.INTER_AREA) for _, im in read_frames(video, 1, frames)]
+    rows = []
+    for variant, options in VIDEO_VARIANTS.items():
+        detector = WholeBodyDetector(DetectorConfig(**options))
+        detector.detect(images[0])
+        cpu, found, carried = [], [], 0
+        for image in images[1:]:
+            c = time.process_time()
+            people = detector.detect_people(image)
+            cpu.append((time.process_time() - c) * 1e3)
+            found.append(len(people))
+            carried += sum("body" in p.carried for p in people)
+        rows.append({"variant": variant, "frames": len(cpu), "mean_people": float(np.mean(found)),
+                     "carried_share": carried / max(sum(found), 1), "cpu_ms": float(np.mean(cpu)),
+                     "fps_per_core": 1000.0 / float(np.mean(cpu))})
     return rows
 
 
@@ -420,6 +460,123 @@ def contact_accuracy(frames: int) -> dict:
     return out
 
 
+def _subject_frames(cam: str, step: int, count: int, **options) -> tuple[list[np.ndarray], list[Person | None], WholeBodyDetector]:
+    """Consecutive frames of one demo camera and the subject (the best-scored person) in each, body
+    model on every frame, people followed (redetect_every 10)."""
+    images = [im for _, im in read_frames(DEMO / "videos" / f"{cam}.mp4", step, count)]
+    detector = WholeBodyDetector(DetectorConfig(hands=False, face=False, redetect_every=10, **options))
+    subjects = []
+    for image in images:
+        people = detector.detect_people(image)
+        subjects.append(max(people, key=lambda q: q.score) if people else None)
+    return images, subjects, detector
+
+
+def _body_points(landmarks: np.ndarray, confidence: np.ndarray, image: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    return bp.blazepose_to_body25(landmarks, confidence, (w, h))
+
+
+BODY_FLOW = {"256 px, fb 1": dict(flow_size=256, flow_fb_error=1.0), "128 px, fb 1": dict(flow_size=128, flow_fb_error=1.0),
+             "512 px, fb 1": dict(flow_size=512, flow_fb_error=1.0), "256 px, fb 0.5": dict(flow_size=256, flow_fb_error=0.5),
+             "256 px, fb 2": dict(flow_size=256, flow_fb_error=2.0)}
+
+
+def body_carry_accuracy(frames: int) -> dict:
+    """Body landmarks carried by optical flow (DetectorConfig.body_every) vs the body model on
+    that frame, on consecutive demo frames of each camera (the subject), at 60 and 30 frames/s.
+
+    kernels: the flow kernels alone carry the model's landmarks of frame t - k (k = 1: what
+    body_every 2 carries, k = 2: body_every 3) to frame t, for several patch sizes and
+    forward-backward thresholds; error per BODY_25 point, px and as a fraction of the subject's box,
+    split into points that passed the forward-backward check (all k steps) and those that did not
+    (moved with the body); 'stale' = frame t - k's points as they are (no flow), for scale.
+    detector: the detector itself with body_every 2 and 3 against body_every 1 (share of the
+    subject's frames carried, error of the carried points)."""
+    cv2.setNumThreads(1)
+    kernels, detector_rows = [], []
+    for step, fps in ((1, 60), (2, 30)):
+        runs = {cam: _subject_frames(cam, step, frames) for cam in CAMERAS}
+        for k in (1, 2):
+            for variant, options in {"stale": None, **BODY_FLOW}.items():
+                errors = {"trusted": [], "untrusted": []}
+                sizes = {"trusted": [], "untrusted": []}
+                lost = total = 0
+                for cam, (images, subjects, _) in runs.items():
+                    for t in range(k, len(images)):
+                        chain = subjects[t - k:t + 1]
+                        if any(c is None for c in chain):
+                            continue
+                        total += 1
+                        carried = (chain[0].landmarks, np.ones(33, bool)) if options is None else \
+                            _carry_through(images[t - k:t + 1], chain[0].landmarks, **options)
+                        if carried is None:
+                            lost += 1
+                            continue
+                        points, trusted = carried
+                        ref = chain[-1]
+                        ours = _body_points(points, np.where(trusted, 1.0, 0.5), images[t])
+                        fresh = _body_points(ref.landmarks, ref.confidence, images[t])
+                        both = (ours[:, 2] > 0) & (fresh[:, 2] > 0)
+                        d = np.linalg.norm(ours[:, :2] - fresh[:, :2], axis=1)
+                        box = _box_size(ref)
+                        for kind, mask in (("trusted", both & (ours[:, 2] == 1.0)), ("untrusted", both & (ours[:, 2] == 0.5))):
+                            errors[kind] += d[mask].tolist()
+                            sizes[kind] += [box] * int(mask.sum())
+                row = {"fps": fps, "carried_frames": k, "variant": variant, "carries": total, "lost": lost}
+                for kind in ("trusted", "untrusted", "all"):
+                    e = np.array(errors["trusted"] + errors["untrusted"] if kind == "all" else errors[kind])
+                    b = np.array(sizes["trusted"] + sizes["untrusted"] if kind == "all" else sizes[kind])
+                    row[kind] = _spread(e, e / b if len(e) else e)
+                kernels.append(row)
+        for every in (2, 3):
+            errors, boxes, carried, compared = [], [], 0, 0
+            for cam, (images, subjects, _) in runs.items():
+                _, ours, _ = _subject_frames(cam, step, frames, body_every=every)
+                for a, ref in zip(ours, subjects):
+                    if a is None or ref is None:
+                        continue
+                    compared += 1
+                    if "body" not in a.carried:
+                        continue
+                    carried += 1
+                    both = (a.keypoints[:25, 2] > 0) & (ref.keypoints[:25, 2] > 0)
+                    d = np.linalg.norm(a.keypoints[:25, :2][both] - ref.keypoints[:25, :2][both], axis=1)
+                    errors += d.tolist()
+                    boxes += [_box_size(ref)] * len(d)
+            e, b = np.array(errors), np.array(boxes)
+            detector_rows.append({"fps": fps, "body_every": every, "frames": compared, "carried_share": carried / max(compared, 1),
+                                  **_spread(e, e / b if len(e) else e)})
+    return {"kernels": kernels, "detector": detector_rows}
+
+
+def _carry_through(images: list[np.ndarray], landmarks: np.ndarray, flow_size: int,
+                   flow_fb_error: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The landmarks of images[0] carried by the flow kernels through the following images, as the
+    detector carries them (-> points, trusted in every step), or None when the flow lost them."""
+    points, trusted = landmarks, np.ones(33, bool)
+    for previous, current in zip(images, images[1:]):
+        h, w = previous.shape[:2]
+        region = flow.flow_region(points[:33], (w, h), FLOW_MARGIN, flow_size)
+        carried = flow.carry_landmarks(flow.grey_patch(previous, region), flow.grey_patch(current, region), points, 33,
+                                       region, flow_fb_error)
+        if carried is None:
+            return None
+        points, trusted = carried[0], trusted & carried[1]
+    return points, trusted
+
+
+def _spread(px: np.ndarray, fraction: np.ndarray) -> dict:
+    if not len(px):
+        return {"points": 0}
+    return {"points": int(len(px)), "median_px": float(np.median(px)), "p90_px": float(np.percentile(px, 90)),
+            "median_box": float(np.median(fraction)), "p90_box": float(np.percentile(fraction, 90))}
+
+
+def _box_size(person: Person) -> float:
+    return float(max(person.bbox[2:] - person.bbox[:2]))
+
+
 def _as_detection(person: Person) -> Detection2D:
     return Detection2D(person.keypoints, bbox=person.bbox)
 
@@ -432,6 +589,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ours", metavar="DIR", help="our detections as OpenPose folders (streamcap detect ... --out DIR)")
     p.add_argument("--redetect-every", type=int, default=1,
                    help="accuracy part: find people every N frames and follow them in between (use with --frames 100)")
+    p.add_argument("--body-every", type=int, default=1,
+                   help="accuracy part: the body model every N frames per person, carried by flow in between "
+                        "(use with --frames 100 or 50 and --redetect-every 10)")
+    p.add_argument("--skip-body-carry", action="store_true", help="skip the body carry-forward (optical flow) part")
+    p.add_argument("--body-carry-frames", type=int, default=100, help="consecutive frames per camera for the body carry part")
+    p.add_argument("--video-frames", type=int, default=60, help="frames of real two-person video for the video speed part")
     p.add_argument("--skip-speed", action="store_true")
     p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--skip-carry", action="store_true", help="skip the hands/face carry-forward accuracy part")
@@ -444,7 +607,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Pose2Sim demo not found at {DEMO}", file=sys.stderr)
         return 1
     result = {} if args.skip_accuracy else {"accuracy": accuracy(args.frames, DetectorConfig(hands=False, face=False,
-                                                                                          redetect_every=args.redetect_every))}
+                                                                                          redetect_every=args.redetect_every,
+                                                                                          body_every=args.body_every))}
     if args.ours:
         with tempfile.TemporaryDirectory() as tmp:
             result["engine"] = engine_comparison(Path(args.ours), Path(tmp))
@@ -452,28 +616,34 @@ def main(argv: list[str] | None = None) -> int:
         result["carry"] = carry_accuracy(args.carry_frames)
     if not args.skip_contact:
         result["contact"] = contact_accuracy(args.contact_frames)
+    if not args.skip_body_carry:
+        result["body_carry"] = body_carry_accuracy(args.body_carry_frames)
     if not args.skip_speed:
         result["speed"] = speed(args.repeats)
+        result["video_speed"] = video_speed(args.video_frames)
         result["stages"] = model_costs(args.repeats)
     if "accuracy" in result:
-        print_accuracy(result["accuracy"], args.frames, args.redetect_every)
+        print_accuracy(result["accuracy"], args.frames, args.redetect_every, args.body_every)
     if "engine" in result:
         print_engine(result["engine"])
     if "carry" in result:
         print_carry(result["carry"])
     if "contact" in result:
         print_contact(result["contact"])
+    if "body_carry" in result:
+        print_body_carry(result["body_carry"])
     if "speed" in result:
         print_speed(result["speed"])
+        print_video_speed(result["video_speed"])
         print_stages(result["stages"])
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
 
 
-def print_accuracy(acc: dict, frames: int, redetect_every: int) -> None:
+def print_accuracy(acc: dict, frames: int, redetect_every: int, body_every: int) -> None:
     print(f"accuracy vs OpenPose BODY_25B, Pose2Sim demo, {frames} frames x 4 cameras, people found every "
-          f"{redetect_every} frame(s): "
+          f"{redetect_every} frame(s), body model every {body_every} frame(s): "
           f"{acc['found']} of {acc['reference_people']} OpenPose people found; median box {acc['median_box_px']:.0f} px")
     print(f"{'joint':16s} {'median px':>9s} {'PCK@5%':>7s} {'PCK@10%':>8s} {'n':>4s}")
     for name, j in acc["joints"].items():
@@ -502,7 +672,7 @@ def print_speed(rows: list[dict]) -> None:
     print("(on real video a moving hand is refreshed early: see the carry table for the share carried);")
     print("'follow': people followed from their landmarks, no person detection (redetect_every large); "
           "'lite': the lite hand model, following; '1/N': hands and face every N-th frame, carried in between; "
-          "'2 thr': two interpreter threads (fps/core = frames per CPU-second, the camera gets 1000/wall)")
+          "'body 1/N': the body model every N-th frame per person, carried by optical flow in between; '2 thr': two interpreter threads (fps/core = frames per CPU-second, the camera gets 1000/wall)")
     print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'variant':>24s} {'person':>7s} {'body':>6s} {'hands':>6s} {'face':>6s} {'wall':>7s} "
           f"{'cpu':>7s} {'fps/core':>8s}")
     for r in rows:
@@ -546,6 +716,35 @@ def print_contact(c: dict) -> None:
                 if r:
                     print(f"{subset:>8s} {who:>8s} {key:>4s} {r['samples']:4d} {r['median_px']:7.1f} {r['pck05']:7.2f} "
                           f"{r['pck10']:8.2f} {r['ankles']:6d} {r['ankles_over_10pct']:8d}")
+
+
+def print_body_carry(r: dict) -> None:
+    print("\nbody landmarks carried by optical flow vs the body model on that frame (demo subject, consecutive frames,")
+    print("4 cameras; BODY_25 points; px of the 1080 x 1920 videos and fraction of the subject's box, median / 90th pct)")
+    print("kernels: the model's points of frame t - k carried to frame t (k = 1: body_every 2, k = 2: body_every 3);")
+    print("'stale': not moved; trusted / untrusted: passed / failed the forward-backward check (untrusted move with the body)")
+    print(f"{'fps':>4s} {'k':>2s} {'variant':>15s} {'lost':>5s} {'all px':>12s} {'all box':>13s} {'trusted px':>12s} "
+          f"{'untrusted px':>12s} {'untrusted':>9s}")
+
+    def pair(d, unit):
+        return f"{d[f'median_{unit}']:.{1 if unit == 'px' else 4}f}/{d[f'p90_{unit}']:.{1 if unit == 'px' else 4}f}" if d["points"] else "-"
+
+    for row in r["kernels"]:
+        share = row["untrusted"]["points"] / max(row["all"]["points"], 1)
+        print(f"{row['fps']:4d} {row['carried_frames']:2d} {row['variant']:>15s} {row['lost']:5d} {pair(row['all'], 'px'):>12s} "
+              f"{pair(row['all'], 'box'):>13s} {pair(row['trusted'], 'px'):>12s} {pair(row['untrusted'], 'px'):>12s} {share:9.3f}")
+    print("detector, body_every N vs 1 (people followed, redetect 10): carried frames' points")
+    print(f"{'fps':>4s} {'N':>2s} {'carried':>8s} {'px':>12s} {'box':>13s}")
+    for row in r["detector"]:
+        print(f"{row['fps']:4d} {row['body_every']:2d} {row['carried_share']:8.2f} {pair(row, 'px'):>12s} {pair(row, 'box'):>13s}")
+
+
+def print_video_speed(rows: list[dict]) -> None:
+    print("\nbody only on real video: the composited two-person demo (cam04) at 720 x 1280, consecutive frames, CPU ms per frame")
+    print(f"{'variant':>30s} {'frames':>6s} {'people':>6s} {'carried':>7s} {'cpu':>7s} {'fps/core':>8s}")
+    for r in rows:
+        print(f"{r['variant']:>30s} {r['frames']:6d} {r['mean_people']:6.2f} {r['carried_share']:7.2f} {r['cpu_ms']:7.1f} "
+              f"{r['fps_per_core']:8.1f}")
 
 
 def print_carry(rows: list[dict]) -> None:

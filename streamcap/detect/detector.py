@@ -21,12 +21,15 @@ import numpy as np
 from ai_edge_litert.interpreter import Interpreter
 
 from streamcap.detect import blazepose as bp
+from streamcap.detect import flow
 from streamcap.detect.face import FACE68_FROM_MESH
 from streamcap.detect.models import model_path
 from streamcap.frames import Detection2D
 from streamcap.keypoints import wholebody135 as wb
 
 STAGES = ("person", "body", "hands", "face")
+FLOW_MARGIN = 0.15  # the flow patch: the landmarks' box grown by this fraction of its longer side
+UNTRUSTED_CONFIDENCE = 0.5  # a carried point that failed the flow's forward-backward check: its confidence times this
 
 
 @dataclass
@@ -69,6 +72,14 @@ class DetectorConfig:
     contact_radius: float = 0.05
     contact_margin: float = 0.05  # mean landmark confidence
     contact_confidence: float = 0.1
+    # body: run the body landmark model on each followed person at least every N-th frame (1: every
+    # frame), staggered across people (a person of phase k on the frames where (frame + k) % N == 0)
+    # so that each frame costs about the same; in between, the person's last landmarks are carried
+    # by optical flow (streamcap.detect.flow) and "body" is listed in Person.carried. A person whose
+    # flow lost more than half of the points is refreshed at once.
+    body_every: int = 1
+    flow_size: int = 256  # the flow runs on a grey patch around the person at most this many pixels long
+    flow_fb_error: float = 1.0  # forward-backward error (patch pixels) above which a point is not trusted
 
 
 class TfliteModel:
@@ -125,17 +136,31 @@ class Person:
     """One detected person: wholebody135 keypoints, box, and the landmarks that follow them.
 
     parts: the hand / face results behind the keypoints; carried: the parts whose keypoints are a
-    previous frame's result carried forward (DetectorConfig.hands_face_every)."""
+    previous frame's result carried forward ("body": DetectorConfig.body_every, the hands and face:
+    hands_face_every)."""
 
     keypoints: np.ndarray
     bbox: np.ndarray
     score: float
     landmarks: np.ndarray = field(repr=False)  # (39, 2) BlazePose landmarks, pixels (33, 34: hip centre, body circle)
-    confidence: np.ndarray = field(repr=False)  # (39,) their confidences
-    roi: bp.Roi = field(repr=False)  # the crop the body model saw
-    segmentation: np.ndarray = field(repr=False)  # (S, S) the body model's segmentation logits in that crop
+    confidence: np.ndarray = field(repr=False)  # (33,) the landmarks' confidences
+    # the crop the body model last saw (carried: moved with the body) and its segmentation logits there
+    roi: bp.Roi = field(repr=False)
+    segmentation: np.ndarray = field(repr=False)  # (S, S)
     parts: dict[str, PartResult] = field(default_factory=dict, repr=False)
     carried: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Followed:
+    """A person followed to the next image: the last result, the phase of the body schedule
+    (body_every), and the grey patch of this image around the person when the next image carries
+    the body by flow."""
+
+    person: Person
+    phase: int
+    region: flow.Region | None = None
+    patch: np.ndarray | None = None
 
 
 class WholeBodyDetector:
@@ -149,15 +174,15 @@ class WholeBodyDetector:
         t = self.config.threads
         self._person = TfliteModel("pose_detection", t)
         self._body = TfliteModel("pose_landmark_full", t)
-        if self.config.hands_face_every < 1:
-            raise ValueError(f"DetectorConfig.hands_face_every: expected >= 1, got {self.config.hands_face_every}")
+        for name in ("hands_face_every", "body_every", "flow_size"):
+            if getattr(self.config, name) < 1:
+                raise ValueError(f"DetectorConfig.{name}: expected >= 1, got {getattr(self.config, name)}")
         if self.config.hand_model not in ("full", "lite"):
             raise ValueError(f"DetectorConfig.hand_model: expected 'full' or 'lite', got {self.config.hand_model!r}")
         self._hand = TfliteModel(f"hand_landmark_{self.config.hand_model}", t) if self.config.hands else None
         self._face = TfliteModel("face_landmark", t) if self.config.face else None
         self._anchors = bp.ssd_anchors(bp.POSE_DETECTOR_ANCHORS)
-        self._followed: list[bp.Roi] = []
-        self._previous: list[Person] = []  # the last image's people, whose parts can be carried forward
+        self._followed: list[_Followed] = []  # the last image's people: followed, their body and parts carried forward
         self.frames = 0
         self.timings = dict.fromkeys(STAGES, 0.0)
         self.contact_reruns = 0  # body model re-runs for people in contact (separate_contacts), all calls
@@ -182,20 +207,31 @@ class WholeBodyDetector:
         t0 = time.perf_counter()
         if self.frames % cfg.redetect_every == 0 or not self._followed:
             rois = self.person_rois(image_bgr)
+            followed = _match_rois(rois, self._followed)
         else:
-            rois = self._followed
+            followed = list(self._followed)
+            rois = [bp.pose_roi(f.person.landmarks[33:35]) for f in followed]
         t1 = time.perf_counter()
         self.timings["person"] = (t1 - t0) * 1e3
         people: list[Person] = []
-        for roi in rois:
-            person = self._body_landmarks(image_bgr, roi)
+        phases: list[int] = []  # the body schedule's phase of each of `people`
+        taken = [f.phase for f in followed if f is not None]
+        for roi, last in zip(rois, followed):
+            person = None
+            if last is not None and (self.frames + last.phase) % cfg.body_every != 0:
+                person = self._carry_body(image_bgr, last)
+            if person is None:
+                person = self._body_landmarks(image_bgr, roi)
             if person is not None and not any(_same_person(person, q) for q in people):
                 people.append(person)
+                if last is None:  # a new person: the least used phase, so that each frame costs the same
+                    taken.append(min(range(cfg.body_every), key=taken.count))
+                phases.append(last.phase if last is not None else taken[-1])
         if cfg.separate_contacts and len(people) > 1:
             people = self._separate_contacts(image_bgr, people)
         self.timings["body"] = (time.perf_counter() - t1) * 1e3
         h, w = image_bgr.shape[:2]
-        for person, last in zip(people, _match_previous(people, self._previous)):
+        for person, last in zip(people, _match_previous(people, [f.person for f in self._followed])):
             for name, slot in PARTS.items():
                 stage = "face" if name == "face" else "hands"
                 if (self._face if stage == "face" else self._hand) is None:
@@ -208,8 +244,9 @@ class WholeBodyDetector:
                     if result.points is not None:
                         person.keypoints[slot] = _inside(bp.roi_to_image(result.points, roi), result.presence, w, h)
                 self.timings[stage] += (time.perf_counter() - t) * 1e3
-        self._followed = [bp.pose_roi(p.landmarks[33:35]) for p in people]
-        self._previous = people
+        t2 = time.perf_counter()
+        self._followed = [self._follow(image_bgr, p, phase) for p, phase in zip(people, phases)]
+        self.timings["body"] += (time.perf_counter() - t2) * 1e3
         self.frames += 1
         return people
 
@@ -242,10 +279,43 @@ class WholeBodyDetector:
             return None
         raw = out["Identity"].reshape(39, 5)
         points = bp.roi_to_image(raw[:, :2] / self._body.size, roi)
-        confidence = bp.sigmoid(raw[:, 3]) * presence
-        if confidence[:33].mean() < self.config.min_body_confidence:
+        confidence = bp.sigmoid(raw[:33, 3]) * presence
+        if confidence.mean() < self.config.min_body_confidence:
             return None
-        return _person(points, confidence, presence, roi, out["Identity_2"][..., 0], image.shape[1::-1])
+        return _person(points, confidence, presence, roi, out["Identity_2"][..., 0], image.shape)
+
+    def _carry_body(self, image: np.ndarray, last: _Followed) -> Person | None:
+        """The last body landmarks carried into this image by optical flow (listed in
+        person.carried), or None when the flow lost more than half of them or the image changed
+        size (then the model runs)."""
+        if last.patch is None:
+            return None
+        current = flow.grey_patch(image, last.region)
+        if current.shape != last.patch.shape:
+            return None
+        # the 33 landmarks are tracked; the ROI points (33-38) are not image features: they move with the body
+        carried = flow.carry_landmarks(last.patch, current, last.person.landmarks, 33, last.region, self.config.flow_fb_error)
+        if carried is None:
+            return None
+        moved, trusted = carried
+        confidence = np.where(trusted, last.person.confidence, UNTRUSTED_CONFIDENCE * last.person.confidence)
+        # the crop and segmentation of the last model run, moved with the body (the contact test reads them)
+        shift = np.median(moved[:33] - last.person.landmarks[:33], axis=0)
+        roi = replace(last.person.roi, cx=last.person.roi.cx + shift[0], cy=last.person.roi.cy + shift[1])
+        person = _person(moved, confidence, last.person.score, roi, last.person.segmentation, image.shape)
+        if person is not None:
+            person.carried.append("body")
+        return person
+
+    def _follow(self, image: np.ndarray, person: Person, phase: int) -> _Followed:
+        """The person followed to the next image, with this image's grey patch around them when the
+        body schedule carries them there."""
+        cfg = self.config
+        if cfg.body_every == 1 or (self.frames + 1 + phase) % cfg.body_every == 0:
+            return _Followed(person, phase)
+        h, w = image.shape[:2]
+        region = flow.flow_region(person.landmarks[:33], (w, h), FLOW_MARGIN, cfg.flow_size)
+        return _Followed(person, phase, region, None if region is None else flow.grey_patch(image, region))
 
     def _separate_contacts(self, image: np.ndarray, people: list[Person]) -> list[Person]:
         """People in contact: the landmark model can follow another person's limb (measured on the
@@ -268,7 +338,7 @@ class WholeBodyDetector:
         mean = [float(p.confidence[:33].mean()) for p in people]
         out = []
         for i, a in enumerate(people):
-            undecided = np.zeros(len(a.landmarks), dtype=bool)
+            undecided = np.zeros(len(a.confidence), dtype=bool)
             yields_to = []
             for j in range(n):
                 if j == i or not on[i][j].any():
@@ -292,7 +362,7 @@ class WholeBodyDetector:
             if lowered.any():
                 confidence = a.confidence.copy()
                 confidence[lowered] = np.minimum(confidence[lowered], cfg.contact_confidence)
-                a = _person(a.landmarks, confidence, a.score, a.roi, a.segmentation, image.shape[1::-1])
+                a = replace(_person(a.landmarks, confidence, a.score, a.roi, a.segmentation, image.shape), carried=a.carried)
             out.append(a)
         return out
 
@@ -323,24 +393,24 @@ class WholeBodyDetector:
         return PartResult(roi, points if found else None, presence)
 
 
-def _person(points: np.ndarray, confidence: np.ndarray, presence: float, roi: bp.Roi, segmentation: np.ndarray,
-            image_size: tuple[int, int]) -> Person | None:
-    """A Person from the body model's 39 landmarks (pixels) and confidences; None when no BODY_25
-    point is inside the image."""
+def _person(points: np.ndarray, confidence: np.ndarray, score: float, roi: bp.Roi, segmentation: np.ndarray,
+            image_shape: tuple) -> Person | None:
+    """A Person from (39, 2) BlazePose landmarks (pixels), their (33,) confidences, the crop and
+    its segmentation; None when no body point lies in the image."""
+    h, w = image_shape[:2]
     kp = np.zeros((wb.NUM_KEYPOINTS, 3))
-    kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, image_size)
+    kp[wb.BODY] = bp.blazepose_to_body25(points, confidence, (w, h))
     seen = kp[wb.BODY][kp[wb.BODY][:, 2] > 0, :2]
     if len(seen) == 0:
         return None
-    box = np.concatenate([seen.min(0), seen.max(0)])
-    return Person(kp, box, presence, points, confidence, roi, segmentation)
+    return Person(kp, np.concatenate([seen.min(0), seen.max(0)]), score, points, confidence, roi, segmentation)
 
 
 _BONES = np.array(bp.BLAZEPOSE_LIMB_BONES)
 
 
 def _on_other_limbs(person: Person, others: list[Person], radius: float) -> np.ndarray:
-    """(39,) bool: the person's limb landmarks (BLAZEPOSE_LIMB_POINTS) that lie on another
+    """(33,) bool: the person's limb landmarks (BLAZEPOSE_LIMB_POINTS) that lie on another
     person's limb: on that person's segmentation and within `radius` of their box size from one
     of their limb bones."""
     limbs = np.array(bp.BLAZEPOSE_LIMB_POINTS)
@@ -349,8 +419,27 @@ def _on_other_limbs(person: Person, others: list[Person], radius: float) -> np.n
     for b in others:
         near = bp.segment_distances(points, b.landmarks[_BONES[:, 0]], b.landmarks[_BONES[:, 1]]).min(1)
         on_limb |= (near < radius * _box_size(b)) & bp.on_mask(points, b.roi, b.segmentation)
-    out = np.zeros(len(person.landmarks), dtype=bool)
+    out = np.zeros(len(person.confidence), dtype=bool)
     out[limbs] = on_limb
+    return out
+
+
+def _match_rois(rois: list[bp.Roi], followed: list[_Followed], fraction: float = 0.25) -> list[_Followed | None]:
+    """For each ROI of the person detector, the followed person it finds again (the nearest
+    whose landmarks' ROI centre lies within `fraction` of the ROI's width, each used once), or None."""
+    candidates = []
+    for i, roi in enumerate(rois):
+        for j, f in enumerate(followed):
+            own = bp.pose_roi(f.person.landmarks[33:35])
+            d = float(np.hypot(own.cx - roi.cx, own.cy - roi.cy))
+            if d < fraction * roi.width:
+                candidates.append((d, i, j))
+    out: list[_Followed | None] = [None] * len(rois)
+    used: set[int] = set()
+    for _, i, j in sorted(candidates):
+        if out[i] is None and j not in used:
+            out[i] = followed[j]
+            used.add(j)
     return out
 
 
