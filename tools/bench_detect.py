@@ -221,6 +221,8 @@ VARIANTS = {  # name: detector options ("1/N": hands and face every N-th frame)
     "lite, follow": dict(hand_model="lite", redetect_every=FOLLOW),
     "lite, follow, 1/2": dict(hand_model="lite", redetect_every=FOLLOW, hands_face_every=2),
     "lite, follow, 1/3": dict(hand_model="lite", redetect_every=FOLLOW, hands_face_every=3),
+    "whole, follow, body 1/2, 1/2": dict(redetect_every=FOLLOW, body_every=2, hands_face_every=2),
+    "lite, follow, body 1/2, 1/2": dict(hand_model="lite", redetect_every=FOLLOW, body_every=2, hands_face_every=2),
     "body, follow, 2 thr": dict(hands=False, face=False, redetect_every=FOLLOW, threads=2),
     "lite, follow, 1/2, 2 thr": dict(hand_model="lite", redetect_every=FOLLOW, hands_face_every=2, threads=2),
 }
