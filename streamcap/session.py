@@ -211,7 +211,9 @@ async def run_session_async(
         check_capture_rig(source.rig, source.description)
         clock.mark("source")
         independent = config.engine.independent_frames
-        fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent)
+        # replay births in one frame, so that its output does not depend on timing
+        fitter, fitter_note = create_fitter(config.fit, rig=source.rig, independent_frames=independent,
+                                            birth_stages_per_frame=config.engine.live_birth_stages_per_frame if policy == "live" else 0)
         clock.mark("fitter")
         tracker = create_tracker(source.rig, config.tracking, independent_frames=independent)
         clock.mark("tracker")

@@ -181,3 +181,59 @@ def test_the_budget_is_the_live_policys_only(policy, per_frame, expected):
 def test_a_negative_birth_budget_is_rejected():
     with pytest.raises(ValueError, match="live_births_per_frame"):
         Pipeline(ListSource(1), OnePersonTracker(), TriangulatedPassThrough(), [], policy="live", live_births_per_frame=-1)
+
+
+def _live_take(stages_per_frame: int, n: int = 10):
+    """The demo take's first n frames through the real tracker and fitter, live policy, one birth
+    per frame, each frame handed over once the previous one went out (the fit stage has slack
+    every frame) -> the published people per frame, {track id: PersonFit}."""
+    with RecordingReader(DEMO) as reader:
+        rig = rig_from_proto(reader.session_info().rig)
+        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:n]
+    fitter, _ = create_fitter(FitConfig(), rig=rig, birth_stages_per_frame=stages_per_frame)
+    sink = CollectingSink()
+    gates = {i: (lambda i=i: sink.wait_published(i - 1)) for i in range(1, n)}
+    m = asyncio.run(asyncio.wait_for(Pipeline(GatedSource(frames, gates), create_tracker(rig), fitter, [sink],
+                                              policy="live", live_births_per_frame=1).run(), DEADLINE_S))
+    assert not m.dropped and [r.frame.index for r in sink.results] == list(range(n))
+    return [{p.track_id: p for p in r.people} for r in sink.results]
+
+
+def _first_fitted(take, track_id: int) -> int:
+    return next(i for i, people in enumerate(take) if people[track_id].params)
+
+
+def test_a_live_birth_split_over_frames_publishes_the_person_every_frame():
+    """live_birth_stages_per_frame = 1: a birth runs one annealing stage per frame (three frames),
+    the person going out triangulated until its last stage and fitted from then on; the second
+    new person starts once the first is born (one birth at a time). Both are published in every
+    frame, and the split birth ends within a few mm of the one-frame birth."""
+    split, whole = _live_take(1), _live_take(0)
+    ids = set(split[0])
+    assert len(ids) == 2 and all(set(people) == ids for people in split)
+    first, second = sorted(ids, key=lambda t: _first_fitted(split, t))
+    assert (_first_fitted(split, first), _first_fitted(split, second)) == (2, 5)
+    for t, born in ((first, 2), (second, 5)):
+        for i, people in enumerate(split):
+            p = people[t]
+            if i < born:  # being born: its triangulation, no body-model parameters
+                assert p.status is FitStatus.TRIANGULATED and not p.params
+            else:
+                assert p.status in (FitStatus.FITTED, FitStatus.INCONSISTENT) and p.params and p.joints3d is not None
+    # one-frame births: frame 0 and frame 1; from frame 5 on both takes fit both people
+    assert [_first_fitted(whole, t) for t in (first, second)] == [0, 1]
+    for i in range(6, len(split)):
+        for t in ids:
+            a, b = split[i][t].keypoints3d[:25, :3], whole[i][t].keypoints3d[:25, :3]
+            ok = np.isfinite(a).all(1) & np.isfinite(b).all(1)
+            assert np.median(np.linalg.norm(a[ok] - b[ok], axis=1)) < 0.01, f"frame {i}, track {t}"
+
+
+def test_live_birth_stages_per_frame_at_all_is_the_one_frame_birth():
+    """0 and the stage count (3) both run a birth's stages in its first frame: the same output."""
+    all_stages, zero = _live_take(3, n=4), _live_take(0, n=4)
+    for a, b in zip(all_stages, zero):
+        assert set(a) == set(b)
+        for t in a:
+            assert a[t].status is b[t].status
+            np.testing.assert_array_equal(a[t].keypoints3d, b[t].keypoints3d)

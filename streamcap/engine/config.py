@@ -22,6 +22,7 @@ the --set, the flag) and the closest valid key; a value of the wrong type names 
                live_stage_slots (live: frames waiting before the fit and publish stages),
                live_births_per_frame (live: new people fitted in a frame the fit stage has slack for,
                  the rest later; 0 = all, always),
+               live_birth_stages_per_frame (live: a birth's annealing stages per frame; 0 = all in one),
                max_frames (0 = all), stats_every, stats_interval_s (statistics also on this timer),
                input caps (streamcap.engine.limits): max_people_per_view, max_detections_per_frame,
                max_input_bytes (one file or camera message), image_margin,
@@ -121,6 +122,10 @@ class EngineConfig:
     # frame reached it, no frame waiting): a birth is ~40 ms of CPU, a frame 33 ms at 30 fps. The
     # others go out triangulated (status "triangulated") and are fitted in a later frame. 0 = all, always
     live_births_per_frame: int = 1
+    # live: annealing stages of a birth run per frame (a stage is ~8-12 ms; all three and the 3D
+    # alignment in one frame are 45-75 ms, more than a 30 fps frame); the person goes out
+    # triangulated until its last stage. 0 (or >= the stage count) = all in the birth's first frame
+    live_birth_stages_per_frame: int = 1
     max_frames: int = 0  # 0 = all
     stats_every: int = 30
     independent_frames: bool = False
@@ -221,7 +226,8 @@ class PipelineConfig:
 
 
 # keys of the tracker's and fitter's own configs that the pipeline sets from one place
-SET_ELSEWHERE = {"tracking.independent_frames": "engine.independent_frames", "fit.independent_frames": "engine.independent_frames"}
+SET_ELSEWHERE = {"tracking.independent_frames": "engine.independent_frames", "fit.independent_frames": "engine.independent_frames",
+                "fit.birth_stages_per_frame": "engine.live_birth_stages_per_frame"}
 
 
 def from_dict(data: dict, where: str = "configuration", base: PipelineConfig | None = None) -> PipelineConfig:
@@ -291,7 +297,7 @@ def validate(config: PipelineConfig | dict, where: str = "configuration") -> Pip
         eng.policy = "live" if src.kind == "zenoh" else "replay"
     _at_least(where, "source", src, (("redetect_every", 1), ("max_people", 1), ("tile_size", 0), ("threads", 1), ("hands_face_every", 1), ("body_every", 1),
                                      ("max_clock_offset_s", 1e-9)))
-    _at_least(where, "engine", eng, (("queue_size", 1), ("live_stage_slots", 1), ("live_births_per_frame", 0), ("stats_every", 1), ("max_frames", 0), ("max_people_per_view", 1),
+    _at_least(where, "engine", eng, (("queue_size", 1), ("live_stage_slots", 1), ("live_births_per_frame", 0), ("live_birth_stages_per_frame", 0), ("stats_every", 1), ("max_frames", 0), ("max_people_per_view", 1),
                                      ("max_detections_per_frame", 1), ("max_input_bytes", 1), ("stats_interval_s", 1e-9),
                                      ("image_margin", 1e-9)))
     sinks = config.sinks
@@ -347,7 +353,7 @@ def _build(cls: type, data: dict, where: str, prefix: str, base: Any) -> Any:
     for key, value in data.items():
         name = f"{prefix}{key}"
         if name in SET_ELSEWHERE:
-            raise ConfigError(f"{where}: {name}: set {SET_ELSEWHERE[name]} instead (it switches the tracker and the fitter together)")
+            raise ConfigError(f"{where}: {name}: set {SET_ELSEWHERE[name]} instead (the pipeline sets it from there)")
         if key not in known:
             valid = [k for k in known if f"{prefix}{k}" not in SET_ELSEWHERE]
             close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)

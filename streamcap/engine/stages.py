@@ -85,7 +85,8 @@ class TriangulatedPassThrough:
         return out
 
 
-def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False) -> tuple[Fitter, str]:
+def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False,
+                  birth_stages_per_frame: int = 0) -> tuple[Fitter, str]:
     """The fitter the pipeline's `[fit]` table (streamcap.engine.config.FitConfig) asks for, and a
     one-line description of it.
 
@@ -94,14 +95,15 @@ def create_fitter(config: FitConfig, rig=None, independent_frames: bool = False)
     FitterConfig options and its torch thread count (`threads`), and gets the session's rig through
     its `set_rig(rig)`.
     `independent_frames` (engine.independent_frames, CLI --independent-frames): every person is
-    fitted from scratch in every frame. Imported here, not at module level, so a `--no-fit` session
+    fitted from scratch in every frame. `birth_stages_per_frame` (engine.live_birth_stages_per_frame,
+    a live session's only; 0: all): a birth's annealing stages per frame. Imported here, not at module level, so a `--no-fit` session
     never builds the fitter.
     """
     if not config.enabled:
         return TriangulatedPassThrough(), "no fit (triangulated keypoints)"
     from streamcap.engine.fit_stage import create_engine_fitter  # lazy: torch and the body model only when fitting
 
-    options = replace(config, independent_frames=independent_frames)
+    options = replace(config, independent_frames=independent_frames, birth_stages_per_frame=birth_stages_per_frame)
     fitter = create_engine_fitter(config.solver, config.body_model, config=options, threads=config.threads)
     if rig is not None:
         fitter.set_rig(rig)

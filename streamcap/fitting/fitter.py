@@ -106,6 +106,11 @@ class FitterConfig:
     landmark_max_m: float = 0.05
     # snapshot data: every person is fitted from scratch (the birth procedure) and forgotten after the frame
     independent_frames: bool = False
+    # streaming: annealing stages a birth runs per frame (0 or >= len(stages): all, in the birth's
+    # first frame). A live engine's frame budget (`[engine] live_birth_stages_per_frame`): with 1 the
+    # first frame runs the 3D alignment and stage 1, the next ones a stage each on their own
+    # detections, warm-started from the previous one; the person is published from the last.
+    birth_stages_per_frame: int = 0
 
 
 @dataclass
@@ -162,6 +167,16 @@ class _Track:
 
 
 @dataclass
+class _Birth:
+    """A birth split over frames (FitterConfig.birth_stages_per_frame): the params after its first
+    stages_done annealing stages (batch of 1) and when the last ran (s)."""
+
+    params: FitParams
+    stages_done: int
+    time_s: float
+
+
+@dataclass
 class _Entry:
     """A person to solve this frame: observation, sanitised 2D (V, 135, 3), views used, its track
     (None: new), init: the skeleton's pose when it is fitted from scratch (a birth or a restart),
@@ -175,6 +190,9 @@ class _Entry:
     prediction: FitParams | None = None  # the track's prediction for this frame, once made
     predicted_rotations: np.ndarray | None = None  # (55, 3, 3) world rotations of the prediction
     correction: np.ndarray | None = None  # (25, 3) world offsets of the landmarks from the model's keypoints
+    # a split birth's last frame: init already went through the alignment and the stages, which took
+    # this many LM iterations this frame (None: _solve runs the birth procedure on init)
+    staged_iterations: int | None = None
 
 
 @dataclass
@@ -208,6 +226,7 @@ class MultiPersonFitter:
         self._cameras = tuple(as_array(x) for x in (self.rig_t.R, self.rig_t.t, self.rig_t.K, self.rig_t.dist))
         self.pose_prior = load_pose_prior().to(torch.float64)
         self.tracks: dict[int, _Track] = {}
+        self.births: dict[int, _Birth] = {}  # track id -> a birth still running its stages
         self.num_betas = self.kin.num_betas
         self.num_coeffs = self.kin.num_coeffs
         with torch.no_grad():
@@ -237,19 +256,23 @@ class MultiPersonFitter:
 
     def reset(self) -> None:
         self.tracks = {}
+        self.births = {}
 
     # ------------------------------------------------------------------ public
     def fit_frame(self, people: list[PersonObservation], timestamp_ns: int, max_births: int | None = None) -> list[PersonResult | None]:
         """One result per person, in order. max_births: how many people new to the fitter it may fit
-        this frame (None: all; a live engine's frame budget, a birth being ~40 ms of CPU); the
-        others are not fitted and get None (the engine passes their triangulation through), and
-        are born in a later frame."""
+        this frame (None: all; a live engine's frame budget, a birth being ~40 ms of CPU), births
+        still running their stages (`birth_stages_per_frame`) included; the others are not fitted
+        and get None (the engine passes their triangulation through), and are born in a later
+        frame. A birth split over frames gets None until its last stage."""
         c = self.config
         t_s = timestamp_ns * 1e-9
         if c.independent_frames:
             self.tracks = {}
         for tid in [k for k, tr in self.tracks.items() if t_s - tr.time_s > 30.0]:
             del self.tracks[tid]  # long gone: forget its state
+        for tid in [k for k, b in self.births.items() if t_s - b.time_s > c.reinit_after_s]:
+            del self.births[tid]  # a birth whose person went away: starts afresh
         results: dict[int, PersonResult | None] = {}
         births, warm = [], []
         for p in people:
@@ -262,21 +285,28 @@ class MultiPersonFitter:
                 results[p.track_id] = self._predicted(p, tr, t_s, FitStatus.PREDICTED, views)
                 continue
             if tr is None:
-                init = self._init_from_3d(p.keypoints3d)
+                pending = self.births.get(p.track_id)
+                init = pending.params if pending is not None else self._init_from_3d(p.keypoints3d)
                 if init is None:
                     results[p.track_id] = self._predicted(p, None, t_s, FitStatus.PREDICTED, views)
                     continue
                 births.append(_Entry(p, obs, views, None, init))
             else:
                 warm.append(_Entry(p, obs, views, tr, None))
+        continuing = [e for e in births if e.person.track_id in self.births]
+        births = [e for e in births if e.person.track_id not in self.births]
         if max_births is not None and not c.independent_frames:
-            for e in births[max_births:]:
+            room = max(0, max_births - len(continuing))
+            for e in births[room:]:
                 results[e.person.track_id] = None
-            births = births[:max_births]
+            births = births[:room]
+        births = continuing + births
+        t0 = time.perf_counter()
+        if births and self._splits_births():
+            births = self._advance_births(births, t_s, results)
         if not births and not warm:
             return [results[p.track_id] for p in people]
 
-        t0 = time.perf_counter()
         if warm and c.solver != "paper":
             self._prepare_warm_starts(warm, t_s)
         entries = births + warm
@@ -319,6 +349,46 @@ class MultiPersonFitter:
             status = FitStatus.INCONSISTENT if sv.disagreement > c.disagreement_m else FitStatus.FITTED
             results[p.track_id] = self._result(p.track_id, status, sv.params, sv.quality, sv.posed, evidence, confidence)
         return [results[p.track_id] for p in people]
+
+    def _splits_births(self) -> bool:
+        c = self.config
+        return (c.solver == "streaming" and not c.independent_frames
+                and 0 < c.birth_stages_per_frame < len(c.stages))
+
+    def _advance_births(self, births: list[_Entry], t_s: float, results: dict) -> list[_Entry]:
+        """Run this frame's share of each birth (`birth_stages_per_frame` annealing stages on this
+        frame's detections; a new one first gets the 3D alignment) and return the births whose
+        stages are done (init: their result, staged_iterations set), to be solved with the others
+        this frame; the rest get None in results and wait in self.births."""
+        c = self.config
+        k = c.birth_stages_per_frame
+        new = [e for e in births if e.person.track_id not in self.births]
+        if new:
+            aligned = self._align(new)
+            for i, e in enumerate(new):
+                e.init = aligned.index(slice(i, i + 1))
+        done = {id(e): self.births[e.person.track_id].stages_done if e.person.track_id in self.births else 0 for e in births}
+        finished = []
+        for d in sorted(set(done.values())):
+            group = [e for e in births if done[id(e)] == d]
+            obs = torch.as_tensor(np.stack([e.obs for e in group]))
+            params, n_it = self._stages(obs, _cat([e.init for e in group]), betas_ref=None, capsules=None,
+                                        stages=c.stages[d:d + k])
+            finite = torch.isfinite(params.vector()).all(1).tolist()
+            for i, e in enumerate(group):
+                tid = e.person.track_id
+                e.init = params.index(slice(i, i + 1))
+                if not finite[i]:  # diverged: the next frame starts this birth afresh
+                    self.births.pop(tid, None)
+                    results[tid] = None
+                elif d + k >= len(c.stages):
+                    self.births.pop(tid, None)
+                    e.staged_iterations = n_it
+                    finished.append(e)
+                else:
+                    self.births[tid] = _Birth(e.init, d + k, t_s)
+                    results[tid] = None
+        return finished
 
     def _prepare_warm_starts(self, warm: list[_Entry], t_s: float) -> None:
         """Predict each warm entry (one forward pass for all). One whose prediction is far from this
@@ -378,14 +448,11 @@ class MultiPersonFitter:
         """One batch: births (entries without a track) through the 3D alignment and the annealing
         stages, then every entry's joint solve (collision between them) -> a _Solved per entry."""
         c = self.config
-        births = [e for e in entries if e.init is not None]
-        start: dict[int, FitParams] = {}
-        iters: dict[int, int] = {}
+        births = [e for e in entries if e.init is not None and e.staged_iterations is None]
+        start: dict[int, FitParams] = {id(e): e.init for e in entries if e.staged_iterations is not None}
+        iters: dict[int, int] = {id(e): e.staged_iterations for e in entries if e.staged_iterations is not None}
         if births:
-            bp = _cat([e.init for e in births])
-            target = torch.as_tensor(np.stack([_sanitize3d(e.person.keypoints3d) for e in births]))
-            prob3 = self._problem(target3d=target, keypoint_weight=part_weights(1.0, 1.0, 1.0))
-            bp, _ = solve_lm(prob3, bp, iterations=c.init3d_iterations, damping=1e-2)
+            bp = self._align(births)
             n_it = 0
             if c.solver != "paper":  # paper mode: its L-BFGS stages below do the 2D fit of every person
                 obs_b = torch.as_tensor(np.stack([e.obs for e in births]))
@@ -456,6 +523,13 @@ class MultiPersonFitter:
         return solved
 
     # ------------------------------------------------------------------ pieces
+    def _align(self, births: list[_Entry]) -> FitParams:
+        """The births' skeleton poses (init) fitted to their triangulated keypoints (LM, free shape)."""
+        target = torch.as_tensor(np.stack([_sanitize3d(e.person.keypoints3d) for e in births]))
+        prob3 = self._problem(target3d=target, keypoint_weight=part_weights(1.0, 1.0, 1.0))
+        params, _ = solve_lm(prob3, _cat([e.init for e in births]), iterations=self.config.init3d_iterations, damping=1e-2)
+        return params
+
     def _problem(self, observed=None, target3d=None, keypoint_weight=None, betas_ref=None, capsules=None,
                  collision_weight=0.0, shape_free=None, pose_ref=None, transl_ref=None, priors=None) -> FitProblem:
         c = self.config
@@ -468,15 +542,16 @@ class MultiPersonFitter:
                           self_collision=c.self_collision, shape_free=shape_free)
 
     def _stages(self, observed: torch.Tensor, params: FitParams, betas_ref, capsules, paper: bool = False,
-                shape_mu=None):
-        """The three annealing stages (part weights up, priors down, collision up) -> (params, iterations)."""
+                shape_mu=None, stages: tuple | None = None):
+        """The annealing stages (part weights up, priors down, collision up; stages: a run of
+        config.stages, default all three) -> (params, iterations)."""
         c = self.config
         base = self._problem(observed=observed, keypoint_weight=part_weights(1, 0, 0), betas_ref=betas_ref,
                              capsules=capsules)
         if shape_mu is not None:
             base.shape_mu = shape_mu
         total = 0
-        for gam, prior_scale, coll in c.stages:
+        for gam, prior_scale, coll in c.stages if stages is None else stages:
             prob = with_stage(base, part_weights(*gam), prior_scale, coll * c.collision_weight / c.stages[-1][2]
                               if capsules is not None else 0.0)
             if paper:
