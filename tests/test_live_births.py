@@ -19,7 +19,7 @@ from streamcap.engine.stages import TriangulatedPassThrough, create_fitter, crea
 from streamcap.frames import MultiViewFrame
 from streamcap.io.convert import frame_from_proto, rig_from_proto
 from streamcap.io.recording import TOPIC_INPUT_FRAMES, RecordingReader
-from streamcap.results import FitStatus, SourceItem, now_ns
+from streamcap.results import FitStatus, SourceItem, is_published, now_ns
 
 DEMO = Path(__file__).resolve().parents[1] / "recordings" / "demo.mcap"
 DEADLINE_S = 120.0
@@ -237,3 +237,25 @@ def test_live_birth_stages_per_frame_at_all_is_the_one_frame_birth():
         for t in a:
             assert a[t].status is b[t].status
             np.testing.assert_array_equal(a[t].keypoints3d, b[t].keypoints3d)
+
+
+def test_a_split_birth_waits_in_a_frame_without_budget():
+    """The real tracker and fitter on the demo take, one stage per frame, the budget the live
+    pipeline would give: 1, then 0 (no slack) in frame 1, then 1. The first person's birth runs
+    stage 1 in frame 0, waits in frame 1 (triangulated, no stage run), and runs stages 2 and 3 in
+    frames 2 and 3: fitted from frame 3."""
+    with RecordingReader(DEMO) as reader:
+        rig = rig_from_proto(reader.session_info().rig)
+        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:5]
+    fitter, _ = create_fitter(FitConfig(), rig=rig, birth_stages_per_frame=1)
+    tracker = create_tracker(rig)
+    statuses, progress = [], []
+    for frame, budget in zip(frames, [1, 0, 1, 1, 1]):
+        people = [p for p in tracker.step(frame) if is_published(p)]  # what the pipeline fits
+        fits = fitter.fit(people, frame, budget)
+        statuses.append({f.track_id: f.status for f in fits})
+        progress.append({t: b.stages_done for t, b in fitter._fitter.births.items()})
+    first = next(iter(progress[0]))
+    assert [s[first] for s in statuses] == [FitStatus.TRIANGULATED] * 3 + [FitStatus.FITTED] * 2
+    assert [p.get(first) for p in progress] == [1, 1, 2, None, None]
+    assert all(len(s) == 2 for s in statuses)

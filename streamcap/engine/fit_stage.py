@@ -69,8 +69,9 @@ class EngineFitter:
         """max_births: people new to the fitter it may fit this frame (None: all; `Fitter`). Who is
         not fitted goes out through `TriangulatedPassThrough`: a person seen by one view
         (`TrackedPerson.single_view`: one view leaves the body's depth and size to each other) with
-        its placed keypoints (SINGLE_VIEW), a birth over `max_births` with its triangulation
-        (TRIANGULATED, fitted in a later frame)."""
+        its placed keypoints (SINGLE_VIEW), a birth over `max_births` or one still running its
+        stages (`FitterConfig.birth_stages_per_frame`) with its triangulation (TRIANGULATED,
+        fitted in a later frame)."""
         if self.threads and self._threads_set_in != threading.get_ident():
             # OpenMP's thread count is per calling thread: set where the fit runs (the pipeline's fit worker)
             torch.set_num_threads(self.threads)
@@ -82,7 +83,7 @@ class EngineFitter:
         return out + [r for r in fitted if r is not None]
 
     def _fit_multi_view(self, people: Sequence[Any], frame: MultiViewFrame, max_births: int | None) -> list:
-        """One PersonFit per person, None for a birth over max_births."""
+        """One PersonFit per person, None for a birth over max_births or not done with its stages."""
         fitter = self._get()
         names = fitter.rig_t.names
         obs = []

@@ -169,7 +169,7 @@ class _Track:
 @dataclass
 class _Birth:
     """A birth split over frames (FitterConfig.birth_stages_per_frame): the params after its first
-    stages_done annealing stages (batch of 1) and when the last ran (s)."""
+    stages_done annealing stages (batch of 1) and when its person was last seen (s)."""
 
     params: FitParams
     stages_done: int
@@ -260,11 +260,11 @@ class MultiPersonFitter:
 
     # ------------------------------------------------------------------ public
     def fit_frame(self, people: list[PersonObservation], timestamp_ns: int, max_births: int | None = None) -> list[PersonResult | None]:
-        """One result per person, in order. max_births: how many people new to the fitter it may fit
-        this frame (None: all; a live engine's frame budget, a birth being ~40 ms of CPU), births
-        still running their stages (`birth_stages_per_frame`) included; the others are not fitted
-        and get None (the engine passes their triangulation through), and are born in a later
-        frame. A birth split over frames gets None until its last stage."""
+        """One result per person, in order. max_births: how many births (people new to the fitter)
+        may run this frame (None: all; a live engine's frame budget, a birth being ~40 ms of CPU),
+        those split over frames (`birth_stages_per_frame`) and in progress first; the others are
+        not fitted and get None (the engine passes their triangulation through), and are born in
+        a later frame. A birth split over frames gets None until its last stage."""
         c = self.config
         t_s = timestamp_ns * 1e-9
         if c.independent_frames:
@@ -294,13 +294,13 @@ class MultiPersonFitter:
             else:
                 warm.append(_Entry(p, obs, views, tr, None))
         continuing = [e for e in births if e.person.track_id in self.births]
-        births = [e for e in births if e.person.track_id not in self.births]
+        for e in continuing:
+            self.births[e.person.track_id].time_s = t_s  # seen: its birth goes on when the budget allows
+        births = continuing + [e for e in births if e.person.track_id not in self.births]
         if max_births is not None and not c.independent_frames:
-            room = max(0, max_births - len(continuing))
-            for e in births[room:]:
+            for e in births[max_births:]:
                 results[e.person.track_id] = None
-            births = births[:room]
-        births = continuing + births
+            births = births[:max_births]
         t0 = time.perf_counter()
         if births and self._splits_births():
             births = self._advance_births(births, t_s, results)
