@@ -434,13 +434,7 @@ def _match_rois(rois: list[bp.Roi], followed: list[_Followed], fraction: float =
             d = float(np.hypot(own.cx - roi.cx, own.cy - roi.cy))
             if d < fraction * roi.width:
                 candidates.append((d, i, j))
-    out: list[_Followed | None] = [None] * len(rois)
-    used: set[int] = set()
-    for _, i, j in sorted(candidates):
-        if out[i] is None and j not in used:
-            out[i] = followed[j]
-            used.add(j)
-    return out
+    return _closest_first(candidates, len(rois), followed)
 
 
 def _inside(points: np.ndarray, confidence: float, w: int, h: int) -> np.ndarray:
@@ -460,11 +454,17 @@ def _match_previous(people: list[Person], previous: list[Person], fraction: floa
             d = _body_distance(a, b)
             if d is not None and d < fraction * min(_box_size(a), _box_size(b)):
                 candidates.append((d, i, j))
-    out: list[Person | None] = [None] * len(people)
+    return _closest_first(candidates, len(people), previous)
+
+
+def _closest_first(candidates: list[tuple[float, int, int]], n: int, items: list) -> list:
+    """Greedy matching: for each of n slots, the item of the closest (distance, slot, item)
+    candidate whose slot and item are both still free, or None."""
+    out: list = [None] * n
     used: set[int] = set()
     for _, i, j in sorted(candidates):
         if out[i] is None and j not in used:
-            out[i] = previous[j]
+            out[i] = items[j]
             used.add(j)
     return out
 
