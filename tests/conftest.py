@@ -6,6 +6,7 @@ import importlib.util
 import os
 import socket
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,15 @@ def load_tool(name: str):
         sys.modules[name] = mod
         spec.loader.exec_module(mod)
     return sys.modules[name]
+
+
+def wait_until(condition, what: str, timeout_s: float = 120.0) -> None:
+    """Poll `condition` until it holds, failing with `what` after a generous deadline (for state
+    that no event signals, e.g. a pipeline's queue depth)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.001)  # polling inside the deadline loop
 
 
 def free_port() -> int:

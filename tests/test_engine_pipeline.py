@@ -10,6 +10,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from conftest import wait_until
+
 from streamcap.engine.pipeline import Pipeline
 from streamcap.engine.stages import TriangulatedPassThrough
 from streamcap.results import FitStatus, SourceItem, now_ns
@@ -191,10 +193,8 @@ def test_live_stage_slots_absorb_one_slow_frame(slots):
     class FirstFitHolds(TriangulatedPassThrough):
         def fit(self, people, frame, max_births=None):
             if frame.index == 0:
-                deadline = time.monotonic() + 60
-                while not (pipeline.queue_depths()["fit"][0] == 2 if slots == 2 else pipeline.metrics.dropped["live_queue_full:fit"] == 1):
-                    assert time.monotonic() < deadline, "frames 1 and 2 never reached the fit stage"
-                    time.sleep(0.001)  # polling the queue's state inside the deadline loop
+                wait_until(lambda: pipeline.queue_depths()["fit"][0] == 2 if slots == 2 else
+                           pipeline.metrics.dropped["live_queue_full:fit"] == 1, "frames 1 and 2 never reached the fit stage")
             return super().fit(people, frame, max_births)
 
     sink = MemorySink()

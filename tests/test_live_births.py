@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import asyncio
 import threading
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+
+from conftest import wait_until
 
 from streamcap.engine.config import FitConfig
 from streamcap.engine.pipeline import LIVE_BIRTH_MAX_WAIT_FRAMES, Pipeline
@@ -82,13 +83,6 @@ class BudgetRecorder:
         return self.inner.fit(people, frame, max_births)
 
 
-def _wait_until(condition, what: str) -> None:
-    deadline = time.monotonic() + DEADLINE_S
-    while not condition():
-        assert time.monotonic() < deadline, what
-        time.sleep(0.001)  # polling the pipeline's state inside the deadline loop
-
-
 def test_a_newborn_waits_while_the_fit_stage_has_a_backlog_and_is_fitted_when_it_has_slack():
     """The demo take (2 people x 8 views) through the real tracker and fitter, live policy, one
     birth per frame. Frame 0 (stage idle): one of the two new people is fitted, the other goes out
@@ -103,7 +97,7 @@ def test_a_newborn_waits_while_the_fit_stage_has_a_backlog_and_is_fitted_when_it
     sink = CollectingSink()
     pipeline = None
     # frame 0's fit starts only once frame 1 waits in the fit stage's queue: frame 1 meets a busy stage
-    fit.holds[0] = lambda: _wait_until(lambda: pipeline.queue_depths()["fit"][0] == 1, "frame 1 never reached the fit queue")
+    fit.holds[0] = lambda: wait_until(lambda: pipeline.queue_depths()["fit"][0] == 1, "frame 1 never reached the fit queue")
     gates = {1: lambda: fit.started_event(0).wait(DEADLINE_S)}
     gates.update({i: (lambda i=i: sink.wait_published(i - 1)) for i in range(2, len(frames))})
     pipeline = Pipeline(GatedSource(frames, gates), create_tracker(rig), fit, [sink], policy="live",
@@ -155,7 +149,7 @@ def test_a_fit_stage_never_idle_still_allows_a_birth_after_the_wait_bound():
     fit = BudgetRecorder(TriangulatedPassThrough())
     pipeline = None
     for i in range(n - 1):  # frame i's fit waits until frame i + 1 is in the queue: the stage is never idle
-        fit.holds[i] = lambda i=i: _wait_until(lambda: pipeline.queue_depths()["fit"][0] == 1,
+        fit.holds[i] = lambda i=i: wait_until(lambda: pipeline.queue_depths()["fit"][0] == 1,
                                                f"frame {i + 1} never reached the fit queue")
     pipeline = Pipeline(ListSource(n, gate=lambda i: fit.started_event(i - 1).wait(DEADLINE_S)), OnePersonTracker(), fit,
                         [CollectingSink()], policy="live", live_births_per_frame=2)
