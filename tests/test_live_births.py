@@ -259,3 +259,33 @@ def test_a_split_birth_waits_in_a_frame_without_budget():
     assert [s[first] for s in statuses] == [FitStatus.TRIANGULATED] * 3 + [FitStatus.FITTED] * 2
     assert [p.get(first) for p in progress] == [1, 1, 2, None, None]
     assert all(len(s) == 2 for s in statuses)
+
+
+def test_a_birth_over_the_budget_costs_no_skeleton_pose():
+    """The real tracker and fitter on the demo take, one stage per frame, a budget of one birth:
+    while the first person is born and in the frames without budget (0) the second waits, and its
+    skeleton pose (the birth's start, a few ms) is computed only in the frame its birth starts."""
+    with RecordingReader(DEMO) as reader:
+        rig = rig_from_proto(reader.session_info().rig)
+        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:7]
+    fitter, _ = create_fitter(FitConfig(), rig=rig, birth_stages_per_frame=1)
+    tracker = create_tracker(rig)
+    inner = fitter._get()
+    poses = []  # per frame, how many skeleton poses the fitter computed
+    skeleton_pose = inner._init_from_3d
+
+    def counted(kp3d):
+        poses[-1] += 1
+        return skeleton_pose(kp3d)
+
+    inner._init_from_3d = counted
+    statuses = []
+    for frame, budget in zip(frames, [1, 1, 1, 0, 0, 1, 1]):
+        people = [p for p in tracker.step(frame) if is_published(p)]
+        poses.append(0)
+        statuses.append([f.status for f in sorted(fitter.fit(people, frame, budget), key=lambda f: f.track_id)])
+    assert all(len(s) == 2 for s in statuses)
+    # frame 0: the first birth starts; frames 1-4: nothing starts (stages 2-3, then no budget);
+    # frame 5: the second birth starts
+    assert poses == [1, 0, 0, 0, 0, 1, 0]
+    assert sorted(statuses[4], key=str) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED], key=str)

@@ -285,22 +285,27 @@ class MultiPersonFitter:
                 results[p.track_id] = self._predicted(p, tr, t_s, FitStatus.PREDICTED, views)
                 continue
             if tr is None:
-                pending = self.births.get(p.track_id)
-                init = pending.params if pending is not None else self._init_from_3d(p.keypoints3d)
-                if init is None:
-                    results[p.track_id] = self._predicted(p, None, t_s, FitStatus.PREDICTED, views)
-                    continue
-                births.append(_Entry(p, obs, views, None, init))
+                births.append(_Entry(p, obs, views, None, None))  # its start: below, if the budget allows
             else:
                 warm.append(_Entry(p, obs, views, tr, None))
         continuing = [e for e in births if e.person.track_id in self.births]
         for e in continuing:
             self.births[e.person.track_id].time_s = t_s  # seen: its birth goes on when the budget allows
         births = continuing + [e for e in births if e.person.track_id not in self.births]
-        if max_births is not None and not c.independent_frames:
-            for e in births[max_births:]:
-                results[e.person.track_id] = None
-            births = births[:max_births]
+        budget = len(births) if max_births is None or c.independent_frames else max_births
+        started = []
+        for e in births:
+            tid = e.person.track_id
+            if len(started) >= budget:  # not fitted this frame: no skeleton pose for it either (~5 ms each)
+                results[tid] = None
+                continue
+            pending = self.births.get(tid)
+            e.init = pending.params if pending is not None else self._init_from_3d(e.person.keypoints3d)
+            if e.init is None:
+                results[tid] = self._predicted(e.person, None, t_s, FitStatus.PREDICTED, e.views)
+                continue
+            started.append(e)
+        births = started
         t0 = time.perf_counter()
         if births and self._splits_births():
             births = self._advance_births(births, t_s, results)
