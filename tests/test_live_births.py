@@ -198,25 +198,26 @@ def _first_fitted(take, track_id: int) -> int:
 
 
 def test_a_live_birth_split_over_frames_publishes_the_person_every_frame():
-    """live_birth_stages_per_frame = 1: a birth runs one annealing stage per frame (three frames),
-    the person going out triangulated until its last stage and fitted from then on; the second
-    new person starts once the first is born (one birth at a time). Both are published in every
-    frame, and the split birth ends within a few mm of the one-frame birth."""
-    split, whole = _live_take(1), _live_take(0)
+    """live_birth_stages_per_frame = 1: a birth runs its 3D alignment, then one annealing stage
+    per frame, then its joint solve with the others (five frames), the person going out
+    triangulated until the joint solve and fitted from then on; the second new person starts
+    once the first is born (one birth at a time). Both are published in every frame, and the
+    split birth ends within a few mm of the one-frame birth."""
+    split, whole = _live_take(1, n=14), _live_take(0, n=14)
     ids = set(split[0])
     assert len(ids) == 2 and all(set(people) == ids for people in split)
     first, second = sorted(ids, key=lambda t: _first_fitted(split, t))
-    assert (_first_fitted(split, first), _first_fitted(split, second)) == (2, 5)
-    for t, born in ((first, 2), (second, 5)):
+    assert (_first_fitted(split, first), _first_fitted(split, second)) == (4, 9)
+    for t, born in ((first, 4), (second, 9)):
         for i, people in enumerate(split):
             p = people[t]
             if i < born:  # being born: its triangulation, no body-model parameters
                 assert p.status is FitStatus.TRIANGULATED and not p.params
             else:
                 assert p.status in (FitStatus.FITTED, FitStatus.INCONSISTENT) and p.params and p.joints3d is not None
-    # one-frame births: frame 0 and frame 1; from frame 5 on both takes fit both people
+    # one-frame births: frame 0 and frame 1; from frame 9 on both takes fit both people
     assert [_first_fitted(whole, t) for t in (first, second)] == [0, 1]
-    for i in range(6, len(split)):
+    for i in range(10, len(split)):
         for t in ids:
             a, b = split[i][t].keypoints3d[:25, :3], whole[i][t].keypoints3d[:25, :3]
             ok = np.isfinite(a).all(1) & np.isfinite(b).all(1)
@@ -236,22 +237,22 @@ def test_live_birth_stages_per_frame_at_all_is_the_one_frame_birth():
 def test_a_split_birth_waits_in_a_frame_without_budget():
     """The real tracker and fitter on the demo take, one stage per frame, the budget the live
     pipeline would give: 1, then 0 (no slack) in frame 1, then 1. The first person's birth runs
-    stage 1 in frame 0, waits in frame 1 (triangulated, no stage run), and runs stages 2 and 3 in
-    frames 2 and 3: fitted from frame 3."""
+    its alignment in frame 0, waits in frame 1 (triangulated, nothing run), runs stages 1-3 in
+    frames 2-4 and its joint solve in frame 5: fitted from frame 5."""
     with RecordingReader(DEMO) as reader:
         rig = rig_from_proto(reader.session_info().rig)
-        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:5]
+        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:7]
     fitter, _ = create_fitter(FitConfig(), rig=rig, birth_stages_per_frame=1)
     tracker = create_tracker(rig)
     statuses, progress = [], []
-    for frame, budget in zip(frames, [1, 0, 1, 1, 1]):
+    for frame, budget in zip(frames, [1, 0, 1, 1, 1, 1, 1]):
         people = [p for p in tracker.step(frame) if is_published(p)]  # what the pipeline fits
         fits = fitter.fit(people, frame, budget)
         statuses.append({f.track_id: f.status for f in fits})
         progress.append({t: b.stages_done for t, b in fitter._fitter.births.items()})
     first = next(iter(progress[0]))
-    assert [s[first] for s in statuses] == [FitStatus.TRIANGULATED] * 3 + [FitStatus.FITTED] * 2
-    assert [p.get(first) for p in progress] == [1, 1, 2, None, None]
+    assert [s[first] for s in statuses] == [FitStatus.TRIANGULATED] * 5 + [FitStatus.FITTED] * 2
+    assert [p.get(first) for p in progress] == [0, 0, 1, 2, 3, None, None]
     assert all(len(s) == 2 for s in statuses)
 
 
@@ -261,7 +262,7 @@ def test_a_birth_over_the_budget_costs_no_skeleton_pose():
     skeleton pose (the birth's start, a few ms) is computed only in the frame its birth starts."""
     with RecordingReader(DEMO) as reader:
         rig = rig_from_proto(reader.session_info().rig)
-        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:7]
+        frames = [frame_from_proto(m.message) for m in reader.messages(TOPIC_INPUT_FRAMES)][:9]
     fitter, _ = create_fitter(FitConfig(), rig=rig, birth_stages_per_frame=1)
     tracker = create_tracker(rig)
     inner = fitter._get()
@@ -274,12 +275,12 @@ def test_a_birth_over_the_budget_costs_no_skeleton_pose():
 
     inner._init_from_3d = counted
     statuses = []
-    for frame, budget in zip(frames, [1, 1, 1, 0, 0, 1, 1]):
+    for frame, budget in zip(frames, [1, 1, 1, 1, 1, 0, 0, 1, 1]):
         people = [p for p in tracker.step(frame) if is_published(p)]
         poses.append(0)
         statuses.append([f.status for f in sorted(fitter.fit(people, frame, budget), key=lambda f: f.track_id)])
     assert all(len(s) == 2 for s in statuses)
-    # frame 0: the first birth starts; frames 1-4: nothing starts (stages 2-3, then no budget);
-    # frame 5: the second birth starts
-    assert poses == [1, 0, 0, 0, 0, 1, 0]
-    assert sorted(statuses[4], key=str) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED], key=str)
+    # frame 0: the first birth starts; frames 1-6: nothing starts (its stages and joint solve, then no budget);
+    # frame 7: the second birth starts
+    assert poses == [1, 0, 0, 0, 0, 0, 0, 1, 0]
+    assert sorted(statuses[5], key=str) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED], key=str)

@@ -108,8 +108,8 @@ class FitterConfig:
     independent_frames: bool = False
     # streaming: annealing stages a birth runs per frame (0 or >= len(stages): all, in the birth's
     # first frame). A live engine's frame budget (`[engine] live_birth_stages_per_frame`): with 1 the
-    # first frame runs the 3D alignment and stage 1, the next ones a stage each on their own
-    # detections, warm-started from the previous one; the person is published from the last.
+    # first frame runs the 3D alignment, the next ones a stage each on their own detections,
+    # warm-started from the previous one, the next the joint solve; the person is fitted from it.
     birth_stages_per_frame: int = 0
 
 
@@ -168,12 +168,14 @@ class _Track:
 
 @dataclass
 class _Birth:
-    """A birth split over frames (FitterConfig.birth_stages_per_frame): the params after its first
-    stages_done annealing stages (batch of 1) and when its person was last seen (s)."""
+    """A birth split over frames (FitterConfig.birth_stages_per_frame): the params after the 3D
+    alignment and its first stages_done annealing stages (batch of 1), the LM iterations they
+    took, and when its person was last seen (s)."""
 
     params: FitParams
     stages_done: int
     time_s: float
+    iterations: int = 0
 
 
 @dataclass
@@ -361,38 +363,43 @@ class MultiPersonFitter:
                 and 0 < c.birth_stages_per_frame < len(c.stages))
 
     def _advance_births(self, births: list[_Entry], t_s: float, results: dict) -> list[_Entry]:
-        """Run this frame's share of each birth (`birth_stages_per_frame` annealing stages on this
-        frame's detections; a new one first gets the 3D alignment) and return the births whose
-        stages are done (init: their result, staged_iterations set), to be solved with the others
-        this frame; the rest get None in results and wait in self.births."""
+        """Run this frame's share of each birth and return the births whose stages are done (init:
+        their result, staged_iterations set), to be solved with the others this frame; the rest
+        get None in results and wait in self.births. The shares, a frame each: the 3D alignment;
+        `birth_stages_per_frame` annealing stages on that frame's detections, warm-started from
+        the last share, until all are done; then the joint solve with the others (each share is
+        about a third of a one-frame birth, so no frame carries much more than a warm fit)."""
         c = self.config
         k = c.birth_stages_per_frame
         new = [e for e in births if e.person.track_id not in self.births]
         if new:
             aligned = self._align(new)
             for i, e in enumerate(new):
-                e.init = aligned.index(slice(i, i + 1))
-        done = {id(e): self.births[e.person.track_id].stages_done if e.person.track_id in self.births else 0 for e in births}
+                self.births[e.person.track_id] = _Birth(aligned.index(slice(i, i + 1)), 0, t_s)
+                results[e.person.track_id] = None
+        going = [e for e in births if e.person.track_id in self.births and e not in new]
         finished = []
-        for d in sorted(set(done.values())):
-            group = [e for e in births if done[id(e)] == d]
+        for e in going:
+            b = self.births[e.person.track_id]
+            if b.stages_done >= len(c.stages):
+                del self.births[e.person.track_id]
+                e.init, e.staged_iterations = b.params, b.iterations
+                finished.append(e)
+        for d in sorted({self.births[e.person.track_id].stages_done for e in going if e not in finished}):
+            group = [e for e in going if e not in finished and self.births[e.person.track_id].stages_done == d]
             obs = torch.as_tensor(np.stack([e.obs for e in group]))
-            params, n_it = self._stages(obs, _cat([e.init for e in group]), betas_ref=None, capsules=None,
-                                        stages=c.stages[d:d + k])
+            params, n_it = self._stages(obs, _cat([self.births[e.person.track_id].params for e in group]), betas_ref=None,
+                                        capsules=None, stages=c.stages[d:d + k])
             finite = torch.isfinite(params.vector()).all(1).tolist()
             for i, e in enumerate(group):
                 tid = e.person.track_id
-                e.init = params.index(slice(i, i + 1))
+                results[tid] = None
                 if not finite[i]:  # diverged: the next frame starts this birth afresh
-                    self.births.pop(tid, None)
-                    results[tid] = None
-                elif d + k >= len(c.stages):
-                    self.births.pop(tid, None)
-                    e.staged_iterations = n_it
-                    finished.append(e)
+                    del self.births[tid]
                 else:
-                    self.births[tid] = _Birth(e.init, d + k, t_s)
-                    results[tid] = None
+                    b = self.births[tid]
+                    b.params, b.stages_done, b.iterations = params.index(slice(i, i + 1)), min(d + k, len(c.stages)), b.iterations + n_it
+                    b.time_s = t_s
         return finished
 
     def _prepare_warm_starts(self, warm: list[_Entry], t_s: float) -> None:
