@@ -28,13 +28,13 @@ def load_tool(name: str):
     return sys.modules[name]
 
 
-def wait_until(condition, what: str, timeout_s: float = 120.0) -> None:
-    """Poll `condition` until it holds, failing with `what` after a generous deadline (for state
-    that no event signals, e.g. a pipeline's queue depth)."""
+def wait_until(condition, what: str, timeout_s: float = 120.0, poll_s: float = 0.001) -> None:
+    """Poll `condition` every poll_s until it holds, failing with `what` after a generous deadline
+    (for state that no event signals: a pipeline's queue depth, another process's output)."""
     deadline = time.monotonic() + timeout_s
     while not condition():
-        assert time.monotonic() < deadline, what
-        time.sleep(0.001)  # polling inside the deadline loop
+        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
+        time.sleep(poll_s)  # polling inside the deadline loop
 
 
 def free_port() -> int:

@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 import tomllib
 from pathlib import Path
 
@@ -21,7 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import free_port, ring_rig
+from conftest import free_port, ring_rig, wait_until
 from engine_scene import cached_recording, write_openpose_dataset
 from streamcap.cli import build_parser, command_name, config_for_run, inspect_recording, main
 from streamcap.client import StreamError, ZenohBodyStream, open_recording, open_stream, subscribe
@@ -49,14 +48,6 @@ def stderr_lines(text: str) -> list[str]:
 
 def frame_lines(text: str) -> list[dict]:
     return [x for x in map(json.loads, text.splitlines()) if "frame" in x]
-
-
-def wait_for(predicate, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -120,14 +111,14 @@ def test_live_clients_wait_for_the_engine_and_tell_an_end_from_a_kill(tmp_path):
         with open(killed_out, "w") as out_file:
             killed_client = start(*CLIENT, f"zenoh://doomed@{ep_kill}", *client_args, stdout=out_file)
         procs += [ends, bvh, killed_client]
-        wait_for(lambda: "no engine answers for session" in ends_err.read_text(), 120, "the first client to ask for its session")
+        wait_until(lambda: "no engine answers for session" in ends_err.read_text(), "the first client to ask for its session", 120, 0.05)
         engine = start(*STREAMCAP, "replay", str(rec), "--speed", "1", "--no-fit", "--quiet", "--zenoh-listen", ep_end,
                        "--mcap", str(logged))
         doomed = start(*STREAMCAP, "replay", str(rec), "--speed", "0.1", "--no-fit", "--quiet", "--session", "doomed",
                        "--zenoh-listen", ep_kill)
         procs += [engine, doomed]
-        wait_for(lambda: len(frame_lines(killed_out.read_text().rsplit("\n", 1)[0])) >= 6,
-                 180, "the doomed engine's first frames at its client")
+        wait_until(lambda: len(frame_lines(killed_out.read_text().rsplit("\n", 1)[0])) >= 6,
+                   "the doomed engine's first frames at its client", 180, 0.05)
         doomed.kill()
         _, killed_err = killed_client.communicate(timeout=120)
         out, _ = ends.communicate(timeout=180)
@@ -174,9 +165,9 @@ def test_a_clean_end_ends_iteration_even_without_an_idle_timeout():
         with subscribe("s", connect=[endpoint], since=0, idle_timeout_s=None) as stream:
             reader = threading.Thread(target=lambda: got.extend(b.frame_index for b in stream), daemon=True)
             reader.start()
-            wait_for(lambda: len(got) == 5, 30, "the history")
+            wait_until(lambda: len(got) == 5, "the history", 30, 0.05)
             pub.publish_frame(5, [(0, _body(5))])
-            wait_for(lambda: len(got) == 6, 30, "a live frame")
+            wait_until(lambda: len(got) == 6, "a live frame", 30, 0.05)
             pub.close()
             reader.join(timeout=30)
             assert not reader.is_alive(), "iteration did not end at the session's end"
@@ -239,7 +230,7 @@ def test_sigint_mid_run_exits_130_with_the_recording_closed(tmp_path):
     out = tmp_path / "int.mcap"
     p = start(*STREAMCAP, "replay", str(cached_recording(45)), "--speed", "0.25", "--no-fit", "--quiet", "--mcap", str(out))
     try:
-        wait_for(lambda: out.exists() and out.stat().st_size > 20_000 or p.poll() is not None, 120, "the recording to grow")
+        wait_until(lambda: out.exists() and out.stat().st_size > 20_000 or p.poll() is not None, "the recording to grow", 120, 0.05)
         p.send_signal(signal.SIGINT)
         stdout, stderr = p.communicate(timeout=60)
     finally:
@@ -357,7 +348,7 @@ def test_a_waiting_client_interrupted_exits_130_or_143():
     with zenoh.open(zenoh_config(listen=[endpoint])) as session:  # a peer, but no engine: the clients wait
         clients = {sig: start(*CLIENT, f"zenoh://nobody@{endpoint}", "--wait", "300") for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            wait_for(lambda: len(list(session.info.peers_zid())) == 2, 120, "both clients to connect")
+            wait_until(lambda: len(list(session.info.peers_zid())) == 2, "both clients to connect", 120, 0.05)
             for sig, p in clients.items():
                 p.send_signal(sig)
             results = {sig: p.communicate(timeout=60) for sig, p in clients.items()}

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import wait_until
 from streamcap.io import recording as R
 from streamcap.io.certs import make_test_certificates
 from streamcap.io.schema import pb
@@ -256,14 +257,6 @@ def received(path: Path) -> tuple[list[tuple[int, int, int, bytes]], list[int]]:
     return bodies, queries
 
 
-def wait_for(predicate, what: str, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.1)
-
-
 def inputs_seen(log: Path) -> dict[str, int]:
     """camera -> the latest capture time (ns) the monitor saw of it."""
     seen: dict[str, int] = {}
@@ -355,17 +348,18 @@ def test_hosts_in_namespaces_through_routers_with_faults(net, tmp_path):
         monitor.wait_line("monitoring")
 
         def views_back(cameras: list[str], after_s: float, what: str) -> None:
-            wait_for(lambda: all(inputs_seen(monitor.log).get(c, 0) > after_s * 1e9 for c in cameras),
-                     f"{what}: messages of {cameras} captured after {after_s - t0:.1f} s", timeout_s=120)
+            wait_until(lambda: all(inputs_seen(monitor.log).get(c, 0) > after_s * 1e9 for c in cameras),
+                       f"{what}: messages of {cameras} captured after {after_s - t0:.1f} s", timeout_s=120, poll_s=0.1)
 
         def bodies_after(path: Path, after_s: float, what: str) -> None:
-            wait_for(lambda: any(ts > after_s * 1e9 for _, _, ts, _ in received(path)[0]), what, timeout_s=120)
+            wait_until(lambda: any(ts > after_s * 1e9 for _, _, ts, _ in received(path)[0]), what, timeout_s=120, poll_s=0.1)
 
         t0 = time.time() + LEAD_S  # tick 0 of the rig
         cam_a, cam_b = camera("cam_a", t0, 1), camera("cam_b", t0, 1)
         views_back(cams, t0 + STEADY_S, "the camera nodes' start")
         # a few seconds of every view at the client before the first fault
-        wait_for(lambda: len(received(tmp_path / "viewer-1")[0]) >= 2 * 2 * 30, "3 s of body frames at the client", timeout_s=120)
+        wait_until(lambda: len(received(tmp_path / "viewer-1")[0]) >= 2 * 2 * 30, "3 s of body frames at the client", timeout_s=120,
+                   poll_s=0.1)
 
         # fault 1: cam_a's host link down for 2 s
         sh("ip", "-n", net.ns("cam_a"), "link", "set", "eth0", "down")

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
-import time
+import threading
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from conftest import wait_until
 from streamcap.cli import config_for_run, main
 from streamcap.session import build_source
 from streamcap.io.openpose import read_openpose_folder
@@ -169,9 +170,6 @@ def test_bad_detector_options_name_the_key(clips):
 
 
 def test_closing_a_source_read_part_way_stops_its_workers(clips):
-    import asyncio
-    import threading
-
     from streamcap.detect.detector import DetectorConfig
 
     folder, _, calibration = clips
@@ -184,10 +182,8 @@ def test_closing_a_source_read_part_way_stops_its_workers(clips):
 
     frame = asyncio.run(first_frame())
     assert frame.index == 0 and frame.views["cam_01"]
-    deadline = time.monotonic() + 20
-    while any(t.name.startswith("streamcap-video-") for t in threading.enumerate()) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not any(t.name.startswith("streamcap-video-") for t in threading.enumerate())
+    wait_until(lambda: not any(t.name.startswith("streamcap-video-") for t in threading.enumerate()),
+               "the video source's worker threads to end", 20, 0.05)
 
 
 def test_hands_face_every_reaches_the_detector_from_the_command_line(clips):
