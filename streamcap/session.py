@@ -228,7 +228,7 @@ async def run_session_async(
             outcome.fps, outcome.fps_origin = config.source.fps or 30.0, "source.fps" if config.source.fps else sources.ASSUMED
         else:
             outcome.fps, outcome.fps_origin = getattr(source, "fps", 0.0), getattr(source, "fps_origin", "")
-        encoded_sinks = []
+        file_sinks, stream_sinks = [], []
         try:
             sc = config.sinks
             if sc.mcap.path:
@@ -244,17 +244,17 @@ async def run_session_async(
                                           max_clock_offset_s=config.source.max_clock_offset_s)
                 mcap_sink = S.McapSink(outcome.mcap_path, info, skeleton, scene=m.scene, images=images, split=m.split,
                                        image_feed=feed)
-                encoded_sinks.append(mcap_sink)
+                file_sinks.append(mcap_sink)
                 outcome.mcap_paths = mcap_sink.paths
             if sc.jsonl.path:
                 outcome.jsonl_path = Path(sc.jsonl.path)
-                encoded_sinks.append(S.JsonlSink(outcome.jsonl_path))
+                file_sinks.append(S.JsonlSink(outcome.jsonl_path))
             if sc.npz.path:
                 outcome.npz_path = Path(sc.npz.path)
-                encoded_sinks.append(S.NpzSink(outcome.npz_path))
+                file_sinks.append(S.NpzSink(outcome.npz_path))
             if zcfg.enabled:
                 congestion = zcfg.congestion or ("drop" if policy == "live" else "block")
-                encoded_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton, history_size=zcfg.history_size,
+                stream_sinks.append(S.ZenohSink(zsession, session_id, info, skeleton, history_size=zcfg.history_size,
                                                  congestion=congestion, alive_grace_s=zcfg.alive_grace_s))
                 outcome.zenoh_keys = Keys(session_id)
                 outcome.zenoh_endpoints = list(zcfg.listen) + list(zcfg.connect)
@@ -265,21 +265,22 @@ async def run_session_async(
                 host, port = parse_host_port(fox.listen, "sinks.foxglove.listen", "8765", allow_any_port=True)
                 live = FoxgloveLiveSink(host, port, session_id, source.rig, meshes=fox.meshes,
                                         body_model=config.fit.body_model, mesh_fps=fox.mesh_fps, backlog=fox.backlog)
-                encoded_sinks.append(live)
+                stream_sinks.append(live)
                 outcome.foxglove_url = live.url
             vmc = sc.vmc
             if vmc.target:
                 from streamcap.io.vmc import VmcSink  # lazy: a session loads only the source, sinks and model its configuration names
 
                 host, port = parse_host_port(vmc.target, "sinks.vmc.target", "127.0.0.1:39539")
-                encoded_sinks.append(VmcSink(host, port, world_up=info.world_up, max_people=vmc.max_people))
+                stream_sinks.append(VmcSink(host, port, world_up=info.world_up, max_people=vmc.max_people))
                 outcome.vmc_targets = f"{host}:{port}..{port + vmc.max_people - 1}"
         except BaseException:
-            for s in encoded_sinks:
+            for s in stream_sinks + file_sinks:
                 s.close()
             raise
         synchronizer = getattr(source, "synchronizer", None)
-        fanout = S.Fanout(encoded_sinks, session_id, source.rig.names, template=skeleton,
+        # the live streams first: a client's latency does not include the recording's encoding and writes
+        fanout = S.Fanout(stream_sinks + file_sinks, session_id, source.rig.names, template=skeleton,
                           extra_dropped=(lambda: {f"sync_{k}": v for k, v in synchronizer.stats.snapshot().items()}) if synchronizer else None)
         pipeline = Pipeline(source, tracker, fitter, [fanout], policy=policy, queue_size=config.engine.queue_size,
                             live_stage_slots=config.engine.live_stage_slots,

@@ -5,6 +5,9 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
+
+from conftest import ring_rig
 
 from streamcap.engine.metrics import SessionMetrics
 from streamcap.frames import Detection2D, MultiViewFrame
@@ -12,7 +15,8 @@ from streamcap.io.foxglove_scene import BONES, skeleton_entity
 from streamcap.keypoints import evidence as ev
 from streamcap.io.jsonl import read_keypoints_jsonl
 from streamcap.io.schema import pb
-from streamcap.io.sinks import Fanout, JsonlSink, NpzSink
+from streamcap.io import convert, recording as R
+from streamcap.io.sinks import Fanout, JsonlSink, McapSink, NpzSink
 from streamcap.results import FitStatus, FrameTiming, PersonFit, ProcessedFrame, now_ns
 
 
@@ -63,6 +67,43 @@ def test_one_encoding_feeds_every_sink_with_associations_and_latency():
     assert list(e.associations.unassigned) == []  # every detection is owned
     fan.write_stats(SessionMetrics(), {"track": (1, 4)})
     assert a.stats[0].queues[0].depth == 1 and a.stats[0] is b.stats[0]
+
+
+class FailingStream(Collect):
+    """A live stream whose network send fails on odd frames."""
+
+    def write(self, result, encoded):
+        if result.frame.index % 2:
+            raise OSError(f"send of frame {result.frame.index} failed")
+        super().write(result, encoded)
+
+
+def test_a_failing_stream_costs_the_recording_no_frame(tmp_path):
+    # the live streams go before the files (a client does not wait for the recording): a stream's
+    # failure must still leave the recording, written after it, every frame in full
+    rig = ring_rig(2)
+    path = tmp_path / "rec.mcap"
+    stream = FailingStream()
+    fan = Fanout([stream, McapSink(path, convert.session_info_to_proto("s", 0, rig), pb.SkeletonDefinition())], "s", list(rig.names))
+    tracked = [SimpleNamespace(track_id=3, status="confirmed", detections={"cam0": 1})]
+    for i in range(4):
+        if i % 2:
+            with pytest.raises(OSError, match=f"frame {i} failed"):
+                fan.write(result(i, [person(3, 0.5, detections={"cam0": 1})], tracked))
+        else:
+            fan.write(result(i, [person(3, 0.5, detections={"cam0": 1})], tracked))
+    fan.close()
+    assert [e.frame_index for e in stream.frames] == [0, 2]
+    with R.RecordingReader(path) as reader:
+        inputs = [m.message for m in reader.messages(R.TOPIC_INPUT_FRAMES)]
+        assoc = [m.message for m in reader.messages(R.TOPIC_ASSOCIATIONS)]
+        bodies = [m.message for m in reader.messages(R.TOPIC_BODY)]
+        scenes = list(reader.messages(R.TOPIC_SCENE))
+    assert [m.frame_index for m in inputs] == [0, 1, 2, 3]
+    assert [len(v.detections) for v in inputs[1].views] == [2, 1]  # the input frame in full (views a, b of result())
+    assert [{p.track_id: list(p.detection_index) for p in a.people} for a in assoc] == [{3: [1, -1]}] * 4
+    assert [(b.frame_index, b.track_id) for b in bodies] == [(0, 3), (1, 3), (2, 3), (3, 3)]
+    assert len(scenes) == 4
 
 
 def test_per_track_skeleton_revisions():

@@ -239,8 +239,9 @@ def test_slots_overflow_release_and_nonfinite_fits_are_counted():
         that a busy machine keeps from reading; the test is about ports, not throughput)."""
         nonlocal expected
         ts = int(i * 1e9 / FPS)
-        sink.write(ProcessedFrame(frame=MultiViewFrame(index=i, timestamp_ns=ts, views={}), timing=FrameTiming(received_ns=0),
-                               people=people), EncodedFrame(i, ts, None, None, [], [], None))
+        result = ProcessedFrame(frame=MultiViewFrame(index=i, timestamp_ns=ts, views={}), timing=FrameTiming(received_ns=0),
+                                people=people)
+        sink.write(result, EncodedFrame(result, [], [], []))
         expected += bundles
         deadline = time.monotonic() + 30
         while sum(map(len, (r.bundles for r in receivers))) < expected and time.monotonic() < deadline:

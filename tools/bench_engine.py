@@ -3,7 +3,7 @@
     .venv/bin/python tools/bench_engine.py [--frames 300] [--live-frames 300] [--memory-frames 10000]
                                            [--soak-restarts 4] [--fit both|off|on] [--outputs-frames 150] [--only-outputs]
                                            [--json out/bench_engine.json]
-    .venv/bin/python tools/bench_engine.py --multihost [--live-frames 300] [--fit off] [--json out/bench_multihost.json]
+    .venv/bin/python tools/bench_engine.py --multihost [--live-frames 300] [--fit off] [--cpu-load N] [--json out/bench_multihost.json]
 
 1. throughput: the replay policy, as fast as possible, MCAP + Zenoh sinks, with and without fitting;
 2. latency: a live session over Zenoh on loopback — one publisher per camera at --fps, the
@@ -26,7 +26,9 @@
 p50/p99 (also after the first second, when the fitter's births are over), payload bytes per frame
 per link, CPU per process (router, engine, the clients, the camera nodes), the engine's stage
 times, the ticks it did not process (where drops fall) and, per tick of the first two seconds, its
-stage times, its people's statuses and fit iterations from its recording (see multihost_run).
+stage times, its people's statuses and fit iterations from its recording (see multihost_run), and
+the ticks after the first second where a person was refitted from its skeleton. --cpu-load N runs N
+busy processes beside it for the whole run: a machine whose other work takes N cores' worth.
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
 "with fitting" uses `streamcap.engine.stages.create_fitter` (the engine's EngineFitter) when it exists; otherwise that row says the
@@ -334,7 +336,7 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int = 3) -> dict:
+def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int = 3, cpu_load: int = 0) -> dict:
     """`cameras` camera nodes -> engine -> `clients` clients through one `streamcap router`
     process, every node a Zenoh client with its own TLS link (test CA from `streamcap certs`), on
     loopback. The router, the engine and each client are separate processes; the camera nodes are
@@ -377,6 +379,9 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             return procs[-1]
 
         try:
+            # other work on the machine: busy processes at the same priority, for the whole run
+            for _ in range(cpu_load):
+                start(["-c", "while True: pass"], stdout=subprocess.DEVNULL)
             router = start(["-m", "streamcap.cli", "router", "--listen", endpoint, "--config", str(d / "router.json5")],
                            stdout=subprocess.PIPE)
             router.stdout.readline()
@@ -387,7 +392,7 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             for out in outs:
                 c = start(["-c", MULTIHOST_CLIENT, endpoint, str(d / "node.json5"), "bench", str(out)], stdout=subprocess.PIPE)
                 c.stdout.readline()
-            client_procs = procs[2:]
+            client_procs = procs[cpu_load + 2:]
             # camera nodes: one Zenoh client session (its own TLS link to the router) per camera,
             # publishing in step on the tick grid, stamped with each tick's time
             node_cfg = zenoh_config(connect=[endpoint], mode="client", config_file=d / "node.json5")
@@ -456,7 +461,7 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             row.setdefault("statuses", []).append(b["status"])
             row.setdefault("iterations", []).append(int(b["iterations"]))  # a birth or a restart: 15-17, a warm fit: 2
     stages = {s_.stage: [round(s_.p50_ns / 1e6, 2), round(s_.p99_ns / 1e6, 2)] for s_ in stats.latency}
-    return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps,
+    return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps, "cpu_load": cpu_load,
             "ticks": n, "frames_processed": stats.frames_processed, "frames_delivered_per_client": per_client_frames,
             "delivered_fps_per_client": [round(f / (n / fps), 1) for f in per_client_frames], "dropped": dropped,
             "latency_ms_p50": round(float(np.percentile(lat_steady if len(lat_steady) else lat, 50)), 2),
@@ -475,6 +480,9 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             "engine_stage_ms_p50_p99": stages,
             "ticks_not_processed": sorted(set(range(n)) - processed),
             "ticks_not_delivered": sorted(set().union(*(set(range(n)) - set(r[:, 2].tolist()) for r in rows))),
+            # fits from the skeleton after the first second (a warm fit: 2 iterations, a refit: 15-17):
+            # a frame the engine could not keep up with makes the next prediction far off
+            "refits_after_first_second": sorted({b["frame_index"] for b in bodies if b["frame_index"] >= settled and b["iterations"] > 5}),
             "first_ticks": {i: first.get(i) for i in range(detail)}}
 
 
@@ -558,6 +566,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default="out/bench_engine.json")
     p.add_argument("--multihost", action="store_true",
                    help="only the multi-host run: 8 camera nodes -> engine -> 3 clients through a TLS router (--live-frames ticks)")
+    p.add_argument("--cpu-load", type=int, default=0, metavar="N", help="--multihost: N busy processes beside the run (a loaded machine)")
     args = p.parse_args(argv)
     if args.multihost:
         return multihost_main(args)
@@ -635,8 +644,9 @@ def main(argv=None) -> int:
 
 
 def multihost_main(args) -> int:
-    runs = [multihost_run(args.live_frames, fit, args.fps) for fit in {"both": (False, True), "off": (False,), "on": (True,)}[args.fit]]
-    print("\nstreamcap multi-host benchmark — 8 camera nodes -> engine -> 3 clients, one TLS router, loopback, 2 people")
+    runs = [multihost_run(args.live_frames, fit, args.fps, cpu_load=args.cpu_load) for fit in {"both": (False, True), "off": (False,), "on": (True,)}[args.fit]]
+    print("\nstreamcap multi-host benchmark — 8 camera nodes -> engine -> 3 clients, one TLS router, loopback, 2 people"
+          + (f", {args.cpu_load} busy processes beside it" if args.cpu_load else ""))
     print(f"{'run':10s} {'ticks':>6s} {'processed':>9s} {'fps/client':>18s} {'p50 ms':>7s} {'p99 ms':>7s} "
           f"{'B/cam msg':>9s} {'B/frame out':>11s} {'router CPU':>10s}  dropped")
     for r in runs:
@@ -651,7 +661,8 @@ def multihost_main(args) -> int:
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     for r in runs:
-        print(f"{r['fit']:10s} ticks not processed {r['ticks_not_processed']}, not delivered to some client {r['ticks_not_delivered']}")
+        print(f"{r['fit']:10s} ticks not processed {r['ticks_not_processed']}, not delivered to some client {r['ticks_not_delivered']}, "
+              f"refitted after the first second {r['refits_after_first_second']}")
     out.write_text(json.dumps({"multihost": runs}, indent=2))
     print(f"wrote {out} (target: no drops at 30 fps, p99 <= 50 ms)")
     return 0

@@ -1,8 +1,9 @@
 """Engine sinks: where the engine's output goes. All of them are fed the same messages.
 
 `Fanout` is the one sink the pipeline drives: it encodes each `ProcessedFrame` once
-(`encode_result`: BodyFrame per person, Associations, the input frame, a Foxglove SceneUpdate)
-and hands that `EncodedFrame` to every `EncodedSink`:
+(`encode_result`: BodyFrame per person; Associations, the input frame and a Foxglove SceneUpdate
+when a sink first asks) and hands that `EncodedFrame` to every `EncodedSink`, the live streams
+before the files (`streamcap.session`):
 
 - `McapSink`: the recording (inputs, associations, body frames, stats, skeletons, scene);
 - `ZenohSink`: body streams, stats, skeleton/session/history queryables, liveliness;
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Protocol
 
@@ -50,18 +52,43 @@ SMPLX_PARAMS = (
 NPZ_EVIDENCE_UNKNOWN = 255
 
 
-@dataclass
 class EncodedFrame:
-    """The wire messages of one frame, built once and shared by every sink."""
+    """The wire messages of one frame, built once and shared by every sink. The body frames and
+    skeletons are built with it; the input frame, the associations and the Foxglove scene only when
+    a sink first asks for them (the live streams go first and need none of them, so a client does
+    not wait for what only the recording and Foxglove use, and a sink set without them never
+    builds them)."""
 
-    frame_index: int
-    timestamp_ns: int
-    input: pb.MultiViewFrame
-    associations: pb.Associations
-    bodies: list[pb.BodyFrame]
-    body_bytes: list[tuple[int, bytes]]  # (track_id, serialized BodyFrame), same order as bodies
-    scene: object  # foxglove SceneUpdate
-    skeletons: list[pb.SkeletonDefinition] = field(default_factory=list)  # per-track shapes that changed
+    def __init__(self, result: ProcessedFrame, cameras: list[str], bodies: list[pb.BodyFrame],
+                 skeletons: list[pb.SkeletonDefinition]) -> None:
+        self.frame_index = result.frame.index
+        self.timestamp_ns = result.frame.timestamp_ns
+        self.bodies = bodies
+        self.body_bytes = [(b.track_id, b.SerializeToString()) for b in bodies]  # (track_id, serialized BodyFrame)
+        self.skeletons = skeletons  # per-track shapes that changed
+        self._result, self._cameras = result, cameras
+
+    @cached_property
+    def input(self) -> pb.MultiViewFrame:
+        return frame_to_proto(self._result.frame)
+
+    @cached_property
+    def associations(self) -> pb.Associations:
+        result = self._result
+        owned = {int(t.track_id): {c: int(i) for c, i in (getattr(t, "detections", None) or {}).items()} for t in result.tracked}
+        used = {(c, i) for dets in owned.values() for c, i in dets.items()}
+        unassigned: dict[str, list[int]] = {}
+        for c, dets in result.frame.views.items():
+            free = [i for i in range(len(dets)) if (c, i) not in used]
+            if free:
+                unassigned[c] = free
+        return associations_to_proto(self.frame_index, self.timestamp_ns, self._cameras, owned, unassigned)
+
+    @cached_property
+    def scene(self):
+        """foxglove SceneUpdate: each person's skeleton."""
+        return skeleton_scene_update([(p.track_id, p.keypoints3d, p.keypoint_evidence) for p in self._result.people],
+                                     self.timestamp_ns)
 
 
 def _latency_ns(result: ProcessedFrame) -> dict[str, int]:
@@ -125,7 +152,6 @@ def encode_result(result: ProcessedFrame, session_id: str, cameras: list[str],
     revisions: track id -> current skeleton revision, updated here when a person carries new
     rest_joints; skeleton_info: (model name, num_betas, num_expression) for those definitions.
     """
-    frame = result.frame
     latency = _latency_ns(result)
     revisions = {} if revisions is None else revisions
     skeletons = []
@@ -136,25 +162,7 @@ def encode_result(result: ProcessedFrame, session_id: str, cameras: list[str],
             skeletons.append(skeleton_to_proto(name, p.rest_joints, betas=p.params.get("betas"), num_betas=num_betas or None,
                                                num_expression=num_expression, track_id=p.track_id, revision=revisions[p.track_id]))
     bodies = [body_frame_message(p, result, session_id, latency, revisions.get(p.track_id, 0)) for p in result.people]
-    owned = {int(t.track_id): {c: int(i) for c, i in (getattr(t, "detections", None) or {}).items()} for t in result.tracked}
-    used = {(c, i) for dets in owned.values() for c, i in dets.items()}
-    unassigned: dict[str, list[int]] = {}
-    for c, dets in frame.views.items():
-        free = [i for i in range(len(dets)) if (c, i) not in used]
-        if free:
-            unassigned[c] = free
-    associations = associations_to_proto(frame.index, frame.timestamp_ns, cameras, owned, unassigned)
-    scene = skeleton_scene_update([(p.track_id, p.keypoints3d, p.keypoint_evidence) for p in result.people], frame.timestamp_ns)
-    return EncodedFrame(
-        frame_index=frame.index,
-        timestamp_ns=frame.timestamp_ns,
-        input=frame_to_proto(frame),
-        associations=associations,
-        bodies=bodies,
-        body_bytes=[(b.track_id, b.SerializeToString()) for b in bodies],
-        scene=scene,
-        skeletons=skeletons,
-    )
+    return EncodedFrame(result, cameras, bodies, skeletons)
 
 
 def stats_message(metrics: SessionMetrics, queues: dict[str, tuple[int, int]], session_id: str,
@@ -205,10 +213,18 @@ class Fanout:
         self._skeleton_info = (template.model_name, template.num_betas, template.num_expression) if template else ("", 0, 0)
 
     def write(self, result: ProcessedFrame) -> None:
+        """Every sink gets the frame, in order, even when one before it fails (a failing stream must
+        not cost the recording a frame); the first failure is raised after all were tried."""
         encoded = encode_result(result, self.session_id, self.cameras, self._revisions, self._skeleton_info)
         self._tracked = tracked_people_count(result)
+        errors = []
         for s in self.sinks:
-            s.write(result, encoded)
+            try:
+                s.write(result, encoded)
+            except Exception as e:
+                errors.append(e)
+        if errors:
+            raise errors[0]
 
     def write_stats(self, metrics: SessionMetrics, queues: dict[str, tuple[int, int]]) -> None:
         extra = dict(self.extra_dropped()) if self.extra_dropped is not None else {}
