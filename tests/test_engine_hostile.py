@@ -102,7 +102,10 @@ def test_hostile_camera_messages_are_counted_by_reason_and_never_reach_a_frame()
     assert [i.frame.index for i in got] == list(range(12))
     stamps = [i.frame.timestamp_ns for i in got]
     assert np.all(np.diff(stamps) > 0) and stamps[-1] - stamps[0] < 10**9  # no frame an hour off, none negative
-    assert sorted(got[6].frame.views) == ["cam0", "cam1", "cam2"]
+    # frame 6: the spoof did not make the real cam2 message a duplicate (whether cam0 and cam1 make
+    # that frame depends on timing: on a busy machine a message held up past the synchroniser's
+    # wait is counted, not emitted; seen once in a full suite run)
+    assert "cam2" in got[6].frame.views, dropped
     assert np.abs(got[6].frame.views["cam2"][0].keypoints[:, :2]).max() < 1e4  # the real camera's detections
     assert "cam1" not in got[4].frame.views and "cam0" not in got[3].frame.views
 

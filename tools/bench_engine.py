@@ -27,7 +27,8 @@ p50/p99 (also after the first second, when the fitter's births are over), payloa
 per link, CPU per process (router, engine, the clients, the camera nodes), the engine's stage
 times, the ticks it did not process (where drops fall) and, per tick of the first two seconds, its
 stage times, its people's statuses and fit iterations from its recording (see multihost_run), and
-the ticks after the first second where a person was refitted from its skeleton. --cpu-load N runs N
+the ticks after the first second where a person was refitted from its skeleton, and the ten slowest
+ticks with the engine's stage times for them. --cpu-load N runs N
 busy processes beside it for the whole run: a machine whose other work takes N cores' worth.
 
 The scene is rendered once and played forward and backward (continuous motion) for longer runs.
@@ -461,6 +462,16 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             row.setdefault("statuses", []).append(b["status"])
             row.setdefault("iterations", []).append(int(b["iterations"]))  # a birth or a restart: 15-17, a warm fit: 2
     stages = {s_.stage: [round(s_.p50_ns / 1e6, 2), round(s_.p99_ns / 1e6, 2)] for s_ in stats.latency}
+    # the latest ticks (camera -> slowest client) with the engine's stage times for them: whether a
+    # tail is the engine's (one stage) or the machine's (every stage, or none: the transport)
+    worst: dict[int, float] = {}
+    for r in rows:
+        for arrived, captured, index in r[:, :3]:
+            worst[int(index)] = max(worst.get(int(index), 0.0), (arrived - captured) / 1e6)
+    engine_ms = {}
+    for b in bodies:
+        engine_ms.setdefault(b["frame_index"], {k: round(v / 1e6, 1) for k, v in b["latency_ns"].items()})
+    slowest = sorted(worst, key=worst.get, reverse=True)[:10]
     return {"fit": "fitted" if fit else "no fit", "camera_nodes": len(names), "clients": clients, "fps_in": fps, "cpu_load": cpu_load,
             "ticks": n, "frames_processed": stats.frames_processed, "frames_delivered_per_client": per_client_frames,
             "delivered_fps_per_client": [round(f / (n / fps), 1) for f in per_client_frames], "dropped": dropped,
@@ -483,6 +494,7 @@ def multihost_run(n: int, fit: bool, fps: float, cameras: int = 8, clients: int 
             # fits from the skeleton after the first second (a warm fit: 2 iterations, a refit: 15-17):
             # a frame the engine could not keep up with makes the next prediction far off
             "refits_after_first_second": sorted({b["frame_index"] for b in bodies if b["frame_index"] >= settled and b["iterations"] > 5}),
+            "slowest_ticks": [{"tick": i, "latency_ms": round(worst[i], 1), "engine_ms": engine_ms.get(i)} for i in slowest],
             "first_ticks": {i: first.get(i) for i in range(detail)}}
 
 
@@ -663,6 +675,7 @@ def multihost_main(args) -> int:
     for r in runs:
         print(f"{r['fit']:10s} ticks not processed {r['ticks_not_processed']}, not delivered to some client {r['ticks_not_delivered']}, "
               f"refitted after the first second {r['refits_after_first_second']}")
+        print(f"{r['fit']:10s} slowest ticks (camera -> client ms): " + ", ".join(f"{t['tick']}: {t['latency_ms']}" for t in r["slowest_ticks"][:5]))
     out.write_text(json.dumps({"multihost": runs}, indent=2))
     print(f"wrote {out} (target: no drops at 30 fps, p99 <= 50 ms)")
     return 0

@@ -82,9 +82,9 @@ def _array(values: Iterable[float], shape: tuple[int, ...] | None, field: str, w
 def _flat(value: Any, shape: tuple[int, ...] | None, field: str) -> np.ndarray:
     """Array-like (numpy, torch CPU tensor, list) -> flat float array, checking its size."""
     a = np.asarray(value, dtype=np.float64).ravel()
-    if shape is not None and a.size != int(np.prod(shape)):
+    if shape is not None and a.size != math.prod(shape):  # math.prod: np.prod costs more than the check (per field)
         dims = "×".join(map(str, shape))
-        raise ValueError(f"{field}: expected {int(np.prod(shape))} values ({dims}), got shape {np.shape(value)}")
+        raise ValueError(f"{field}: expected {math.prod(shape)} values ({dims}), got shape {np.shape(value)}")
     return a
 
 
