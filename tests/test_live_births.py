@@ -5,6 +5,7 @@ person goes out triangulated and is fitted in a later frame. Replay fits every b
 from __future__ import annotations
 
 import asyncio
+import json
 import threading
 from pathlib import Path
 from types import SimpleNamespace
@@ -12,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from conftest import wait_until
+from conftest import load_tool, shared_path, wait_until
 
 from streamcap.engine.config import FitConfig
 from streamcap.engine.pipeline import LIVE_BIRTH_MAX_WAIT_FRAMES, Pipeline
@@ -151,8 +152,10 @@ def test_a_fit_stage_never_idle_still_allows_a_birth_after_the_wait_bound():
     for i in range(n - 1):  # frame i's fit waits until frame i + 1 is in the queue: the stage is never idle
         fit.holds[i] = lambda i=i: wait_until(lambda: pipeline.queue_depths()["fit"][0] == 1,
                                                f"frame {i + 1} never reached the fit queue")
+    # slots for every frame: on a busy machine the publish thread can fall behind these instant fits
+    # (the fit queue still never holds more than the one frame handed over once the fit before started)
     pipeline = Pipeline(ListSource(n, gate=lambda i: fit.started_event(i - 1).wait(DEADLINE_S)), OnePersonTracker(), fit,
-                        [CollectingSink()], policy="live", live_births_per_frame=2)
+                        [CollectingSink()], policy="live", live_births_per_frame=2, live_stage_slots=n)
     m = asyncio.run(asyncio.wait_for(pipeline.run(), DEADLINE_S))
     assert m.frames_out == n and not m.dropped
     allowed = [fit.allowed[i] for i in range(n)]
@@ -284,3 +287,21 @@ def test_a_birth_over_the_budget_costs_no_skeleton_pose():
     # frame 7: the second birth starts
     assert poses == [1, 0, 0, 0, 0, 0, 0, 1, 0]
     assert sorted(statuses[5], key=str) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED], key=str)
+
+
+def test_live_births_on_shelf_score_as_births_in_one_frame(tmp_path):
+    # real people: the first 60 frames of Shelf through the tracker and fitter in frame order, births
+    # split over five frames one at a time (the live defaults) against births in their first frame
+    shared_path("shelf-4dassoc")
+    out = tmp_path / "births.json"
+    assert load_tool("bench_live_births").main(["--frames", "60", "--json", str(out)]) == 0
+    one, live = json.loads(out.read_text())["shelf"]
+    assert (one["births"], live["births"]) == ("one frame", "live")
+    assert "triangulated" not in one["statuses"]
+    assert 0 < live["statuses"]["triangulated"] <= 20  # 4 frames per birth, and the second waits for the first
+    assert sum(live["statuses"].values()) == sum(one["statuses"].values())  # the same people in the same frames
+    a, b = one["metrics"]["reference"], live["metrics"]["reference"]
+    for pcp_one, pcp_live in zip(a["pcp_per_actor"], b["pcp_per_actor"]):
+        assert pcp_live >= pcp_one - 1.0
+    assert b["mpjpe_mm"] <= a["mpjpe_mm"] + 1.0
+    assert live["metrics"]["id_switches"] == one["metrics"]["id_switches"] == 0
