@@ -107,6 +107,8 @@ def test_a_newborn_waits_while_the_fit_stage_has_a_backlog_and_is_fitted_when_it
 
     assert not m.dropped and [r.frame.index for r in sink.results] == list(range(len(frames)))
     assert fit.allowed == {0: 1, 1: 0, **{i: 1 for i in range(2, len(frames))}}
+    for r in sink.results:  # fitted or passed through, the people go out in the tracker's order
+        assert [p.track_id for p in r.people] == [t.track_id for t in r.tracked if is_published(t)]
     status = [{p.track_id: p.status for p in r.people} for r in sink.results]
     assert len(status[0]) == 2 and sorted(status[0].values()) == sorted([FitStatus.FITTED, FitStatus.TRIANGULATED])
     waiting = next(t for t, s in status[0].items() if s is FitStatus.TRIANGULATED)

@@ -77,10 +77,14 @@ class EngineFitter:
             torch.set_num_threads(self.threads)
             self._threads_set_in = threading.get_ident()
         multi = [p for p in people if not getattr(p, "single_view", False)]
-        fitted = self._fit_multi_view(multi, frame, max_births) if multi else []
-        passed = [p for p in people if getattr(p, "single_view", False)] + [p for p, r in zip(multi, fitted) if r is None]
-        out = list(TriangulatedPassThrough().fit(passed, frame)) if passed else []
-        return out + [r for r in fitted if r is not None]
+        fitted = dict(zip(map(id, multi), self._fit_multi_view(multi, frame, max_births))) if multi else {}
+        passed = [p for p in people if fitted.get(id(p)) is None]
+        through = iter(TriangulatedPassThrough().fit(passed, frame) if passed else ())
+        out = []
+        for p in people:  # in the tracker's order, fitted or not
+            r = fitted.get(id(p))
+            out.append(r if r is not None else next(through))
+        return out
 
     def _fit_multi_view(self, people: Sequence[Any], frame: MultiViewFrame, max_births: int | None) -> list:
         """One PersonFit per person, None for a birth over max_births or not done with its stages."""
