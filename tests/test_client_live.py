@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -41,13 +40,13 @@ def lines(path: Path) -> list[dict]:
 
 
 def wait_for_lines(path: Path, n: int, proc: subprocess.Popen, timeout_s: float = 120) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    def written() -> bool:
         if sum(1 for x in lines(path) if "frame" in x) >= n:
-            return
+            return True
         assert proc.poll() is None, proc.communicate()
-        time.sleep(0.05)
-    pytest.fail(f"client wrote fewer than {n} body frames")
+        return False
+
+    assert wait_until(written, timeout_s, 0.05), f"client wrote fewer than {n} body frames"
 
 
 def test_engine_and_restarting_client_on_loopback(recording, tmp_path):

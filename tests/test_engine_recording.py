@@ -7,11 +7,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
+from conftest import wait_until
 from engine_scene import cached_recording
 from streamcap.engine import PipelineConfig, from_dict
 from streamcap.session import run_session
@@ -85,13 +85,13 @@ def _start_slow_replay(recording: Path, out: Path) -> subprocess.Popen:
 
 
 def _wait_for_frames(out: Path, proc: subprocess.Popen, min_bytes: int = 20_000, timeout_s: float = 120) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    def grown() -> bool:
         if out.exists() and out.stat().st_size > min_bytes:
-            return
+            return True
         assert proc.poll() is None, proc.communicate()
-        time.sleep(0.05)
-    pytest.fail(f"{out} did not grow past {min_bytes} bytes")
+        return False
+
+    wait_until(grown, f"{out} to grow past {min_bytes} bytes", timeout_s, poll_s=0.05)
 
 
 def test_sigterm_and_sigkill_mid_recording(recording, tmp_path):

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import socket
 import threading
-import time
 
 import numpy as np
 import pytest
 import torch
 from pythonosc.osc_bundle import OscBundle
 from scipy.spatial.transform import Rotation
+
+from conftest import wait_until
 
 from streamcap.body import load_model
 from streamcap.body.skeleton import PARENTS
@@ -243,9 +244,8 @@ def test_slots_overflow_release_and_nonfinite_fits_are_counted():
                                 people=people)
         sink.write(result, EncodedFrame(result, [], [], []))
         expected += bundles
-        deadline = time.monotonic() + 30
-        while sum(map(len, (r.bundles for r in receivers))) < expected and time.monotonic() < deadline:
-            time.sleep(0.005)  # polling the receivers inside the deadline loop
+        wait_until(lambda: sum(map(len, (r.bundles for r in receivers))) >= expected, f"frame {i}'s VMC bundles",
+                   poll_s=0.005)
 
     for i in range(3):
         frame(i, [_fitted(1, i), _fitted(2, i), _fitted(3, i), bad], 2)  # three people, two ports
