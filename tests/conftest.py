@@ -6,7 +6,6 @@ import importlib.util
 import os
 import socket
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +30,9 @@ def load_tool(name: str):
 def wait_until(condition, what: str, timeout_s: float = 120.0, poll_s: float = 0.001) -> None:
     """Poll `condition` every poll_s until it holds, failing with `what` after a generous deadline
     (for state that no event signals: a pipeline's queue depth, another process's output)."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
-        time.sleep(poll_s)  # polling inside the deadline loop
+    from streamcap.io.zenoh_transport import wait_until as poll  # lazy: the engine's polling loop, imported by the tests that wait
+
+    assert poll(condition, timeout_s, poll_s), f"timed out after {timeout_s} s waiting for {what}"
 
 
 def free_port() -> int:

@@ -195,7 +195,7 @@ def test_flush_interval_zero_puts_every_message_on_disk(tmp_path, rng):
 
 
 _CHILD = textwrap.dedent("""
-    import sys, time
+    import signal, sys
     import numpy as np
     from streamcap.cameras import Camera, Rig
     from streamcap.frames import Detection2D, MultiViewFrame
@@ -223,7 +223,7 @@ _CHILD = textwrap.dedent("""
         for _ in range(3):
             write_one()
         print("PENDING", w.messages_written, w.messages_flushed, flush=True)
-        time.sleep(120)
+        signal.pause()  # until the test's SIGKILL
     else:  # keep writing until killed
         while True:
             write_one()
