@@ -298,7 +298,7 @@ class MultiPersonFitter:
         started = []
         for e in births:
             tid = e.person.track_id
-            if len(started) >= budget:  # not fitted this frame: no skeleton pose for it either (~5 ms each)
+            if len(started) >= budget:  # not fitted this frame: no skeleton pose for it either (~2-3 ms each)
                 results[tid] = None
                 continue
             pending = self.births.get(tid)
